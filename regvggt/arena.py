@@ -1,0 +1,222 @@
+"""``KVArena``: one layer's preallocated, growable K/V memory.
+
+Storage is ``(B, H, capacity, D)`` for K and for V; the first ``len(arena)``
+rows are valid. Appends write in place; when capacity runs out the storage
+doubles (amortized O(1) appends, allocated/used <= 2 after any growth). The
+anchor tokens appended first stay first: rows are never reordered or evicted.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from . import _checks
+from .backends import BACKENDS, select_backend
+from .reference import default_scale
+
+
+@torch.library.custom_op("regvggt::regulate", mutates_args=("arena_k", "arena_v"))
+def regulate_op(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    lse: torch.Tensor,
+    query_index: torch.Tensor,
+    topk: int,
+    arena_k: torch.Tensor,
+    arena_v: torch.Tensor,
+    start: int,
+    softmax_scale: float,
+    head_specific: bool,
+    backend: str,
+) -> torch.Tensor:
+    """Checked-input regulation: saliency -> top-k -> gather into arena rows [start, start+topk).
+
+    -> chosen indices (B,H,topk) int64, ascending.
+    """
+    return BACKENDS[backend].regulate(
+        q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific
+    )
+
+
+@regulate_op.register_fake
+def _(q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific, backend):
+    return q.new_empty((k.shape[0], k.shape[2], topk), dtype=torch.long)
+
+
+class KVArena:
+    """Growable K/V memory of one attention layer, laid out (B, H, capacity, D).
+
+    Args:
+        batch, nheads, headdim: sizes of the K/V rows it holds.
+        dtype, device: of the storage (must equal those of the appended K/V).
+        capacity: rows to preallocate (grows on demand).
+    """
+
+    def __init__(
+        self,
+        batch: int,
+        nheads: int,
+        headdim: int,
+        dtype: torch.dtype = torch.float32,
+        device=None,
+        capacity: int = 0,
+    ):
+        self.batch = _checks.check_positive_int("batch", batch)
+        self.nheads = _checks.check_positive_int("nheads", nheads)
+        self.headdim = _checks.check_positive_int("headdim", headdim)
+        _checks.check_positive_int("capacity", capacity, minimum=0)
+        if not isinstance(dtype, torch.dtype):
+            raise TypeError(f"dtype must be a torch.dtype, got {type(dtype).__name__}")
+        self.dtype = dtype
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._length = 0
+        self._k, self._v = self._allocate(capacity)
+
+    # -- storage -----------------------------------------------------------------
+
+    def _allocate(self, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        shape = (self.batch, self.nheads, capacity, self.headdim)
+        return (
+            torch.empty(shape, dtype=self.dtype, device=self.device),
+            torch.empty(shape, dtype=self.dtype, device=self.device),
+        )
+
+    def _resize(self, capacity: int) -> None:
+        # Both buffers are allocated before anything changes: an OOM leaves the arena intact.
+        k, v = self._allocate(capacity)
+        k[:, :, : self._length] = self.k
+        v[:, :, : self._length] = self.v
+        self._k, self._v = k, v
+
+    def reserve(self, capacity: int) -> None:
+        """Preallocate room for ``capacity`` rows in total (no-op if already there)."""
+        _checks.check_positive_int("capacity", capacity, minimum=0)
+        if capacity > self.capacity:
+            self._resize(capacity)
+
+    def _make_room(self, extra: int) -> None:
+        needed = self._length + extra
+        if needed <= self.capacity:
+            return
+        doubled = max(needed, 2 * self.capacity)
+        try:
+            self._resize(doubled)
+        except torch.OutOfMemoryError:
+            if doubled == needed:
+                raise
+            self._resize(needed)  # geometric growth did not fit; the exact size may
+
+    # -- views and accounting -------------------------------------------------------
+
+    @property
+    def k(self) -> torch.Tensor:
+        """(B, H, len, D) view of the valid keys."""
+        return self._k[:, :, : self._length]
+
+    @property
+    def v(self) -> torch.Tensor:
+        """(B, H, len, D) view of the valid values."""
+        return self._v[:, :, : self._length]
+
+    def __len__(self) -> int:
+        return self._length
+
+    @property
+    def capacity(self) -> int:
+        return self._k.shape[2]
+
+    @property
+    def _row_bytes(self) -> int:
+        # one row = one token of every batch element and head, for K and V
+        return 2 * self.batch * self.nheads * self.headdim * self._k.element_size()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes allocated for K and V."""
+        return self.capacity * self._row_bytes
+
+    @property
+    def used_bytes(self) -> int:
+        """Bytes of valid K and V rows."""
+        return self._length * self._row_bytes
+
+    def clear(self) -> None:
+        """Forget every row (storage is kept)."""
+        self._length = 0
+
+    def __repr__(self) -> str:
+        return (
+            f"KVArena(batch={self.batch}, nheads={self.nheads}, headdim={self.headdim}, dtype={self.dtype}, "
+            f"device={self.device}, len={self._length}, capacity={self.capacity})"
+        )
+
+    # -- writes ----------------------------------------------------------------------
+
+    def _check_kv(self, k, v) -> None:
+        """k/v (B,S,H,D) must fit this arena."""
+        for name, t in (("k", k), ("v", v)):
+            _checks.check_tensor(name, t)
+            if t.dim() != 4 or (t.shape[0], t.shape[2], t.shape[3]) != (self.batch, self.nheads, self.headdim):
+                raise ValueError(
+                    f"{name} must be (batch={self.batch}, seqlen, nheads={self.nheads}, headdim={self.headdim}) "
+                    f"for this arena, got {_checks.describe(t)}"
+                )
+            if t.dtype != self.dtype:
+                raise TypeError(f"{name} has dtype {t.dtype} but the arena holds {self.dtype}")
+            if t.device != self.device:
+                raise ValueError(f"{name} is on {t.device} but the arena is on {self.device}")
+        if k.shape != v.shape:
+            raise ValueError(f"k and v must have one shape, got k {tuple(k.shape)} and v {tuple(v.shape)}")
+
+    def append(self, k: torch.Tensor, v: torch.Tensor) -> None:
+        """Append every token: k, v (B, S, H, D) -> rows [len, len+S)."""
+        self._check_kv(k, v)
+        s = k.shape[1]
+        self._make_room(s)
+        self._k[:, :, self._length : self._length + s] = k.transpose(1, 2)
+        self._v[:, :, self._length : self._length + s] = v.transpose(1, 2)
+        self._length += s
+
+    def regulate(
+        self,
+        q: torch.Tensor,
+        k: torch.Tensor,
+        v: torch.Tensor,
+        lse: torch.Tensor,
+        saliency_queries=None,
+        topk: int = 10,
+        softmax_scale: Optional[float] = None,
+        head_specific: bool = True,
+        backend: Optional[str] = None,
+    ) -> torch.Tensor:
+        """Append the ``topk`` most salient current tokens of each head (kernel 2).
+
+        Args:
+            q: (B, Sq, H, D) queries of the current frame.
+            k, v: (B, Sk, H, D) keys/values of the current frame.
+            lse: (B, H, Sq) float32 log-sum-exp of q over [memory ; current frame].
+            saliency_queries: rows of q summed into the saliency (default: all rows).
+            topk: tokens kept per head, 1 <= topk <= Sk.
+            head_specific: each head keeps its own tokens (False: head-averaged saliency).
+
+        Returns:
+            (B, H, topk) int64 token indices, ascending, now at rows [len-topk, len).
+        """
+        _checks.check_qkv(q, k, v)
+        self._check_kv(k, v)
+        _checks.check_lse(lse, q)
+        topk = _checks.check_topk(topk, k.shape[1])
+        if saliency_queries is None:
+            saliency_queries = torch.arange(q.shape[1], device=q.device)
+        index = _checks.check_query_index(saliency_queries, q.shape[1], q.device)
+        scale = default_scale(q.shape[-1], softmax_scale)
+        impl = select_backend(q.device, q.dtype, backend).name
+        self._make_room(topk)
+        chosen = regulate_op(
+            q, k, v, lse, index, topk, self._k, self._v, self._length, scale, bool(head_specific), impl
+        )
+        self._length += topk
+        return chosen

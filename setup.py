@@ -1,0 +1,76 @@
+"""Build of regvggt: Python package + optional C++/CUDA extension ``regvggt._C``.
+
+The C++ CPU ops are always built when PyTorch is importable at build time.
+The CUDA ops are added when torch has CUDA and nvcc is found (CUDA_HOME).
+Environment flags:
+  REGVGGT_SKIP_CUDA_BUILD=1   never build the CUDA part
+  REGVGGT_FORCE_CUDA_BUILD=1  build the CUDA part even without a visible GPU
+                              (still needs a CUDA-enabled torch and nvcc)
+  REGVGGT_SKIP_EXT=1          build no extension at all (pure Python)
+  REGVGGT_CUDA_ARCH           e.g. "9.0" (default: 8.0;9.0 when no GPU is visible)
+A machine without CUDA never fails the install: the extension falls back to
+CPU only, and without torch at build time to pure Python.
+"""
+
+import glob
+import os
+import warnings
+
+from setuptools import setup
+
+PACKAGES = ["regvggt", "regvggt.model", "regvggt.kernels"]
+PACKAGE_DIR = {"regvggt.kernels": "kernels"}  # Triton kernels live in the top-level kernels/
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "0").lower() in ("1", "true", "yes", "on")
+
+
+def extensions():
+    if _flag("REGVGGT_SKIP_EXT"):
+        return [], {}
+    try:
+        import torch
+        from torch.utils import cpp_extension
+    except ImportError:
+        warnings.warn("regvggt: torch not importable at build time; installing without the C++ extension")
+        return [], {}
+
+    cpp_sources = sorted(glob.glob("csrc/*.cpp"))
+    cu_sources = sorted(glob.glob("csrc/*.cu"))
+    if not cpp_sources:
+        return [], {}
+    with_cuda = (
+        not _flag("REGVGGT_SKIP_CUDA_BUILD")
+        and torch.version.cuda is not None
+        and cpp_extension.CUDA_HOME is not None
+        and (torch.cuda.is_available() or _flag("REGVGGT_FORCE_CUDA_BUILD"))
+    )
+    if not with_cuda and cu_sources:
+        why = (
+            "REGVGGT_SKIP_CUDA_BUILD is set" if _flag("REGVGGT_SKIP_CUDA_BUILD")
+            else "torch has no CUDA" if torch.version.cuda is None
+            else "nvcc not found (CUDA_HOME)" if cpp_extension.CUDA_HOME is None
+            else "no GPU visible (set REGVGGT_FORCE_CUDA_BUILD=1 to build anyway)"
+        )
+        warnings.warn(f"regvggt: building the CPU ops only: {why}")
+
+    cxx = ["-O3", "-std=c++17"]
+    if with_cuda:
+        os.environ.setdefault(
+            "TORCH_CUDA_ARCH_LIST", os.environ.get("REGVGGT_CUDA_ARCH", "8.0;9.0")
+        )
+        ext = cpp_extension.CUDAExtension(
+            "regvggt._C",
+            cpp_sources + cu_sources,
+            define_macros=[("REGVGGT_WITH_CUDA", None)],
+            extra_compile_args={"cxx": cxx, "nvcc": ["-O3", "-std=c++17", "--use_fast_math"]},
+        )
+    else:
+        ext = cpp_extension.CppExtension("regvggt._C", cpp_sources, extra_compile_args={"cxx": cxx})
+    cmdclass = {"build_ext": cpp_extension.BuildExtension.with_options(use_ninja=True)}
+    return [ext], cmdclass
+
+
+ext_modules, cmdclass = extensions()
+setup(packages=PACKAGES, package_dir=PACKAGE_DIR, ext_modules=ext_modules, cmdclass=cmdclass)

@@ -1,0 +1,24 @@
+"""Test setup: Triton runs on CPU tensors through its interpreter when no GPU is visible.
+
+TRITON_INTERPRET must be set before triton is first imported, hence here.
+"""
+
+import os
+
+import pytest
+import torch
+
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
+
+DEVICE = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@pytest.fixture
+def device() -> torch.device:
+    return DEVICE
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

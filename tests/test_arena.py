@@ -1,0 +1,92 @@
+"""KVArena: growth, reserve, anchor order, OOM safety, byte accounting."""
+
+import pytest
+import torch
+
+import regvggt
+
+
+def _kv(s, b=1, h=2, d=16, dtype=torch.float32):
+    return torch.randn(b, s, h, d, dtype=dtype), torch.randn(b, s, h, d, dtype=dtype)
+
+
+def test_append_grows_geometrically_and_keeps_order():
+    arena = regvggt.KVArena(1, 2, 16)
+    assert len(arena) == 0 and arena.capacity == 0 and arena.nbytes == 0
+    chunks, resizes, last_cap = [], 0, 0
+    for s in [7, 3, 1, 1, 5, 2, 9, 1, 1, 1, 4]:
+        k, v = _kv(s)
+        arena.append(k, v)
+        chunks.append((k, v))
+        resizes += arena.capacity != last_cap
+        last_cap = arena.capacity
+        assert arena.capacity <= 2 * len(arena)  # allocated / used <= 2
+    total = sum(c[0].shape[1] for c in chunks)
+    assert len(arena) == total and resizes <= 4  # doubling: O(log n) resizes
+    torch.testing.assert_close(arena.k, torch.cat([c[0] for c in chunks], 1).transpose(1, 2))
+    torch.testing.assert_close(arena.v, torch.cat([c[1] for c in chunks], 1).transpose(1, 2))
+    assert arena.k.shape == (1, 2, total, 16)
+
+
+def test_reserve_preallocates_without_moving_rows():
+    arena = regvggt.KVArena(2, 3, 32, dtype=torch.float16)
+    k, v = _kv(5, 2, 3, 32, torch.float16)
+    arena.append(k, v)
+    arena.reserve(100)
+    assert arena.capacity == 100 and len(arena) == 5
+    storage = arena._k.data_ptr()
+    for _ in range(95):
+        arena.append(*_kv(1, 2, 3, 32, torch.float16))
+    assert arena._k.data_ptr() == storage  # no reallocation within the reservation
+    torch.testing.assert_close(arena.k[:, :, :5], k.transpose(1, 2))
+    arena.reserve(10)  # smaller than the capacity: no-op
+    assert arena.capacity == 100
+
+
+def test_byte_accounting():
+    arena = regvggt.KVArena(2, 4, 64, dtype=torch.bfloat16, capacity=10)
+    arena.append(*_kv(3, 2, 4, 64, torch.bfloat16))
+    row = 2 * 2 * 4 * 64 * 2  # K and V, batch 2, 4 heads, 64 dims, 2 bytes
+    assert arena.nbytes == 10 * row and arena.used_bytes == 3 * row
+
+
+def test_oom_leaves_the_arena_intact(monkeypatch):
+    arena = regvggt.KVArena(1, 2, 16, capacity=4)
+    k, v = _kv(4)
+    arena.append(k, v)
+
+    def fail(capacity):
+        raise torch.OutOfMemoryError(f"simulated: no room for {capacity} rows")
+
+    monkeypatch.setattr(arena, "_allocate", fail)
+    with pytest.raises(torch.OutOfMemoryError):
+        arena.append(*_kv(3))
+    assert len(arena) == 4 and arena.capacity == 4
+    torch.testing.assert_close(arena.k, k.transpose(1, 2))
+    monkeypatch.undo()
+    arena.append(*_kv(3))  # still usable afterwards
+    assert len(arena) == 7
+
+
+def test_oom_on_doubling_falls_back_to_the_exact_size(monkeypatch):
+    arena = regvggt.KVArena(1, 2, 16, capacity=8)
+    arena.append(*_kv(8))
+    real = arena._allocate
+
+    def tight(capacity):
+        if capacity > 9:
+            raise torch.OutOfMemoryError("simulated")
+        return real(capacity)
+
+    monkeypatch.setattr(arena, "_allocate", tight)
+    arena.append(*_kv(1))
+    assert arena.capacity == 9 and len(arena) == 9
+
+
+def test_clear_keeps_storage():
+    arena = regvggt.KVArena(1, 2, 16)
+    arena.append(*_kv(6))
+    cap = arena.capacity
+    arena.clear()
+    assert len(arena) == 0 and arena.capacity == cap and arena.used_bytes == 0
+    assert "len=0" in repr(arena)
