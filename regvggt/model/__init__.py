@@ -1,0 +1,6 @@
+"""StreamVGGT model: checkpoint-compatible architecture and its streaming session."""
+
+from .config import StreamVGGTConfig
+from .streamvggt import MemoryReport, StreamSession, StreamVGGT
+
+__all__ = ["StreamVGGT", "StreamVGGTConfig", "StreamSession", "MemoryReport"]

@@ -1,0 +1,157 @@
+"""DPT dense head (depth or world points) over four aggregator levels.
+
+Names follow the checkpoint: ``norm, projects.0-3, resize_layers.{0,1,3},
+scratch.layer{1-4}_rn, scratch.refinenet{1-4}, scratch.output_conv1,
+scratch.output_conv2.{0,2}``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def inverse_log(y: torch.Tensor) -> torch.Tensor:
+    """sign(y) * (exp(|y|) - 1)."""
+    return torch.sign(y) * torch.expm1(torch.abs(y))
+
+
+def uv_grid(width: int, height: int, aspect_ratio: float, dtype, device) -> torch.Tensor:
+    """(height, width, 2) image-plane coordinates (u, v) spanning +-aspect/diag and +-1/diag at pixel centres."""
+    diag = (aspect_ratio**2 + 1.0) ** 0.5
+    span_x, span_y = aspect_ratio / diag, 1.0 / diag
+    xs = torch.linspace(-span_x * (width - 1) / width, span_x * (width - 1) / width, width, dtype=dtype, device=device)
+    ys = torch.linspace(-span_y * (height - 1) / height, span_y * (height - 1) / height, height, dtype=dtype, device=device)
+    uu, vv = torch.meshgrid(xs, ys, indexing="xy")
+    return torch.stack((uu, vv), dim=-1)
+
+
+def sincos_1d(dim: int, pos: torch.Tensor, omega_0: float = 100.0) -> torch.Tensor:
+    """(M,) positions -> (M, dim) [sin | cos] embedding; computed in float64, returned float32 as the checkpoint's code."""
+    omega = torch.arange(dim // 2, dtype=torch.float64, device=pos.device) / (dim / 2.0)
+    omega = 1.0 / omega_0**omega
+    angles = torch.outer(pos.reshape(-1).to(torch.float64), omega)
+    return torch.cat((angles.sin(), angles.cos()), dim=1).float()
+
+
+def add_uv_embedding(x: torch.Tensor, image_w: int, image_h: int, ratio: float = 0.1) -> torch.Tensor:
+    """x (B, C, h, w) + ratio * sin-cos embedding of its uv grid (x half, then y half)."""
+    b, c, h, w = x.shape
+    grid = uv_grid(w, h, image_w / image_h, x.dtype, x.device).reshape(-1, 2)
+    emb = torch.cat((sincos_1d(c // 2, grid[:, 0]), sincos_1d(c // 2, grid[:, 1])), dim=-1)
+    emb = (emb.reshape(h, w, c) * ratio).permute(2, 0, 1)[None]
+    return x + emb.expand(b, -1, -1, -1)
+
+
+class ResidualConvUnit(nn.Module):
+    """relu -> conv3x3 -> relu -> conv3x3, plus the skip.
+
+    The checkpoint's unit uses an in-place ReLU on its input, so the skip adds
+    relu(x), not x; this reproduces that.
+    """
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.relu(x)
+        return self.conv2(F.relu(self.conv1(x))) + x
+
+
+class FeatureFusionBlock(nn.Module):
+    """Adds the lateral feature (through a residual unit), refines, upsamples (bilinear, corners aligned), 1x1 conv."""
+
+    def __init__(self, features: int, has_residual: bool = True):
+        super().__init__()
+        self.out_conv = nn.Conv2d(features, features, 1)
+        if has_residual:
+            self.resConfUnit1 = ResidualConvUnit(features)
+        self.has_residual = has_residual
+        self.resConfUnit2 = ResidualConvUnit(features)
+
+    def forward(self, x: torch.Tensor, lateral: torch.Tensor | None = None, size=None) -> torch.Tensor:
+        if self.has_residual:
+            x = x + self.resConfUnit1(lateral)
+        x = self.resConfUnit2(x)
+        if size is None:
+            size = (x.shape[-2] * 2, x.shape[-1] * 2)
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+        return self.out_conv(x)
+
+
+class DPTHead(nn.Module):
+    """Dense prediction from the patch tokens of four aggregator levels.
+
+    ``forward(levels, image_hw)``: levels = 4 tensors (B, h*w, dim_in) (patch
+    tokens only), image_hw = (H, W) of the input -> (pred (B, h*p, w*p,
+    output_dim-1), conf (B, h*p, w*p)). ``activation`` applies to the first
+    output_dim-1 channels ("exp" for depth, "inv_log" for points); the
+    confidence is 1 + exp(last channel).
+    """
+
+    def __init__(
+        self,
+        dim_in: int,
+        patch_size: int = 14,
+        output_dim: int = 4,
+        activation: str = "inv_log",
+        features: int = 256,
+        out_channels: Sequence[int] = (256, 512, 1024, 1024),
+    ):
+        super().__init__()
+        if activation not in ("inv_log", "exp"):
+            raise ValueError(f"activation must be 'inv_log' or 'exp', got {activation!r}")
+        self.patch_size = patch_size
+        self.activation = activation
+        self.norm = nn.LayerNorm(dim_in)
+        self.projects = nn.ModuleList([nn.Conv2d(dim_in, oc, 1) for oc in out_channels])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(out_channels[0], out_channels[0], kernel_size=4, stride=4),
+                nn.ConvTranspose2d(out_channels[1], out_channels[1], kernel_size=2, stride=2),
+                nn.Identity(),
+                nn.Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),
+            ]
+        )
+        self.scratch = nn.Module()
+        for i, oc in enumerate(out_channels, start=1):
+            setattr(self.scratch, f"layer{i}_rn", nn.Conv2d(oc, features, 3, padding=1, bias=False))
+        self.scratch.refinenet1 = FeatureFusionBlock(features)
+        self.scratch.refinenet2 = FeatureFusionBlock(features)
+        self.scratch.refinenet3 = FeatureFusionBlock(features)
+        self.scratch.refinenet4 = FeatureFusionBlock(features, has_residual=False)
+        self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
+        self.scratch.output_conv2 = nn.Sequential(
+            nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1)
+        )
+
+    def _fuse(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        s = self.scratch
+        l1, l2, l3, l4 = (getattr(s, f"layer{i}_rn")(f) for i, f in enumerate(feats, start=1))
+        x = s.refinenet4(l4, size=l3.shape[2:])
+        x = s.refinenet3(x, l3, size=l2.shape[2:])
+        x = s.refinenet2(x, l2, size=l1.shape[2:])
+        x = s.refinenet1(x, l1)
+        return s.output_conv1(x)
+
+    def forward(self, levels: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        height, width = image_hw
+        h, w = height // self.patch_size, width // self.patch_size
+        feats = []
+        for i, tokens in enumerate(levels):
+            x = self.norm(tokens)  # (B, h*w, dim_in)
+            x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
+            x = add_uv_embedding(self.projects[i](x), width, height)
+            feats.append(self.resize_layers[i](x))
+        x = self._fuse(feats)
+        x = F.interpolate(x, size=(h * self.patch_size, w * self.patch_size), mode="bilinear", align_corners=True)
+        x = add_uv_embedding(x, width, height)
+        x = self.scratch.output_conv2(x).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
+        values, conf = x[..., :-1], x[..., -1]
+        values = torch.exp(values) if self.activation == "exp" else inverse_log(values)
+        return values, 1 + conf.exp()

@@ -1,0 +1,140 @@
+"""Transformer building blocks shared by DINOv2, the aggregator and the camera trunk.
+
+Token layout is ``(B, N, C)``; attention works on ``(B, N, H, D)`` so that the
+global blocks can hand their q/k/v straight to the kernel API (flash-attn
+layout). Module and parameter names follow the official checkpoint
+(``norm1, attn.qkv, attn.q_norm, attn.k_norm, attn.proj, ls1.gamma, norm2,
+mlp.fc1, mlp.fc2, ls2.gamma``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# attend(q, k, v) -> out, all (B, N, H, D): where a block's attention actually happens.
+AttendFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+# rope(x) -> x rotated, (B, N, H, D).
+RopeFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+def sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Unmasked softmax attention, q (B,Sq,H,D), k/v (B,Sk,H,D) -> (B,Sq,H,D)."""
+    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
+    return out.transpose(1, 2)
+
+
+class LayerScale(nn.Module):
+    """Per-channel residual scale ``x * gamma``."""
+
+    def __init__(self, dim: int, init_values: float = 1e-5):
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.gamma
+
+
+class Mlp(nn.Module):
+    """fc1 -> GELU (exact) -> fc2."""
+
+    def __init__(self, in_features: int, hidden_features: int, out_features: Optional[int] = None):
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden_features)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_features, out_features or in_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class RotaryEmbedding2D:
+    """2D rotary position embedding of a token grid (no parameters).
+
+    The first half of the head dim rotates with the token's y, the second
+    half with its x, each half with the rotate-half convention and
+    frequencies ``base ** (-2i / (D/2))``. The angle table is computed in
+    float32 and then cast, as the checkpoint's training code does; this
+    matters at float64 tolerances.
+    """
+
+    def __init__(self, base: float = 100.0):
+        self.base = float(base)
+
+    def tables(self, positions: torch.Tensor, head_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """positions (N, 2) int (y, x) -> cos, sin (N, 1, head_dim) in ``dtype``, broadcastable to (B,N,H,D)."""
+        if head_dim % 4:
+            raise ValueError(f"head_dim must be a multiple of 4 for 2D RoPE, got {head_dim}")
+        half = head_dim // 2
+        device = positions.device
+        inv_freq = 1.0 / (self.base ** (torch.arange(0, half, 2, device=device).float() / half))
+        steps = torch.arange(int(positions.max()) + 1, device=device, dtype=torch.float32)
+        angles = torch.outer(steps, inv_freq).to(dtype)
+        angles = torch.cat((angles, angles), dim=-1)  # (P, half)
+        cos_t, sin_t = angles.cos(), angles.sin()
+        cos = torch.cat((cos_t[positions[:, 0]], cos_t[positions[:, 1]]), dim=-1)  # (N, head_dim)
+        sin = torch.cat((sin_t[positions[:, 0]], sin_t[positions[:, 1]]), dim=-1)
+        return cos[:, None, :], sin[:, None, :]
+
+    @staticmethod
+    def apply(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        """x (B,N,H,D) -> x*cos + rotate_half_per_axis(x)*sin."""
+        a, b, c, d = x.chunk(4, dim=-1)  # y-half = (a, b), x-half = (c, d)
+        rotated = torch.cat((-b, a, -d, c), dim=-1)
+        return x * cos + rotated * sin
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with optional per-head LayerNorm on q and k and 2D RoPE.
+
+    ``forward(x, rope, attend)``: x (B,N,C) -> (B,N,C). q/k are normed and
+    rotated before ``attend`` sees them, so a KV memory stores them final.
+    """
+
+    def __init__(self, dim: int, num_heads: int, qk_norm: bool = False, norm_eps: float = 1e-5):
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"dim ({dim}) must be divisible by num_heads ({num_heads})")
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.q_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.k_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
+        b, n, c = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).unbind(2)  # (B,N,H,D) each
+        q, k = self.q_norm(q), self.k_norm(k)
+        if rope is not None:
+            q, k = rope(q), rope(k)
+        out = (attend or sdpa)(q, k, v)
+        return self.proj(out.reshape(b, n, c))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + ls1(attn(norm1 x)); x + ls2(mlp(norm2 x))."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float = 4.0,
+        qk_norm: bool = False,
+        norm_eps: float = 1e-5,
+        init_values: float = 0.01,
+    ):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
+        self.attn = Attention(dim, num_heads, qk_norm=qk_norm)  # q/k norms keep LayerNorm's default eps
+        self.ls1 = LayerScale(dim, init_values)
+        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.ls2 = LayerScale(dim, init_values)
+
+    def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), rope=rope, attend=attend))
+        return x + self.ls2(self.mlp(self.norm2(x)))

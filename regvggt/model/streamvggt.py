@@ -1,0 +1,262 @@
+"""StreamVGGT: the checkpoint-compatible model and its streaming session.
+
+``StreamVGGT`` holds the weights (``aggregator``, ``camera_head``,
+``point_head``, ``depth_head``: the official checkpoint's modules; its
+``track_head`` is not part of this model). ``model.stream(policy)`` opens a
+``StreamSession`` whose only state across frames is the KV memory: one arena
+per global layer (managed by the memory policy) and the camera trunk's
+cache. Every ``step`` returns that frame's predictions and keeps nothing else.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Union
+
+import torch
+from torch import nn
+
+from .aggregator import Aggregator
+from .camera_head import CameraHead
+from .config import StreamVGGTConfig
+from .dpt_head import DPTHead
+from .pose import pose_encoding_to_extrinsic_intrinsic
+
+_HALF = (torch.float16, torch.bfloat16)
+
+
+class StreamVGGT(nn.Module):
+    """StreamVGGT (aggregator + camera, depth and point heads); sizes from a ``StreamVGGTConfig``."""
+
+    def __init__(self, config: Union[StreamVGGTConfig, Mapping[str, Any], None] = None):
+        super().__init__()
+        cfg = StreamVGGTConfig.from_dict(config)
+        self.config = cfg
+        dim = 2 * cfg.embed_dim
+        self.aggregator = Aggregator(cfg)
+        self.camera_head = CameraHead(dim, cfg.trunk_depth, cfg.camera_heads, cfg.mlp_ratio, cfg.camera_iterations)
+        dpt = dict(patch_size=cfg.patch_size, features=cfg.features, out_channels=cfg.out_channels)
+        self.point_head = DPTHead(dim, output_dim=4, activation="inv_log", **dpt)
+        self.depth_head = DPTHead(dim, output_dim=2, activation="exp", **dpt)
+
+    @classmethod
+    def from_config(cls, cfg: Union[StreamVGGTConfig, Mapping[str, Any], None] = None) -> "StreamVGGT":
+        """Randomly initialized model; ``cfg`` a dict (unknown keys ignored, missing keys = official sizes)."""
+        return cls(cfg).eval()
+
+    @classmethod
+    def from_pretrained(cls, path_or_hub_id: str = "lch01/StreamVGGT", config=None, **kwargs) -> "StreamVGGT":
+        """Load a checkpoint: a local .pth/.pt/.safetensors state_dict (or dict with a "model" key), or a hub id.
+
+        ``config`` gives the sizes (default: official). The load is strict:
+        missing, unexpected or shape-mismatched keys raise
+        ``CheckpointMismatchError`` listing them; ``track_head.*`` keys are
+        dropped with a warning that counts them. See ``regvggt.model.loading``.
+        """
+        from .loading import load_pretrained
+
+        return load_pretrained(cls, path_or_hub_id, config=config, **kwargs)
+
+    def stream(
+        self,
+        policy=None,
+        device: Union[str, torch.device, None] = None,
+        dtype: Optional[torch.dtype] = None,
+        outputs_to_cpu: bool = False,
+    ) -> "StreamSession":
+        """Open a streaming session.
+
+        Args:
+            policy: a ``regvggt.policies.MemoryPolicy`` (default ``RegVGGT()``).
+            device: where to run (default: where the model is); the model is moved there.
+            dtype: float32 / float64: the model is cast to it. bfloat16 /
+                float16: the model keeps its weights and the aggregator runs
+                under autocast (the heads in float32, as the official model).
+                None: the model's own dtype.
+            outputs_to_cpu: move every prediction to the CPU as it is returned.
+        """
+        return StreamSession(self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu)
+
+
+@dataclass
+class MemoryReport:
+    """What a stream holds in memory.
+
+    tokens_per_layer: tokens per head in each global layer's memory.
+    bytes_per_layer / used_bytes_per_layer: allocated / occupied K+V bytes per global layer.
+    camera_tokens: entries per camera trunk block; camera_bytes: allocated bytes of all trunk caches.
+    bytes / used_bytes: totals over global layers and the camera cache.
+    frames: frames streamed so far.
+    """
+
+    tokens_per_layer: list[int] = field(default_factory=list)
+    bytes_per_layer: list[int] = field(default_factory=list)
+    used_bytes_per_layer: list[int] = field(default_factory=list)
+    camera_tokens: int = 0
+    camera_bytes: int = 0
+    camera_used_bytes: int = 0
+    frames: int = 0
+
+    @property
+    def bytes(self) -> int:
+        return sum(self.bytes_per_layer) + self.camera_bytes
+
+    @property
+    def used_bytes(self) -> int:
+        return sum(self.used_bytes_per_layer) + self.camera_used_bytes
+
+
+class StreamSession:
+    """Frame-by-frame inference with a memory policy; create with ``StreamVGGT.stream``."""
+
+    def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False):
+        from .. import policies as _policies
+
+        if policy is None:
+            policy = _policies.RegVGGT()
+        if not isinstance(policy, _policies.MemoryPolicy):
+            raise TypeError(f"policy must be a regvggt MemoryPolicy (e.g. RegVGGT(), FullCache()), got {type(policy).__name__}")
+        if dtype is not None and dtype not in (torch.float32, torch.float64, *_HALF):
+            raise TypeError(f"dtype must be float32, float64, bfloat16, float16 or None, got {dtype}")
+        param = next(model.parameters())
+        self.device = torch.device(device) if device is not None else param.device
+        self.autocast_dtype = dtype if dtype in _HALF else None
+        if dtype in (torch.float32, torch.float64):
+            model.to(device=self.device, dtype=dtype)
+        else:
+            model.to(device=self.device)
+        model.eval()
+        self.model = model
+        self.policy = policy
+        self.outputs_to_cpu = bool(outputs_to_cpu)
+        self.compute_dtype = next(model.parameters()).dtype
+        cfg = model.config
+        self.memory_layers = policy.new_memory(cfg.depth)
+        self.camera_cache = model.camera_head.new_cache()
+        self.frames = 0
+        self._shape: Optional[tuple[int, int, int]] = None
+        self._keep = cfg.head_layers
+
+    # -- input ---------------------------------------------------------------------
+
+    def _prepare(self, image) -> torch.Tensor:
+        if not isinstance(image, torch.Tensor):
+            raise TypeError(f"image must be a torch.Tensor (3,H,W) or (B,3,H,W) in [0, 1], got {type(image).__name__}")
+        if image.dim() == 3:
+            image = image[None]
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise ValueError(f"image must be (3,H,W) or (B,3,H,W) RGB, got shape {tuple(image.shape)}")
+        if image.dtype == torch.uint8:
+            image = image.float() / 255.0
+        elif not image.is_floating_point():
+            raise TypeError(f"image must be floating point in [0, 1] (or uint8), got dtype {image.dtype}")
+        b, _, height, width = image.shape
+        p = self.model.config.patch_size
+        if height % p or width % p:
+            raise ValueError(
+                f"image height and width must be multiples of the patch size {p}, got {height}x{width} "
+                "(resize to width 518 and a height rounded to a multiple of 14)"
+            )
+        if self._shape is not None and (b, height, width) != self._shape:
+            raise ValueError(
+                f"all frames of a stream must share batch size and resolution: the stream is "
+                f"(B={self._shape[0]}, {self._shape[1]}x{self._shape[2]}), got (B={b}, {height}x{width})"
+            )
+        return image.to(device=self.device, dtype=self.compute_dtype)
+
+    def _autocast(self):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+
+    # -- one frame -----------------------------------------------------------------
+
+    def _global_attend(self, frame):
+        def attend(layer: int, q, k, v):
+            # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision:
+            # the memory holds one dtype, that of v.
+            q, k = q.to(v.dtype), k.to(v.dtype)
+            return self.policy.attend(self.memory_layers[layer], q, k, v, frame)
+
+        return attend
+
+    @torch.inference_mode()
+    def step(self, image: torch.Tensor, *, return_tokens: bool = False) -> dict[str, torch.Tensor]:
+        """Predict one frame (3,H,W) or (B,3,H,W) in [0, 1].
+
+        Returns a dict of (B, ...) tensors: ``pose_enc`` (B,9), ``extrinsic``
+        (B,3,4) world-to-camera (OpenCV), ``intrinsic`` (B,3,3), ``depth``
+        (B,H,W), ``depth_conf`` (B,H,W), ``world_points`` (B,H,W,3),
+        ``world_points_conf`` (B,H,W); with ``return_tokens`` also
+        ``last_tokens`` (B,N,2C), the last aggregator layer's output.
+        """
+        from ..policies import FrameInfo
+
+        images = self._prepare(image)
+        model, cfg = self.model, self.model.config
+        b, _, height, width = images.shape
+        h, w = height // cfg.patch_size, width // cfg.patch_size
+        frame = FrameInfo(
+            index=self.frames,
+            num_tokens=cfg.num_special_tokens + h * w,
+            patch_hw=(h, w),
+            patch_start_idx=model.aggregator.patch_start_idx,
+            num_layers=cfg.depth,
+        )
+        with self._autocast():
+            levels = model.aggregator.forward_frame(
+                images, first_frame=self.frames == 0, global_attend=self._global_attend(frame), keep_layers=self._keep
+            )
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            if self.autocast_dtype is not None:
+                levels = {i: t.float() for i, t in levels.items()}
+            last = levels[cfg.depth - 1]
+            pose_enc = model.camera_head(last[:, 0], self.camera_cache)
+            start = model.aggregator.patch_start_idx
+            dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
+            depth, depth_conf = model.depth_head(dpt_in, (height, width))
+            points, points_conf = model.point_head(dpt_in, (height, width))
+            extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, (height, width))
+        self.frames += 1
+        self._shape = (b, height, width)
+        pred = {
+            "pose_enc": pose_enc,
+            "extrinsic": extrinsic,
+            "intrinsic": intrinsic,
+            "depth": depth[..., 0],
+            "depth_conf": depth_conf,
+            "world_points": points,
+            "world_points_conf": points_conf,
+        }
+        if return_tokens:
+            pred["last_tokens"] = last
+        if self.outputs_to_cpu:
+            pred = {k: t.cpu() for k, t in pred.items()}
+        return pred
+
+    # -- accounting ----------------------------------------------------------------
+
+    def memory(self) -> MemoryReport:
+        """Tokens and bytes the stream holds now (global-layer arenas and camera trunk cache)."""
+        rep = MemoryReport(frames=self.frames)
+        for mem in self.memory_layers:
+            arena = mem.arena
+            rep.tokens_per_layer.append(0 if arena is None else len(arena))
+            rep.bytes_per_layer.append(0 if arena is None else arena.nbytes)
+            rep.used_bytes_per_layer.append(0 if arena is None else arena.used_bytes)
+        cams = [a for a in self.camera_cache if a is not None]
+        rep.camera_tokens = len(cams[0]) if cams else 0
+        rep.camera_bytes = sum(a.nbytes for a in cams)
+        rep.camera_used_bytes = sum(a.used_bytes for a in cams)
+        return rep
+
+    def reset(self) -> None:
+        """Forget every frame: a fresh stream with the same model and policy."""
+        self.memory_layers = self.policy.new_memory(self.model.config.depth)
+        self.camera_cache = self.model.camera_head.new_cache()
+        self.frames = 0
+        self._shape = None
+
+    def __repr__(self) -> str:
+        return f"StreamSession(policy={self.policy!r}, frames={self.frames}, device={self.device})"
