@@ -46,7 +46,7 @@ class StreamVGGT(nn.Module):
         return cls(cfg).eval()
 
     @classmethod
-    def from_pretrained(cls, path_or_hub_id: str = "lch01/StreamVGGT", config=None, **kwargs) -> "StreamVGGT":
+    def from_pretrained(cls, path_or_hub_id: str = "lch01/StreamVGGT", config=None) -> "StreamVGGT":
         """Load a checkpoint: a local .pth/.pt/.safetensors state_dict (or dict with a "model" key), or a hub id.
 
         ``config`` gives the sizes (default: official). The load is strict:
@@ -56,7 +56,7 @@ class StreamVGGT(nn.Module):
         """
         from .loading import load_pretrained
 
-        return load_pretrained(cls, path_or_hub_id, config=config, **kwargs)
+        return load_pretrained(cls, path_or_hub_id, config=config)
 
     def stream(
         self,
