@@ -6,10 +6,10 @@ problems raise ``ValueError``, wrong types and dtypes ``TypeError``.
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Sequence
 
 import torch
+from torch.utils.weak import WeakIdKeyDictionary
 
 SUPPORTED_HEADDIMS = (16, 32, 64, 128)
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -96,7 +96,7 @@ def check_cache(k_cache, v_cache, q: torch.Tensor) -> bool:
 # Index tensors already checked, with the tensor version and the largest row seen:
 # the model passes the same index every layer, and re-checking a CUDA tensor
 # would cost a host sync each call.
-_checked_indices: "weakref.WeakKeyDictionary[torch.Tensor, tuple[int, int]]" = weakref.WeakKeyDictionary()
+_checked_indices = WeakIdKeyDictionary()  # tensor -> (version, max row)
 
 
 def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tensor:
