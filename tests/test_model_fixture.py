@@ -18,6 +18,15 @@ if not FIXTURE.exists():  # a checkout elsewhere: the shared folder beside the r
 
 RTOL = 1e-6
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 
 @pytest.fixture(scope="module")
 def fixture():

@@ -181,7 +181,7 @@ class StreamSession:
 
         return attend
 
-    @torch.inference_mode()
+    @torch.no_grad()  # not inference_mode: arena rows and indices are reused across frames as normal tensors
     def step(self, image: torch.Tensor, *, return_tokens: bool = False) -> dict[str, torch.Tensor]:
         """Predict one frame (3,H,W) or (B,3,H,W) in [0, 1].
 

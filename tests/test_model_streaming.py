@@ -1,0 +1,196 @@
+"""StreamVGGT sessions: policies against each other on a tiny random model, memory accounting, inputs."""
+
+import pytest
+import torch
+
+import regvggt
+from regvggt.model import StreamVGGT
+from regvggt.policies import Evict3R, FullCache, InfiniteVGGT, RegVGGT, XStreamVGGT
+
+# head dim 16 (global), 32 (camera): sizes the kernels support
+TINY = dict(
+    img_size=56, embed_dim=32, depth=4, num_heads=2, dino_depth=1, trunk_depth=2, camera_heads=2,
+    features=8, out_channels=[8, 8, 16, 16], intermediate_layer_idx=[0, 1, 2, 3],
+)
+DEEP = dict(TINY, depth=24, intermediate_layer_idx=[4, 11, 17, 23])  # layers 10..16 exist
+HW = (56, 70)  # 4 x 5 patches
+N = 5 + 20
+OUTPUTS = ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points", "world_points_conf")
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+
+def random_model(cfg, seed=0):
+    """A model whose every parameter matters (default init leaves tokens at 0 and layer scales small)."""
+    torch.manual_seed(seed)
+    model = StreamVGGT.from_config(cfg)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("gamma"):
+                p.uniform_(0.3, 1.0)
+            elif "token" in name or name.endswith("pos_embed"):
+                p.normal_(0.0, 0.5)
+    return model.double()
+
+
+def images(count, batch=None, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    shape = (count, 3, *HW) if batch is None else (count, batch, 3, *HW)
+    return torch.rand(shape, generator=g, dtype=torch.float64)
+
+
+def run(model, policy, frames, **kw):
+    session = model.stream(policy=policy, **kw)
+    return session, [session.step(img) for img in frames]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return random_model(TINY)
+
+
+@pytest.fixture(scope="module")
+def deep():
+    return random_model(DEEP, seed=2)
+
+
+def test_outputs_shapes(tiny):
+    session, preds = run(tiny, FullCache(), images(2, batch=2))
+    h, w = HW
+    want = dict(pose_enc=(2, 9), extrinsic=(2, 3, 4), intrinsic=(2, 3, 3), depth=(2, h, w), depth_conf=(2, h, w),
+                world_points=(2, h, w, 3), world_points_conf=(2, h, w))
+    for name, shape in want.items():
+        assert tuple(preds[-1][name].shape) == shape, name
+        if name != "intrinsic":  # a field of view ReLU'd to 0 by random weights gives an infinite focal
+            assert torch.isfinite(preds[-1][name]).all(), name
+    assert set(preds[-1]) == set(OUTPUTS)
+
+
+def test_full_retention_reproduces_full_cache(tiny):
+    frames = images(4)
+    _, full = run(tiny, FullCache(), frames)
+    _, reg = run(tiny, RegVGGT(retention=1.0, regulated_layers="all"), frames)
+    for a, b in zip(full, reg):
+        for name in OUTPUTS:
+            torch.testing.assert_close(b[name], a[name], rtol=1e-10, atol=1e-12)
+
+
+def test_memory_changes_outputs(tiny):
+    # guard for the test above: a smaller memory must change the predictions
+    frames = images(3)
+    _, full = run(tiny, FullCache(), frames)
+    _, reg = run(tiny, RegVGGT(retention=0.2, regulated_layers="all"), frames)
+    assert not torch.allclose(full[-1]["depth"], reg[-1]["depth"])
+
+
+def test_batch_equals_separate_streams(tiny):
+    frames = images(3, batch=2)
+    _, joint = run(tiny, FullCache(), frames)
+    for b in range(2):
+        _, alone = run(tiny, FullCache(), frames[:, b])
+        for name in OUTPUTS:
+            torch.testing.assert_close(joint[-1][name][b], alone[-1][name][0], rtol=1e-10, atol=1e-12)
+
+
+def test_regvggt_memory_formula(deep):
+    policy = RegVGGT(retention=0.2)  # floor(0.2 * 25) = 5 tokens per frame in layers 10..16
+    session = deep.stream(policy=policy)
+    for t, img in enumerate(images(4), start=1):
+        session.step(img)
+        rep = session.memory()
+        want = [N + (t - 1) * 5 if 10 <= layer <= 16 else N for layer in range(24)]
+        assert rep.tokens_per_layer == want
+        assert rep.camera_tokens == 4 * t  # camera trunk: every refinement iteration appends
+        assert rep.frames == t
+        assert rep.bytes == sum(rep.bytes_per_layer) + rep.camera_bytes
+        row = 2 * 1 * 2 * 16 * 8  # K+V, B=1, H=2, D=16, float64
+        assert rep.used_bytes_per_layer == [n * row for n in want]
+
+
+def test_default_regvggt_on_full_depth(deep):
+    session = deep.stream()  # RegVGGT(): gamma = 0.01, floor(0.25) = 0 tokens at N = 25
+    for img in images(2):
+        session.step(img)
+    assert session.memory().tokens_per_layer == [N] * 24
+
+
+@pytest.mark.parametrize("policy", [XStreamVGGT(2 * N + 10), InfiniteVGGT(2 * N + 10), Evict3R(N + 10)],
+                         ids=["xstream", "infinite", "evict3r"])
+def test_budget_policies_in_the_model(tiny, policy):
+    session = tiny.stream(policy=policy)
+    for t, img in enumerate(images(5)):
+        pred = session.step(img)
+        rep = session.memory()
+        assert sum(rep.tokens_per_layer) <= policy.budget * TINY["depth"]
+        for mem in session.memory_layers:
+            assert int((mem.rows["frame"] == 0).sum(-1).min()) == N  # first frame kept whole
+        assert torch.isfinite(pred["depth"]).all()
+
+
+def test_session_reset_and_independence(tiny):
+    frames = images(2)
+    session, first = run(tiny, FullCache(), frames)
+    session.reset()
+    again = [session.step(img) for img in frames]
+    torch.testing.assert_close(again[-1]["pose_enc"], first[-1]["pose_enc"], rtol=0, atol=0)
+    assert session.memory().tokens_per_layer == [2 * N] * TINY["depth"]
+
+
+def test_first_frame_uses_slot_zero(tiny):
+    # the same image as frame 1 and as frame 2 gives different camera tokens (slot 0 vs slot 1)
+    img = images(1)[0]
+    s = tiny.stream(policy=FullCache())
+    a = s.step(img, return_tokens=True)["last_tokens"]
+    b = s.step(img, return_tokens=True)["last_tokens"]
+    assert a.shape == (1, N, 2 * TINY["embed_dim"])
+    assert not torch.allclose(a[:, 0], b[:, 0])
+
+
+def test_bfloat16_autocast_runs():
+    model = random_model(TINY).float()
+    session = model.stream(policy=RegVGGT(retention=0.2, regulated_layers="all"), dtype=torch.bfloat16)
+    for img in images(2).float():
+        pred = session.step(img)
+    assert pred["depth"].dtype == torch.float32 and torch.isfinite(pred["depth"]).all()
+    assert session.memory_layers[0].arena.dtype == torch.bfloat16
+    assert next(model.parameters()).dtype == torch.float32  # weights untouched
+
+
+def test_outputs_to_cpu(tiny):
+    pred = tiny.stream(policy=FullCache(), outputs_to_cpu=True).step(images(1)[0])
+    assert all(t.device.type == "cpu" for t in pred.values())
+
+
+def test_input_errors(tiny):
+    s = tiny.stream(policy=FullCache())
+    with pytest.raises(TypeError, match="image must be a torch.Tensor"):
+        s.step(images(1)[0].numpy())
+    with pytest.raises(ValueError, match=r"\(3,H,W\) or \(B,3,H,W\) RGB, got shape \(1, 4, 56, 70\)"):
+        s.step(torch.rand(1, 4, *HW, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"multiples of the patch size 14, got 50x70"):
+        s.step(torch.rand(3, 50, 70, dtype=torch.float64))
+    with pytest.raises(TypeError, match="floating point"):
+        s.step(torch.zeros(3, *HW, dtype=torch.int32))
+    s.step(images(1)[0])
+    with pytest.raises(ValueError, match=r"share batch size and resolution.*got \(B=1, 28x70\)"):
+        s.step(torch.rand(3, 28, 70, dtype=torch.float64))
+    with pytest.raises(TypeError, match="policy must be a regvggt MemoryPolicy"):
+        tiny.stream(policy="full")
+    with pytest.raises(TypeError, match="dtype must be float32, float64, bfloat16, float16 or None"):
+        tiny.stream(dtype=torch.int8)
+
+
+def test_config_defaults_are_official():
+    cfg = regvggt.model.StreamVGGTConfig.from_dict({"frames": 3, "height": 1})  # extra keys ignored
+    assert (cfg.embed_dim, cfg.depth, cfg.num_heads, cfg.dino_depth, cfg.img_size) == (1024, 24, 16, 24, 518)
+    assert (cfg.features, cfg.out_channels, cfg.intermediate_layer_idx) == (256, (256, 512, 1024, 1024), (4, 11, 17, 23))
+    assert (cfg.trunk_depth, cfg.camera_heads, cfg.num_register_tokens, cfg.patch_size) == (4, 16, 4, 14)
+    with pytest.raises(ValueError, match=r"embed_dim \(30\) must be divisible by num_heads \(4\)"):
+        regvggt.model.StreamVGGTConfig.from_dict({"embed_dim": 30, "num_heads": 4})

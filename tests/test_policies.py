@@ -1,0 +1,310 @@
+"""Memory policies on synthetic q/k/v: what each rule keeps, and that budgets hold."""
+
+import math
+
+import pytest
+import torch
+
+import regvggt
+from regvggt.policies import (
+    Evict3R,
+    FrameInfo,
+    FullCache,
+    InfiniteVGGT,
+    RegulatedEvict3R,
+    RegVGGT,
+    XStreamVGGT,
+    regvggt_budget,
+    retained_per_frame,
+)
+from regvggt.reference import attention_reference, saliency_reference, topk_reference
+
+B, H, D = 2, 2, 16
+PH, PW = 4, 5
+SPECIAL = 5
+N = SPECIAL + PH * PW  # 25
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+
+def frame_info(t: int, layers: int = 1) -> FrameInfo:
+    return FrameInfo(index=t, num_tokens=N, patch_hw=(PH, PW), patch_start_idx=SPECIAL, num_layers=layers)
+
+
+def frames(count: int, seed: int = 0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return [tuple(torch.randn(B, N, H, D, generator=g, dtype=dtype) for _ in range(3)) for _ in range(count)]
+
+
+def stream(policy, data, layers: int = 1):
+    """Feed every frame to every layer; -> memories, outputs of layer 0."""
+    mems = policy.new_memory(layers)
+    outs = []
+    for t, (q, k, v) in enumerate(data):
+        for mem in mems:
+            out = policy.attend(mem, q, k, v, frame_info(t, layers))
+        outs.append(out)
+    return mems, outs
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def test_retained_per_frame_is_exact_for_decimals():
+    assert retained_per_frame(0.29, 100) == 29  # 0.29 * 100 == 28.999999999999996 in binary
+    assert retained_per_frame(0.01, 1041) == 10
+    assert retained_per_frame(1.0, 1041) == 1041
+    assert retained_per_frame(0.0, 1041) == 0
+
+
+def test_regvggt_budget():
+    assert regvggt_budget(1041, 1) == 1041
+    assert regvggt_budget(1041, 1000) == 1041 + 999 * 10
+    assert regvggt_budget(25, 4, retention=0.2) == 25 + 3 * 5
+    with pytest.raises(ValueError, match="num_frames must be a positive int"):
+        regvggt_budget(1041, 0)
+    with pytest.raises(ValueError, match=r"retention must be a number in \[0, 1\]"):
+        regvggt_budget(1041, 3, retention=1.5)
+
+
+# ----------------------------------------------------------------------------- FullCache
+
+
+def test_fullcache_attends_to_everything_and_keeps_it():
+    data = frames(3)
+    mems, outs = stream(FullCache(), data)
+    ks = torch.cat([k for _, k, _ in data], dim=1).transpose(1, 2)
+    vs = torch.cat([v for _, _, v in data], dim=1).transpose(1, 2)
+    assert len(mems[0]) == 3 * N
+    torch.testing.assert_close(mems[0].arena.k, ks)
+    q, k, v = data[2]
+    ref, _ = attention_reference(q, k, v, ks[:, :, : 2 * N], vs[:, :, : 2 * N])
+    torch.testing.assert_close(outs[2], ref)
+
+
+# ----------------------------------------------------------------------------- RegVGGT
+
+
+def _expected_regulation(data, retention, stride, head_specific):
+    """Rows a regulated layer must hold after frame 1 and 2, from the reference ops."""
+    topk = retained_per_frame(retention, N)
+    idx = regvggt.grid_query_index(PH, PW, stride=stride, offset=SPECIAL)
+    kc = data[0][1].transpose(1, 2)
+    vc = data[0][2].transpose(1, 2)
+    for q, k, v in data[1:]:
+        _, lse = attention_reference(q, k, v, kc, vc)
+        sal = saliency_reference(q, k, lse, idx)
+        if not head_specific:
+            sal = sal.mean(dim=1, keepdim=True).expand_as(sal)
+        chosen = topk_reference(sal, topk)  # (B,H,topk)
+        g = chosen[..., None].expand(-1, -1, -1, D)
+        kc = torch.cat((kc, k.transpose(1, 2).gather(2, g)), dim=2)
+        vc = torch.cat((vc, v.transpose(1, 2).gather(2, g)), dim=2)
+    return kc, vc
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+@pytest.mark.parametrize("head_specific", [True, False])
+def test_regvggt_keeps_lse_salient_tokens(stride, head_specific):
+    data = frames(3, seed=stride)
+    policy = RegVGGT(retention=0.2, regulated_layers=[0], query_stride=stride, head_specific=head_specific)
+    mems, _ = stream(policy, data)
+    kc, vc = _expected_regulation(data, 0.2, stride, head_specific)
+    assert len(mems[0]) == N + 2 * 5
+    torch.testing.assert_close(mems[0].arena.k, kc)
+    torch.testing.assert_close(mems[0].arena.v, vc)
+
+
+def test_head_averaged_keeps_same_tokens_in_every_head():
+    data = frames(2, seed=7)
+    mems, _ = stream(RegVGGT(retention=0.2, regulated_layers="all", head_specific=False), data)
+    new = mems[0].arena.k[:, :, N:]  # (B,H,5,D) rows admitted at frame 2
+    k = data[1][1].transpose(1, 2)  # (B,H,N,D)
+    for b in range(B):
+        rows = [[int((k[b, h] == new[b, h, i]).all(-1).nonzero()) for i in range(5)] for h in range(H)]
+        assert rows[0] == rows[1]
+
+
+def test_regvggt_memory_sizes_and_anchor_only_layers():
+    data = frames(4)
+    layers = 4
+    policy = RegVGGT(retention=0.2, regulated_layers=[1, 2])
+    mems = policy.new_memory(layers)
+    for t, (q, k, v) in enumerate(data):
+        for mem in mems:
+            policy.attend(mem, q, k, v, frame_info(t, layers))
+        assert [len(m) for m in mems] == [N, N + t * 5, N + t * 5, N]
+    # anchor-only layers hold exactly frame 1
+    torch.testing.assert_close(mems[0].arena.k, data[0][1].transpose(1, 2))
+
+
+def test_regvggt_full_retention_is_full_cache():
+    data = frames(3, seed=3)
+    mems_r, outs_r = stream(RegVGGT(retention=1.0, regulated_layers="all"), data)
+    mems_f, outs_f = stream(FullCache(), data)
+    torch.testing.assert_close(mems_r[0].arena.k, mems_f[0].arena.k, rtol=0, atol=0)
+    for a, b in zip(outs_r, outs_f):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_regvggt_zero_retention_is_anchor_only():
+    data = frames(3)
+    mems, _ = stream(RegVGGT(retention=0.0, regulated_layers="all"), data)
+    assert len(mems[0]) == N
+
+
+def test_regvggt_without_anchor():
+    data = frames(3, seed=5)
+    layers = 2
+    policy = RegVGGT(retention=0.2, regulated_layers=[0], anchor=False)
+    mems = policy.new_memory(layers)
+    outs = []
+    for t, (q, k, v) in enumerate(data):
+        outs.append([policy.attend(m, q, k, v, frame_info(t, layers)) for m in mems])
+        assert [len(m) for m in mems] == [(t + 1) * 5, 0]
+    # the unregulated layer attends within the frame only
+    q, k, v = data[2]
+    torch.testing.assert_close(outs[2][1], attention_reference(q, k, v)[0])
+    # frame 1 itself is regulated: its top-5 by self-attention saliency
+    q, k, v = data[0]
+    _, lse = attention_reference(q, k, v)
+    chosen = topk_reference(saliency_reference(q, k, lse, regvggt.grid_query_index(PH, PW)), 5)
+    first = k.transpose(1, 2).gather(2, chosen[..., None].expand(-1, -1, -1, D))
+    torch.testing.assert_close(mems[0].arena.k[:, :, :5], first)
+
+
+def test_regvggt_argument_errors():
+    with pytest.raises(ValueError, match=r"retention must be a number in \[0, 1\], got -0.1"):
+        RegVGGT(retention=-0.1)
+    with pytest.raises(ValueError, match="regulated_layers must be 'all'"):
+        RegVGGT(regulated_layers="some")
+    with pytest.raises(ValueError, match=r"non-negative ints .*\[-1\]"):
+        RegVGGT(regulated_layers=[-1, 3])
+    with pytest.raises(TypeError, match="regulated_layers must be 'all' or an iterable of ints, got int"):
+        RegVGGT(regulated_layers=5)
+    with pytest.raises(ValueError, match="query_stride must be a positive int, got 0"):
+        RegVGGT(query_stride=0)
+    with pytest.raises(ValueError, match=r"regulated_layers \[10, 11, 12, 13, 14, 15, 16\] do not exist .* 4 global"):
+        RegVGGT().new_memory(4)
+
+
+# ----------------------------------------------------------------------------- fixed budgets
+
+
+def _frames_of(mem):
+    return mem.rows["frame"]
+
+
+@pytest.mark.parametrize("budget", [2 * N, 2 * N + 7, 4 * N])
+def test_xstreamvggt_budget_first_and_current(budget):
+    data = frames(7, seed=11)
+    policy = XStreamVGGT(budget)
+    mems = policy.new_memory(1)
+    for t, (q, k, v) in enumerate(data):
+        policy.attend(mems[0], q, k, v, frame_info(t))
+        m = mems[0]
+        assert len(m) <= budget
+        assert len(m) == min(budget, (t + 1) * N)
+        fr = _frames_of(m)
+        assert int((fr == 0).sum(-1).min()) == N  # first frame, whole
+        assert int((fr == t).sum(-1).min()) == N  # current frame, whole
+        torch.testing.assert_close(m.arena.k[:, :, :N], data[0][1].transpose(1, 2))
+
+
+def test_xstreamvggt_keeps_top_scored_middle_rows():
+    data = frames(3, seed=12)
+    budget = 2 * N + 6
+    policy = XStreamVGGT(budget, query_stride=2)
+    mems, _ = stream(policy, data[:2])
+    before = mems[0].arena.k.clone()  # frames 1, 2
+    q, k, v = data[2]
+    policy.attend(mems[0], q, k, v, frame_info(2))
+    # score the middle rows (frame 2) by hand: mean over 2x2-pooled patch queries of head-mean q.k / sqrt(D)
+    qp = q[:, SPECIAL:].reshape(B, PH, PW, H, D).permute(0, 3, 4, 1, 2).reshape(B * H, D, PH, PW)
+    pooled = torch.nn.functional.avg_pool2d(qp, 2, 2, ceil_mode=True).reshape(B, H, D, -1)
+    middle = before[:, :, N:]  # (B,H,N,D)
+    s = torch.einsum("bhdq,bhld->bhql", pooled, middle).mean(2).mean(1) / math.sqrt(D)  # (B,N)
+    want = torch.sort(torch.topk(s, 6, dim=-1).indices, dim=-1).values
+    got = mems[0].rows["token"][:, 0, N : N + 6].long()
+    assert torch.equal(got, want)
+
+
+def test_infinitevggt_prunes_before_attention():
+    data = frames(6, seed=13)
+    budget = 2 * N + 8
+    policy = InfiniteVGGT(budget)
+    mems = policy.new_memory(1)
+    for t, (q, k, v) in enumerate(data):
+        prev_k, prev_v = (mems[0].arena.k.clone(), mems[0].arena.v.clone()) if t else (None, None)
+        out = policy.attend(mems[0], q, k, v, frame_info(t))
+        m = mems[0]
+        assert len(m) == min(budget, (t + 1) * N)
+        assert int((_frames_of(m) == 0).sum(-1).min()) == N  # anchor in every head
+        torch.testing.assert_close(m.arena.k[:, :, :N], data[0][1].transpose(1, 2))
+        if t and prev_k.shape[2] > budget - N:
+            # expected pruning of the previous memory to budget - N by diversity, per head
+            kn = torch.nn.functional.normalize(prev_k, dim=-1)
+            cand = kn[:, :, N:]
+            mean = torch.nn.functional.normalize(cand.mean(2), dim=-1)
+            cos = (cand @ mean[..., None]).squeeze(-1)
+            keep = torch.sort(torch.topk(-cos, budget - 2 * N, dim=-1).indices, dim=-1).values + N
+            idx = torch.cat((torch.arange(N).expand(B, H, N), keep), dim=-1)
+            pk = prev_k.gather(2, idx[..., None].expand(-1, -1, -1, D))
+            pv = prev_v.gather(2, idx[..., None].expand(-1, -1, -1, D))
+            torch.testing.assert_close(m.arena.k[:, :, : budget - N], pk)
+            torch.testing.assert_close(out, attention_reference(q, k, v, pk, pv)[0])
+
+
+@pytest.mark.parametrize("budget", [N, N + 12, 3 * N])
+def test_evict3r_never_exceeds_and_protects(budget):
+    layers = 3
+    data = frames(6, seed=14)
+    policy = Evict3R(budget)
+    mems = policy.new_memory(layers)
+    for t, (q, k, v) in enumerate(data):
+        for mem in mems:
+            policy.attend(mem, q, k, v, frame_info(t, layers))
+        sizes = [len(m) for m in mems]
+        assert sum(sizes) <= budget * layers
+        assert sum(mems[0].shared["alloc"]) == budget * layers
+        for m, alloc in zip(mems, mems[0].shared["alloc"]):
+            assert len(m) <= alloc
+            fr = _frames_of(m)
+            assert int((fr == 0).sum(-1).min()) == N
+            specials = int(((m.rows["token"] < SPECIAL) & (fr > 0)).sum(-1).min())
+            assert specials == min(t * SPECIAL, alloc - N)  # special tokens stay while they fit
+
+
+def test_regulated_evict3r_follows_regvggt_schedule():
+    layers = 2
+    data = frames(5, seed=15)
+    policy = RegulatedEvict3R(retention=0.2)
+    mems = policy.new_memory(layers)
+    for t, (q, k, v) in enumerate(data):
+        for mem in mems:
+            policy.attend(mem, q, k, v, frame_info(t, layers))
+        assert sum(len(m) for m in mems) == layers * regvggt_budget(N, t + 1, 0.2)
+
+
+@pytest.mark.parametrize(
+    "policy, need",
+    [(XStreamVGGT(N - 1), N), (InfiniteVGGT(2 * N - 1), 2 * N), (Evict3R(N - 1), N)],
+)
+def test_budget_too_small(policy, need):
+    q, k, v = frames(1)[0]
+    mem = policy.new_memory(1)[0]
+    with pytest.raises(ValueError, match=rf"budget={need - 1} is too small .* N={N} .* {need}"):
+        policy.attend(mem, q, k, v, frame_info(0))
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
+def test_budget_argument(bad):
+    with pytest.raises(ValueError, match="budget must be a positive int"):
+        XStreamVGGT(bad)
