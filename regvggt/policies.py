@@ -152,6 +152,15 @@ class LayerMemory:
             self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
 
 
+def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> torch.Tensor:
+    """The frame's sampled query rows, built once per stream: one tensor for every layer and frame,
+    so the kernel API validates it once instead of syncing the device on every call."""
+    key = ("query_index", frame.patch_hw, frame.patch_start_idx, stride, str(device))
+    if key not in mem.shared:
+        mem.shared[key] = frame.query_index(stride, device)
+    return mem.shared[key]
+
+
 def _attention(q, k, v, arena: KVArena, return_lse: bool):
     """Kernel-API attention of the frame over [arena ; frame] -> (out, lse or None)."""
     cache = {} if len(arena) == 0 else {"k_cache": arena.k, "v_cache": arena.v}
@@ -285,7 +294,7 @@ class RegVGGT(MemoryPolicy):
         elif lse is not None:
             mem.arena.regulate(
                 q, k, v, lse,
-                saliency_queries=frame.query_index(self.query_stride, q.device),
+                saliency_queries=_query_index(mem, frame, self.query_stride, q.device),
                 topk=self.topk(frame),
                 head_specific=self.head_specific,
             )

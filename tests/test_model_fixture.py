@@ -18,6 +18,7 @@ if not FIXTURE.exists():  # a checkout elsewhere: the shared folder beside the r
 
 RTOL = 1e-6
 
+
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
     # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine

@@ -17,6 +17,7 @@ HW = (56, 70)  # 4 x 5 patches
 N = 5 + 20
 OUTPUTS = ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points", "world_points_conf")
 
+
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
     # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine

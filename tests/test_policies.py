@@ -24,6 +24,7 @@ PH, PW = 4, 5
 SPECIAL = 5
 N = SPECIAL + PH * PW  # 25
 
+
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
     # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine
