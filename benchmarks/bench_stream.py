@@ -1,0 +1,190 @@
+"""Streaming benchmark: full-size StreamVGGT (random weights) over N frames, RegVGGT() vs FullCache().
+
+Every frame is a fresh random 518x392 image (N = 1041 tokens). For each
+policy the benchmark streams until ``--frames`` or out of memory
+(``torch.OutOfMemoryError`` is caught and reported as the frame it hit),
+timing every ``session.step`` with CUDA events (synchronized per frame) and
+recording ``torch.cuda.max_memory_allocated`` (peak since the policy
+started: weights + KV memory + activations) and the KV bytes the session
+holds. It prints a table at frames 10, 100, 1000 (and every ``--report``
+frame) and writes one CSV row per frame.
+
+    python benchmarks/bench_stream.py [--frames 1000] [--csv benchmarks/out/stream.csv]
+        [--policies regvggt,full] [--dtype bf16] [--max-seconds 240]
+    python benchmarks/bench_stream.py --tiny --frames 20   # a tiny model: checks the script on any device
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import gc
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+try:
+    import regvggt  # noqa: F401
+except ImportError:  # run from a source checkout without an install
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import regvggt  # noqa: F401
+
+from regvggt.model import StreamVGGT
+from regvggt.policies import FullCache, RegVGGT
+
+MIB = 2**20
+TINY = dict(
+    img_size=56, embed_dim=32, depth=24, num_heads=2, dino_depth=1, trunk_depth=2, camera_heads=2,
+    features=8, out_channels=[8, 8, 16, 16],
+)
+POLICIES = {"regvggt": ("RegVGGT()", RegVGGT), "full": ("FullCache()", FullCache)}
+DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
+FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_tokens_max_layer", "status"]
+
+
+def build_model(tiny: bool, device: torch.device) -> StreamVGGT:
+    with torch.device(device):  # allocate the ~1.2B parameters where they run
+        return StreamVGGT.from_config(TINY if tiny else None)
+
+
+class Timer:
+    """Per-frame wall time: CUDA events synchronized every frame, perf_counter on the CPU."""
+
+    def __init__(self, device: torch.device):
+        self.cuda = device.type == "cuda"
+
+    def __enter__(self):
+        if self.cuda:
+            self.start, self.end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            self.start.record()
+        else:
+            self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        if self.cuda:
+            self.end.record()
+            torch.cuda.synchronize()
+            self.ms = self.start.elapsed_time(self.end)
+        else:
+            self.ms = (time.perf_counter() - self.t0) * 1e3
+        return False
+
+
+def run_policy(key, model, args, device, writer, marks):
+    """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
+    label, make = POLICIES[key]
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+    session = model.stream(policy=make(), device=device, dtype=args.dtype_t)
+    gen = torch.Generator(device=device).manual_seed(0)
+    rows, oom_at, began = {}, None, time.perf_counter()
+    for frame in range(1, args.frames + 1):
+        image = torch.rand(3, args.height, args.width, device=device, generator=gen)
+        try:
+            with Timer(device) as t:
+                pred = session.step(image)
+            del pred  # predictions are returned per frame, never kept
+        except torch.OutOfMemoryError:
+            oom_at = frame
+            writer.writerow(dict(policy=label, frame=frame, status="out_of_memory"))
+            print(f"  {label}: out of memory at frame {frame}")
+            break
+        rep = session.memory()
+        row = dict(
+            policy=label,
+            frame=frame,
+            latency_ms=round(t.ms, 3),
+            max_allocated_mib=round(torch.cuda.max_memory_allocated(device) / MIB, 1) if device.type == "cuda" else "",
+            allocated_mib=round(torch.cuda.memory_allocated(device) / MIB, 1) if device.type == "cuda" else "",
+            kv_mib=round(rep.bytes / MIB, 1),
+            kv_tokens_max_layer=max(rep.tokens_per_layer),
+            status="ok",
+        )
+        writer.writerow(row)
+        if frame in marks or frame % args.report == 0:
+            rows[frame] = row
+            peak = f"{row['max_allocated_mib']} MiB" if row["max_allocated_mib"] != "" else "n/a"
+            print(f"  {label}: frame {frame:5d}  {t.ms:8.1f} ms  peak {peak}  KV {row['kv_mib']} MiB")
+        if args.max_seconds and time.perf_counter() - began > args.max_seconds:
+            writer.writerow(dict(policy=label, frame=frame, status=f"stopped_after_{args.max_seconds}s"))
+            print(f"  {label}: stopped at frame {frame} (--max-seconds {args.max_seconds})")
+            break
+    del session
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    return rows, oom_at
+
+
+def print_table(results, marks):
+    labels = [POLICIES[k][0] for k in results]
+    head = f"{'frame':>6} | " + " | ".join(f"{l + ' ms':>18} {l + ' peak MiB':>22}" for l in labels)
+    print("\n" + head + "\n" + "-" * len(head))
+    for frame in marks:
+        cells = []
+        for key in results:
+            rows, oom_at = results[key]
+            r = rows.get(frame)
+            if r is not None:
+                cells.append(f"{r['latency_ms']:>18.1f} {r['max_allocated_mib']!s:>22}")
+            else:
+                why = f"OOM @ {oom_at}" if oom_at and oom_at <= frame else "not reached"
+                cells.append(f"{why:>18} {'':>22}")
+        print(f"{frame:>6} | " + " | ".join(cells))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=1000, help="frames to stream per policy (default 1000)")
+    ap.add_argument("--height", type=int, default=392)
+    ap.add_argument("--width", type=int, default=518)
+    ap.add_argument("--policies", default="regvggt,full", help="comma list of: " + ", ".join(POLICIES))
+    ap.add_argument("--dtype", default="bf16", choices=sorted(DTYPES), help="autocast dtype of the aggregator")
+    ap.add_argument("--csv", default="benchmarks/out/stream.csv", help="per-frame CSV output")
+    ap.add_argument("--report", type=int, default=100, help="also print every this many frames")
+    ap.add_argument("--max-seconds", type=float, default=0.0, help="stop a policy after this long (0: no limit)")
+    ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
+    args = ap.parse_args(argv)
+
+    keys = [k.strip() for k in args.policies.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in POLICIES]
+    if unknown:
+        ap.error(f"--policies: unknown {unknown}; choose from {list(POLICIES)}")
+    if not torch.cuda.is_available() and not args.tiny:
+        print("bench_stream: no CUDA GPU visible; the full-size benchmark runs on a GPU only "
+              "(--tiny checks the script on the CPU). Nothing to do.")
+        return 0
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if args.tiny:
+        args.height, args.width = 56, 70
+    args.dtype_t = DTYPES[args.dtype] if device.type == "cuda" else torch.float32
+    marks = sorted({m for m in (10, 100, 1000) if m <= args.frames} | {args.frames})
+
+    model = build_model(args.tiny, device)
+    params = sum(p.numel() for p in model.parameters())
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    print(f"bench_stream: {gpu}, {params / 1e6:.0f}M parameters, {args.width}x{args.height}, "
+          f"{args.frames} frames, dtype {args.dtype_t}, torch {torch.__version__}")
+
+    out = Path(args.csv)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    results = {}
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=FIELDS)
+        writer.writeheader()
+        for key in keys:
+            print(f"{POLICIES[key][0]}:")
+            results[key] = run_policy(key, model, args, device, writer, marks)
+            fh.flush()
+    print_table(results, marks)
+    print(f"\nper-frame rows: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
