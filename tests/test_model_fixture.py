@@ -4,6 +4,7 @@ The model is built from the fixture's config, loaded strictly from its
 (official-named) state_dict and streamed frame by frame with FullCache().
 """
 
+import os
 from pathlib import Path
 
 import pytest
@@ -12,9 +13,13 @@ import torch
 import regvggt
 from regvggt.model import StreamVGGT
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "streamvggt_tiny_s0.pt"
-if not FIXTURE.exists():  # a checkout elsewhere: the shared folder beside the repository
-    FIXTURE = Path("/work/shared/fixtures/streamvggt_tiny_s0.pt")
+_NAME = "streamvggt_tiny_s0.pt"
+_CANDIDATES = [
+    Path(os.environ.get("REGVGGT_FIXTURES", "/nonexistent")) / _NAME,
+    Path(__file__).resolve().parents[1] / "shared" / "fixtures" / _NAME,  # shared/ inside the checkout
+    Path(__file__).resolve().parents[2] / "shared" / "fixtures" / _NAME,  # shared/ beside it
+]
+FIXTURE = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[-1])
 
 RTOL = 1e-6
 
@@ -26,7 +31,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
 
 
 @pytest.fixture(scope="module")
