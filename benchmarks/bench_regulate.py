@@ -1,0 +1,159 @@
+"""Kernel 2 benchmark: fused saliency + top-k + gather into the arena, one StreamVGGT layer.
+
+Shape: B=1, H=16, D=64, one 518x392 frame (N = 5 + 28*37 = 1041 tokens), a memory
+of L=1041 tokens, sampled queries = the 2x2 grid of the 28x37 patches (266),
+topk=10, bf16. Rows timed with triton.testing.do_bench (L2 flushed between calls):
+
+* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep)
+* triton_saliency     -- the saliency pass alone, for context
+* eager_reference     -- regulate_reference on the GPU (materializes the scores)
+* cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
+* cudnn_attention_lse -- attention of the frame over [memory; frame] with LSE (context)
+
+    python benchmarks/bench_regulate.py [--csv benchmarks/out/regulate.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+try:
+    import regvggt  # noqa: F401
+except ImportError:  # run from a source checkout without an install
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
+SWEEP = [dict(block_n=bn, num_warps=w) for bn in (32, 64, 128) for w in (4, 8)]
+
+
+def query_grid(h, w, stride=2, offset=5, device="cuda"):
+    rows = torch.arange(0, h, stride, device=device)
+    cols = torch.arange(0, w, stride, device=device)
+    return (offset + rows[:, None] * w + cols[None, :]).reshape(-1)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--csv", default="benchmarks/out/regulate.csv", help="where to write the CSV")
+    ap.add_argument("--no-sweep", action="store_true", help="time the default kernel config only")
+    args = ap.parse_args()
+    if not torch.cuda.is_available():
+        print("bench_regulate: no CUDA GPU visible; this benchmark runs on a GPU only. Nothing to do.")
+        return 0
+
+    import triton
+    from triton.testing import do_bench
+
+    from regvggt import _ext
+    from regvggt.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
+
+    try:
+        from regvggt.kernels import regulate as kr
+    except ImportError:
+        from kernels import regulate as kr
+
+    dev = torch.device("cuda")
+    torch.manual_seed(0)
+    S = SPECIAL + PH * PW
+    scale = 1.0 / math.sqrt(D)
+    dt = torch.bfloat16
+    q, k, v = (torch.randn(B, S, H, D, device=dev).to(dt) for _ in range(3))
+    mem_k, mem_v = (torch.randn(B, H, L, D, device=dev).to(dt) for _ in range(2))
+    idx = query_grid(PH, PW, offset=SPECIAL)
+    capacity = L + 64 * TOPK
+    arena_k = torch.zeros(B, H, capacity, D, device=dev, dtype=dt)
+    arena_v = torch.zeros_like(arena_k)
+    arena_k[:, :, :L], arena_v[:, :, :L] = mem_k, mem_v
+    start = L
+
+    # exact fp32 LSE over [memory; frame] from the same bf16 values
+    kk = torch.cat([mem_k, k.transpose(1, 2)], dim=2)
+    vv = torch.cat([mem_v, v.transpose(1, 2)], dim=2)
+    qh = q.transpose(1, 2)
+    lse = torch.logsumexp((qh.float() @ kk.float().transpose(-1, -2)) * scale, dim=-1)  # (B,H,S)
+
+    def cudnn_attention():
+        return torch.ops.aten._scaled_dot_product_cudnn_attention(qh, kk, vv, None, True, 0.0, False, False,
+                                                                   scale=scale)
+
+    attention, attention_name = cudnn_attention, "cudnn_attention_lse"
+    try:
+        att_lse = cudnn_attention()[1].reshape(B, H, S).float()
+    except RuntimeError as exc:  # no cuDNN attention on this build/card: fall back to flash
+        print(f"cuDNN SDPA unavailable ({str(exc).splitlines()[0]}); timing SDPA flash instead")
+        attention_name = "flash_attention_lse"
+
+        def attention():
+            return torch.ops.aten._scaled_dot_product_flash_attention(qh, kk, vv, 0.0, False, False, scale=scale)
+
+        att_lse = attention()[1].reshape(B, H, S).float()
+
+    # ---- correctness, once
+    chosen = kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start, softmax_scale=scale)
+    torch.cuda.synchronize()
+    ours_sal = kr.saliency(q, k, lse, idx, softmax_scale=scale)
+    ref_sal = saliency_reference(q, k, lse, idx, scale)
+    ref_idx = topk_reference(ref_sal, TOPK)
+    same_values = torch.equal(chosen, topk_reference(ours_sal, TOPK))
+    heads_match = int((chosen == ref_idx).all(dim=-1).sum())
+    rk, rv = arena_k.clone(), arena_v.clone()
+    gather_append_reference(k, v, chosen, rk, rv, start)
+    rows_ok = torch.equal(rk, arena_k) and torch.equal(rv, arena_v)
+    rel = ((ours_sal - ref_sal).abs() / ref_sal.abs().clamp_min(1e-30)).max().item()
+    print(f"device: {torch.cuda.get_device_name()}, torch {torch.__version__}, triton {triton.__version__}")
+    print(f"sampled queries: {idx.numel()}, keys: {S}, topk: {TOPK}, dtype: {dt}")
+    print(f"indices == reference top-k (reference saliency): {heads_match}/{B * H} heads"
+          f"{'  MATCH' if heads_match == B * H else '  (differences can only be near-ties, see max rel err)'}")
+    print(f"indices == top-k of our own saliency values (exact rule): {same_values}")
+    print(f"arena rows == gather_append_reference: {rows_ok}")
+    print(f"saliency max relative error vs reference: {rel:.2e}")
+    print(f"{attention_name} LSE vs fp32 logsumexp: max abs diff {(att_lse - lse).abs().max().item():.2e}")
+
+    # ---- timings
+    def bench(fn):
+        ms = do_bench(fn, quantiles=[0.5, 0.2, 0.8])
+        return [1000.0 * x for x in ms]
+
+    rows = []
+    rows.append(("triton_fused", bench(lambda: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
+                                                           softmax_scale=scale))))
+    if not args.no_sweep:
+        for cfg in SWEEP:
+            name = "triton_fused_bn{block_n}_w{num_warps}".format(**cfg)
+            rows.append((name, bench(lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
+                                                                 softmax_scale=scale, _config=cfg))))
+    rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
+    rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
+                                                                     start, scale))))
+    if _ext.cuda_available():
+        rows.append(("cpp_gather_append", bench(lambda: _ext.gather_append(k, v, chosen, arena_k, arena_v, start))))
+    else:
+        print(f"cpp_gather_append: skipped ({_ext.unavailable_reason(cuda=True)})")
+    rows.append((attention_name, bench(attention)))
+
+    times = dict((name, t[0]) for name, t in rows)
+    eager, att = times["eager_reference"], times[attention_name]
+    print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'vs eager':>9s} {'/ attn':>7s}")
+    for name, (med, p20, p80) in rows:
+        print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {eager / med:8.1f}x {med / att:7.3f}")
+
+    out = Path(args.csv)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    card = torch.cuda.get_device_name()
+    with out.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["card", "torch", "triton", "impl", "median_us", "p20_us", "p80_us"])
+        for name, (med, p20, p80) in rows:
+            w.writerow([card, torch.__version__, triton.__version__, name, f"{med:.3f}", f"{p20:.3f}", f"{p80:.3f}"])
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,340 @@
+"""Kernel 2: LSE saliency -> per-head top-k -> gather into the KV arena, in one launch.
+
+Layouts (flash-attn): q/k/v ``(B, S, H, D)``, lse float32 ``(B, H, Sq)``,
+saliency float32 ``(B, H, Sk)``, arena ``(B, H, C, D)``, chosen ``(B, H, topk)``.
+Reference: ``regvggt.reference.saliency_reference`` / ``topk_reference`` /
+``gather_append_reference``.
+
+Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
+
+1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
+   all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
+   IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, column sum.
+   The ``(Nq, Sk)`` attention map never exists; the column sums go to a
+   ``(B, H, Sk)`` float32 scratch.
+2. An acq_rel atomic ticket per ``(b, h)`` elects the program that arrives last
+   for its head; it alone sees the whole saliency row and runs the top-k and
+   the gather, then re-zeroes its ticket so the cached ticket buffer is ready
+   for the next launch (no memset launch per call).
+3. Top-k: saliency is >= 0, so its fp32 bit pattern orders like its value;
+   packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
+   key unique and makes "max key" mean "largest value, then lowest index" -
+   exactly ``topk_reference``'s tie rule - with a single ``tl.max`` per pick
+   (k picks over ``next_pow2(Sk)`` keys held in registers). The picks are
+   ranked by index in registers (topk <= 64) so rows land in ascending token
+   order, and the chosen K/V rows are copied straight into the arena.
+
+Larger problems keep the same launch but fall back to slower tails: topk > 64
+ranks with a cumsum and gathers through the index output; Sk > 4096 (the
+register budget of the tail) selects by streaming the scratch row from L2.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+_LOG2E = 1.4426950408889634
+_MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
+_MAX_SMALL_TOPK = 64  # picks ranked in registers; above that, via global memory
+_GATHER_BLOCK = 32
+
+
+@triton.jit
+def _pack_keys(sal, offs, mask):
+    """sal float32 >= 0, offs int32 -> unique int64 keys: larger value, then lower index, wins."""
+    bits = sal.to(tl.int32, bitcast=True).to(tl.int64)
+    key = (bits << 32) + (2147483647 - offs).to(tl.int64)
+    return tl.where(mask, key, -1)
+
+
+@triton.jit
+def _unpack_index(key):
+    return (2147483647 - (key - ((key >> 32) << 32))).to(tl.int32)
+
+
+@triton.jit
+def _copy_rows(src, src_stride, dst, dst_stride, src_rows, dst_rows, mask, D: tl.constexpr):
+    """dst[dst_rows[r], :] = src[src_rows[r], :] for the rows r in mask; rows are D contiguous elements."""
+    offs_d = tl.arange(0, D)
+    x = tl.load(src + src_rows[:, None].to(tl.int64) * src_stride + offs_d[None, :], mask=mask[:, None])
+    tl.store(dst + dst_rows[:, None].to(tl.int64) * dst_stride + offs_d[None, :], x, mask=mask[:, None])
+
+
+@triton.jit
+def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
+                       D: tl.constexpr, GATHER_BLOCK: tl.constexpr):
+    """Copy the rows listed in idx_row[0:topk] (written by this program) to arena rows start + r."""
+    for g0 in range(0, topk, GATHER_BLOCK):
+        r = g0 + tl.arange(0, GATHER_BLOCK)
+        m = r < topk
+        rows = tl.load(idx_row + r, mask=m, other=0, cache_modifier=".cg")
+        _copy_rows(k_base, sk_s, ak_base, sak_c, rows, start + r, m, D)
+        _copy_rows(v_base, sv_s, av_base, sav_c, rows, start + r, m, D)
+
+
+@triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
+def _regulate_kernel(
+    q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
+    Sk, Nq, H, topk, start,
+    sq_b, sq_s, sq_h,
+    sk_b, sk_s, sk_h,
+    sv_b, sv_s, sv_h,
+    sl_b, sl_h, sl_s,
+    sak_b, sak_h, sak_c,
+    sav_b, sav_h, sav_c,
+    qk_scale,  # softmax_scale * log2(e)
+    D: tl.constexpr,
+    BLOCK_M: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    IEEE: tl.constexpr,
+    UPCAST: tl.constexpr,  # the interpreter multiplies bf16 as raw uint16: do it in fp32 (exact products)
+    REGULATE: tl.constexpr,
+    TAIL_BLOCK: tl.constexpr,
+    SINGLE_TAIL: tl.constexpr,
+    TOPK_PAD: tl.constexpr,
+    SMALL_TOPK: tl.constexpr,
+    GATHER_BLOCK: tl.constexpr,
+):
+    pid_bh = tl.program_id(0)
+    pid_n = tl.program_id(1)
+    b = (pid_bh // H).to(tl.int64)
+    h = (pid_bh % H).to(tl.int64)
+    offs_d = tl.arange(0, D)
+
+    # ---- phase 1: saliency of BLOCK_N keys over all sampled queries ----
+    offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
+    mask_n = offs_n < Sk
+    k_base = k_ptr + b * sk_b + h * sk_h
+    kt = tl.load(k_base + offs_n[:, None] * sk_s + offs_d[None, :], mask=mask_n[:, None], other=0.0)
+    q_base = q_ptr + b * sq_b + h * sq_h
+    lse_base = lse_ptr + b * sl_b + h * sl_h
+    acc = tl.zeros([BLOCK_N], dtype=tl.float32)
+    for m0 in range(0, Nq, BLOCK_M):
+        offs_m = m0 + tl.arange(0, BLOCK_M)
+        mask_m = offs_m < Nq
+        rows = tl.load(qidx_ptr + offs_m, mask=mask_m, other=0)
+        qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
+        # padded query rows get lse = +inf, hence exp2(-inf) = 0
+        lse2 = tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
+        if UPCAST:
+            s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
+        elif IEEE:
+            s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
+        else:
+            s = tl.dot(qt, tl.trans(kt))
+        p = tl.exp2(s * qk_scale - lse2[:, None])
+        acc += tl.sum(p, axis=0)
+    sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
+    tl.store(sal_row + offs_n, acc, mask=mask_n)
+
+    if REGULATE:
+        # ---- phase 2: the last program of this head picks and gathers ----
+        tl.debug_barrier()  # all threads' scratch stores precede the release below
+        ticket = tl.atomic_add(ticket_ptr + pid_bh, 1, sem="acq_rel", scope="gpu")
+        if ticket == tl.num_programs(1) - 1:
+            idx_row = index_ptr + pid_bh.to(tl.int64) * topk
+            v_base = v_ptr + b * sv_b + h * sv_h
+            ak_base = ak_ptr + b * sak_b + h * sak_h
+            av_base = av_ptr + b * sav_b + h * sav_h
+            if SINGLE_TAIL:
+                offs = tl.arange(0, TAIL_BLOCK)
+                msk = offs < Sk
+                # .cg: the row was written by other SMs; read it from L2, not a stale L1
+                sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
+                keys = _pack_keys(sal, offs, msk)
+                if SMALL_TOPK:
+                    slot = tl.arange(0, TOPK_PAD)
+                    chosen = tl.full([TOPK_PAD], 2147483647, tl.int32)
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -1, keys)
+                        chosen = tl.where(slot == t, _unpack_index(best), chosen)
+                    # ascending order: rank = number of picks with a lower index
+                    rank = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
+                    valid = slot < topk
+                    tl.store(idx_row + rank, chosen.to(tl.int64), mask=valid)
+                    _copy_rows(k_base, sk_s, ak_base, sak_c, chosen, start + rank, valid, D)
+                    _copy_rows(v_base, sv_s, av_base, sav_c, chosen, start + rank, valid, D)
+                else:
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -2, keys)
+                    sel = keys == -2
+                    rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
+                    tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
+                    tl.debug_barrier()
+                    _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
+                                       ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+            else:
+                # Sk beyond the register budget: stream the row from L2 for every pick
+                # and mark picks in the scratch with -1.0 (saliency is never negative).
+                for t in range(topk):
+                    best = tl.full([], -1, tl.int64)
+                    for c0 in range(0, Sk, TAIL_BLOCK):
+                        offs = c0 + tl.arange(0, TAIL_BLOCK)
+                        msk = offs < Sk
+                        x = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
+                        best = tl.maximum(best, tl.max(_pack_keys(x, offs, msk), axis=0))
+                    tl.debug_barrier()
+                    tl.store(sal_row + _unpack_index(best), -1.0)
+                    tl.debug_barrier()
+                count = tl.full([], 0, tl.int32)
+                for c0 in range(0, Sk, TAIL_BLOCK):
+                    offs = c0 + tl.arange(0, TAIL_BLOCK)
+                    msk = offs < Sk
+                    x = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
+                    sel = (x == -1.0) & msk
+                    rank = count + tl.cumsum(sel.to(tl.int32), axis=0) - 1
+                    tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
+                    count += tl.sum(sel.to(tl.int32), axis=0)
+                tl.debug_barrier()
+                _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
+                                   ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+            tl.store(ticket_ptr + pid_bh, 0)  # ready for the next launch
+
+
+# ---------------------------------------------------------------- launcher
+
+_TICKETS: dict = {}
+
+
+def _tickets(device: torch.device, n: int) -> torch.Tensor:
+    """A zeroed int32 buffer of >= n tickets, cached per (device, stream).
+
+    The tail program of every head re-zeroes its ticket, so the buffer stays
+    zero between launches that are ordered on one stream; separate streams get
+    separate buffers so concurrent launches never share tickets.
+    """
+    stream = torch.cuda.current_stream(device).stream_id if device.type == "cuda" else 0
+    key = (device.type, device.index, stream)
+    buf = _TICKETS.get(key)
+    if buf is None or buf.numel() < n:
+        buf = torch.zeros(max(n, 256), dtype=torch.int32, device=device)
+        _TICKETS[key] = buf
+    return buf
+
+
+def _interpreting(device: torch.device) -> bool:
+    return device.type == "cpu" or os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def _rowmajor(x: torch.Tensor) -> torch.Tensor:
+    """The kernel needs a unit stride on the last (head) dim only."""
+    return x if x.stride(-1) == 1 else x.contiguous()
+
+
+def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, topk, start, softmax_scale,
+            regulate, block_n=None, block_m=None, num_warps=None, tail_block=None):
+    B, _, H, D = q.shape
+    Sk = k.shape[1]
+    interp = _interpreting(q.device)
+    # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
+    # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
+    fp32 = q.dtype == torch.float32
+    if block_n is None:
+        block_n = 16 if interp else 32 if fp32 else 64
+    if block_m is None:
+        block_m = 16 if interp or fp32 else 64
+    if num_warps is None:
+        num_warps = 4
+    max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
+    tail = min(max(triton.next_power_of_2(Sk), 16), max_tail)
+    topk_pad = max(16, triton.next_power_of_2(max(topk, 1)))
+    dummy = sal
+    grid = (B * H, triton.cdiv(Sk, block_n))
+    _regulate_kernel[grid](
+        q, k, v if regulate else dummy, lse, query_index, sal,
+        tickets if regulate else dummy, index if regulate else dummy,
+        arena_k if regulate else dummy, arena_v if regulate else dummy,
+        Sk, query_index.numel(), H, topk, start,
+        q.stride(0), q.stride(1), q.stride(2),
+        k.stride(0), k.stride(1), k.stride(2),
+        *((v.stride(0), v.stride(1), v.stride(2)) if regulate else (0, 0, 0)),
+        lse.stride(0), lse.stride(1), lse.stride(2),
+        *((arena_k.stride(0), arena_k.stride(1), arena_k.stride(2)) if regulate else (0, 0, 0)),
+        *((arena_v.stride(0), arena_v.stride(1), arena_v.stride(2)) if regulate else (0, 0, 0)),
+        float(softmax_scale) * _LOG2E,
+        D=D,
+        BLOCK_M=block_m,
+        BLOCK_N=block_n,
+        IEEE=q.dtype == torch.float32,
+        UPCAST=interp and q.dtype == torch.bfloat16,
+        REGULATE=regulate,
+        TAIL_BLOCK=tail,
+        SINGLE_TAIL=Sk <= tail,
+        TOPK_PAD=topk_pad,
+        SMALL_TOPK=topk <= _MAX_SMALL_TOPK,
+        GATHER_BLOCK=_GATHER_BLOCK,
+        num_warps=num_warps,
+    )
+
+
+def _check_common(q, k, lse, query_index):
+    if q.dim() != 4 or k.dim() != 4 or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
+        raise ValueError(f"q (B,Sq,H,D) and k (B,Sk,H,D) must agree, got q {tuple(q.shape)}, k {tuple(k.shape)}")
+    if q.shape[-1] not in (16, 32, 64, 128):
+        raise ValueError(f"head dim must be 16, 32, 64 or 128, got q {tuple(q.shape)}")
+    if q.dtype not in (torch.float16, torch.bfloat16, torch.float32) or k.dtype != q.dtype:
+        raise TypeError(f"q and k must share a dtype in fp16/bf16/fp32, got q {q.dtype}, k {k.dtype}")
+    B, Sq, H, _ = q.shape
+    if lse.shape != (B, H, Sq) or lse.dtype != torch.float32:
+        raise ValueError(f"lse must be float32 (B,H,Sq)={(B, H, Sq)}, got {lse.dtype} {tuple(lse.shape)}")
+    if query_index.dim() != 1 or query_index.dtype != torch.int64:
+        raise ValueError(f"query_index must be int64 (Nq,), got {query_index.dtype} {tuple(query_index.shape)}")
+
+
+def saliency(q, k, lse, query_index, *, softmax_scale: float) -> torch.Tensor:
+    """Column sums of the normalized attention of the sampled queries.
+
+    q (B,Sq,H,D), k (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
+    -> saliency float32 (B,H,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index.
+    """
+    _check_common(q, k, lse, query_index)
+    B, _, H, _ = q.shape
+    Sk = k.shape[1]
+    sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
+    if B * H * Sk == 0:
+        return sal
+    _launch(_rowmajor(q), _rowmajor(k), None, lse, query_index.contiguous(), sal, None, None, None, None,
+            0, 0, softmax_scale, regulate=False)
+    return sal
+
+
+def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int, *,
+             softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
+    """Saliency -> per-(b,h) top-k -> write k/v rows into arena_k/arena_v (B,H,C,D) at rows [start, start+topk).
+
+    q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
+    arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
+    -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
+    ``_config`` (block_n, block_m, num_warps, tail_block) is for benchmarks and tests.
+    """
+    _check_common(q, k, lse, query_index)
+    B, _, H, D = q.shape
+    Sk = k.shape[1]
+    if v.shape != k.shape or v.dtype != k.dtype:
+        raise ValueError(f"v must match k {k.dtype} {tuple(k.shape)}, got {v.dtype} {tuple(v.shape)}")
+    if not 0 <= topk <= Sk:
+        raise ValueError(f"topk must be in [0, Sk={Sk}], got {topk}")
+    for name, a in (("arena_k", arena_k), ("arena_v", arena_v)):
+        if (a.dim() != 4 or a.shape[0] != B or a.shape[1] != H or a.shape[3] != D or a.dtype != k.dtype
+                or a.stride(-1) != 1):
+            raise ValueError(f"{name} must be ({B},{H},C,{D}) {k.dtype} with unit last stride, "
+                             f"got {a.dtype} {tuple(a.shape)} strides {a.stride()}")
+        if start < 0 or start + topk > a.shape[2]:
+            raise ValueError(f"rows [{start}, {start + topk}) do not fit {name} of capacity {a.shape[2]}")
+    index = torch.empty((B, H, topk), dtype=torch.int64, device=q.device)
+    if B * H * topk == 0:
+        return index
+    sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
+    _launch(_rowmajor(q), _rowmajor(k), _rowmajor(v), lse, query_index.contiguous(), sal,
+            _tickets(q.device, B * H), index, arena_k, arena_v, topk, start, softmax_scale,
+            regulate=True, **(_config or {}))
+    return index
+
+
+__all__ = ["saliency", "regulate"]
