@@ -23,10 +23,11 @@ from pathlib import Path
 
 import torch
 
+ROOT = Path(__file__).resolve().parents[1]
 try:
     import regvggt  # noqa: F401
 except ImportError:  # run from a source checkout without an install
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 SWEEP = [dict(block_n=bn, num_warps=w) for bn in (32, 64, 128) for w in (4, 8)]
@@ -55,7 +56,8 @@ def main() -> int:
 
     try:
         from regvggt.kernels import regulate as kr
-    except ImportError:
+    except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
+        sys.path.insert(0, str(ROOT))
         from kernels import regulate as kr
 
     dev = torch.device("cuda")

@@ -5,6 +5,8 @@ CPU tensors, with small blocks.
 """
 
 import os
+import sys
+from pathlib import Path
 
 import torch
 
@@ -24,7 +26,8 @@ from regvggt.reference import (  # noqa: E402
 
 try:
     from regvggt.kernels import regulate as kr
-except ImportError:
+except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from kernels import regulate as kr
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
