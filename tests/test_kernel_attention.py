@@ -7,6 +7,8 @@ the GPU with the production block sizes.
 """
 
 import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,7 +19,8 @@ pytest.importorskip("triton")
 
 try:
     from regvggt.kernels import attention as kattn
-except ImportError:  # source checkout: the top-level kernels/ folder
+except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from kernels import attention as kattn
 from regvggt.reference import attention_reference
 
