@@ -327,7 +327,7 @@ def _attn_merge_kernel(
 # --------------------------------------------------------------------------- heuristics
 
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim for 16-bit inputs on Hopper.
-# D <= 64: one warpgroup per 128-row tile, <= 250 registers and 64 KiB of shared
+# D <= 64: one warpgroup per 128-row tile, < 256 registers and 64 KiB of shared
 # memory, so two CTAs share an SM and one's softmax overlaps the other's wgmma.
 # D = 128: two warpgroups keep the (128, 128) fp32 accumulator in registers; 128-key
 # tiles halve the per-tile softmax/barrier overhead (160 KiB, one CTA per SM).
