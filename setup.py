@@ -55,7 +55,7 @@ def extensions():
         )
         warnings.warn(f"regvggt: building the CPU ops only: {why}")
 
-    cxx = ["-O3", "-std=c++17"]
+    cxx = ["-O3"]
     if with_cuda:
         os.environ.setdefault(
             "TORCH_CUDA_ARCH_LIST", os.environ.get("REGVGGT_CUDA_ARCH", "8.0;9.0")
@@ -64,7 +64,7 @@ def extensions():
             "regvggt._C",
             cpp_sources + cu_sources,
             define_macros=[("REGVGGT_WITH_CUDA", None)],
-            extra_compile_args={"cxx": cxx, "nvcc": ["-O3", "-std=c++17", "--use_fast_math"]},
+            extra_compile_args={"cxx": cxx, "nvcc": ["-O3", "--use_fast_math"]},
         )
     else:
         ext = cpp_extension.CppExtension("regvggt._C", cpp_sources, extra_compile_args={"cxx": cxx})

@@ -29,39 +29,11 @@ import torch
 import triton
 import triton.language as tl
 
+from ._interpreter import interpreting as _interpreting
+
 LOG2E = 1.4426950408889634
 
 
-def _patch_interpreter_index() -> None:
-    """Let the Triton interpreter use computed scalars as ``range`` bounds on new NumPy.
-
-    The interpreter converts a scalar with ``int(array)``, but its scalars are
-    1-element 1-D arrays, which recent NumPy (2.4 here) refuses to convert. Wrap its
-    patch so ``__index__`` goes through ``.item()``; a no-op where NumPy accepts it.
-    """
-    import numpy as np
-
-    try:
-        int(np.zeros(1, dtype=np.int32))
-        return
-    except TypeError:
-        pass
-    from triton.runtime import interpreter
-
-    original = interpreter._patch_lang_tensor
-    if getattr(original, "_index_via_item", False):
-        return
-
-    def patched(tensor, scope):
-        original(tensor, scope)
-        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.item()))
-
-    patched._index_via_item = True
-    interpreter._patch_lang_tensor = patched
-
-
-if os.environ.get("TRITON_INTERPRET", "0") == "1":
-    _patch_interpreter_index()
 
 
 # --------------------------------------------------------------------------- kernels
@@ -362,8 +334,6 @@ _PARTIAL_BYTES_PER_S = 2.5e12
 _MERGE_FIXED_S = 4e-6
 
 
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
 @functools.lru_cache(maxsize=None)

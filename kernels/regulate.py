@@ -37,6 +37,8 @@ import torch
 import triton
 import triton.language as tl
 
+from . import _interpreter  # noqa: F401  (NumPy >= 2.4 fix for CPU runs)
+
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
 _MAX_SMALL_TOPK = 64  # picks ranked in registers; above that, via global memory

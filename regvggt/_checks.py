@@ -111,12 +111,14 @@ def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tenso
         raise TypeError(f"saliency_queries must hold integers, got dtype {index.dtype}")
     if index.dim() != 1 or index.numel() == 0:
         raise ValueError(f"saliency_queries must be a non-empty 1-D index, got {describe(index)}")
-    seen = _checked_indices.get(index)
+    # inference tensors have no version counter: they are checked every call
+    memo = not index.is_inference()
+    seen = _checked_indices.get(index) if memo else None
     if seen is not None and seen[0] == index._version:
         lo, hi = 0, seen[1]
     else:
         lo, hi = int(index.min()), int(index.max())
-        if lo >= 0:
+        if lo >= 0 and memo:
             _checked_indices[index] = (index._version, hi)
     if lo < 0 or hi >= seqlen_q:
         raise ValueError(

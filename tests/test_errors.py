@@ -150,3 +150,13 @@ def test_grid_query_index_errors():
         regvggt.grid_query_index(4, 4, stride=0)
     with pytest.raises(TypeError, match="h must be an int"):
         regvggt.grid_query_index(4.0, 4)
+
+
+def test_query_index_checked_under_inference_mode():
+    q, k, v = _qkv()
+    with torch.inference_mode():
+        idx = torch.tensor([0, 5])
+        res = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=idx)
+        assert res.saliency.shape == (1, 2, 6)
+        with pytest.raises(ValueError, match=r"got values in \[0, 6\]"):
+            regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=torch.tensor([0, 6]))

@@ -33,25 +33,6 @@ except ImportError:  # source checkout: the Triton kernels live in the top-level
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def _fix_interpreter_index():
-    """numpy >= 2.4 refuses int() of a 1-element array, which the Triton 3.6
-    interpreter uses for runtime loop bounds (triton-lang/triton#9171)."""
-    from triton.runtime import interpreter
-
-    if getattr(interpreter, "_index_fixed", False):
-        return
-    patch = interpreter._patch_lang_tensor
-
-    def patched(tensor, scope):
-        patch(tensor, scope)
-        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
-
-    interpreter._patch_lang_tensor = patched
-    interpreter._index_fixed = True
-
-
-if os.environ.get("TRITON_INTERPRET") == "1":
-    _fix_interpreter_index()
 
 # saliency tolerance per input dtype: products are exact in fp32 for fp16/bf16,
 # so only summation order and exp2-vs-exp differ from the reference

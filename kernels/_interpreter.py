@@ -1,0 +1,41 @@
+"""Triton interpreter compatibility (CPU runs under ``TRITON_INTERPRET=1``).
+
+The Triton 3.6 interpreter turns a computed scalar into a loop bound with
+``int(array)``, but its scalars are 1-element 1-D arrays, which NumPy >= 2.4
+refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
+``.item()`` restores it; a no-op where NumPy still accepts the conversion.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def interpreting() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def patch_interpreter_index() -> None:
+    import numpy as np
+
+    try:
+        int(np.zeros(1, dtype=np.int32))
+        return
+    except TypeError:
+        pass
+    from triton.runtime import interpreter
+
+    original = interpreter._patch_lang_tensor
+    if getattr(original, "_index_via_item", False):
+        return
+
+    def patched(tensor, scope):
+        original(tensor, scope)
+        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.item()))
+
+    patched._index_via_item = True
+    interpreter._patch_lang_tensor = patched
+
+
+if interpreting():
+    patch_interpreter_index()
