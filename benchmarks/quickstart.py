@@ -1,7 +1,7 @@
 """Quick start: stream frames through regulated attention and watch the memory stay small.
 
-    python benchmarks/quickstart.py            # CPU: small frames, checked against the reference
-    python benchmarks/quickstart.py --frames 200   # GPU: StreamVGGT-sized frames (N=1041, 16 heads)
+    python benchmarks/quickstart.py    # GPU: StreamVGGT-sized frames (N=1041, 16 heads), Triton kernels
+                                       # CPU: small frames, the same kernels in the Triton interpreter
 
 Every frame's output is compared with the pure-PyTorch reference of the same
 step; memory is the arena's, beside what a full KV cache would hold.
@@ -10,9 +10,13 @@ step; memory is the arena's, beside what a full KV cache would hold.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import torch
+
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")  # before triton is imported
 
 import regvggt
 from regvggt import reference
@@ -34,7 +38,11 @@ def main() -> int:
     n, h, d = 5 + gh * gw, args.heads, 64
     topk = max(1, int(args.retention * n))
     idx = regvggt.grid_query_index(gh, gw, stride=2, offset=5, device=device)
-    backend = select_backend(device, dtype).name
+    try:
+        backend = select_backend(device, dtype, "triton").name
+    except RuntimeError as exc:
+        print(f"(Triton kernels unavailable: {exc})")
+        backend = select_backend(device, dtype).name
     print(f"device {device}, {dtype}, backend {backend}: {args.frames} frames of N={n} tokens, "
           f"{h} heads, keep top-{topk} per head per frame from {idx.numel()} sampled queries")
 
@@ -47,7 +55,7 @@ def main() -> int:
         if cuda:
             torch.cuda.synchronize()
         start = time.perf_counter()
-        out = regvggt.regulated_attention(q, k, v, arena, saliency_queries=idx, topk=topk)
+        out = regvggt.regulated_attention(q, k, v, arena, saliency_queries=idx, topk=topk, backend=backend)
         if cuda:
             torch.cuda.synchronize()
         seconds.append(time.perf_counter() - start)
