@@ -38,7 +38,7 @@ POLICIES = ("regvggt", "full", "xstream", "infinite", "evict3r")
 OUTPUT_NAMES = ("poses_tum.txt", "intrinsics.txt", "depth", "points.ply", "memory.csv", "memory.png",
                 "run.json", "run.json.tmp")
 MEMORY_COLUMNS = ["frame", "source_index", "name", "timestamp", "latency_ms", "tokens_total", "tokens_max",
-                  "kv_bytes", "gpu_allocated_bytes", "gpu_peak_bytes"]
+                  "kv_bytes", "kv_used_bytes", "gpu_allocated_bytes", "gpu_peak_bytes"]
 
 
 # --------------------------------------------------------------------------- #
@@ -124,10 +124,15 @@ def load_model(checkpoint: str, config: dict | None = None):
     except InputError:
         raise
     except Exception as e:
-        msg = " ".join(str(e).split())
-        if len(msg) > 1500:
-            msg = msg[:1500] + " ..."
-        raise InputError(f"cannot load checkpoint {checkpoint}: {msg}") from None
+        # Keep the loader's line structure (one line per kind of mismatch), bounded in size.
+        lines = [ln.rstrip() for ln in str(e).splitlines() if ln.strip()] or [type(e).__name__]
+        lines = [ln if len(ln) <= 600 else ln[:600] + " ..." for ln in lines[:12]]
+        if type(e).__name__ == "CheckpointMismatchError":
+            lines.append("  (a checkpoint that is not the official size needs --config with its sizes)")
+        msg = "\n".join(lines)
+        if checkpoint not in lines[0]:
+            msg = f"cannot load checkpoint {checkpoint}: {msg}"
+        raise InputError(msg) from None
 
 
 def _load_with_config(cls, checkpoint: str, config: dict):
@@ -464,7 +469,8 @@ def cmd_reconstruct(args) -> int:
             tokens = list(rep.tokens_per_layer)
             row = {"frame": k, "source_index": raw.index, "name": os.path.basename(raw.name),
                    "timestamp": f"{raw.timestamp:.6f}", "latency_ms": f"{latency:.3f}",
-                   "tokens_total": sum(tokens), "tokens_max": max(tokens) if tokens else 0, "kv_bytes": rep.bytes}
+                   "tokens_total": sum(tokens), "tokens_max": max(tokens) if tokens else 0, "kv_bytes": rep.bytes,
+                   "kv_used_bytes": getattr(rep, "used_bytes", "")}
             if device.type == "cuda":
                 row["gpu_allocated_bytes"] = torch.cuda.memory_allocated(device)
                 row["gpu_peak_bytes"] = torch.cuda.max_memory_allocated(device)
@@ -681,7 +687,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="stream a synthetic sequence through FullCache and RegVGGT with random "
                                     "weights and compare memory and latency (no checkpoint, no download)")
     d.add_argument("--frames", type=int, default=None,
-                   help="frames to stream (default: 200 on GPU, 40 on CPU)")
+                   help="frames to stream (default: 200 on GPU, 30 on CPU)")
     d.add_argument("--out", default="regvggt_demo", help="folder for demo_memory.csv/png (default: %(default)s)")
     d.add_argument("--device", default="auto", help="auto (default), cpu, cuda, cuda:N")
     d.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
@@ -692,6 +698,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--width", type=int, default=None, help="frame width (default: 518 full, 252 small)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--config", default=None, metavar="JSON", help="model sizes (JSON file or object); overrides --size")
+    d.add_argument("--save-frames", default=None, metavar="DIR",
+                   help="also write the synthetic frames as PNGs (an input for 'regvggt reconstruct')")
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("reconstruct", help="cameras, depth and a point cloud from an image folder, glob or video")

@@ -143,7 +143,7 @@ def run(args) -> int:
     cfg = _load_config(getattr(args, "config", None))
     if cfg is None:
         cfg = {} if size == "full" else dict(SMALL_CONFIG)
-    frames = args.frames if args.frames is not None else (200 if device.type == "cuda" else 40)
+    frames = args.frames if args.frames is not None else (200 if device.type == "cuda" else 30)
     if frames < 1:
         raise InputError(f"--frames must be >= 1, got {frames}")
     if not 0 < args.retention <= 1:
@@ -177,10 +177,17 @@ def run(args) -> int:
     header = f"{'frame':>6} | " + " | ".join(f"{n + ' tokens':>17} {'KV MiB':>9} {'ms':>8}" for n in policies)
     print(header)
     print("-" * len(header))
+    save_dir = getattr(args, "save_frames", None)
+    if save_dir:
+        os.makedirs(save_dir, exist_ok=True)
+        Image = rio.require_pil()
     interrupted = False
     try:
         for t in range(frames):
             img = scene.frame(t).to(device)
+            if save_dir:
+                arr = (img.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+                Image.fromarray(arr).save(os.path.join(save_dir, f"{t:06d}.png"))
             row = {"frame": t}
             cells = []
             for name, sess in sessions.items():

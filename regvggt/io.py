@@ -812,6 +812,7 @@ def plot_memory(series: dict, path: str, title: str) -> None:
             if s.get(key):
                 ax.plot(s["frame"], s[key], label=name, lw=1.5)
         ax.set_xlabel("frame")
+        ax.set_ylim(bottom=0)  # from zero, so a flat curve does not look like growth
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
     if len(series) > 1:

@@ -255,15 +255,16 @@ def test_checkpoint_mismatch(tmp_path, capsys, ckpt):
     torch.save(regvggt.StreamVGGT.from_config(other).state_dict(), tmp_path / "other.pth")
     code, _, err = _run(capsys, "reconstruct", inp, "--checkpoint", tmp_path / "other.pth", "--config", ckpt[1],
                         "--out", tmp_path / "out", "--device", "cpu")
-    assert code == 2 and "regvggt: error: cannot load checkpoint" in err and "does not match" in err
+    assert code == 2 and "regvggt: error: checkpoint" in err and "does not match" in err
+    assert "shape mismatches" in err and "--config" in err
     assert not (tmp_path / "out").exists()
     code, _, err = _run(capsys, "reconstruct", inp, "--checkpoint", tmp_path / "missing.pth", "--config", ckpt[1],
                         "--out", tmp_path / "out", "--device", "cpu")
-    assert code == 2 and "cannot load checkpoint" in err
+    assert code == 2 and "regvggt: error:" in err and "missing.pth" in err
     (tmp_path / "junk.pth").write_bytes(b"junk")
     code, _, err = _run(capsys, "reconstruct", inp, "--checkpoint", tmp_path / "junk.pth", "--config", ckpt[1],
                         "--out", tmp_path / "out", "--device", "cpu")
-    assert code == 2 and "cannot load checkpoint" in err
+    assert code == 2 and "regvggt: error:" in err and "junk.pth" in err
 
 
 def test_existing_output_folder(tmp_path, capsys, ckpt):
@@ -429,7 +430,7 @@ def test_eval_on_reconstruct_outputs(tmp_path, capsys, ckpt):
 
 def test_demo(tmp_path, capsys):
     code, out, err = _run(capsys, "demo", "--config", json.dumps(TINY), "--frames", "3", "--device", "cpu",
-                          "--retention", "0.2", "--out", tmp_path / "demo")
+                          "--retention", "0.2", "--out", tmp_path / "demo", "--save-frames", tmp_path / "frames")
     assert code == 0
     assert "RANDOM weights" in err and "not a reconstruction" in err
     assert "FullCache" in out and "RegVGGT" in out and "smaller" in out
@@ -439,6 +440,7 @@ def test_demo(tmp_path, capsys):
     assert int(rows[-1]["RegVGGT_tokens"]) < int(rows[-1]["FullCache_tokens"])
     if _has("matplotlib"):
         assert (tmp_path / "demo" / "demo_memory.png").exists()
+    assert sorted(os.listdir(tmp_path / "frames")) == ["000000.png", "000001.png", "000002.png"]
 
 
 def test_synthetic_scene_moves():
