@@ -621,7 +621,8 @@ def cmd_eval_points(args) -> int:
 # bench, info, demo
 # --------------------------------------------------------------------------- #
 
-BENCHES = {"attention": "bench_attention.py", "regulate": "bench_regulate.py"}
+BENCHES = {"attention": "bench_attention.py", "regulate": "bench_regulate.py", "stream": "bench_stream.py"}
+DEFAULT_BENCHES = ("attention", "regulate")  # the kernel microbenchmarks; "stream" is the whole model
 
 
 def _bench_dir() -> str | None:
@@ -643,7 +644,7 @@ def cmd_bench(args) -> int:
     folder = _bench_dir()
     if folder is None:
         raise InputError("benchmarks/ not found: run 'regvggt bench' from a source checkout of regvggt")
-    names = [args.only] if args.only else list(BENCHES)
+    names = [args.only] if args.only else list(DEFAULT_BENCHES)
     extra = [a for a in args.extra if a != "--"]
     worst = 0
     for name in names:
@@ -760,7 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.set_defaults(func=cmd_eval_points)
 
     b = sub.add_parser("bench", help="kernel microbenchmarks (needs a GPU)")
-    b.add_argument("--only", choices=tuple(BENCHES), default=None)
+    b.add_argument("--only", choices=tuple(BENCHES), default=None,
+                   help="one benchmark; 'stream' (whole model over many frames) runs only when named")
     b.add_argument("--csv-dir", default=None, help="write each benchmark's CSV here")
     b.add_argument("--cpu", action="store_true", help="run even without a GPU")
     b.add_argument("extra", nargs=argparse.REMAINDER, help="after --: arguments passed to the scripts")

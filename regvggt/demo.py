@@ -10,6 +10,7 @@ demo measures memory and speed, it does not reconstruct anything.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -150,7 +151,9 @@ def run(args) -> int:
         raise InputError(f"--retention must be in (0, 1], got {args.retention}")
 
     torch.manual_seed(args.seed)
-    model = regvggt.StreamVGGT.from_config(cfg)
+    # Build the weights straight on the GPU: initialising 1B parameters on the CPU is slow.
+    with torch.device(device) if device.type == "cuda" else contextlib.nullcontext():
+        model = regvggt.StreamVGGT.from_config(cfg)
     mcfg = model_config(model) or cfg
     width = args.width or int(mcfg.get("img_size", 518))
     w, h = rio.preprocessed_size(640, 480, target=width, patch=int(mcfg.get("patch_size", 14)))
@@ -168,6 +171,7 @@ def run(args) -> int:
                 for name, p in policies.items()}
     series = {name: {"frame": [], "tokens": [], "kv_mib": [], "latency_ms": []} for name in policies}
     stopped: dict[str, str] = {}
+    last_rep: dict = {}
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "demo_memory.csv")
     png_path = os.path.join(args.out, "demo_memory.png")
@@ -211,6 +215,7 @@ def run(args) -> int:
                     cells.append(f"{stopped[name]:>36}")
                     continue
                 rep = sess.memory()
+                last_rep[name] = rep
                 tokens = int(sum(rep.tokens_per_layer))
                 s = series[name]
                 s["frame"].append(t)
@@ -244,6 +249,15 @@ def run(args) -> int:
             if len(s["latency_ms"]) > 1:
                 tail = s["latency_ms"][max(1, half):]
                 lines.append(f"  {name:<9}  median latency of the later frames {np.median(tail):.1f} ms")
+        if "RegVGGT" in last_rep:
+            # The paper's memory formula for regulated layers, against what the session reports.
+            from .policies import regvggt_budget
+
+            expect = regvggt_budget(n_tok, last + 1, args.retention)
+            got = max(last_rep["RegVGGT"].tokens_per_layer)
+            mark = "as expected" if got == expect else "UNEXPECTED"
+            lines.append(f"  RegVGGT    largest layer memory {got} tokens per head; N + (t-1)*floor(γN) = {expect} "
+                         f"({mark})")
         for name, why in stopped.items():
             lines.append(f"  {name}: {why}")
         print("\n".join(lines))

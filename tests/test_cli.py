@@ -434,6 +434,7 @@ def test_demo(tmp_path, capsys):
     assert code == 0
     assert "RANDOM weights" in err and "not a reconstruction" in err
     assert "FullCache" in out and "RegVGGT" in out and "smaller" in out
+    assert "(as expected)" in out
     rows = rio.read_csv(str(tmp_path / "demo" / "demo_memory.csv"))
     assert len(rows) == 3
     assert [int(r["FullCache_tokens"]) for r in rows] == [4 * N_TINY * t for t in (1, 2, 3)]
@@ -457,6 +458,23 @@ def test_synthetic_scene_moves():
 def test_bench_without_gpu(capsys):
     code, _, err = _run(capsys, "bench")
     assert code == 2 and "need a CUDA GPU" in err
+
+
+def test_bench_runs_scripts(tmp_path, capsys, monkeypatch):
+    # Stand-in scripts record their arguments; bench passes --csv and what follows "--".
+    for name in ("bench_attention.py", "bench_regulate.py"):
+        (tmp_path / name).write_text(
+            "import sys, pathlib\n"
+            f"pathlib.Path(r'{tmp_path}', '{name}.args').write_text(' '.join(sys.argv[1:]))\n"
+        )
+    monkeypatch.setattr(cli, "_bench_dir", lambda: str(tmp_path))
+    code, _, err = _run(capsys, "bench", "--cpu", "--csv-dir", tmp_path / "csv", "--", "--no-sweep")
+    assert code == 0, err
+    args = (tmp_path / "bench_regulate.py.args").read_text()
+    assert args.startswith("--no-sweep --csv") and args.endswith("regulate.csv")
+    assert (tmp_path / "bench_attention.py.args").exists()
+    code, _, err = _run(capsys, "bench", "--cpu", "--only", "stream")
+    assert code == 0 and "bench_stream.py is not in" in err
 
 
 def test_info(capsys):
