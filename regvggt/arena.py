@@ -71,7 +71,8 @@ class KVArena:
         if not isinstance(dtype, torch.dtype):
             raise TypeError(f"dtype must be a torch.dtype, got {type(dtype).__name__}")
         self.dtype = dtype
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        # canonical form ("cuda" -> "cuda:0") so it compares equal to tensors' devices
+        self.device = torch.empty(0, device=device).device
         self._length = 0
         self._k, self._v = self._allocate(capacity)
 

@@ -1,0 +1,89 @@
+"""Where a kernel call's host time goes: wall time per call, a cProfile of the
+launch path, and GPU-only times from CUDA-graph replays (ours beside cuDNN).
+
+    python benchmarks/profile_launch.py
+"""
+
+from __future__ import annotations
+
+import cProfile
+import io
+import pstats
+import sys
+import time
+from pathlib import Path
+
+import torch
+import triton.testing
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import regvggt  # noqa: E402
+from regvggt.kernels.attention import attention_with_lse  # noqa: E402
+from regvggt.kernels.regulate import regulate  # noqa: E402
+
+
+def wall_us(fn, n=300):
+    for _ in range(20):
+        fn()
+    torch.cuda.synchronize()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    torch.cuda.synchronize()
+    return (time.perf_counter() - t) / n * 1e6
+
+
+def profile(fn, label, n=300):
+    pr = cProfile.Profile()
+    pr.enable()
+    for _ in range(n):
+        fn()
+    pr.disable()
+    torch.cuda.synchronize()
+    s = io.StringIO()
+    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(12)
+    print(f"--- cProfile {label} ({n} calls)\n" + "\n".join(s.getvalue().splitlines()[:40]))
+
+
+def main():
+    if not torch.cuda.is_available():
+        print("profile_launch: needs a CUDA GPU")
+        return 0
+    dev, dt = "cuda", torch.bfloat16
+    n, h, d = 1041, 16, 64
+    scale = d ** -0.5
+    q, k, v = (torch.randn(1, n, h, d, device=dev, dtype=dt) for _ in range(3))
+    rows = []
+    for L in (0, 1041, 11031):
+        kc = torch.randn(1, h, L, d, device=dev, dtype=dt) if L else None
+        vc = torch.randn(1, h, L, d, device=dev, dtype=dt) if L else None
+        ours = lambda: attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)  # noqa: E731
+        api = lambda: regvggt.flash_attn_with_saliency(q, k, v, kc, vc, return_lse=True)  # noqa: E731
+        qt, kt, vt = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
+        if L:
+            kt, vt = torch.cat([kc, kt], 2).contiguous(), torch.cat([vc, vt], 2).contiguous()
+        qt = qt.contiguous()
+        cudnn = lambda: torch.ops.aten._scaled_dot_product_cudnn_attention(qt, kt, vt, None, True, 0.0, False, False)  # noqa: E731
+        for name, fn in (("kernel", ours), ("api", api), ("cudnn", cudnn)):
+            g = triton.testing.do_bench_cudagraph(fn, rep=50, return_mode="median") * 1e3
+            e = triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median") * 1e3
+            rows.append((f"1041x{L + n}", name, wall_us(fn), e, g))
+    arena_k = torch.empty(1, h, 4096, d, device=dev, dtype=dt)
+    arena_v = torch.empty_like(arena_k)
+    idx = regvggt.grid_query_index(28, 37, device=dev)
+    lse = attention_with_lse(q, k, v, softmax_scale=scale)[1]
+    reg = lambda: regulate(q, k, v, lse, idx, 10, arena_k, arena_v, 2082, softmax_scale=scale)  # noqa: E731
+    g = triton.testing.do_bench_cudagraph(reg, rep=50, return_mode="median") * 1e3
+    e = triton.testing.do_bench(reg, warmup=25, rep=100, return_mode="median") * 1e3
+    rows.append(("regulate", "kernel", wall_us(reg), e, g))
+    print(f"{'shape':<12} {'impl':<8} {'host wall us/call':>18} {'do_bench us':>12} {'cuda-graph us':>14}")
+    for r in rows:
+        print(f"{r[0]:<12} {r[1]:<8} {r[2]:>18.1f} {r[3]:>12.1f} {r[4]:>14.1f}")
+    kc = torch.randn(1, h, 1041, d, device=dev, dtype=dt)
+    profile(lambda: attention_with_lse(q, k, v, kc, kc, softmax_scale=scale), "attention_with_lse 1041x2082")
+    profile(reg, "regulate")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
