@@ -544,7 +544,8 @@ def nearest_neighbors(
     ds, ix = [], []
     for start in range(0, len(query), chunk):
         q = torch.from_numpy(query[start : start + chunk])
-        d = torch.cdist(q, r)
+        # the matmul form of cdist loses ~1e-9 to cancellation; exact differences keep identical points at 0
+        d = torch.cdist(q, r, compute_mode="donot_use_mm_for_euclid_dist")
         v, i = d.topk(k, dim=1, largest=False)
         ds.append(v.numpy())
         ix.append(i.numpy())
