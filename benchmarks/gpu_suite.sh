@@ -2,14 +2,14 @@
 # One device call: build the CUDA extension, time the kernels against the
 # baselines, run the whole test suite on CUDA tensors (every backend), stream
 # the full-size model; logs and CSVs under $OUT (default benchmarks/out).
-#   bash benchmarks/gpu_suite.sh                 everything
+#   bash benchmarks/gpu_suite.sh                 everything (bench profile tests stream)
 #   STEPS="bench tests" bash benchmarks/gpu_suite.sh
 #   SWEEP=1 also times alternative launch settings; STREAM_FRAMES / STREAM_SECONDS size the stream.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1 REGVGGT_CUDA_ARCH=${REGVGGT_CUDA_ARCH:-9.0}
 OUT=${OUT:-benchmarks/out}; mkdir -p "$OUT"
-STEPS=${STEPS:-"bench tests stream"}
+STEPS=${STEPS:-"bench profile tests stream"}
 t0=$(date +%s)
 step() { echo "== $1 ($(( $(date +%s) - t0 )) s)"; }
 has() { [[ " $STEPS " == *" $1 "* ]]; }
@@ -26,6 +26,11 @@ if has bench; then
   sweep_reg=$([ "${SWEEP:-0}" = 1 ] || echo --no-sweep)
   python benchmarks/bench_attention.py $sweep_attn --csv "$OUT/attention.csv" 2>&1 | tee "$OUT/bench_attention.txt"
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
+fi
+
+if has profile; then
+  step "launch profile"
+  python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt" | head -20
 fi
 
 if has tests; then

@@ -76,6 +76,9 @@ def main():
     g = triton.testing.do_bench_cudagraph(reg, rep=50, return_mode="median") * 1e3
     e = triton.testing.do_bench(reg, warmup=25, rep=100, return_mode="median") * 1e3
     rows.append(("regulate", "kernel", wall_us(reg), e, g))
+    a, b = (torch.randn(8192, 8192, device=dev, dtype=dt) for _ in range(2))
+    mm = triton.testing.do_bench(lambda: a @ b, warmup=25, rep=200, return_mode="median") * 1e-3
+    print(f"card bf16 matmul 8192^3: {2 * 8192**3 / mm / 1e12:.0f} TFLOP/s (the compute ceiling)")
     print(f"{'shape':<12} {'impl':<8} {'host wall us/call':>18} {'do_bench us':>12} {'cuda-graph us':>14}")
     for r in rows:
         print(f"{r[0]:<12} {r[1]:<8} {r[2]:>18.1f} {r[3]:>12.1f} {r[4]:>14.1f}")
