@@ -110,9 +110,10 @@ def run_policy(key, model, args, device, writer, marks):
             rows[frame] = row
             peak = f"{row['max_allocated_mib']} MiB" if row["max_allocated_mib"] != "" else "n/a"
             print(f"  {label}: frame {frame:5d}  {t.ms:8.1f} ms  peak {peak}  KV {row['kv_mib']} MiB")
-        if args.max_seconds and time.perf_counter() - began > args.max_seconds:
-            writer.writerow(dict(policy=label, frame=frame, status=f"stopped_after_{args.max_seconds}s"))
-            print(f"  {label}: stopped at frame {frame} (--max-seconds {args.max_seconds})")
+        limit = args.max_seconds.get(key, args.max_seconds.get("*", 0.0))
+        if limit and time.perf_counter() - began > limit:
+            writer.writerow(dict(policy=label, frame=frame, status=f"stopped_after_{limit}s"))
+            print(f"  {label}: stopped at frame {frame} (--max-seconds {limit})")
             break
     del session
     gc.collect()
@@ -138,6 +139,14 @@ def print_table(results, marks):
         print(f"{frame:>6} | " + " | ".join(cells))
 
 
+def _seconds(text: str) -> dict:
+    """'60' -> {'*': 60.0}; 'full=60,regvggt=0' -> {'full': 60.0, 'regvggt': 0.0}."""
+    if "=" not in text:
+        return {"*": float(text)}
+    pairs = (item.split("=", 1) for item in text.split(",") if item.strip())
+    return {name.strip(): float(value) for name, value in pairs}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1000, help="frames to stream per policy (default 1000)")
@@ -147,7 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="bf16", choices=sorted(DTYPES), help="autocast dtype of the aggregator")
     ap.add_argument("--csv", default="benchmarks/out/stream.csv", help="per-frame CSV output")
     ap.add_argument("--report", type=int, default=100, help="also print every this many frames")
-    ap.add_argument("--max-seconds", type=float, default=0.0, help="stop a policy after this long (0: no limit)")
+    ap.add_argument("--max-seconds", type=_seconds, default={}, metavar="S | POLICY=S,...",
+                    help="stop a policy after this long: one number for all, or per policy, e.g. full=60 (0: no limit)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
     args = ap.parse_args(argv)
 

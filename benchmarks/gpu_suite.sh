@@ -35,14 +35,14 @@ fi
 
 if has tests; then
   step tests
-  timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-8}" --maxfail=30 tests \
+  timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" --maxfail=30 tests \
     >"$OUT/pytest.log" 2>&1
   grep -E "passed|failed|error" "$OUT/pytest.log" | tail -40
 fi
 
 if has stream && [ -f benchmarks/bench_stream.py ]; then
   step "streaming benchmark"
-  python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" --max-seconds "${STREAM_SECONDS:-150}" \
+  python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" --max-seconds "${STREAM_SECONDS:-full=60}" \
     --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
 fi
 step done
