@@ -429,6 +429,7 @@ class AttentionPlan(NamedTuple):
     tiles_tail: int
 
 
+@functools.lru_cache(maxsize=4096)
 def attention_plan(
     batch: int, seqlen_q: int, nheads: int, headdim: int, seqlen_k: int, cache_len: int,
     dtype: torch.dtype, device: torch.device, *,
@@ -459,6 +460,13 @@ def attention_plan(
     s_main, per_main = _even_split(kv_tiles, max(1, min(int(s_main), kv_tiles)))
     s_tail, per_tail = _even_split(kv_tiles, max(1, min(int(s_tail), kv_tiles)))
     return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
+
+
+def _on_device(device: torch.device):
+    """Triton launches on the current CUDA device, not the tensors': switch only when they differ."""
+    if device.type != "cuda" or device.index == torch.cuda.current_device():
+        return contextlib.nullcontext()
+    return torch.cuda.device(device)
 
 
 def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
@@ -494,8 +502,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
         o_part, l_part = out, lse  # not written
         grid = (m_tiles * BH,)
 
-    # Triton launches on the current device, not the tensors'.
-    with torch.cuda.device(q.device) if q.device.type == "cuda" else contextlib.nullcontext():
+    with _on_device(q.device):
         _attn_fwd_kernel[grid](
             q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
             q.stride(0), q.stride(1), q.stride(2),
