@@ -24,13 +24,7 @@ FIXTURE = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[-1])
 RTOL = 1e-6
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # tiny tensors: OpenMP fan-out costs more than it saves, badly so on a loaded machine
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
