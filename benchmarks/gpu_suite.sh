@@ -2,14 +2,17 @@
 # One device call: build the CUDA extension, then the steps in order (default
 # "bench profile tests stream"): kernel benchmarks against the baselines, the
 # launch profile, the whole test suite on CUDA tensors (every backend), the
-# full-size streaming benchmark. Logs and CSVs under $OUT (default benchmarks/out).
+# full-size streaming benchmark (+ its PNG plot). Logs and CSVs go to
+# benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
+# they are written to a scratch folder and packed into $OUT/suite.tar.gz.
 #   bash benchmarks/gpu_suite.sh
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh
 #   SWEEP=1 also times alternative launch settings; STREAM_FRAMES / STREAM_SECONDS size the stream.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1 REGVGGT_CUDA_ARCH=${REGVGGT_CUDA_ARCH:-9.0}
-OUT=${OUT:-benchmarks/out}; mkdir -p "$OUT"
+PACK=${OUT:-}
+OUT=$([ -n "$PACK" ] && echo /tmp/regvggt_suite || echo benchmarks/out); mkdir -p "$OUT"
 t0=$(date +%s)
 step() { echo "== $1 ($(( $(date +%s) - t0 )) s)"; }
 
@@ -29,6 +32,7 @@ tests() {
 stream() {
   python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" --max-seconds "${STREAM_SECONDS:-full=60}" \
     --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
+  python benchmarks/plot_stream.py "$OUT/stream.csv" --png "$OUT/stream.png"
 }
 
 step build
@@ -41,3 +45,6 @@ for s in ${STEPS:-bench profile tests stream}; do
   "$s"
 done
 step done
+if [ -n "$PACK" ]; then
+  tar czf "$PACK/suite.tar.gz" -C "$OUT" . && echo "packed $(ls "$OUT" | wc -l) files into $PACK/suite.tar.gz"
+fi
