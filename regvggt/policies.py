@@ -24,6 +24,7 @@ can serve several streams.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Iterable, Optional, Union
@@ -33,6 +34,9 @@ import torch.nn.functional as F
 
 import regvggt
 from regvggt.arena import KVArena
+
+# L_qs of the paper: 0-based global layers 10..16 of the 24-layer model
+DEFAULT_REGULATED_LAYERS = range(10, 17)
 
 __all__ = [
     "FrameInfo",
@@ -243,12 +247,13 @@ class RegVGGT(MemoryPolicy):
     def __init__(
         self,
         retention: float = 0.01,
-        regulated_layers: Union[str, Iterable[int]] = range(10, 17),
+        regulated_layers: Union[str, Iterable[int]] = DEFAULT_REGULATED_LAYERS,
         query_stride: int = 2,
         head_specific: bool = True,
         anchor: bool = True,
     ):
         self.retention = _check_retention(retention)
+        self._default_layers = regulated_layers is DEFAULT_REGULATED_LAYERS
         if isinstance(regulated_layers, str):
             if regulated_layers != "all":
                 raise ValueError(f"regulated_layers must be 'all' or an iterable of layer indices, got {regulated_layers!r}")
@@ -271,7 +276,15 @@ class RegVGGT(MemoryPolicy):
     def new_memory(self, num_layers):
         if self.regulated_layers != "all":
             out_of_range = sorted(i for i in self.regulated_layers if i >= num_layers)
-            if out_of_range:
+            if out_of_range and self._default_layers:
+                # a reduced model: the paper's middle layers are not there, so only those that exist are regulated
+                warnings.warn(
+                    f"RegVGGT: the model has {num_layers} global layers; of the default regulated layers 10..16 "
+                    f"only {sorted(set(self.regulated_layers) - set(out_of_range)) or 'none'} exist "
+                    "(pass regulated_layers to choose others)",
+                    stacklevel=3,
+                )
+            elif out_of_range:
                 raise ValueError(
                     f"regulated_layers {out_of_range} do not exist in a model with {num_layers} global layers "
                     f"(valid: 0..{num_layers - 1}); pass regulated_layers explicitly or 'all'"

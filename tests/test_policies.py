@@ -186,8 +186,12 @@ def test_regvggt_argument_errors():
         RegVGGT(regulated_layers=5)
     with pytest.raises(ValueError, match="query_stride must be a positive int, got 0"):
         RegVGGT(query_stride=0)
-    with pytest.raises(ValueError, match=r"regulated_layers \[10, 11, 12, 13, 14, 15, 16\] do not exist .* 4 global"):
+    with pytest.raises(ValueError, match=r"regulated_layers \[10, 11, 12\] do not exist .* 4 global"):
+        RegVGGT(regulated_layers=[1, 10, 11, 12]).new_memory(4)
+    with pytest.warns(UserWarning, match="model has 4 global layers; of the default regulated layers 10..16 only none"):
         RegVGGT().new_memory(4)
+    with pytest.warns(UserWarning, match="only \\[10, 11\\] exist"):
+        RegVGGT().new_memory(12)
 
 
 # ----------------------------------------------------------------------------- fixed budgets
@@ -303,3 +307,16 @@ def test_budget_too_small(policy, need):
 def test_budget_argument(bad):
     with pytest.raises(ValueError, match="budget must be a positive int"):
         XStreamVGGT(bad)
+
+
+def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():
+    """The paper's layers 10..16 do not exist in a 4-layer model: every layer keeps frame 1 only."""
+    cfg = dict(img_size=56, embed_dim=32, depth=4, num_heads=2, dino_depth=1, trunk_depth=1, camera_heads=2,
+               features=8, out_channels=[8, 8, 16, 16], intermediate_layer_idx=[0, 1, 2, 3])
+    model = regvggt.StreamVGGT.from_config(cfg).eval()
+    with pytest.warns(UserWarning, match="default regulated layers"):
+        session = model.stream(policy=regvggt.RegVGGT(retention=0.2))
+    for _ in range(3):
+        session.step(torch.rand(3, 28, 42))
+    n = 5 + 2 * 3
+    assert session.memory().tokens_per_layer == [n] * 4
