@@ -111,6 +111,8 @@ def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tenso
         raise TypeError(f"saliency_queries must hold integers, got dtype {index.dtype}")
     if index.dim() != 1 or index.numel() == 0:
         raise ValueError(f"saliency_queries must be a non-empty 1-D index, got {describe(index)}")
+    if torch.compiler.is_compiling():  # values are data: checked in eager mode only
+        return index.to(device=device, dtype=torch.long)
     # inference tensors have no version counter: they are checked every call
     memo = not index.is_inference()
     seen = _checked_indices.get(index) if memo else None

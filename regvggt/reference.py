@@ -59,7 +59,7 @@ def attention_reference(
         scores = scores.masked_fill(kj > qi + (lk - sq), float("-inf"))
     lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq); -inf for a fully masked row
     probs = torch.exp(scores - lse[..., None]).nan_to_num(0.0)
-    out = (probs @ vh).transpose(1, 2).to(q.dtype)
+    out = (probs @ vh).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
     return out, lse.to(torch.float64 if acc == torch.float64 else torch.float32)
 
 
