@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call: build the CUDA extension, then the steps in order (default
-# "bench profile tests stream"): kernel benchmarks against the baselines, the
-# launch profile, the whole test suite on CUDA tensors (every backend), the
+# "bench profile frame_profile tests stream"): kernel benchmarks against the
+# baselines, the kernel launch profile, where a streamed frame's time goes, the whole test suite on CUDA tensors (every backend), the
 # full-size streaming benchmark (+ its PNG plot). Logs and CSVs go to
 # benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
 # they are written to a scratch folder and packed into $OUT/suite.tar.gz.
@@ -24,6 +24,7 @@ bench() {
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
 }
 profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
+frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | tail -12; }
 tests() {
   timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" --maxfail=30 tests \
     >"$OUT/pytest.log" 2>&1
@@ -40,7 +41,7 @@ python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$OUT/b
   || { tail -40 "$OUT/build.log"; exit 1; }
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
   | tee "$OUT/info.txt"
-for s in ${STEPS:-bench profile tests stream}; do
+for s in ${STEPS:-bench profile frame_profile tests stream}; do
   step "$s"
   "$s"
 done

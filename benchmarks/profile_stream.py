@@ -1,0 +1,115 @@
+"""Where a streamed frame's time goes: host and GPU time and kernel launches per stage.
+
+    python benchmarks/profile_stream.py [--warm 20] [--frames 5] [--tiny]
+
+Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights,
+518x392, bf16), then profiles ``--frames`` more with ``torch.profiler``. Each
+stage (DINOv2 patch embed, the 24 frame blocks, the 24 global blocks, the
+camera head, the depth and point DPT heads) is a ``record_function`` range set
+by module hooks; the table gives per frame: host (CPU) time inside the stage,
+GPU kernel time launched from it, and the number of kernel launches. When host
+time exceeds GPU time the frame is launch-bound, and CUDA graphs or fewer,
+fused kernels are the fix; otherwise the GPU work itself is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile, record_function
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench_stream import TINY  # noqa: E402
+
+import regvggt  # noqa: E402
+
+
+def stage_modules(model) -> dict[str, list[torch.nn.Module]]:
+    agg = model.aggregator
+    return {
+        "patch_embed": [agg.patch_embed],
+        "frame_blocks": list(agg.frame_blocks),
+        "global_blocks": list(agg.global_blocks),
+        "camera_head": [model.camera_head],
+        "depth_head": [model.depth_head],
+        "point_head": [model.point_head],
+    }
+
+
+def add_ranges(model) -> list:
+    """Wrap every stage module's forward in a record_function range named after its stage."""
+    handles, open_ranges = [], []
+    for stage, modules in stage_modules(model).items():
+        for m in modules:
+            def pre(_m, _args, stage=stage):
+                r = record_function(f"stage::{stage}")
+                r.__enter__()
+                open_ranges.append(r)
+
+            def post(_m, _args, _out):
+                open_ranges.pop().__exit__(None, None, None)
+
+            handles += [m.register_forward_pre_hook(pre), m.register_forward_hook(post)]
+    return handles
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--warm", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--tiny", action="store_true", help="tiny model on small frames (checks the script anywhere)")
+    args = ap.parse_args(argv)
+    cuda = torch.cuda.is_available()
+    if not cuda and not args.tiny:
+        print("profile_stream: needs a CUDA GPU (--tiny checks the script on the CPU)")
+        return 0
+    device = torch.device("cuda" if cuda else "cpu")
+    with torch.device(device):
+        model = regvggt.StreamVGGT.from_config(TINY if args.tiny else None)
+    height, width = (56, 70) if args.tiny else (392, 518)
+    dtype = torch.bfloat16 if cuda else torch.float32
+    policy = regvggt.RegVGGT(regulated_layers=range(10, 17))
+    session = model.stream(policy=policy, device=device, dtype=dtype)
+    frames = (torch.rand(3, height, width, device=device) for _ in iter(int, 1))
+    for _ in range(args.warm):
+        session.step(next(frames))
+    handles = add_ranges(model)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        for _ in range(args.frames):
+            with record_function("stage::frame"):
+                session.step(next(frames))
+        if cuda:
+            torch.cuda.synchronize()
+    for h in handles:
+        h.remove()
+
+    # per stage occurrence: host time of the range, device time and count of the kernels launched under it
+    host, gpu, launches = defaultdict(float), defaultdict(float), defaultdict(int)
+
+    def kernels_under(evt) -> int:
+        return len(getattr(evt, "kernels", [])) + sum(kernels_under(c) for c in evt.cpu_children)
+
+    for evt in prof.events():
+        if not evt.name.startswith("stage::"):
+            continue
+        stage = evt.name[7:]
+        host[stage] += evt.cpu_time_total / args.frames / 1e3
+        gpu[stage] += evt.device_time_total / args.frames / 1e3
+        launches[stage] += kernels_under(evt)
+    print(f"profile_stream: {torch.cuda.get_device_name(device) if cuda else 'cpu'}, {args.warm} warm frames, "
+          f"{args.frames} profiled, {dtype}, torch {torch.__version__}")
+    print(f"{'stage':<15} {'host ms/frame':>14} {'GPU ms/frame':>13} {'kernels/frame':>14}")
+    for stage in ["patch_embed", "frame_blocks", "global_blocks", "camera_head", "depth_head", "point_head"]:
+        print(f"{stage:<15} {host.get(stage, 0.0):>14.2f} {gpu.get(stage, 0.0):>13.2f} "
+              f"{launches.get(stage, 0) / args.frames:>14.0f}")
+    print(f"{'whole frame':<15} {host['frame']:>14.2f} {gpu['frame']:>13.2f} {launches['frame'] / args.frames:>14.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
