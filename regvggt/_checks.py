@@ -101,6 +101,8 @@ _checked_indices = WeakIdKeyDictionary()  # tensor -> (version, max row)
 
 def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tensor:
     """Sampled query rows -> int64 (Nq,) on ``device``, every row in [0, seqlen_q)."""
+    if not isinstance(index, torch.Tensor) and hasattr(index, "__array__"):  # NumPy arrays
+        index = torch.as_tensor(index)
     if not isinstance(index, torch.Tensor):
         if not isinstance(index, Sequence) or not all(isinstance(i, int) for i in index):
             raise TypeError(

@@ -45,6 +45,10 @@ def test_bare_tensor_and_unrequested_fields(device):
     assert res.saliency is None and res.lse is not None
     res = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=[0, 2])
     assert res.lse is None and res.saliency.shape == (1, 2, 5)
+    import numpy as np
+
+    res_np = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=np.array([0, 2]))
+    torch.testing.assert_close(res_np.saliency, res.saliency)
 
 
 def test_float64_runs_on_the_reference(device):
