@@ -29,7 +29,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._interpreter import interpreting as _interpreting
+from ._common import interpreting as _interpreting
+from ._common import unit_last_stride as _unit_last_stride
 
 LOG2E = 1.4426950408889634
 
@@ -409,10 +410,6 @@ def choose_splits(
 
 
 # --------------------------------------------------------------------------- launcher
-
-
-def _unit_last_stride(t: torch.Tensor) -> torch.Tensor:
-    return t if t.stride(-1) == 1 else t.contiguous()
 
 
 class AttentionPlan(NamedTuple):

@@ -31,13 +31,11 @@ register budget of the tail) selects by streaming the scratch row from L2.
 
 from __future__ import annotations
 
-import os
-
 import torch
 import triton
 import triton.language as tl
 
-from . import _interpreter  # noqa: F401  (NumPy >= 2.4 fix for CPU runs)
+from ._common import interpreting, unit_last_stride
 
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
@@ -220,20 +218,11 @@ def _tickets(device: torch.device, n: int) -> torch.Tensor:
     return buf
 
 
-def _interpreting(device: torch.device) -> bool:
-    return device.type == "cpu" or os.environ.get("TRITON_INTERPRET", "0") == "1"
-
-
-def _rowmajor(x: torch.Tensor) -> torch.Tensor:
-    """The kernel needs a unit stride on the last (head) dim only."""
-    return x if x.stride(-1) == 1 else x.contiguous()
-
-
 def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, topk, start, softmax_scale,
             regulate, block_n=None, block_m=None, num_warps=None, tail_block=None):
     B, _, H, D = q.shape
     Sk = k.shape[1]
-    interp = _interpreting(q.device)
+    interp = q.device.type == "cpu" or interpreting()
     # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
     # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
     fp32 = q.dtype == torch.float32
@@ -301,7 +290,7 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float) -> torch.Tensor:
     sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     if B * H * Sk == 0:
         return sal
-    _launch(_rowmajor(q), _rowmajor(k), None, lse, query_index.contiguous(), sal, None, None, None, None,
+    _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None, None,
             0, 0, softmax_scale, regulate=False)
     return sal
 
@@ -333,7 +322,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     if B * H * topk == 0:
         return index
     sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
-    _launch(_rowmajor(q), _rowmajor(k), _rowmajor(v), lse, query_index.contiguous(), sal,
+    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), sal,
             _tickets(q.device, B * H), index, arena_k, arena_v, topk, start, softmax_scale,
             regulate=True, **(_config or {}))
     return index

@@ -1,6 +1,6 @@
-"""Triton interpreter compatibility (CPU runs under ``TRITON_INTERPRET=1``).
+"""Shared by the Triton kernels: interpreter detection and compatibility, input layout.
 
-The Triton 3.6 interpreter turns a computed scalar into a loop bound with
+CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``). The Triton 3.6 interpreter turns a computed scalar into a loop bound with
 ``int(array)``, but its scalars are 1-element 1-D arrays, which NumPy >= 2.4
 refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
 ``.item()`` restores it; a no-op where NumPy still accepts the conversion.
@@ -10,9 +10,16 @@ from __future__ import annotations
 
 import os
 
+import torch
+
 
 def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
+    """The kernels take any strides but a unit one on the last (head) dim."""
+    return t if t.stride(-1) == 1 else t.contiguous()
 
 
 def patch_interpreter_index() -> None:
