@@ -20,8 +20,13 @@ STAT_TOL = {
 }
 
 
-def available_backends(device: torch.device, dtype: torch.dtype) -> list[str]:
-    return [n for n, b in BACKENDS.items() if not b.not_supported_reasons(device, dtype)]
+def backends_to_test(device: torch.device, dtype: torch.dtype) -> list[str]:
+    """Backends to run API-level tests on; the slow Triton interpreter only for float32
+    (its dtypes are covered in depth by the kernel tests)."""
+    names = [n for n, b in BACKENDS.items() if not b.not_supported_reasons(device, dtype)]
+    if device.type == "cpu" and dtype != torch.float32:
+        names = [n for n in names if n != "triton"]
+    return names
 
 
 def qkv(b, sq, sk, h, d, dtype, device, cache_len=None):

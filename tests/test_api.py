@@ -7,17 +7,9 @@ import regvggt
 from regvggt import reference
 from regvggt.backends import select_backend
 
-from helpers import OUT_TOL, STAT_TOL, available_backends, qkv, separated_qkv
+from helpers import OUT_TOL, STAT_TOL, backends_to_test, qkv, separated_qkv
 
 DTYPES = [torch.float32, torch.float16, torch.bfloat16]
-
-
-def _backends(device, dtype):
-    # the triton interpreter is exercised in depth by the kernel tests; here one dtype suffices
-    names = available_backends(device, dtype)
-    if device.type == "cpu" and dtype != torch.float32:
-        names = [n for n in names if n != "triton"]
-    return names
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -26,7 +18,7 @@ def test_attention_with_cache_matches_reference(device, dtype):
     want_out, want_lse = reference.attention_reference(q, k, v, kc, vc)
     idx = torch.tensor([0, 4, 7, 12])
     want_sal = reference.saliency_reference(q, k, want_lse, idx)
-    for name in _backends(device, dtype):
+    for name in backends_to_test(device, dtype):
         res = regvggt.flash_attn_with_saliency(q, k, v, k_cache=kc, v_cache=vc, saliency_queries=idx,
                                                return_lse=True, backend=name)
         assert isinstance(res, regvggt.AttentionResult)
@@ -61,7 +53,7 @@ def test_float64_runs_on_the_reference(device):
 
 def test_softmax_scale_and_causal(device):
     q, k, v, kc, vc = qkv(1, 9, 7, 2, 64, torch.float32, device, cache_len=3)
-    for name in _backends(device, torch.float32):
+    for name in backends_to_test(device, torch.float32):
         res = regvggt.flash_attn_with_saliency(q, k, v, kc, vc, softmax_scale=0.3, causal=True, return_lse=True,
                                                backend=name)
         want_out, want_lse = reference.attention_reference(q, k, v, kc, vc, softmax_scale=0.3, causal=True)
@@ -73,7 +65,7 @@ def test_non_contiguous_inputs(device):
     qkv_packed = torch.randn(1, 10, 3, 2, 32, device=device)  # (B, S, 3, H, D) as a fused projection gives
     q, k, v = qkv_packed.unbind(2)
     cache = torch.randn(1, 2, 20, 32, device=device)[:, :, 3:15]  # a strided arena-like view
-    for name in _backends(device, torch.float32):
+    for name in backends_to_test(device, torch.float32):
         out = regvggt.flash_attn_with_saliency(q, k, v, cache, cache, backend=name)
         want, _ = reference.attention_reference(q, k, v, cache, cache)
         torch.testing.assert_close(out, want, **OUT_TOL[torch.float32])
@@ -131,7 +123,7 @@ def test_regulate_picks_the_reference_topk(device, head_specific):
     if not head_specific:
         sal = sal.mean(1, keepdim=True).expand_as(sal)
     want = reference.topk_reference(sal, 4)
-    for name in _backends(device, torch.float32):
+    for name in backends_to_test(device, torch.float32):
         arena = regvggt.KVArena(2, 3, 32, dtype=torch.float32, device=device)
         arena.append(kc.transpose(1, 2), vc.transpose(1, 2))
         chosen = arena.regulate(q, k, v, lse, saliency_queries=idx, topk=4, head_specific=head_specific,

@@ -6,7 +6,7 @@ import torch
 import regvggt
 from regvggt import reference
 
-from helpers import OUT_TOL, available_backends, separated_qkv
+from helpers import OUT_TOL, backends_to_test, separated_qkv
 
 
 def _reference_stream(frames, idx, topk):
@@ -34,9 +34,7 @@ def test_multi_frame_stream_matches_reference_loop(device, dtype):
     frames = [separated_qkv(b, n, n, h, d, dtype, device, salient=5) for _ in range(frames_n)]
     idx = regvggt.grid_query_index(gh, gw)
     want_outs, want_k, want_v = _reference_stream(frames, idx, topk)
-    for name in available_backends(device, dtype):
-        if device.type == "cpu" and name == "triton" and dtype != torch.float32:
-            continue  # the interpreter is slow; its dtypes are covered by the kernel tests
+    for name in backends_to_test(device, dtype):
         arena = regvggt.KVArena(b, h, d, dtype=dtype, device=device)
         for t, (q, k, v) in enumerate(frames):
             out = regvggt.regulated_attention(q, k, v, arena, saliency_queries=idx, topk=topk, backend=name)
