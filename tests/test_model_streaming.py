@@ -155,7 +155,75 @@ def test_bfloat16_autocast_runs():
         pred = session.step(img)
     assert pred["depth"].dtype == torch.float32 and torch.isfinite(pred["depth"]).all()
     assert session.memory_layers[0].arena.dtype == torch.bfloat16
-    assert next(model.parameters()).dtype == torch.float32  # weights untouched
+    # matmul weights of the aggregator are stored in bf16; norms, tokens and the heads stay float32
+    agg = model.aggregator
+    assert agg.global_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert agg.patch_embed.patch_embed.proj.weight.dtype == torch.bfloat16
+    assert agg.global_blocks[0].norm1.weight.dtype == torch.float32
+    assert agg.camera_token.dtype == torch.float32
+    assert all(p.dtype == torch.float32 for p in model.camera_head.parameters())
+
+
+def test_bfloat16_stored_weights_give_the_autocast_results(monkeypatch):
+    frames = images(3).float()
+    stored = random_model(TINY).float()
+    got = [p for p in _stream(stored, frames, dtype=torch.bfloat16)]
+    # the same stream with float32 weights that autocast casts on every use
+    monkeypatch.setattr(StreamVGGT, "_store_matmul_weights", lambda self, dtype: None)
+    cast_per_use = random_model(TINY).float()
+    want = [p for p in _stream(cast_per_use, frames, dtype=torch.bfloat16)]
+    assert cast_per_use.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.float32
+    for g, w in zip(got, want):
+        for name in OUTPUTS:
+            assert torch.equal(g[name], w[name]), name
+
+
+def _stream(model, frames, **kw):
+    session = model.stream(policy=RegVGGT(retention=0.2, regulated_layers="all"), **kw)
+    return [session.step(img) for img in frames]
+
+
+def test_half_precision_weights_carry_over_to_later_streams():
+    model = random_model(TINY).float()
+    model.stream(dtype=torch.bfloat16).step(images(1)[0].float())
+    # dtype=None: the model's own dtype, which now means bf16 matmul weights under autocast
+    assert model.stream().autocast_dtype == torch.bfloat16
+    with pytest.warns(UserWarning, match="stored in torch.bfloat16 by an earlier half-precision stream"):
+        session = model.stream(dtype=torch.float32)
+    assert model.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.float32
+    assert session.autocast_dtype is None and torch.isfinite(session.step(images(1)[0].float())["depth"]).all()
+
+
+def test_cuda_graphs_need_a_cuda_device(tiny):
+    if torch.cuda.is_available():
+        pytest.skip("checks the CPU-only error")
+    with pytest.raises(ValueError, match="cuda_graphs=True needs a CUDA device"):
+        tiny.stream(cuda_graphs=True)
+    with pytest.raises(TypeError, match="cuda_graphs must be True, False or None"):
+        tiny.stream(cuda_graphs="yes")
+    assert tiny.stream().cuda_graphs is False
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+@pytest.mark.parametrize("policy", [RegVGGT(retention=0.2, regulated_layers=[1, 2]), FullCache(), Evict3R(budget=40)],
+                         ids=["regvggt", "full", "evict3r"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_cuda_graphs_give_the_eager_results(policy, dtype):
+    frames = images(5).float().cuda()
+    preds = {}
+    for graphs in (False, True):
+        model = random_model(TINY, seed=3).float().cuda()
+        session = model.stream(policy=policy, dtype=dtype, cuda_graphs=graphs)
+        preds[graphs] = [session.step(img, return_tokens=True) for img in frames]
+        assert (session._graphs is not None) == graphs
+        rep = session.memory()
+    tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=2e-2, atol=2e-2)
+    for t, (eager, graphed) in enumerate(zip(preds[False], preds[True])):
+        for name in (*OUTPUTS, "last_tokens"):
+            torch.testing.assert_close(graphed[name], eager[name], **tol, msg=f"frame {t}: {name}")
+    # every frame's predictions are its own: the graphs' buffers are not handed out
+    assert not torch.equal(preds[True][-1]["depth"], preds[True][-2]["depth"])
+    assert rep.frames == len(frames)
 
 
 def test_outputs_to_cpu(tiny):

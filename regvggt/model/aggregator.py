@@ -16,7 +16,7 @@ from torch import nn
 
 from .config import StreamVGGTConfig
 from .dinov2 import DinoV2
-from .layers import Block, RotaryEmbedding2D
+from .layers import AttentionSteps, Block, RotaryEmbedding2D, run_steps
 
 # ImageNet statistics: the aggregator takes [0, 1] RGB and normalizes inside.
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -109,6 +109,11 @@ class Aggregator(nn.Module):
             {layer: (B, N, 2C) concat(frame-block out, global-block out)} for
             ``keep_layers`` only: the rest is dropped as soon as it is used.
         """
+        steps = self.frame_steps(images, first_frame, keep_layers)
+        return run_steps(steps, lambda tag, q, k, v: global_attend(tag[1], q, k, v))
+
+    def frame_steps(self, images: torch.Tensor, first_frame: bool, keep_layers: Iterable[int]) -> AttentionSteps:
+        """``forward_frame`` as a generator: yields ``(("global", layer), q, k, v)`` per global layer."""
         keep = set(keep_layers)
         h, w = images.shape[-2] // self.cfg.patch_size, images.shape[-1] // self.cfg.patch_size
         x = self.embed(images, first_frame)
@@ -119,7 +124,7 @@ class Aggregator(nn.Module):
                 rope = self._rope_for(h, w, x.dtype, x.device)
             x = self.frame_blocks[layer](x, rope=rope)
             frame_out = x
-            x = self.global_blocks[layer](x, rope=rope, attend=lambda q, k, v, _l=layer: global_attend(_l, q, k, v))
+            x = yield from self.global_blocks[layer].steps(x, rope=rope, tag=("global", layer))
             if layer in keep:
                 out[layer] = torch.cat((frame_out, x), dim=-1)
         return out

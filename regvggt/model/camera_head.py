@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..arena import KVArena
-from .layers import Block, Mlp
+from .layers import AttentionSteps, Block, Mlp, run_steps
 
 POSE_DIM = 9  # translation (3), quaternion XYZW (4), fov_h, fov_w
 
@@ -50,20 +50,23 @@ class CameraHead(nn.Module):
         """One (lazily allocated) KV arena per trunk block."""
         return [None] * len(self.trunk)
 
-    def _cached_attend(self, cache: list[Optional[KVArena]], idx: int):
-        def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-            if cache[idx] is None:
-                b, _, h, d = k.shape
-                cache[idx] = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=64)
-            arena = cache[idx]
-            arena.append(k, v)  # the current entry attends to itself too
-            out = F.scaled_dot_product_attention(q.transpose(1, 2), arena.k, arena.v)
-            return out.transpose(1, 2)
-
-        return attend
+    @staticmethod
+    def cached_attend(cache: list[Optional[KVArena]], block: int, q, k, v) -> torch.Tensor:
+        """Trunk block ``block``'s attention: append k/v (B,1,H,D) to its arena, attend q to all of it."""
+        if cache[block] is None:
+            b, _, h, d = k.shape
+            cache[block] = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=64)
+        arena = cache[block]
+        arena.append(k, v)  # the current entry attends to itself too
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), arena.k, arena.v)
+        return out.transpose(1, 2)
 
     def forward(self, camera_token: torch.Tensor, cache: list[Optional[KVArena]]) -> torch.Tensor:
         """camera_token (B, dim_in) of the current frame; ``cache`` from ``new_cache`` -> pose_enc (B, 9)."""
+        return run_steps(self.steps(camera_token), lambda tag, q, k, v: self.cached_attend(cache, tag[1], q, k, v))
+
+    def steps(self, camera_token: torch.Tensor) -> AttentionSteps:
+        """``forward`` as a generator: yields ``(("camera", block), q, k, v)`` for each trunk block and iteration."""
         tokens = self.token_norm(camera_token[:, None])  # (B, 1, dim_in)
         b = tokens.shape[0]
         raw = None
@@ -73,7 +76,7 @@ class CameraHead(nn.Module):
             shift, scale, gate = self.poseLN_modulation(cond).chunk(3, dim=-1)
             x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for i, blk in enumerate(self.trunk):
-                x = blk(x, attend=self._cached_attend(cache, i))
+                x = yield from blk.steps(x, tag=("camera", i))
             delta = self.pose_branch(self.trunk_norm(x))
             raw = delta if raw is None else raw + delta
             pose = activate_pose(raw)

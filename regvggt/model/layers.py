@@ -9,7 +9,7 @@ mlp.fc1, mlp.fc2, ls2.gamma``).
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Any, Callable, Generator, Optional
 
 import torch
 import torch.nn.functional as F
@@ -19,6 +19,23 @@ from torch import nn
 AttendFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # rope(x) -> x rotated, (B, N, H, D).
 RopeFn = Callable[[torch.Tensor], torch.Tensor]
+# A module's forward written as a generator: it yields attention requests
+# (tag, q, k, v) and is sent each request's output (q's shape, v's dtype).
+AttentionSteps = Generator[tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor, Any]
+
+
+def run_steps(steps: AttentionSteps, attend: Callable[..., torch.Tensor]):
+    """Drive ``steps`` to the end, answering each request with ``attend(tag, q, k, v)``; -> its return value.
+
+    Splitting a forward at its attention calls lets a caller run the pieces in
+    between any way it likes (``StreamSession`` replays them as CUDA graphs).
+    """
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(attend(*request))
+    except StopIteration as done:
+        return done.value
 
 
 def sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -105,14 +122,22 @@ class Attention(nn.Module):
         self.k_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
-        b, n, c = x.shape
-        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).unbind(2)  # (B,N,H,D) each
+    def project_qkv(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
+        """x (B,N,C) -> q, k, v (B,N,H,D), q/k normed and rotated."""
+        b, n, _ = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).unbind(2)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = rope(q), rope(k)
-        out = (attend or sdpa)(q, k, v)
-        return self.proj(out.reshape(b, n, c))
+        return q, k, v
+
+    def project_out(self, out: torch.Tensor) -> torch.Tensor:
+        """Attention output (B,N,H,D) -> (B,N,C)."""
+        b, n = out.shape[:2]
+        return self.proj(out.reshape(b, n, -1))
+
+    def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
+        return self.project_out((attend or sdpa)(*self.project_qkv(x, rope)))
 
 
 class Block(nn.Module):
@@ -137,4 +162,13 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), rope=rope, attend=attend))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+    def steps(self, x: torch.Tensor, rope: Optional[RopeFn] = None, tag: Any = None) -> AttentionSteps:
+        """``forward`` as a generator: yields ``(tag, q, k, v)``, is sent the attention output; returns x."""
+        q, k, v = self.attn.project_qkv(self.norm1(x), rope)
+        # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision;
+        # attention (and any KV memory) takes one dtype, v's, as autocast's SDPA would.
+        out = yield tag, q.to(v.dtype), k.to(v.dtype), v
+        x = x + self.ls1(self.attn.project_out(out))
         return x + self.ls2(self.mlp(self.norm2(x)))

@@ -11,6 +11,7 @@ cache. Every ``step`` returns that frame's predictions and keeps nothing else.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Union
 
@@ -21,6 +22,8 @@ from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .config import StreamVGGTConfig
 from .dpt_head import DPTHead
+from .graphs import PieceGraphs
+from .layers import AttentionSteps, run_steps
 from .pose import pose_encoding_to_extrinsic_intrinsic
 
 _HALF = (torch.float16, torch.bfloat16)
@@ -64,6 +67,7 @@ class StreamVGGT(nn.Module):
         device: Union[str, torch.device, None] = None,
         dtype: Optional[torch.dtype] = None,
         outputs_to_cpu: bool = False,
+        cuda_graphs: Optional[bool] = None,
     ) -> "StreamSession":
         """Open a streaming session.
 
@@ -71,12 +75,27 @@ class StreamVGGT(nn.Module):
             policy: a ``regvggt.policies.MemoryPolicy`` (default ``RegVGGT()``).
             device: where to run (default: where the model is); the model is moved there.
             dtype: float32 / float64: the model is cast to it. bfloat16 /
-                float16: the model keeps its weights and the aggregator runs
-                under autocast (the heads in float32, as the official model).
-                None: the model's own dtype.
+                float16: the aggregator runs under autocast, its Linear/Conv
+                weights stored in that dtype (cast once, in place: the very
+                casts autocast would make every frame, so results are the
+                same, with ~1.7 GB less memory); norms, tokens and the heads
+                stay float32, as in the official model. None: the model's own dtype.
             outputs_to_cpu: move every prediction to the CPU as it is returned.
+            cuda_graphs: replay each frame's fixed-shape work (everything but
+                the global and camera attention, whose memory grows) as CUDA
+                graphs, captured on the second frame. None (default): on for
+                CUDA devices. Predictions are the same either way.
         """
-        return StreamSession(self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu)
+        return StreamSession(
+            self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs
+        )
+
+    def _store_matmul_weights(self, dtype: torch.dtype) -> None:
+        """Cast the aggregator's Linear/Conv weights to ``dtype`` in place (what autocast casts them to)."""
+        for m in self.aggregator.modules():
+            if isinstance(m, (nn.Linear, nn.Conv2d)):
+                m.to(dtype)
+        self._matmul_dtype = dtype
 
 
 @dataclass
@@ -110,7 +129,8 @@ class MemoryReport:
 class StreamSession:
     """Frame-by-frame inference with a memory policy; create with ``StreamVGGT.stream``."""
 
-    def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False):
+    def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False,
+                 cuda_graphs=None):
         from .. import policies as _policies
 
         if policy is None:
@@ -119,24 +139,42 @@ class StreamSession:
             raise TypeError(f"policy must be a regvggt MemoryPolicy (e.g. RegVGGT(), FullCache()), got {type(policy).__name__}")
         if dtype is not None and dtype not in (torch.float32, torch.float64, *_HALF):
             raise TypeError(f"dtype must be float32, float64, bfloat16, float16 or None, got {dtype}")
-        param = next(model.parameters())
-        self.device = torch.device(device) if device is not None else param.device
-        self.autocast_dtype = dtype if dtype in _HALF else None
+        if cuda_graphs is not None and not isinstance(cuda_graphs, bool):
+            raise TypeError(f"cuda_graphs must be True, False or None, got {cuda_graphs!r}")
+        self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        stored_half = getattr(model, "_matmul_dtype", None)
+        if dtype is None and stored_half is not None:
+            dtype = stored_half  # an earlier half-precision stream stored the matmul weights so
         if dtype in (torch.float32, torch.float64):
+            if stored_half is not None:
+                warnings.warn(
+                    f"the aggregator's matmul weights were stored in {stored_half} by an earlier "
+                    f"half-precision stream; casting them to {dtype} does not restore the lost bits "
+                    "(reload the checkpoint for full precision)",
+                    stacklevel=3,
+                )
+                model._matmul_dtype = None
             model.to(device=self.device, dtype=dtype)
         else:
             model.to(device=self.device)
+        self.autocast_dtype = dtype if dtype in _HALF else None
+        if self.autocast_dtype is not None and stored_half != self.autocast_dtype:
+            model._store_matmul_weights(self.autocast_dtype)
+        if cuda_graphs and self.device.type != "cuda":
+            raise ValueError(f"cuda_graphs=True needs a CUDA device, the stream runs on {self.device}")
+        self.cuda_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
         model.eval()
         self.model = model
         self.policy = policy
         self.outputs_to_cpu = bool(outputs_to_cpu)
-        self.compute_dtype = next(model.parameters()).dtype
+        self.compute_dtype = model.aggregator.camera_token.dtype  # images enter in the parameters' dtype
         cfg = model.config
         self.memory_layers = policy.new_memory(cfg.depth)
         self.camera_cache = model.camera_head.new_cache()
         self.frames = 0
         self._shape: Optional[tuple[int, int, int]] = None
         self._keep = cfg.head_layers
+        self._graphs: Optional[PieceGraphs] = None
 
     # -- input ---------------------------------------------------------------------
 
@@ -168,18 +206,63 @@ class StreamSession:
     def _autocast(self):
         if self.autocast_dtype is None:
             return contextlib.nullcontext()
-        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+        # no cast cache: the weights are stored in the autocast dtype already, and graph capture needs it off
+        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype, cache_enabled=False)
+
+    def _full_precision(self):
+        return torch.autocast(device_type=self.device.type, enabled=False)
 
     # -- one frame -----------------------------------------------------------------
 
-    def _global_attend(self, frame):
-        def attend(layer: int, q, k, v):
-            # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision:
-            # the memory holds one dtype, that of v.
-            q, k = q.to(v.dtype), k.to(v.dtype)
-            return self.policy.attend(self.memory_layers[layer], q, k, v, frame)
+    def _frame_steps(self, images: torch.Tensor, first_frame: bool) -> AttentionSteps:
+        """One frame, images (B,3,H,W) -> predictions, as a generator of its attention requests:
+        ``("global", layer)`` for the aggregator's global blocks, ``("camera", block)`` for the camera trunk."""
+        model, cfg = self.model, self.model.config
+        height, width = images.shape[-2:]
+        with self._autocast():
+            levels = yield from model.aggregator.frame_steps(images, first_frame, self._keep)
+        with self._full_precision():
+            if self.autocast_dtype is not None:
+                levels = {i: t.float() for i, t in levels.items()}
+            last = levels[cfg.depth - 1]
+            pose_enc = yield from model.camera_head.steps(last[:, 0])
+            start = model.aggregator.patch_start_idx
+            dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
+            depth, depth_conf = model.depth_head(dpt_in, (height, width))
+            points, points_conf = model.point_head(dpt_in, (height, width))
+            extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, (height, width))
+        return {
+            "pose_enc": pose_enc,
+            "extrinsic": extrinsic,
+            "intrinsic": intrinsic,
+            "depth": depth[..., 0],
+            "depth_conf": depth_conf,
+            "world_points": points,
+            "world_points_conf": points_conf,
+            "last_tokens": last,
+        }
+
+    def _attend(self, frame):
+        """Answer a frame's attention requests: the memory policy's global attention, the camera cache's."""
+        def attend(tag, q, k, v):
+            kind, index = tag
+            if kind == "global":
+                with self._autocast():
+                    return self.policy.attend(self.memory_layers[index], q, k, v, frame)
+            with self._full_precision():
+                return self.model.camera_head.cached_attend(self.camera_cache, index, q, k, v)
 
         return attend
+
+    def _frame_graphs(self, images: torch.Tensor) -> Optional[PieceGraphs]:
+        """Capture the frame's graphs once (frames after the first share them); None -> run eagerly."""
+        if self._graphs is None and self.cuda_graphs:
+            try:
+                self._graphs = PieceGraphs(lambda x: self._frame_steps(x, first_frame=False), [images])
+            except Exception as exc:  # capture runs nothing: falling back loses no state
+                self.cuda_graphs = False
+                warnings.warn(f"CUDA graph capture failed, the stream runs eagerly: {exc}", stacklevel=3)
+        return self._graphs
 
     @torch.no_grad()  # not inference_mode: arena rows and indices are reused across frames as normal tensors
     def step(self, image: torch.Tensor, *, return_tokens: bool = False) -> dict[str, torch.Tensor]:
@@ -204,36 +287,19 @@ class StreamSession:
             patch_start_idx=model.aggregator.patch_start_idx,
             num_layers=cfg.depth,
         )
-        with self._autocast():
-            levels = model.aggregator.forward_frame(
-                images, first_frame=self.frames == 0, global_attend=self._global_attend(frame), keep_layers=self._keep
-            )
-        with torch.autocast(device_type=self.device.type, enabled=False):
-            if self.autocast_dtype is not None:
-                levels = {i: t.float() for i, t in levels.items()}
-            last = levels[cfg.depth - 1]
-            pose_enc = model.camera_head(last[:, 0], self.camera_cache)
-            start = model.aggregator.patch_start_idx
-            dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
-            depth, depth_conf = model.depth_head(dpt_in, (height, width))
-            points, points_conf = model.point_head(dpt_in, (height, width))
-            extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, (height, width))
+        attend = self._attend(frame)
+        # The first frame runs eagerly: it takes the first-frame tokens, and warms every kernel up for the capture.
+        graphs = self._frame_graphs(images) if self.frames > 0 else None
+        if graphs is not None:
+            pred = graphs.run([images], attend)  # graph-owned: copied below before the next frame reuses them
+        else:
+            pred = run_steps(self._frame_steps(images, first_frame=self.frames == 0), attend)
         self.frames += 1
         self._shape = (b, height, width)
-        pred = {
-            "pose_enc": pose_enc,
-            "extrinsic": extrinsic,
-            "intrinsic": intrinsic,
-            "depth": depth[..., 0],
-            "depth_conf": depth_conf,
-            "world_points": points,
-            "world_points_conf": points_conf,
-        }
-        if return_tokens:
-            pred["last_tokens"] = last
+        names = [n for n in pred if return_tokens or n != "last_tokens"]
         if self.outputs_to_cpu:
-            pred = {k: t.cpu() for k, t in pred.items()}
-        return pred
+            return {n: pred[n].cpu() for n in names}
+        return {n: pred[n].clone() if graphs is not None else pred[n] for n in names}
 
     # -- accounting ----------------------------------------------------------------
 
@@ -257,6 +323,7 @@ class StreamSession:
         self.camera_cache = self.model.camera_head.new_cache()
         self.frames = 0
         self._shape = None
+        self._graphs = None  # the next stream may take another resolution
 
     def __repr__(self) -> str:
         return f"StreamSession(policy={self.policy!r}, frames={self.frames}, device={self.device})"
