@@ -31,6 +31,7 @@ import triton.language as tl
 
 from ._common import interpreting as _interpreting
 from ._common import unit_last_stride as _unit_last_stride
+from ._launch import KernelLauncher
 
 LOG2E = 1.4426950408889634
 
@@ -310,6 +311,18 @@ _CONFIGS_16BIT = {
     64: (128, 64, 4, 3),
     128: (128, 128, 8, 2),
 }
+# Short query / long memory (a regulated layer late in a stream, 1041 x 12072): with
+# 128-row tiles 16 heads give 144 programs, about one wave, so 64-row tiles (twice the
+# programs, several CTAs per SM) plus KV splits of the last tile fill the card better
+# (H200 sweep: 166 vs 235 us at 1041 x 12072).
+_CONFIG_LONG_CONTEXT = (64, 64, 4, 3)
+_LONG_CONTEXT = 4  # context >= this many times the queries
+
+
+def _short_grid(programs: int, device: torch.device) -> bool:
+    return programs < 2 * _num_sms(device)
+
+
 # fp32 inputs run the dots in IEEE fp32 (no tensor cores): small tiles.
 # The FMA dot keeps a K-long slice of both operands per thread, so D = 128 needs
 # narrow tiles to stay clear of spills (checked with ptxas for sm_90).
@@ -440,6 +453,9 @@ def attention_plan(
         bm, bn, nw, ns = _CONFIGS_FP32[headdim]
     else:
         bm, bn, nw, ns = _CONFIGS_16BIT[headdim]
+        if headdim <= 64 and _short_grid(triton.cdiv(seqlen_q, bm) * batch * nheads, device) \
+                and cache_len + seqlen_k >= _LONG_CONTEXT * seqlen_q:
+            bm, bn, nw, ns = _CONFIG_LONG_CONTEXT
     bm, bn = block_m or bm, block_n or bn
     nw, ns = num_warps or nw, num_stages or ns
 
@@ -457,6 +473,10 @@ def attention_plan(
     s_main, per_main = _even_split(kv_tiles, max(1, min(int(s_main), kv_tiles)))
     s_tail, per_tail = _even_split(kv_tiles, max(1, min(int(s_tail), kv_tiles)))
     return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
+
+
+_launch_fwd = KernelLauncher(_attn_fwd_kernel)
+_launch_merge = KernelLauncher(_attn_merge_kernel)
 
 
 def _on_device(device: torch.device):
@@ -499,31 +519,40 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
         o_part, l_part = out, lse  # not written
         grid = (m_tiles * BH,)
 
+    interp = _interpreting()
     with _on_device(q.device):
-        _attn_fwd_kernel[grid](
-            q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
-            q.stride(0), q.stride(1), q.stride(2),
-            k.stride(0), k.stride(1), k.stride(2),
-            v.stride(0), v.stride(1), v.stride(2),
-            *kc_strides, *vc_strides,
-            out.stride(0), out.stride(1), out.stride(2),
-            lse.stride(0), lse.stride(1),
-            H, BH, Sq, Sk, L, qk_scale,
-            s_main, per_main, per_tail, merge_lo,
-            HEAD_DIM=D, BLOCK_M=bm, BLOCK_N=bn,
-            HAS_CACHE=has_cache, CAUSAL=bool(causal), SPLIT=split,
-            PRECISION="ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
-            UPCAST=_interpreting() and q.dtype == torch.bfloat16,
+        _launch_fwd(
+            grid,
+            (
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
+                q.stride(0), q.stride(1), q.stride(2),
+                k.stride(0), k.stride(1), k.stride(2),
+                v.stride(0), v.stride(1), v.stride(2),
+                *kc_strides, *vc_strides,
+                out.stride(0), out.stride(1), out.stride(2),
+                lse.stride(0), lse.stride(1),
+                H, BH, Sq, Sk, L, qk_scale,
+                s_main, per_main, per_tail, merge_lo,
+            ),
+            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST
+                D, bm, bn, has_cache, bool(causal), split,
+                "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
+                interp and q.dtype == torch.bfloat16,
+            ),
             num_warps=nw, num_stages=ns,
         )
         if split:
-            mb = 16 if _interpreting() else _MERGE_BLOCK_M
-            _attn_merge_kernel[(triton.cdiv(Sq - merge_lo, mb) * BH,)](
-                o_part, l_part, out, lse,
-                out.stride(0), out.stride(1), out.stride(2),
-                lse.stride(0), lse.stride(1),
-                H, BH, Sq, merge_lo, tail_lo, s_main, s_tail,
-                HEAD_DIM=D, BLOCK_M=mb, num_warps=4, num_stages=2,
+            mb = 16 if interp else _MERGE_BLOCK_M
+            _launch_merge(
+                (triton.cdiv(Sq - merge_lo, mb) * BH,),
+                (
+                    o_part, l_part, out, lse,
+                    out.stride(0), out.stride(1), out.stride(2),
+                    lse.stride(0), lse.stride(1),
+                    H, BH, Sq, merge_lo, tail_lo, s_main, s_tail,
+                ),
+                (D, mb),  # HEAD_DIM, BLOCK_M
+                num_warps=4, num_stages=2,
             )
     return out, lse
 

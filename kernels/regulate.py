@@ -36,6 +36,7 @@ import triton
 import triton.language as tl
 
 from ._common import interpreting, unit_last_stride
+from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
@@ -237,31 +238,30 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
     topk_pad = max(16, triton.next_power_of_2(max(topk, 1)))
     dummy = sal
     grid = (B * H, triton.cdiv(Sk, block_n))
-    _regulate_kernel[grid](
-        q, k, v if regulate else dummy, lse, query_index, sal,
-        tickets if regulate else dummy, index if regulate else dummy,
-        arena_k if regulate else dummy, arena_v if regulate else dummy,
-        Sk, query_index.numel(), H, topk, start,
-        q.stride(0), q.stride(1), q.stride(2),
-        k.stride(0), k.stride(1), k.stride(2),
-        *((v.stride(0), v.stride(1), v.stride(2)) if regulate else (0, 0, 0)),
-        lse.stride(0), lse.stride(1), lse.stride(2),
-        *((arena_k.stride(0), arena_k.stride(1), arena_k.stride(2)) if regulate else (0, 0, 0)),
-        *((arena_v.stride(0), arena_v.stride(1), arena_v.stride(2)) if regulate else (0, 0, 0)),
-        float(softmax_scale) * _LOG2E,
-        D=D,
-        BLOCK_M=block_m,
-        BLOCK_N=block_n,
-        IEEE=q.dtype == torch.float32,
-        UPCAST=interp and q.dtype == torch.bfloat16,
-        REGULATE=regulate,
-        TAIL_BLOCK=tail,
-        SINGLE_TAIL=Sk <= tail,
-        TOPK_PAD=topk_pad,
-        SMALL_TOPK=topk <= _MAX_SMALL_TOPK,
-        GATHER_BLOCK=_GATHER_BLOCK,
-        num_warps=num_warps,
+    _launch_regulate(
+        grid,
+        (
+            q, k, v if regulate else dummy, lse, query_index, sal,
+            tickets if regulate else dummy, index if regulate else dummy,
+            arena_k if regulate else dummy, arena_v if regulate else dummy,
+            Sk, query_index.numel(), H, topk, start,
+            q.stride(0), q.stride(1), q.stride(2),
+            k.stride(0), k.stride(1), k.stride(2),
+            *((v.stride(0), v.stride(1), v.stride(2)) if regulate else (0, 0, 0)),
+            lse.stride(0), lse.stride(1), lse.stride(2),
+            *((arena_k.stride(0), arena_k.stride(1), arena_k.stride(2)) if regulate else (0, 0, 0)),
+            *((arena_v.stride(0), arena_v.stride(1), arena_v.stride(2)) if regulate else (0, 0, 0)),
+            float(softmax_scale) * _LOG2E,
+        ),
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, TOPK_PAD, SMALL_TOPK, GATHER_BLOCK
+            D, block_m, block_n, q.dtype == torch.float32, interp and q.dtype == torch.bfloat16, regulate,
+            tail, Sk <= tail, topk_pad, topk <= _MAX_SMALL_TOPK, _GATHER_BLOCK,
+        ),
+        num_warps=num_warps, num_stages=3,
     )
+
+
+_launch_regulate = KernelLauncher(_regulate_kernel)
 
 
 def _check_common(q, k, lse, query_index):

@@ -2,7 +2,8 @@
 
 Storage is ``(B, H, capacity, D)`` for K and for V; the first ``len(arena)``
 rows are valid. Appends write in place; when capacity runs out the storage
-doubles (amortized O(1) appends, allocated/used <= 2 after any growth). The
+grows by half (amortized O(1) appends, allocated/used <= 1.5 after any
+growth: a 10,000-frame stream's memory is mostly arenas). The
 anchor tokens appended first stay first: rows are never reordered or evicted.
 """
 
@@ -13,7 +14,7 @@ from typing import Optional
 import torch
 
 from . import _checks
-from .backends import BACKENDS, select_backend
+from .backends import BACKENDS, calls_backend_directly, select_backend
 from .reference import default_scale
 
 
@@ -102,11 +103,11 @@ class KVArena:
         needed = self._length + extra
         if needed <= self.capacity:
             return
-        doubled = max(needed, 2 * self.capacity)
+        grown = max(needed, self.capacity + self.capacity // 2)
         try:
-            self._resize(doubled)
+            self._resize(grown)
         except torch.OutOfMemoryError:
-            if doubled == needed:
+            if grown == needed:
                 raise
             self._resize(needed)  # geometric growth did not fit; the exact size may
 
@@ -216,8 +217,10 @@ class KVArena:
         scale = default_scale(q.shape[-1], softmax_scale)
         impl = select_backend(q.device, q.dtype, backend).name
         self._make_room(topk)
-        chosen = regulate_op(
-            q, k, v, lse, index, topk, self._k, self._v, self._length, scale, bool(head_specific), impl
-        )
+        args = (q, k, v, lse, index, topk, self._k, self._v, self._length, scale, bool(head_specific))
+        if calls_backend_directly(q, k, v, lse, self._k):
+            chosen = BACKENDS[impl].regulate(*args)
+        else:
+            chosen = regulate_op(*args, impl)
         self._length += topk
         return chosen

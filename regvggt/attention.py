@@ -13,7 +13,7 @@ from typing import NamedTuple, Optional
 import torch
 
 from . import _checks
-from .backends import BACKENDS, select_backend
+from .backends import BACKENDS, calls_backend_directly, select_backend
 from .reference import default_scale
 
 
@@ -111,10 +111,14 @@ def flash_attn_with_saliency(
             raise ValueError("saliency_queries needs causal=False: saliency is defined over the unmasked frame")
         index = _checks.check_query_index(saliency_queries, q.shape[1], q.device)
     impl = select_backend(q.device, q.dtype, backend).name
-    out, lse = attention_lse(
-        q, k, v, k_cache if has_cache else None, v_cache if has_cache else None, scale, bool(causal), impl
-    )
+    k_cache, v_cache = (k_cache, v_cache) if has_cache else (None, None)
+    direct = calls_backend_directly(q, k, v, k_cache, v_cache)
+    args = (q, k, v, k_cache, v_cache, scale, bool(causal))
+    out, lse = BACKENDS[impl].attention(*args) if direct else attention_lse(*args, impl)
     if index is None and not return_lse:
         return out
-    sal = None if index is None else saliency_op(q, k, lse, index, scale, impl)
+    sal = None
+    if index is not None:
+        args = (q, k, lse, index, scale)
+        sal = BACKENDS[impl].saliency(*args) if direct else saliency_op(*args, impl)
     return AttentionResult(out, lse if return_lse else None, sal)

@@ -143,9 +143,29 @@ BACKENDS: dict[str, Backend] = {
 }
 
 
+def calls_backend_directly(*tensors) -> bool:
+    """Whether an eager call may skip its custom op and call the backend itself.
+
+    The ``torch.library`` ops make the kernels visible to ``torch.compile``
+    and fake tensors; in plain eager inference their dispatch costs tens of
+    microseconds of host time per call, more than a small frame's GPU work.
+    Plain tensors without grad, outside compilation, skip it.
+    """
+    if torch.compiler.is_compiling():
+        return False
+    return all(t is None or (type(t) is torch.Tensor and not t.requires_grad) for t in tensors)
+
+
 def select_backend(device: torch.device, dtype: torch.dtype, name: str | None = None) -> Backend:
     """The backend named (argument, else ``$REGVGGT_BACKEND``), else the best that supports the inputs."""
     name = name or os.environ.get(BACKEND_ENV, "").strip().lower() or None
+    if torch.compiler.is_compiling():  # traced once per graph; Dynamo would skip the cache anyway
+        return _select_backend.__wrapped__(device, dtype, name)
+    return _select_backend(device, dtype, name)
+
+
+@functools.lru_cache(maxsize=256)  # a per-call host cost otherwise; inputs fully determine the answer
+def _select_backend(device: torch.device, dtype: torch.dtype, name: str | None) -> Backend:
     if name in (None, "auto"):
         for candidate in AUTO_ORDER:
             if candidate == "triton" and device.type != "cuda":

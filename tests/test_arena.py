@@ -20,9 +20,9 @@ def test_append_grows_geometrically_and_keeps_order():
         chunks.append((k, v))
         resizes += arena.capacity != last_cap
         last_cap = arena.capacity
-        assert arena.capacity <= 2 * len(arena)  # allocated / used <= 2
+        assert arena.capacity <= 1.5 * len(arena)  # allocated / used <= 1.5
     total = sum(c[0].shape[1] for c in chunks)
-    assert len(arena) == total and resizes <= 4  # doubling: O(log n) resizes
+    assert len(arena) == total and resizes <= 6  # geometric: O(log n) resizes
     torch.testing.assert_close(arena.k, torch.cat([c[0] for c in chunks], 1).transpose(1, 2))
     torch.testing.assert_close(arena.v, torch.cat([c[1] for c in chunks], 1).transpose(1, 2))
     assert arena.k.shape == (1, 2, total, 16)
@@ -68,7 +68,16 @@ def test_oom_leaves_the_arena_intact(monkeypatch):
     assert len(arena) == 7
 
 
-def test_oom_on_doubling_falls_back_to_the_exact_size(monkeypatch):
+def test_single_row_appends_resize_logarithmically():
+    arena, resizes = regvggt.KVArena(1, 1, 16, capacity=1), 0
+    for _ in range(1000):
+        cap = arena.capacity
+        arena.append(*_kv(1, h=1))
+        resizes += arena.capacity != cap
+    assert len(arena) == 1000 and resizes <= 18 and arena.capacity <= 1.5 * len(arena)
+
+
+def test_oom_on_growth_falls_back_to_the_exact_size(monkeypatch):
     arena = regvggt.KVArena(1, 2, 16, capacity=8)
     arena.append(*_kv(8))
     real = arena._allocate

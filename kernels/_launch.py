@@ -1,0 +1,82 @@
+"""``KernelLauncher``: launch a ``@triton.jit`` kernel with less host time per call.
+
+``kernel[grid](*args)`` re-binds every argument, rebuilds the specialization
+key and looks the compiled kernel up on each call: tens of microseconds of
+host time, more than the GPU needs for one 1041-token frame's attention. The
+first launch of each variant goes through Triton as usual; we keep the
+``CompiledKernel`` it returns under a key that is at least as fine as
+Triton's own (argument dtypes, 16-byte alignment of pointers, integers equal
+to 1 / divisible by 16 / 32- vs 64-bit, every constexpr and launch option),
+and later launches call it directly.
+
+The interpreter, launch hooks (profilers set them) and
+``REGVGGT_TRITON_FAST_LAUNCH=0`` always take Triton's own path.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from triton import knobs
+from triton.runtime import driver
+
+from ._common import interpreting
+
+_I32 = (-(2**31), 2**31 - 1)
+
+
+def _arg_key(a):
+    if isinstance(a, torch.Tensor):
+        return a.dtype, a.data_ptr() % 16 == 0
+    if isinstance(a, bool):
+        return "b", a
+    if isinstance(a, int):
+        return a == 1, a % 16 == 0, _I32[0] <= a <= _I32[1]
+    if isinstance(a, float):
+        return "f"
+    return a
+
+
+def _current_stream(device: int) -> int:
+    return driver.active.get_current_stream(device)
+
+
+def _hooked() -> bool:
+    """A profiler registered launch hooks (Triton keeps them in chains, empty by default)."""
+    hooks = (knobs.runtime.launch_enter_hook, knobs.runtime.launch_exit_hook)
+    return any(h is not None and getattr(h, "calls", True) for h in hooks)
+
+
+def fast_launch_enabled() -> bool:
+    return os.environ.get("REGVGGT_TRITON_FAST_LAUNCH", "1") != "0" and not interpreting()
+
+
+class KernelLauncher:
+    """``launcher(grid, args, constexprs, num_warps=, num_stages=)`` == ``kernel[grid](*args, *constexprs, ...)``.
+
+    ``args`` are the runtime parameters and ``constexprs`` the compile-time
+    ones, together in the kernel's parameter order (runtime ones first).
+    """
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self._compiled: dict = {}
+
+    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int):
+        if not fast_launch_enabled() or _hooked():
+            return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+        device = torch.cuda.current_device()
+        key = (device, constexprs, num_warps, num_stages, tuple(map(_arg_key, args)))
+        compiled = self._compiled.get(key)
+        if compiled is None:
+            compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+            self._compiled[key] = compiled
+            return compiled
+        g1 = grid[1] if len(grid) > 1 else 1
+        g2 = grid[2] if len(grid) > 2 else 1
+        compiled.run(
+            grid[0], g1, g2, _current_stream(device), compiled.function,
+            compiled.packed_metadata, None, None, None, *args, *constexprs,
+        )
+        return compiled
