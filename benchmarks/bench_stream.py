@@ -10,7 +10,7 @@ holds. It prints a table at frames 10, 100, 1000 (and every ``--report``
 frame) and writes one CSV row per frame.
 
     python benchmarks/bench_stream.py [--frames 1000] [--csv benchmarks/out/stream.csv]
-        [--policies regvggt,full] [--dtype bf16] [--max-seconds 240]
+        [--policies regvggt,full,regvggt-eager] [--dtype bf16] [--max-seconds 240]
     python benchmarks/bench_stream.py --tiny --frames 20   # a tiny model: checks the script on any device
 """
 
@@ -39,9 +39,15 @@ TINY = dict(
     img_size=56, embed_dim=32, depth=24, num_heads=2, dino_depth=1, trunk_depth=2, camera_heads=2,
     features=8, out_channels=[8, 8, 16, 16],
 )
-POLICIES = {"regvggt": ("RegVGGT()", RegVGGT), "full": ("FullCache()", FullCache)}
+# key: (label, policy factory, extra stream() arguments)
+POLICIES = {
+    "regvggt": ("RegVGGT()", RegVGGT, {}),
+    "full": ("FullCache()", FullCache, {}),
+    "regvggt-eager": ("RegVGGT() eager", RegVGGT, {"cuda_graphs": False}),
+}
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
-FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_tokens_max_layer", "status"]
+FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_used_mib",
+          "other_mib", "kv_tokens_max_layer", "status"]
 
 
 def build_model(tiny: bool, device: torch.device) -> StreamVGGT:
@@ -75,14 +81,14 @@ class Timer:
 
 def run_policy(key, model, args, device, writer, marks):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
-    label, make = POLICIES[key]
+    label, make, stream_kw = POLICIES[key]
     gc.collect()
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
-    session = model.stream(policy=make(), device=device, dtype=args.dtype_t)
+    session = model.stream(policy=make(), device=device, dtype=args.dtype_t, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
-    rows, oom_at, began = {}, None, time.perf_counter()
+    rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
     for frame in range(1, args.frames + 1):
         image = torch.rand(3, args.height, args.width, device=device, generator=gen)
         try:
@@ -95,16 +101,23 @@ def run_policy(key, model, args, device, writer, marks):
             print(f"  {label}: out of memory at frame {frame}")
             break
         rep = session.memory()
+        allocated = torch.cuda.memory_allocated(device) / MIB if device.type == "cuda" else None
         row = dict(
             policy=label,
             frame=frame,
             latency_ms=round(t.ms, 3),
             max_allocated_mib=round(torch.cuda.max_memory_allocated(device) / MIB, 1) if device.type == "cuda" else "",
-            allocated_mib=round(torch.cuda.memory_allocated(device) / MIB, 1) if device.type == "cuda" else "",
+            allocated_mib=round(allocated, 1) if allocated is not None else "",
             kv_mib=round(rep.bytes / MIB, 1),
+            kv_used_mib=round(rep.used_bytes / MIB, 1),
+            # leak check: everything allocated beyond the memory's own buffers (weights, graphs' pool, caches)
+            other_mib=round(allocated - rep.bytes / MIB, 1) if allocated is not None else "",
             kv_tokens_max_layer=max(rep.tokens_per_layer),
             status="ok",
         )
+        if frame == min(10, args.frames):
+            baseline_other = row["other_mib"]
+        last = row
         writer.writerow(row)
         if frame in marks or frame % args.report == 0:
             rows[frame] = row
@@ -115,6 +128,10 @@ def run_policy(key, model, args, device, writer, marks):
             writer.writerow(dict(policy=label, frame=frame, status=f"stopped_after_{limit}s"))
             print(f"  {label}: stopped at frame {frame} (--max-seconds {limit})")
             break
+    if device.type == "cuda" and baseline_other is not None:
+        drift = last["other_mib"] - baseline_other
+        print(f"  {label}: leak check: memory beyond the arenas {baseline_other} MiB at frame {min(10, args.frames)}, "
+              f"{last['other_mib']} MiB at frame {last['frame']} ({drift:+.1f} MiB)")
     del session
     gc.collect()
     if device.type == "cuda":
@@ -173,7 +190,7 @@ def main(argv=None) -> int:
     if args.tiny:
         args.height, args.width = 56, 70
     args.dtype_t = DTYPES[args.dtype] if device.type == "cuda" else torch.float32
-    marks = sorted({m for m in (10, 100, 1000) if m <= args.frames} | {args.frames})
+    marks = sorted({m for m in (10, 100, 1000, 10000) if m <= args.frames} | {args.frames})
 
     model = build_model(args.tiny, device)
     params = sum(p.numel() for p in model.parameters())

@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # One device call: build the CUDA extension, then the steps in order (default
-# "bench profile frame_profile tests stream"): kernel benchmarks against the
-# baselines, the kernel launch profile, where a streamed frame's time goes, the whole test suite on CUDA tensors (every backend), the
-# full-size streaming benchmark (+ its PNG plot). Logs and CSVs go to
+# "bench profile frame_profile precision tests stream"): kernel benchmarks
+# against the baselines, the kernel launch profile, where a streamed frame's
+# time goes (eager vs CUDA graphs), bf16 accuracy against float32, the whole
+# test suite on CUDA tensors (every backend), the full-size streaming
+# benchmark (+ its PNG plot). Logs and CSVs go to
 # benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
 # they are written to a scratch folder and packed into $OUT/suite.tar.gz.
 #   bash benchmarks/gpu_suite.sh
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh
-#   SWEEP=1 also times alternative launch settings; STREAM_FRAMES / STREAM_SECONDS size the stream.
+#   SWEEP=1 also times alternative launch settings; STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
+#   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 bash benchmarks/gpu_suite.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1 REGVGGT_CUDA_ARCH=${REGVGGT_CUDA_ARCH:-9.0}
@@ -24,14 +27,17 @@ bench() {
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
 }
 profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
-frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | tail -12; }
+frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | grep -v "^USDT" | tail -14; }
+precision() { python benchmarks/check_precision.py 2>&1 | tee "$OUT/precision.txt"; }
 tests() {
   timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" --maxfail=30 tests \
     >"$OUT/pytest.log" 2>&1
   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40
 }
 stream() {
-  python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" --max-seconds "${STREAM_SECONDS:-full=60}" \
+  python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" \
+    --policies "${STREAM_POLICIES:-regvggt,full,regvggt-eager}" \
+    --max-seconds "${STREAM_SECONDS:-full=60,regvggt-eager=15}" \
     --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$OUT/stream.csv" --png "$OUT/stream.png"
 }
@@ -41,7 +47,7 @@ python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$OUT/b
   || { tail -40 "$OUT/build.log"; exit 1; }
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
   | tee "$OUT/info.txt"
-for s in ${STEPS:-bench profile frame_profile tests stream}; do
+for s in ${STEPS:-bench profile frame_profile precision tests stream}; do
   step "$s"
   "$s"
 done

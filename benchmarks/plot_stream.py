@@ -3,7 +3,7 @@
     python benchmarks/plot_stream.py benchmarks/out/stream.csv [--png benchmarks/out/stream.png]
 
 Reads the rows ``bench_stream.py`` writes (policy, frame, latency_ms,
-max_allocated_mib, kv_mib, status); frames that did not run (out of memory,
+max_allocated_mib, kv_mib, other_mib, status); frames that did not run (out of memory,
 time cap) end their policy's line and are marked.
 """
 
@@ -23,7 +23,7 @@ def load(path: Path) -> dict[str, dict[str, list]]:
             s = series[row["policy"]]
             if row.get("latency_ms"):
                 s["frame"].append(int(row["frame"]))
-                for key in ("latency_ms", "max_allocated_mib", "kv_mib"):
+                for key in ("latency_ms", "max_allocated_mib", "kv_mib", "other_mib"):
                     s[key].append(float(row[key]) if row.get(key) else float("nan"))
             elif row.get("status"):
                 s["end"] = f"{row['status']} @ {row['frame']}"
@@ -36,15 +36,16 @@ def plot(series, png: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+    fig, axes = plt.subplots(1, 4, figsize=(21, 4.2))
     panels = (("latency_ms", "latency per frame (ms)"), ("max_allocated_mib", "peak GPU memory (MiB)"),
-              ("kv_mib", "KV memory allocated (MiB)"))
+              ("kv_mib", "KV memory allocated (MiB)"), ("other_mib", "allocated beyond the KV memory (MiB)"))
     for ax, (key, label) in zip(axes, panels):
         for policy, s in series.items():
             end = s.get("end")
             ax.plot(s["frame"], s[key], label=policy + (f" ({end})" if end else ""))
         ax.set_title(label)
         ax.set_xlabel("frame")
+        ax.set_xscale("log")  # frames 1..10,000 beside a policy that stops near 400
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle(title)

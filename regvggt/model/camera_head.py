@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..arena import KVArena
+from ..attention import flash_attn_with_saliency
 from .layers import AttentionSteps, Block, Mlp, run_steps
 
 POSE_DIM = 9  # translation (3), quaternion XYZW (4), fov_h, fov_w
@@ -52,14 +53,20 @@ class CameraHead(nn.Module):
 
     @staticmethod
     def cached_attend(cache: list[Optional[KVArena]], block: int, q, k, v) -> torch.Tensor:
-        """Trunk block ``block``'s attention: append k/v (B,1,H,D) to its arena, attend q to all of it."""
+        """Trunk block ``block``'s attention: q/k/v (B,1,H,D) attend to [its arena ; themselves], then k/v enter the arena.
+
+        One query over 4 entries per past frame (40,000 at frame 10,000): the
+        kernel API's split-KV path spreads that over the whole GPU, where a
+        plain SDPA call would give each head one program.
+        """
         if cache[block] is None:
             b, _, h, d = k.shape
             cache[block] = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=64)
         arena = cache[block]
-        arena.append(k, v)  # the current entry attends to itself too
-        out = F.scaled_dot_product_attention(q.transpose(1, 2), arena.k, arena.v)
-        return out.transpose(1, 2)
+        memory = {"k_cache": arena.k, "v_cache": arena.v} if len(arena) else {}
+        out = flash_attn_with_saliency(q, k, v, **memory)
+        arena.append(k, v)
+        return out
 
     def forward(self, camera_token: torch.Tensor, cache: list[Optional[KVArena]]) -> torch.Tensor:
         """camera_token (B, dim_in) of the current frame; ``cache`` from ``new_cache`` -> pose_enc (B, 9)."""

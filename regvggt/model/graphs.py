@@ -47,7 +47,8 @@ class PieceGraphs:
         while True:
             graph = torch.cuda.CUDAGraph()
             try:
-                with torch.cuda.graph(graph, pool=self._pool):
+                # thread_local: other threads (a frame reader, say) may use CUDA while a piece is captured
+                with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
                     request = next(steps) if answer is None else steps.send(answer)
             except StopIteration as done:
                 self._pieces.append((graph, answer, None))

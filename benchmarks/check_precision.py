@@ -1,0 +1,68 @@
+"""Accuracy of the fast streaming path against the float32 model.
+
+    python benchmarks/check_precision.py [--frames 8] [--tiny]
+
+Streams the same random frames through the full-size model (random weights,
+518x392) twice: float32 without CUDA graphs (the accurate path), then bf16
+with stored bf16 matmul weights and CUDA graphs (the benchmarked path). Prints
+per output the relative error ||fast - fp32|| / ||fp32|| at the first and
+last frame, for ``FullCache()`` and ``RegVGGT()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench_stream import TINY  # noqa: E402
+
+import regvggt  # noqa: E402
+
+OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+def stream(model, policy, frames, **kw):
+    session = model.stream(policy=policy, **kw)
+    return [{k: v.float() for k, v in session.step(f).items()} for f in frames]
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--tiny", action="store_true", help="tiny model on the CPU (checks the script)")
+    args = ap.parse_args(argv)
+    cuda = torch.cuda.is_available()
+    if not cuda and not args.tiny:
+        print("check_precision: needs a CUDA GPU (--tiny checks the script on the CPU)")
+        return 0
+    device = torch.device("cuda" if cuda else "cpu")
+    height, width = (56, 70) if args.tiny else (392, 518)
+    gen = torch.Generator(device=device).manual_seed(0)
+    frames = [torch.rand(3, height, width, device=device, generator=gen) for _ in range(args.frames)]
+    print(f"check_precision: {torch.cuda.get_device_name(device) if cuda else 'cpu'}, {args.frames} frames, "
+          f"bf16 + stored bf16 matmul weights{' + CUDA graphs' if cuda else ''} vs float32 eager")
+    print(f"{'policy':<12} {'output':<18} {'rel err frame 1':>16} {f'rel err frame {args.frames}':>18}")
+    for name, make in (("FullCache", regvggt.FullCache), ("RegVGGT", regvggt.RegVGGT)):
+        torch.manual_seed(0)
+        with torch.device(device):
+            model = regvggt.StreamVGGT.from_config(TINY if args.tiny else None)
+        ref = stream(model, make(), frames, dtype=torch.float32, cuda_graphs=False)
+        fast = stream(model, make(), frames, dtype=torch.bfloat16)  # casts the matmul weights in place
+        for out in OUTPUTS:
+            print(f"{name:<12} {out:<18} {rel(fast[0][out], ref[0][out]):>16.2e} {rel(fast[-1][out], ref[-1][out]):>18.2e}")
+        del model
+        if cuda:
+            torch.cuda.empty_cache()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
