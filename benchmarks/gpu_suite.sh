@@ -47,11 +47,13 @@ python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$OUT/b
   || { tail -40 "$OUT/build.log"; exit 1; }
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
   | tee "$OUT/info.txt"
+pack() {  # after every step: a call cut short by its time limit still returns what ran
+  if [ -n "$PACK" ]; then tar czf "$PACK/suite.tar.gz" -C "$OUT" .; fi
+}
 for s in ${STEPS:-bench profile frame_profile precision tests stream}; do
   step "$s"
   "$s"
+  pack
 done
 step done
-if [ -n "$PACK" ]; then
-  tar czf "$PACK/suite.tar.gz" -C "$OUT" . && echo "packed $(ls "$OUT" | wc -l) files into $PACK/suite.tar.gz"
-fi
+[ -n "$PACK" ] && echo "packed $(ls "$OUT" | wc -l) files into $PACK/suite.tar.gz"
