@@ -23,19 +23,7 @@ from triton.runtime import driver
 
 from ._common import interpreting
 
-_I32 = (-(2**31), 2**31 - 1)
-
-
-def _arg_key(a):
-    if isinstance(a, torch.Tensor):
-        return a.dtype, a.data_ptr() % 16 == 0
-    if isinstance(a, bool):
-        return "b", a
-    if isinstance(a, int):
-        return a == 1, a % 16 == 0, _I32[0] <= a <= _I32[1]
-    if isinstance(a, float):
-        return "f"
-    return a
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 
 
 def _current_stream(device: int) -> int:
@@ -55,19 +43,33 @@ def fast_launch_enabled() -> bool:
 class KernelLauncher:
     """``launcher(grid, args, constexprs, num_warps=, num_stages=)`` == ``kernel[grid](*args, *constexprs, ...)``.
 
-    ``args`` are the runtime parameters and ``constexprs`` the compile-time
-    ones, together in the kernel's parameter order (runtime ones first).
+    ``args`` are the runtime parameters, the first ``num_tensors`` of them
+    tensors, and ``constexprs`` the compile-time ones, together in the
+    kernel's parameter order (runtime ones first).
     """
 
-    def __init__(self, kernel):
+    def __init__(self, kernel, num_tensors: int):
         self.kernel = kernel
+        self.num_tensors = num_tensors
         self._compiled: dict = {}
+
+    def variant_key(self, args: tuple) -> tuple:
+        """What Triton specializes a launch on, computed in a few list comprehensions (no per-argument calls)."""
+        tensors, scalars = args[: self.num_tensors], args[self.num_tensors :]
+        ints = [s for s in scalars if s.__class__ is int]
+        return (
+            tuple([t.dtype for t in tensors]),
+            tuple([t.data_ptr() & 15 == 0 for t in tensors]),
+            tuple([s.__class__ for s in scalars]),
+            tuple([(s & 15) + 16 * (s == 1) for s in ints]),  # divisible by 16; equal to 1
+            not ints or (min(ints) >= _I32_MIN and max(ints) <= _I32_MAX),  # 32- vs 64-bit
+        )
 
     def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int):
         if not fast_launch_enabled() or _hooked():
             return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
         device = torch.cuda.current_device()
-        key = (device, constexprs, num_warps, num_stages, tuple(map(_arg_key, args)))
+        key = (device, constexprs, num_warps, num_stages, self.variant_key(args))
         compiled = self._compiled.get(key)
         if compiled is None:
             compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)

@@ -9,7 +9,9 @@ Layers, top to bottom:
   ``out`` and the natural-log LSE; a split writes a normalized fp32 partial
   output and a base-2 partial LSE.
 * ``_attn_merge_kernel`` combines the partials of the split rows by their LSE.
-* ``_launch_attention``   picks blocks / splits and launches the above.
+* ``_attn_decode_kernel`` one query per head (the camera trunk's cached
+  attention): elementwise scores over split KV ranges, merged as above.
+* ``_launch_attention`` / ``_launch_decode`` pick blocks / splits and launch them.
 * ``attention_with_lse``  the public entry point.
 
 The KV context is ``[k_cache ; k]`` of length ``Lk = L + Sk``; it is never
@@ -298,6 +300,71 @@ def _attn_merge_kernel(
     tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_m, lse, mask=r_valid)
 
 
+@triton.jit
+def _attn_decode_kernel(
+    Q, K, V, KC, VC, O, LSE, OP, LP,
+    stride_qb, stride_qh,
+    stride_kb, stride_ks, stride_kh,
+    stride_vb, stride_vs, stride_vh,
+    stride_kcb, stride_kch, stride_kcs,
+    stride_vcb, stride_vch, stride_vcs,
+    stride_ob, stride_oh,
+    stride_lb, stride_lh,
+    H, BH, Sk, L, qk_scale, tiles_per_split,
+    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr, SPLIT: tl.constexpr,
+):
+    """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
+
+    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1) when not SPLIT; else OP (splits,B*H,1,D)
+    normalized fp32 partials and LP (splits,B*H,1) base-2 LSE for ``_attn_merge_kernel``.
+    A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
+    so scores and the weighted sum are elementwise products reduced over D and keys.
+    """
+    pid_bh = tl.program_id(0)
+    split = tl.program_id(1)
+    off_b = (pid_bh // H).to(tl.int64)
+    off_h = (pid_bh % H).to(tl.int64)
+    offs_d = tl.arange(0, HEAD_DIM)
+    offs_n = tl.arange(0, BLOCK_N)
+    q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d).to(tl.float32) * qk_scale
+
+    m_i = tl.full([], float("-inf"), tl.float32)
+    l_i = tl.zeros([], tl.float32)
+    acc = tl.zeros([HEAD_DIM], tl.float32)
+    cache_tiles = tl.cdiv(L, BLOCK_N) if HAS_CACHE else 0
+    lo = split * tiles_per_split
+    hi = tl.minimum(lo + tiles_per_split, cache_tiles + tl.cdiv(Sk, BLOCK_N))
+    for t in range(lo, hi):
+        if t < cache_tiles:
+            rows = t * BLOCK_N + offs_n
+            valid = rows < L
+            k_ptrs = KC + off_b * stride_kcb + off_h * stride_kch + rows[:, None] * stride_kcs
+            v_ptrs = VC + off_b * stride_vcb + off_h * stride_vch + rows[:, None] * stride_vcs
+        else:
+            rows = (t - cache_tiles) * BLOCK_N + offs_n
+            valid = rows < Sk
+            k_ptrs = K + off_b * stride_kb + off_h * stride_kh + rows[:, None] * stride_ks
+            v_ptrs = V + off_b * stride_vb + off_h * stride_vh + rows[:, None] * stride_vs
+        k = tl.load(k_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+        s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
+        m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
+        p = tl.math.exp2(s - m_new)
+        alpha = tl.math.exp2(m_i - m_new)
+        v = tl.load(v_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+        l_i = l_i * alpha + tl.sum(p, axis=0)
+        acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
+        m_i = m_new
+
+    out = acc / l_i
+    if SPLIT:
+        row = split.to(tl.int64) * BH + pid_bh
+        tl.store(OP + row * HEAD_DIM + offs_d, out)
+        tl.store(LP + row, m_i + tl.math.log2(l_i))
+    else:
+        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_d, out.to(O.dtype.element_ty))
+        tl.store(LSE + off_b * stride_lb + off_h * stride_lh, (m_i + tl.math.log2(l_i)) * 0.6931471805599453)
+
+
 # --------------------------------------------------------------------------- heuristics
 
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim for 16-bit inputs on Hopper.
@@ -337,6 +404,10 @@ _CONFIGS_FP32 = {
 _CONFIG_INTERPRET = (16, 16, 4, 1)
 
 _MERGE_BLOCK_M = 32
+# single-query (decode) kernel: key tile per head dim, and enough splits to fill the card
+_DECODE_BLOCK_N = {16: 64, 32: 64, 64: 64, 128: 32}
+_DECODE_PROGRAMS_PER_SM = 4
+_DECODE_MIN_TILES_PER_SPLIT = 4
 _SPLIT_CANDIDATES = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
 _MIN_TILES_PER_SPLIT = 2
 # Cost model (H100-class): fp32-accumulated tile throughput per SM by input width,
@@ -475,8 +546,9 @@ def attention_plan(
     return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
 
 
-_launch_fwd = KernelLauncher(_attn_fwd_kernel)
-_launch_merge = KernelLauncher(_attn_merge_kernel)
+_launch_fwd = KernelLauncher(_attn_fwd_kernel, num_tensors=9)
+_launch_merge = KernelLauncher(_attn_merge_kernel, num_tensors=4)
+_launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=9)
 
 
 def _on_device(device: torch.device):
@@ -484,6 +556,71 @@ def _on_device(device: torch.device):
     if device.type != "cuda" or device.index == torch.cuda.current_device():
         return contextlib.nullcontext()
     return torch.cuda.device(device)
+
+
+def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
+    """(splits, tiles per split) for the single-query kernel: ~4 programs per SM, >= 4 tiles each."""
+    want = triton.cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
+    want = max(1, min(want, kv_tiles // _DECODE_MIN_TILES_PER_SPLIT))
+    return _even_split(kv_tiles, want)
+
+
+def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
+    """q (B,1,H,D): one query per head (causal masking is then a no-op) -> out, lse."""
+    B, _, H, D = q.shape
+    Sk, BH = k.shape[1], B * H
+    has_cache = k_cache is not None and k_cache.shape[2] > 0
+    L = k_cache.shape[2] if has_cache else 0
+    if has_cache:
+        kc_strides = (k_cache.stride(0), k_cache.stride(1), k_cache.stride(2))
+        vc_strides = (v_cache.stride(0), v_cache.stride(1), v_cache.stride(2))
+    else:
+        k_cache, v_cache = k, v
+        kc_strides = vc_strides = (0, 0, 0)
+    bn = 16 if _interpreting() else _DECODE_BLOCK_N[D]
+    kv_tiles = triton.cdiv(L, bn) + triton.cdiv(Sk, bn)
+    if num_splits is None:
+        splits, per = decode_splits(BH, kv_tiles, q.device)
+    else:
+        n = num_splits if isinstance(num_splits, int) else max(num_splits)
+        splits, per = _even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
+    out = torch.empty_like(q)
+    lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
+    split = splits > 1
+    if split:
+        o_part = torch.empty((splits, BH, 1, D), dtype=torch.float32, device=q.device)
+        l_part = torch.empty((splits, BH, 1), dtype=torch.float32, device=q.device)
+    else:
+        o_part, l_part = out, lse  # not written
+    with _on_device(q.device):
+        _launch_decode_kernel(
+            (BH, splits),
+            (
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
+                q.stride(0), q.stride(2),
+                k.stride(0), k.stride(1), k.stride(2),
+                v.stride(0), v.stride(1), v.stride(2),
+                *kc_strides, *vc_strides,
+                out.stride(0), out.stride(2),
+                lse.stride(0), lse.stride(1),
+                H, BH, Sk, L, qk_scale, per,
+            ),
+            (D, bn, has_cache, split),  # HEAD_DIM, BLOCK_N, HAS_CACHE, SPLIT
+            num_warps=4, num_stages=2,
+        )
+        if split:
+            _launch_merge(
+                (BH,),
+                (
+                    o_part, l_part, out, lse,
+                    out.stride(0), out.stride(1), out.stride(2),
+                    lse.stride(0), lse.stride(1),
+                    H, BH, 1, 0, 0, splits, splits,
+                ),
+                (D, 16),  # HEAD_DIM, BLOCK_M (one valid row)
+                num_warps=4, num_stages=2,
+            )
+    return out, lse
 
 
 def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
@@ -597,6 +734,8 @@ def attention_with_lse(
     scale = float(softmax_scale)
     if scale < 0.0:  # the kernel applies the scale after a row max: keep it positive
         q, scale = -q, -scale
+    if Sq == 1 and block_m is None and block_n is None and num_warps is None and num_stages is None:
+        return _launch_decode(q, k, v, k_cache, v_cache, scale * LOG2E, num_splits=num_splits)
     return _launch_attention(
         q, k, v, k_cache, v_cache, scale * LOG2E, causal,
         num_splits=num_splits, block_m=block_m, block_n=block_n,

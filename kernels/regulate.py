@@ -149,11 +149,10 @@ def _regulate_kernel(
                 keys = _pack_keys(sal, offs, msk)
                 if SMALL_TOPK:
                     slot = tl.arange(0, TOPK_PAD)
-                    chosen = tl.full([TOPK_PAD], 2147483647, tl.int32)
-                    for t in range(topk):
-                        best = tl.max(keys, axis=0)
-                        keys = tl.where(keys == best, -1, keys)
-                        chosen = tl.where(slot == t, _unpack_index(best), chosen)
+                    # one partial bitonic sort instead of topk dependent max-reductions;
+                    # keys are unique, so this is the same pick, ties to the lower index
+                    top = tl.topk(keys, TOPK_PAD)
+                    chosen = tl.where(slot < topk, _unpack_index(top), 2147483647)
                     # ascending order: rank = number of picks with a lower index
                     rank = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
                     valid = slot < topk
@@ -261,7 +260,7 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
     )
 
 
-_launch_regulate = KernelLauncher(_regulate_kernel)
+_launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
 
 
 def _check_common(q, k, lse, query_index):

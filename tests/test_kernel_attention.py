@@ -123,6 +123,38 @@ def test_causal_and_splits(shape, dtype, causal, num_splits):
     _check(q, k, v, kc, vc, causal=causal, num_splits=num_splits)
 
 
+# Single query per head (the camera trunk's cached attention): the decode kernel.
+# (B, Sk, L, H, D, num_splits); 16-key tiles in the interpreter.
+DECODE = [
+    (1, 1, None, 2, 128, None),   # first frame: attends to itself only
+    (2, 1, 0, 3, 64, None),       # empty cache tensor
+    (1, 1, 15, 2, 128, None),     # cache ends mid-tile
+    (2, 3, 64, 2, 32, 1),         # block-multiple cache, one split
+    (1, 1, 201, 2, 16, 3),        # splits over cache tiles only
+    (1, 5, 47, 4, 128, 4),        # a split spans cache and current tiles
+    (3, 1, 333, 2, 64, None),     # auto splits over a long memory
+]
+
+
+@pytest.mark.parametrize("case", DECODE, ids=lambda c: "B{}-Sk{}-L{}-H{}-D{}-splits{}".format(*c))
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_single_query_decode(case, dtype):
+    B, Sk, L, H, D, splits = case
+    q, k, v, kc, vc = _make(B, 1, Sk, L, H, D, dtype, seed=Sk + (L or 0))
+    _check(q, k, v, kc, vc, num_splits=splits)
+    _check(q, k, v, kc, vc, num_splits=splits, causal=True)  # one query sees every key
+
+
+def test_decode_splits_fill_the_card_and_never_go_empty():
+    from kernels.attention import decode_splits
+
+    cpu = torch.device("cpu")  # 132 SMs assumed off the GPU
+    assert decode_splits(16, 2, cpu) == (1, 2)           # too little work to split
+    splits, per = decode_splits(16, 1251, cpu)             # 40,000 entries in 32-key tiles
+    assert splits == 33 and (splits - 1) * per < 1251 <= splits * per
+    assert decode_splits(4096, 1251, cpu)[0] == 1         # enough heads already
+
+
 @pytest.mark.parametrize("D", [16, 32, 64, 128])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 def test_head_dims_split(D, dtype):

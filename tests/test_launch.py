@@ -40,7 +40,7 @@ def fast(monkeypatch):
 
 def test_later_launches_call_the_compiled_kernel(fast):
     kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel)
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
     x = torch.zeros(64)
     launcher((3,), (x, 32, 2.0), (64, True), num_warps=4, num_stages=2)
     launcher((5, 2), (x, 48, 3.0), (64, True), num_warps=4, num_stages=2)  # same variant: 48 % 16 == 0 like 32
@@ -56,11 +56,12 @@ def test_later_launches_call_the_compiled_kernel(fast):
     lambda a, c: ((a[0], 1, a[2]), c),                # an int equal to 1
     lambda a, c: ((a[0], 33, a[2]), c),               # an int not divisible by 16
     lambda a, c: ((a[0], 2**31, a[2]), c),            # an int that needs 64 bits
+    lambda a, c: ((a[0], 32, 2), c),                  # an int where a float was
     lambda a, c: (a, (128, True)),                    # a constexpr
-], ids=["alignment", "dtype", "one", "divisibility", "int64", "constexpr"])
+], ids=["alignment", "dtype", "one", "divisibility", "int64", "type", "constexpr"])
 def test_every_specialization_gets_its_own_compiled_kernel(fast, change):
     kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel)
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
     args, consts = (torch.zeros(64), 32, 2.0), (64, True)
     launcher((1,), args, consts, num_warps=4, num_stages=2)
     launcher((1,), *change(args, consts), num_warps=4, num_stages=2)
@@ -69,7 +70,7 @@ def test_every_specialization_gets_its_own_compiled_kernel(fast, change):
 
 def test_options_are_part_of_the_variant(fast):
     kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel)
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
     args = (torch.zeros(64), 32, 2.0)
     launcher((1,), args, (64,), num_warps=4, num_stages=2)
     launcher((1,), args, (64,), num_warps=8, num_stages=2)
@@ -78,7 +79,7 @@ def test_options_are_part_of_the_variant(fast):
 
 def test_disabled_launches_go_through_triton(monkeypatch):
     kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel)
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
     monkeypatch.setenv("REGVGGT_TRITON_FAST_LAUNCH", "0")
     for _ in range(2):
         launcher((1,), (torch.zeros(4), 32), (64,), num_warps=4, num_stages=2)
@@ -87,7 +88,7 @@ def test_disabled_launches_go_through_triton(monkeypatch):
 
 def test_launch_hooks_take_tritons_path(fast):
     kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel)
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
     hook = lambda *a: None  # noqa: E731
     _launch.knobs.runtime.launch_enter_hook.add(hook)
     try:
