@@ -38,7 +38,7 @@ stream() {
   python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" \
     --policies "${STREAM_POLICIES:-regvggt,full,regvggt-eager}" \
     --max-seconds "${STREAM_SECONDS:-full=60,regvggt-eager=15}" \
-    --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
+    --report "${STREAM_REPORT:-100}" --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$OUT/stream.csv" --png "$OUT/stream.png"
 }
 
