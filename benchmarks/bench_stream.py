@@ -79,7 +79,7 @@ class Timer:
         return False
 
 
-def run_policy(key, model, args, device, writer, marks):
+def run_policy(key, model, args, device, writer, writer_file, marks):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
     label, make, stream_kw = POLICIES[key]
     gc.collect()
@@ -120,6 +120,7 @@ def run_policy(key, model, args, device, writer, marks):
         last = row
         writer.writerow(row)
         if frame in marks or frame % args.report == 0:
+            writer_file.flush()  # a run cut short keeps its rows
             rows[frame] = row
             peak = f"{row['max_allocated_mib']} MiB" if row["max_allocated_mib"] != "" else "n/a"
             print(f"  {label}: frame {frame:5d}  {t.ms:8.1f} ms  peak {peak}  KV {row['kv_mib']} MiB")
@@ -206,7 +207,7 @@ def main(argv=None) -> int:
         writer.writeheader()
         for key in keys:
             print(f"{POLICIES[key][0]}:")
-            results[key] = run_policy(key, model, args, device, writer, marks)
+            results[key] = run_policy(key, model, args, device, writer, fh, marks)
             fh.flush()
     print_table(results, marks)
     print(f"\nper-frame rows: {out}")
