@@ -61,7 +61,8 @@ def _bench(fn):
     import triton.testing
 
     try:
-        fn()
+        for _ in range(100):  # compile, fill the launch caches, ramp the clocks: do_bench's warm-up is time-boxed
+            fn()
         torch.cuda.synchronize()
         ms = triton.testing.do_bench(fn, warmup=25, rep=100, quantiles=[0.5, 0.2, 0.8])
     except Exception as e:  # a baseline missing on this build / card
