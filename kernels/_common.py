@@ -17,6 +17,16 @@ def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
+def cdiv(a: int, b: int) -> int:
+    """Host-side ceil division (``triton.cdiv`` is a JIT callable: microseconds per host call)."""
+    return -(-a // b)
+
+
+def next_power_of_2(n: int) -> int:
+    """Smallest power of two >= n (n >= 1), host side, like ``cdiv``."""
+    return 1 << (n - 1).bit_length()
+
+
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
     """The kernels take any strides but a unit one on the last (head) dim."""
     return t if t.stride(-1) == 1 else t.contiguous()

@@ -32,6 +32,7 @@ import triton
 import triton.language as tl
 
 from ._common import interpreting as _interpreting
+from ._common import cdiv as _cdiv
 from ._common import unit_last_stride as _unit_last_stride
 from ._launch import KernelLauncher
 
@@ -437,20 +438,20 @@ def _lpt_finish(n_long: int, w_long: int, n_short: int, w_short: int, num_sms: i
     ``n_short`` items of ``w_short <= w_long`` onto ``num_sms`` SMs, each SM taking
     the next item when it has the least work (greedy, longest first)."""
     if n_long == 0:
-        return triton.cdiv(n_short, num_sms) * w_short
-    waves = triton.cdiv(n_long, num_sms)
+        return _cdiv(n_short, num_sms) * w_short
+    waves = _cdiv(n_long, num_sms)
     full = n_long - (waves - 1) * num_sms           # SMs that got `waves` long items
     finish = waves * w_long
     fits = (num_sms - full) * (w_long // w_short)   # short items hidden under `finish`
     if n_short <= fits:
         return finish
-    return finish + triton.cdiv(n_short - fits, num_sms) * w_short
+    return finish + _cdiv(n_short - fits, num_sms) * w_short
 
 
 def _even_split(kv_tiles: int, splits: int) -> tuple[int, int]:
     """(splits, tiles per split) with no empty split."""
-    per = triton.cdiv(kv_tiles, splits)
-    return triton.cdiv(kv_tiles, per), per
+    per = _cdiv(kv_tiles, splits)
+    return _cdiv(kv_tiles, per), per
 
 
 @functools.lru_cache(maxsize=4096)
@@ -524,14 +525,14 @@ def attention_plan(
         bm, bn, nw, ns = _CONFIGS_FP32[headdim]
     else:
         bm, bn, nw, ns = _CONFIGS_16BIT[headdim]
-        if headdim <= 64 and _short_grid(triton.cdiv(seqlen_q, bm) * batch * nheads, device) \
+        if headdim <= 64 and _short_grid(_cdiv(seqlen_q, bm) * batch * nheads, device) \
                 and cache_len + seqlen_k >= _LONG_CONTEXT * seqlen_q:
             bm, bn, nw, ns = _CONFIG_LONG_CONTEXT
     bm, bn = block_m or bm, block_n or bn
     nw, ns = num_warps or nw, num_stages or ns
 
-    m_tiles = triton.cdiv(seqlen_q, bm)
-    kv_tiles = triton.cdiv(cache_len, bn) + triton.cdiv(seqlen_k, bn)
+    m_tiles = _cdiv(seqlen_q, bm)
+    kv_tiles = _cdiv(cache_len, bn) + _cdiv(seqlen_k, bn)
     if num_splits is None:
         s_main, s_tail = choose_splits(
             m_tiles, batch * nheads, kv_tiles, seqlen_q, num_sms=_num_sms(device),
@@ -560,7 +561,7 @@ def _on_device(device: torch.device):
 
 def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
     """(splits, tiles per split) for the single-query kernel: ~4 programs per SM, >= 4 tiles each."""
-    want = triton.cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
+    want = _cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
     want = max(1, min(want, kv_tiles // _DECODE_MIN_TILES_PER_SPLIT))
     return _even_split(kv_tiles, want)
 
@@ -572,13 +573,13 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     has_cache = k_cache is not None and k_cache.shape[2] > 0
     L = k_cache.shape[2] if has_cache else 0
     if has_cache:
-        kc_strides = (k_cache.stride(0), k_cache.stride(1), k_cache.stride(2))
-        vc_strides = (v_cache.stride(0), v_cache.stride(1), v_cache.stride(2))
+        kc_strides = k_cache.stride()[:3]
+        vc_strides = v_cache.stride()[:3]
     else:
         k_cache, v_cache = k, v
         kc_strides = vc_strides = (0, 0, 0)
     bn = 16 if _interpreting() else _DECODE_BLOCK_N[D]
-    kv_tiles = triton.cdiv(L, bn) + triton.cdiv(Sk, bn)
+    kv_tiles = _cdiv(L, bn) + _cdiv(Sk, bn)
     if num_splits is None:
         splits, per = decode_splits(BH, kv_tiles, q.device)
     else:
@@ -598,11 +599,11 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
             (
                 q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
                 q.stride(0), q.stride(2),
-                k.stride(0), k.stride(1), k.stride(2),
-                v.stride(0), v.stride(1), v.stride(2),
+                *k.stride()[:3],
+                *v.stride()[:3],
                 *kc_strides, *vc_strides,
                 out.stride(0), out.stride(2),
-                lse.stride(0), lse.stride(1),
+                *lse.stride()[:2],
                 H, BH, Sk, L, qk_scale, per,
             ),
             (D, bn, has_cache, split),  # HEAD_DIM, BLOCK_N, HAS_CACHE, SPLIT
@@ -613,8 +614,8 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
                 (BH,),
                 (
                     o_part, l_part, out, lse,
-                    out.stride(0), out.stride(1), out.stride(2),
-                    lse.stride(0), lse.stride(1),
+                    *out.stride()[:3],
+                    *lse.stride()[:2],
                     H, BH, 1, 0, 0, splits, splits,
                 ),
                 (D, 16),  # HEAD_DIM, BLOCK_M (one valid row)
@@ -632,15 +633,15 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
     has_cache = k_cache is not None and k_cache.shape[2] > 0
     L = k_cache.shape[2] if has_cache else 0
     if has_cache:
-        kc_strides = (k_cache.stride(0), k_cache.stride(1), k_cache.stride(2))
-        vc_strides = (v_cache.stride(0), v_cache.stride(1), v_cache.stride(2))
+        kc_strides = k_cache.stride()[:3]
+        vc_strides = v_cache.stride()[:3]
     else:  # never dereferenced; any pointer of the right dtype will do
         k_cache, v_cache = k, v
         kc_strides = vc_strides = (0, 0, 0)
 
     bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = attention_plan(
         B, Sq, H, D, Sk, L, q.dtype, q.device, **overrides)
-    m_tiles = triton.cdiv(Sq, bm)
+    m_tiles = _cdiv(Sq, bm)
     split = s_main > 1 or s_tail > 1
     tail_lo = (m_tiles - 1) * bm
     merge_lo = 0 if s_main > 1 else tail_lo if split else Sq  # rows >= merge_lo are merged
@@ -662,12 +663,12 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
             grid,
             (
                 q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
-                q.stride(0), q.stride(1), q.stride(2),
-                k.stride(0), k.stride(1), k.stride(2),
-                v.stride(0), v.stride(1), v.stride(2),
+                *q.stride()[:3],
+                *k.stride()[:3],
+                *v.stride()[:3],
                 *kc_strides, *vc_strides,
-                out.stride(0), out.stride(1), out.stride(2),
-                lse.stride(0), lse.stride(1),
+                *out.stride()[:3],
+                *lse.stride()[:2],
                 H, BH, Sq, Sk, L, qk_scale,
                 s_main, per_main, per_tail, merge_lo,
             ),
@@ -681,11 +682,11 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
         if split:
             mb = 16 if interp else _MERGE_BLOCK_M
             _launch_merge(
-                (triton.cdiv(Sq - merge_lo, mb) * BH,),
+                (_cdiv(Sq - merge_lo, mb) * BH,),
                 (
                     o_part, l_part, out, lse,
-                    out.stride(0), out.stride(1), out.stride(2),
-                    lse.stride(0), lse.stride(1),
+                    *out.stride()[:3],
+                    *lse.stride()[:2],
                     H, BH, Sq, merge_lo, tail_lo, s_main, s_tail,
                 ),
                 (D, mb),  # HEAD_DIM, BLOCK_M

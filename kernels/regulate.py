@@ -35,6 +35,8 @@ import torch
 import triton
 import triton.language as tl
 
+from ._common import cdiv as _cdiv
+from ._common import next_power_of_2 as _next_power_of_2
 from ._common import interpreting, unit_last_stride
 from ._launch import KernelLauncher
 
@@ -233,10 +235,10 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
     if num_warps is None:
         num_warps = 4
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
-    tail = min(max(triton.next_power_of_2(Sk), 16), max_tail)
-    topk_pad = max(16, triton.next_power_of_2(max(topk, 1)))
+    tail = min(max(_next_power_of_2(Sk), 16), max_tail)
+    topk_pad = max(16, _next_power_of_2(max(topk, 1)))
     dummy = sal
-    grid = (B * H, triton.cdiv(Sk, block_n))
+    grid = (B * H, _cdiv(Sk, block_n))
     _launch_regulate(
         grid,
         (
@@ -244,12 +246,12 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
             tickets if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
             Sk, query_index.numel(), H, topk, start,
-            q.stride(0), q.stride(1), q.stride(2),
-            k.stride(0), k.stride(1), k.stride(2),
-            *((v.stride(0), v.stride(1), v.stride(2)) if regulate else (0, 0, 0)),
-            lse.stride(0), lse.stride(1), lse.stride(2),
-            *((arena_k.stride(0), arena_k.stride(1), arena_k.stride(2)) if regulate else (0, 0, 0)),
-            *((arena_v.stride(0), arena_v.stride(1), arena_v.stride(2)) if regulate else (0, 0, 0)),
+            *q.stride()[:3],
+            *k.stride()[:3],
+            *((*v.stride()[:3]) if regulate else (0, 0, 0)),
+            *lse.stride(),
+            *(arena_k.stride()[:3] if regulate else (0, 0, 0)),
+            *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
         (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, TOPK_PAD, SMALL_TOPK, GATHER_BLOCK
