@@ -248,7 +248,7 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
             Sk, query_index.numel(), H, topk, start,
             *q.stride()[:3],
             *k.stride()[:3],
-            *((*v.stride()[:3]) if regulate else (0, 0, 0)),
+            *(v.stride()[:3] if regulate else (0, 0, 0)),
             *lse.stride(),
             *(arena_k.stride()[:3] if regulate else (0, 0, 0)),
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
