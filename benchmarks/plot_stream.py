@@ -47,6 +47,7 @@ def plot(series, png: Path, title: str) -> None:
         ax.set_xlabel("frame")
         ax.set_xscale("log")  # frames 1..10,000 beside a policy that stops near 400
         ax.grid(alpha=0.3)
+    axes[0].set_yscale("log")  # the first frame (compiles) and the capture frame sit far above the rest
     axes[0].legend()
     fig.suptitle(title)
     fig.tight_layout()

@@ -301,7 +301,7 @@ def _attn_merge_kernel(
     tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_m, lse, mask=r_valid)
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["L", "tiles_per_split"])  # both move every frame: no mid-stream recompiles
 def _attn_decode_kernel(
     Q, K, V, KC, VC, O, LSE, OP, LP,
     stride_qb, stride_qh,

@@ -150,11 +150,14 @@ def _regulate_kernel(
                 sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
                 keys = _pack_keys(sal, offs, msk)
                 if SMALL_TOPK:
+                    # topk max-reductions over the keys in registers (tl.topk's partial sort
+                    # measured slower: 28.5 vs 16-18 us for the whole kernel, H100/H200)
                     slot = tl.arange(0, TOPK_PAD)
-                    # one partial bitonic sort instead of topk dependent max-reductions;
-                    # keys are unique, so this is the same pick, ties to the lower index
-                    top = tl.topk(keys, TOPK_PAD)
-                    chosen = tl.where(slot < topk, _unpack_index(top), 2147483647)
+                    chosen = tl.full([TOPK_PAD], 2147483647, tl.int32)
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -1, keys)
+                        chosen = tl.where(slot == t, _unpack_index(best), chosen)
                     # ascending order: rank = number of picks with a lower index
                     rank = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
                     valid = slot < topk
