@@ -50,6 +50,14 @@ FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib",
           "other_mib", "kv_tokens_max_layer", "status"]
 
 
+def bench_device(script: str, tiny: bool):
+    """-> (device, (height, width)) to run on, or None (after saying why) when the full size has no GPU."""
+    if not torch.cuda.is_available() and not tiny:
+        print(f"{script}: the full-size model needs a CUDA GPU (--tiny checks the script on the CPU). Nothing to do.")
+        return None
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu"), ((56, 70) if tiny else (392, 518))
+
+
 def build_model(tiny: bool, device: torch.device) -> StreamVGGT:
     with torch.device(device):  # allocate the ~1.2B parameters where they run
         return StreamVGGT.from_config(TINY if tiny else None)
@@ -183,13 +191,12 @@ def main(argv=None) -> int:
     unknown = [k for k in keys if k not in POLICIES]
     if unknown:
         ap.error(f"--policies: unknown {unknown}; choose from {list(POLICIES)}")
-    if not torch.cuda.is_available() and not args.tiny:
-        print("bench_stream: no CUDA GPU visible; the full-size benchmark runs on a GPU only "
-              "(--tiny checks the script on the CPU). Nothing to do.")
+    found = bench_device("bench_stream", args.tiny)
+    if found is None:
         return 0
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device, tiny_hw = found
     if args.tiny:
-        args.height, args.width = 56, 70
+        args.height, args.width = tiny_hw
     args.dtype_t = DTYPES[args.dtype] if device.type == "cuda" else torch.float32
     marks = sorted({m for m in (10, 100, 1000, 10000) if m <= args.frames} | {args.frames})
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench_stream import TINY  # noqa: E402
+from bench_stream import TINY, bench_device  # noqa: E402
 
 import regvggt  # noqa: E402
 
@@ -39,12 +39,11 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--tiny", action="store_true", help="tiny model on the CPU (checks the script)")
     args = ap.parse_args(argv)
-    cuda = torch.cuda.is_available()
-    if not cuda and not args.tiny:
-        print("check_precision: needs a CUDA GPU (--tiny checks the script on the CPU)")
+    found = bench_device("check_precision", args.tiny)
+    if found is None:
         return 0
-    device = torch.device("cuda" if cuda else "cpu")
-    height, width = (56, 70) if args.tiny else (392, 518)
+    device, (height, width) = found
+    cuda = device.type == "cuda"
     gen = torch.Generator(device=device).manual_seed(0)
     frames = [torch.rand(3, height, width, device=device, generator=gen) for _ in range(args.frames)]
     print(f"check_precision: {torch.cuda.get_device_name(device) if cuda else 'cpu'}, {args.frames} frames, "

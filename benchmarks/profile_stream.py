@@ -29,7 +29,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench_stream import TINY  # noqa: E402
+from bench_stream import TINY, bench_device  # noqa: E402
 
 import regvggt  # noqa: E402
 
@@ -108,14 +108,13 @@ def main(argv=None) -> int:
     ap.add_argument("--timed", type=int, default=20, help="frames timed end to end, eager and with CUDA graphs")
     ap.add_argument("--tiny", action="store_true", help="tiny model on small frames (checks the script anywhere)")
     args = ap.parse_args(argv)
-    cuda = torch.cuda.is_available()
-    if not cuda and not args.tiny:
-        print("profile_stream: needs a CUDA GPU (--tiny checks the script on the CPU)")
+    found = bench_device("profile_stream", args.tiny)
+    if found is None:
         return 0
-    device = torch.device("cuda" if cuda else "cpu")
+    device, (height, width) = found
+    cuda = device.type == "cuda"
     with torch.device(device):
         model = regvggt.StreamVGGT.from_config(TINY if args.tiny else None)
-    height, width = (56, 70) if args.tiny else (392, 518)
     dtype = torch.bfloat16 if cuda else torch.float32
     policy = regvggt.RegVGGT(regulated_layers=range(10, 17))
     session = model.stream(policy=policy, device=device, dtype=dtype, cuda_graphs=False)  # stage hooks need eager

@@ -559,6 +559,14 @@ def _on_device(device: torch.device):
     return torch.cuda.device(device)
 
 
+def _memory_args(k_cache, v_cache, k, v):
+    """-> (k_cache, v_cache, has_cache, L, the six (B, H, L) strides of both) for a kernel launch.
+    Without a memory the current K/V stand in: never dereferenced, any pointer of the dtype will do."""
+    if k_cache is None or k_cache.shape[2] == 0:
+        return k, v, False, 0, (0,) * 6
+    return k_cache, v_cache, True, k_cache.shape[2], (*k_cache.stride()[:3], *v_cache.stride()[:3])
+
+
 def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
     """(splits, tiles per split) for the single-query kernel: ~4 programs per SM, >= 4 tiles each."""
     want = _cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
@@ -570,14 +578,7 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     """q (B,1,H,D): one query per head (causal masking is then a no-op) -> out, lse."""
     B, _, H, D = q.shape
     Sk, BH = k.shape[1], B * H
-    has_cache = k_cache is not None and k_cache.shape[2] > 0
-    L = k_cache.shape[2] if has_cache else 0
-    if has_cache:
-        kc_strides = k_cache.stride()[:3]
-        vc_strides = v_cache.stride()[:3]
-    else:
-        k_cache, v_cache = k, v
-        kc_strides = vc_strides = (0, 0, 0)
+    k_cache, v_cache, has_cache, L, cache_strides = _memory_args(k_cache, v_cache, k, v)
     bn = 16 if _interpreting() else _DECODE_BLOCK_N[D]
     kv_tiles = _cdiv(L, bn) + _cdiv(Sk, bn)
     if num_splits is None:
@@ -601,7 +602,7 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
                 q.stride(0), q.stride(2),
                 *k.stride()[:3],
                 *v.stride()[:3],
-                *kc_strides, *vc_strides,
+                *cache_strides,
                 out.stride(0), out.stride(2),
                 *lse.stride()[:2],
                 H, BH, Sk, L, qk_scale, per,
@@ -630,14 +631,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     BH = B * H
-    has_cache = k_cache is not None and k_cache.shape[2] > 0
-    L = k_cache.shape[2] if has_cache else 0
-    if has_cache:
-        kc_strides = k_cache.stride()[:3]
-        vc_strides = v_cache.stride()[:3]
-    else:  # never dereferenced; any pointer of the right dtype will do
-        k_cache, v_cache = k, v
-        kc_strides = vc_strides = (0, 0, 0)
+    k_cache, v_cache, has_cache, L, cache_strides = _memory_args(k_cache, v_cache, k, v)
 
     bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = attention_plan(
         B, Sq, H, D, Sk, L, q.dtype, q.device, **overrides)
@@ -666,7 +660,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
                 *q.stride()[:3],
                 *k.stride()[:3],
                 *v.stride()[:3],
-                *kc_strides, *vc_strides,
+                *cache_strides,
                 *out.stride()[:3],
                 *lse.stride()[:2],
                 H, BH, Sq, Sk, L, qk_scale,
