@@ -1,0 +1,40 @@
+"""The benchmark scripts run end to end on a tiny model (the full sizes need a GPU)."""
+
+import csv
+import importlib
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _script(name):
+    sys.path.insert(0, str(BENCH))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(BENCH))
+
+
+def test_stream_benchmark_writes_rows_with_the_leak_check_and_a_plot(tmp_path, capsys):
+    out = tmp_path / "stream.csv"
+    assert _script("bench_stream").main(["--tiny", "--frames", "12", "--policies", "regvggt,full", "--csv", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["policy"] for r in rows} == {"RegVGGT()", "FullCache()"}
+    assert all(r["kv_used_mib"] and r["status"] == "ok" for r in rows)
+    reg = [r for r in rows if r["policy"] == "RegVGGT()"]
+    assert [int(r["frame"]) for r in reg] == list(range(1, 13))
+    assert int(reg[-1]["kv_tokens_max_layer"]) == 25  # N = 25 tokens: floor(0.01 * 25) = 0 admitted per frame
+    assert _script("plot_stream").main([str(out)]) == 0 and out.with_suffix(".png").stat().st_size > 0
+
+
+def test_precision_and_profile_scripts_run(capsys):
+    assert _script("check_precision").main(["--tiny", "--frames", "2"]) == 0
+    assert "world_points" in capsys.readouterr().out
+    assert _script("profile_stream").main(["--tiny", "--warm", "1", "--frames", "1", "--timed", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "global_blocks" in out and "frame wall time" in out
