@@ -439,7 +439,8 @@ def cmd_reconstruct(args) -> int:
                                        policy_repr=repr(policy))
                 info(f"frames {raw.image.shape[1]}x{raw.image.shape[0]} -> {w}x{h} ({n_tok} tokens); "
                      f"policy {policy!r} on {device} ({str(dtype).replace('torch.', '')})")
-                session = model.stream(policy=policy, device=device, dtype=dtype, outputs_to_cpu=True)
+                session = model.stream(policy=policy, device=device, dtype=dtype, outputs_to_cpu=True,
+                                       cuda_graphs=False if args.no_cuda_graphs else None)
                 progress = _Progress(planned, "reconstruct")
                 if device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(device)
@@ -726,6 +727,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random subset of confident points per frame (default: %(default)s)")
     r.add_argument("--max-points", type=int, default=5_000_000, help="cap on points.ply (default: %(default)s)")
     r.add_argument("--no-depth-png", action="store_true", help="write depth .npy only, no colorized .png")
+    r.add_argument("--no-cuda-graphs", action="store_true",
+                   help="run every frame eagerly (default on a GPU: replay each frame's fixed-shape work as CUDA graphs)")
     r.add_argument("--image-size", type=int, default=None,
                    help="preprocessed width (default: the model's img_size, 518 for the official model)")
     r.add_argument("--query-stride", type=int, default=None, help="RegVGGT saliency query stride (ablation)")

@@ -486,3 +486,10 @@ def test_python_m_regvggt():
     r = subprocess.run([sys.executable, "-m", "regvggt", "eval", "-h"], capture_output=True, text=True,
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 0 and "trajectory" in r.stdout
+
+
+def test_reconstruct_without_cuda_graphs(tmp_path, capsys, ckpt):
+    inp = _images(tmp_path / "imgs", n=2)
+    code, _, err = _reconstruct(capsys, ckpt, inp, tmp_path / "out", "--no-cuda-graphs", "--points-per-frame", "50")
+    assert code == 0, err
+    assert _run_json(tmp_path / "out")["frames_done"] == 2

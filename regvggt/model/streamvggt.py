@@ -84,7 +84,9 @@ class StreamVGGT(nn.Module):
             cuda_graphs: replay each frame's fixed-shape work (everything but
                 the global and camera attention, whose memory grows) as CUDA
                 graphs, captured on the second frame. None (default): on for
-                CUDA devices. Predictions are the same either way.
+                CUDA devices. Predictions are the same either way. The graphs
+                hold the weights' addresses: do not move or cast the model
+                while such a session is still in use.
         """
         return StreamSession(
             self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs
