@@ -183,15 +183,31 @@ def _stream(model, frames, **kw):
     return [session.step(img) for img in frames]
 
 
-def test_half_precision_weights_carry_over_to_later_streams():
+def test_a_later_float_stream_gets_the_exact_weights_back():
+    frames = images(2)
+    want = _stream(random_model(TINY), frames, dtype=torch.float64)
     model = random_model(TINY).float()
-    model.stream(dtype=torch.bfloat16).step(images(1)[0].float())
-    # dtype=None: the model's own dtype, which now means bf16 matmul weights under autocast
-    assert model.stream().autocast_dtype == torch.bfloat16
-    with pytest.warns(UserWarning, match="stored in torch.bfloat16 by an earlier half-precision stream"):
-        session = model.stream(dtype=torch.float32)
-    assert model.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.float32
-    assert session.autocast_dtype is None and torch.isfinite(session.step(images(1)[0].float())["depth"]).all()
+    model.stream(dtype=torch.bfloat16).step(frames[0].float())
+    assert model.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    got = _stream(model, frames, dtype=torch.float64)
+    for g, w in zip(got, want):
+        for name in OUTPUTS:
+            assert torch.equal(g[name], w[name]), name
+    # dtype=None: the model's own dtype again, not the half precision of the earlier stream
+    model.float().stream(dtype=torch.bfloat16)
+    session = model.stream()
+    assert session.autocast_dtype is None and model.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.float32
+
+
+def test_weights_written_after_a_half_stream_are_not_replaced_by_stale_copies():
+    model = random_model(TINY).float()
+    model.stream(dtype=torch.bfloat16)
+    new = {k: v + 1.0 if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    model.load_state_dict(new)  # copied into the bf16 matmul weights
+    with pytest.warns(UserWarning, match="written since, so their full-precision values are gone"):
+        model.stream(dtype=torch.float32)
+    w = model.aggregator.global_blocks[0].attn.qkv.weight
+    assert w.dtype == torch.float32 and torch.equal(w, new["aggregator.global_blocks.0.attn.qkv.weight"].bfloat16().float())
 
 
 def test_cuda_graphs_need_a_cuda_device(tiny):

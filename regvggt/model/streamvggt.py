@@ -79,25 +79,47 @@ class StreamVGGT(nn.Module):
                 weights stored in that dtype (cast once, in place: the very
                 casts autocast would make every frame, so results are the
                 same, with ~1.7 GB less memory); norms, tokens and the heads
-                stay float32, as in the official model. None: the model's own dtype.
+                stay float32, as in the official model. A later float32 / float64
+                / None stream restores the weights' exact values (kept on the CPU).
+                None: the model's own dtype.
             outputs_to_cpu: move every prediction to the CPU as it is returned.
             cuda_graphs: replay each frame's fixed-shape work (everything but
                 the global and camera attention, whose memory grows) as CUDA
                 graphs, captured on the second frame. None (default): on for
-                CUDA devices. Predictions are the same either way. The graphs
-                hold the weights' addresses: do not move or cast the model
-                while such a session is still in use.
+                CUDA devices. Predictions are the same either way. A graphed
+                session keeps the weights it was captured with, whatever later
+                sessions do to the model.
         """
         return StreamSession(
             self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs
         )
 
-    def _store_matmul_weights(self, dtype: torch.dtype) -> None:
-        """Cast the aggregator's Linear/Conv weights to ``dtype`` in place (what autocast casts them to)."""
-        for m in self.aggregator.modules():
+    def _matmul_params(self):
+        """(name, parameter) of the aggregator's Linear/Conv weights and biases: what autocast runs in half precision."""
+        for module_name, m in self.aggregator.named_modules():
             if isinstance(m, (nn.Linear, nn.Conv2d)):
-                m.to(dtype)
+                for name, p in m.named_parameters(recurse=False):
+                    yield f"{module_name}.{name}", p
+
+    def _store_matmul_weights(self, dtype: torch.dtype) -> None:
+        """Cast the matmul weights to ``dtype`` in place (the casts autocast makes). Their
+        full-precision values stay on the CPU, so that a later float stream gets them back exactly."""
+        self._full_precision_matmul = {name: p.detach().to("cpu", copy=True) for name, p in self._matmul_params()}
+        for _, p in self._matmul_params():
+            p.data = p.data.to(dtype)
+        self._matmul_versions = {name: p._version for name, p in self._matmul_params()}
         self._matmul_dtype = dtype
+
+    def _restore_matmul_weights(self) -> bool:
+        """Undo ``_store_matmul_weights`` -> True; False (nothing restored) when the weights were
+        written since (``load_state_dict``, an optimizer step): the kept values would be stale."""
+        params = dict(self._matmul_params())
+        fresh = all(params[n]._version == v for n, v in self._matmul_versions.items())
+        if fresh:
+            for name, p in params.items():
+                p.data = self._full_precision_matmul[name].to(p.device)
+        self._full_precision_matmul = self._matmul_versions = self._matmul_dtype = None
+        return fresh
 
 
 @dataclass
@@ -145,22 +167,23 @@ class StreamSession:
             raise TypeError(f"cuda_graphs must be True, False or None, got {cuda_graphs!r}")
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         stored_half = getattr(model, "_matmul_dtype", None)
-        if dtype is None and stored_half is not None:
-            dtype = stored_half  # an earlier half-precision stream stored the matmul weights so
+        if stored_half is not None and dtype != stored_half and not model._restore_matmul_weights():
+            warnings.warn(
+                f"the aggregator's matmul weights were stored in {stored_half} by an earlier half-precision "
+                "stream and written since, so their full-precision values are gone; they are cast up as they "
+                "are (reload the checkpoint for full precision)",
+                stacklevel=3,
+            )
+            for _, p in model._matmul_params():
+                p.data = p.data.to(model.aggregator.camera_token.dtype)
         if dtype in (torch.float32, torch.float64):
-            if stored_half is not None:
-                warnings.warn(
-                    f"the aggregator's matmul weights were stored in {stored_half} by an earlier "
-                    f"half-precision stream; casting them to {dtype} does not restore the lost bits "
-                    "(reload the checkpoint for full precision)",
-                    stacklevel=3,
-                )
-                model._matmul_dtype = None
             model.to(device=self.device, dtype=dtype)
         else:
             model.to(device=self.device)
         self.autocast_dtype = dtype if dtype in _HALF else None
-        if self.autocast_dtype is not None and stored_half != self.autocast_dtype:
+        # autocast casts float32 only (a float64 model runs in float64 under it): store only what it would cast
+        if (self.autocast_dtype is not None and model.aggregator.camera_token.dtype == torch.float32
+                and getattr(model, "_matmul_dtype", None) != self.autocast_dtype):
             model._store_matmul_weights(self.autocast_dtype)
         if cuda_graphs and self.device.type != "cuda":
             raise ValueError(f"cuda_graphs=True needs a CUDA device, the stream runs on {self.device}")
@@ -177,6 +200,7 @@ class StreamSession:
         self._shape: Optional[tuple[int, int, int]] = None
         self._keep = cfg.head_layers
         self._graphs: Optional[PieceGraphs] = None
+        self._graph_tensors: list[torch.Tensor] = []
 
     # -- input ---------------------------------------------------------------------
 
@@ -261,6 +285,8 @@ class StreamSession:
         if self._graphs is None and self.cuda_graphs:
             try:
                 self._graphs = PieceGraphs(lambda x: self._frame_steps(x, first_frame=False), [images])
+                # the graphs read these tensors' memory: keep it alive if the model is cast or moved later
+                self._graph_tensors = [t.detach() for t in (*self.model.parameters(), *self.model.buffers())]
             except Exception as exc:  # capture runs nothing: falling back loses no state
                 self.cuda_graphs = False
                 warnings.warn(f"CUDA graph capture failed, the stream runs eagerly: {exc}", stacklevel=3)
@@ -325,7 +351,7 @@ class StreamSession:
         self.camera_cache = self.model.camera_head.new_cache()
         self.frames = 0
         self._shape = None
-        self._graphs = None  # the next stream may take another resolution
+        self._graphs, self._graph_tensors = None, []  # the next stream may take another resolution
 
     def __repr__(self) -> str:
         return f"StreamSession(policy={self.policy!r}, frames={self.frames}, device={self.device})"
