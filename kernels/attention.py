@@ -567,6 +567,29 @@ def _memory_args(k_cache, v_cache, k, v):
     return k_cache, v_cache, True, k_cache.shape[2], (*k_cache.stride()[:3], *v_cache.stride()[:3])
 
 
+def _new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device):
+    """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
+    return (torch.empty((splits, batch_heads, rows, head_dim), dtype=torch.float32, device=device),
+            torch.empty((splits, batch_heads, rows), dtype=torch.float32, device=device))
+
+
+def _merge_partials(o_part, l_part, out, lse, merge_lo, tail_lo, splits_main, splits_tail):
+    """Combine the partials of rows >= merge_lo (``splits_tail`` of them for rows >= tail_lo) into out / lse."""
+    B, Sq, H, D = out.shape
+    mb = 16 if _interpreting() else _MERGE_BLOCK_M
+    _launch_merge(
+        (_cdiv(Sq - merge_lo, mb) * B * H,),
+        (
+            o_part, l_part, out, lse,
+            *out.stride()[:3],
+            *lse.stride()[:2],
+            H, B * H, Sq, merge_lo, tail_lo, splits_main, splits_tail,
+        ),
+        (D, mb),  # HEAD_DIM, BLOCK_M
+        num_warps=4, num_stages=2,
+    )
+
+
 def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
     """(splits, tiles per split) for the single-query kernel: ~4 programs per SM, >= 4 tiles each."""
     want = _cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
@@ -589,11 +612,7 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     out = torch.empty_like(q)
     lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
     split = splits > 1
-    if split:
-        o_part = torch.empty((splits, BH, 1, D), dtype=torch.float32, device=q.device)
-        l_part = torch.empty((splits, BH, 1), dtype=torch.float32, device=q.device)
-    else:
-        o_part, l_part = out, lse  # not written
+    o_part, l_part = _new_partials(splits, BH, 1, D, q.device) if split else (out, lse)  # else: not written
     with _on_device(q.device):
         _launch_decode_kernel(
             (BH, splits),
@@ -611,17 +630,7 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
             num_warps=4, num_stages=2,
         )
         if split:
-            _launch_merge(
-                (BH,),
-                (
-                    o_part, l_part, out, lse,
-                    *out.stride()[:3],
-                    *lse.stride()[:2],
-                    H, BH, 1, 0, 0, splits, splits,
-                ),
-                (D, 16),  # HEAD_DIM, BLOCK_M (one valid row)
-                num_warps=4, num_stages=2,
-            )
+            _merge_partials(o_part, l_part, out, lse, 0, 0, splits, splits)
     return out, lse
 
 
@@ -643,9 +652,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if split:
-        s_max, rows = max(s_main, s_tail), Sq - merge_lo
-        o_part = torch.empty((s_max, BH, rows, D), dtype=torch.float32, device=q.device)
-        l_part = torch.empty((s_max, BH, rows), dtype=torch.float32, device=q.device)
+        o_part, l_part = _new_partials(max(s_main, s_tail), BH, Sq - merge_lo, D, q.device)
         grid = (BH * ((m_tiles - 1) * s_main + s_tail),)
     else:
         o_part, l_part = out, lse  # not written
@@ -674,18 +681,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
             num_warps=nw, num_stages=ns,
         )
         if split:
-            mb = 16 if interp else _MERGE_BLOCK_M
-            _launch_merge(
-                (_cdiv(Sq - merge_lo, mb) * BH,),
-                (
-                    o_part, l_part, out, lse,
-                    *out.stride()[:3],
-                    *lse.stride()[:2],
-                    H, BH, Sq, merge_lo, tail_lo, s_main, s_tail,
-                ),
-                (D, mb),  # HEAD_DIM, BLOCK_M
-                num_warps=4, num_stages=2,
-            )
+            _merge_partials(o_part, l_part, out, lse, merge_lo, tail_lo, s_main, s_tail)
     return out, lse
 
 

@@ -36,9 +36,7 @@ class PieceGraphs:
     """
 
     def __init__(self, make_steps: Callable[..., AttentionSteps], example_inputs: Sequence[torch.Tensor]):
-        self.inputs = [torch.empty_like(t) for t in example_inputs]  # static input buffers
-        for buf, t in zip(self.inputs, example_inputs):
-            buf.copy_(t)
+        self.inputs = [t.clone() for t in example_inputs]  # static input buffers
         self._pool = torch.cuda.graph_pool_handle()
         # (graph, buffer its answer is copied into or None, the request it ends with or None)
         self._pieces: list[tuple[torch.cuda.CUDAGraph, Any, Any]] = []

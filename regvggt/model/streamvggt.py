@@ -104,20 +104,22 @@ class StreamVGGT(nn.Module):
     def _store_matmul_weights(self, dtype: torch.dtype) -> None:
         """Cast the matmul weights to ``dtype`` in place (the casts autocast makes). Their
         full-precision values stay on the CPU, so that a later float stream gets them back exactly."""
-        self._full_precision_matmul = {name: p.detach().to("cpu", copy=True) for name, p in self._matmul_params()}
-        for _, p in self._matmul_params():
+        self._full_precision_matmul, self._matmul_versions = {}, {}
+        for name, p in self._matmul_params():
+            self._full_precision_matmul[name] = p.detach().to("cpu", copy=True)
             p.data = p.data.to(dtype)
-        self._matmul_versions = {name: p._version for name, p in self._matmul_params()}
+            self._matmul_versions[name] = p._version
         self._matmul_dtype = dtype
 
     def _restore_matmul_weights(self) -> bool:
-        """Undo ``_store_matmul_weights`` -> True; False (nothing restored) when the weights were
-        written since (``load_state_dict``, an optimizer step): the kept values would be stale."""
+        """Undo ``_store_matmul_weights`` -> True. When the weights were written since
+        (``load_state_dict``, an optimizer step) the kept values are stale: the current
+        ones are cast up instead -> False."""
         params = dict(self._matmul_params())
         fresh = all(params[n]._version == v for n, v in self._matmul_versions.items())
-        if fresh:
-            for name, p in params.items():
-                p.data = self._full_precision_matmul[name].to(p.device)
+        full_dtype = self.aggregator.camera_token.dtype
+        for name, p in params.items():
+            p.data = self._full_precision_matmul[name].to(p.device) if fresh else p.data.to(full_dtype)
         self._full_precision_matmul = self._matmul_versions = self._matmul_dtype = None
         return fresh
 
@@ -174,8 +176,6 @@ class StreamSession:
                 "are (reload the checkpoint for full precision)",
                 stacklevel=3,
             )
-            for _, p in model._matmul_params():
-                p.data = p.data.to(model.aggregator.camera_token.dtype)
         if dtype in (torch.float32, torch.float64):
             model.to(device=self.device, dtype=dtype)
         else:
