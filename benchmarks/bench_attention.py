@@ -7,7 +7,11 @@ t = 1000 (L_qs layers), plus a long square attention at B = 4.
 Every implementation returns the LSE. Baselines get the memory and the current frame
 already concatenated (outside the timed region), in their (B, H, S, D) layout; ours
 reads the two sources in place. Times are CUDA-event medians from
-``triton.testing.do_bench`` (L2 flushed before each call).
+``triton.testing.do_bench`` (L2 flushed before each call; the host's launch cost shows
+where it exceeds the GPU work) and from CUDA-graph replays (``do_bench_cudagraph``:
+the GPU work alone). On the shapes with a memory, ``regvggt+regulate`` is one
+regulated layer: kernel 1, then kernel 2 (saliency of the 2x2-grid queries, top-10,
+gather into an arena) on its LSE.
 
     python benchmarks/bench_attention.py [--csv PATH] [--shapes NAME ...] [--sweep]
 
@@ -42,9 +46,11 @@ SWEEP_CONFIGS = [
     (128, 64, 4, 3), (128, 64, 4, 4), (128, 64, 8, 3), (128, 128, 8, 2),
     (128, 128, 8, 3), (64, 64, 4, 3), (64, 128, 4, 3),
 ]
-SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, 4, 8]
+SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
-CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops"]
+CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops",
+               "graph_median_us"]
+GRID_H, GRID_W, SPECIAL, TOPK = 28, 37, 5, 10  # the 518x392 frame: 5 special tokens + 28 x 37 patches
 
 
 def _import_kernel():
@@ -56,8 +62,8 @@ def _import_kernel():
     return attention
 
 
-def _bench(fn):
-    """(median, p20, p80) in microseconds, or None if ``fn`` raises."""
+def _bench(fn, graph=True):
+    """(median, p20, p80, CUDA-graph median) in microseconds, or None if ``fn`` raises."""
     import triton.testing
 
     try:
@@ -68,7 +74,22 @@ def _bench(fn):
     except Exception as e:  # a baseline missing on this build / card
         print(f"    ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})")
         return None
-    return tuple(1e3 * t for t in ms)
+    g = float("nan")
+    if graph:
+        try:
+            g = triton.testing.do_bench_cudagraph(fn, rep=50, return_mode="median")
+        except Exception as e:  # not capturable: no GPU-only time
+            print(f"    (no CUDA-graph time: {type(e).__name__})")
+    return tuple(1e3 * t for t in ms) + (1e3 * g,)
+
+
+def _import_regulate():
+    try:
+        from regvggt.kernels import regulate
+    except ImportError:  # source checkout
+        sys.path.insert(0, str(ROOT))
+        from kernels import regulate
+    return regulate
 
 
 def _baselines(qh, kh, vh, scale):
@@ -104,6 +125,24 @@ def _max_err(a, b):
     return (a.float() - b.float()).abs().max().item()
 
 
+def _regulated_layer(q, k, v, kc, vc, scale):
+    """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call)."""
+    kattn, kreg = _import_kernel(), _import_regulate()
+    B, _, H, D = q.shape
+    rows = torch.arange(0, GRID_H, 2, device=q.device)
+    cols = torch.arange(0, GRID_W, 2, device=q.device)
+    idx = (SPECIAL + rows[:, None] * GRID_W + cols[None, :]).reshape(-1)
+    arena_k = torch.zeros(B, H, TOPK, D, device=q.device, dtype=q.dtype)
+    arena_v = torch.zeros_like(arena_k)
+
+    def layer():
+        out, lse = kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
+        kreg.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, 0, softmax_scale=scale)
+        return out, lse
+
+    return layer
+
+
 def run(args):
     import triton
 
@@ -134,6 +173,8 @@ def run(args):
 
         ours = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
         impls = {"regvggt": ours, **_baselines(qh, kh, vh, scale)}
+        if L and Sk == SPECIAL + GRID_H * GRID_W:
+            impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()
@@ -149,7 +190,7 @@ def run(args):
 
         results = {}
         for impl, fn in impls.items():
-            results[impl] = _bench(fn)
+            results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if args.sweep:
             for bm, bn, nw, ns in SWEEP_CONFIGS:
                 for splits in [None] + (SWEEP_SPLITS if Sq * B * H <= 4 * 1041 * 16 else []):
@@ -161,26 +202,32 @@ def run(args):
                     results[tag] = _bench(fn)
 
         base = results.get("cudnn-sdpa")
-        print(f"  {'impl':44s} {'median us':>10s} {'p20':>9s} {'p80':>9s} {'TFLOP/s':>8s} {'vs cuDNN':>8s}")
+        print(f"  {'impl':44s} {'median us':>10s} {'p20':>9s} {'p80':>9s} {'TFLOP/s':>8s} {'vs cuDNN':>8s}"
+              f" {'graph us':>9s} {'vs cuDNN':>8s}")
         for impl, r in results.items():
             if r is None:
                 print(f"  {impl:44s} {'n/a':>10s}")
                 continue
-            med, p20, p80 = r
+            med, p20, p80, graph = r
             tflops = flops / (med * 1e-6) / 1e12
             speed = f"{base[0] / med:.2f}x" if base else "n/a"
-            print(f"  {impl:44s} {med:10.1f} {p20:9.1f} {p80:9.1f} {tflops:8.1f} {speed:>8s}")
+            graph_speed = f"{base[3] / graph:.2f}x" if base else "n/a"
+            print(f"  {impl:44s} {med:10.1f} {p20:9.1f} {p80:9.1f} {tflops:8.1f} {speed:>8s}"
+                  f" {graph:9.1f} {graph_speed:>8s}")
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
-                             p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}"))
+                             p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
         if results.get("regvggt") and base:
-            summary.append((name, results["regvggt"][0], base[0]))
+            summary.append((name, "regvggt", results["regvggt"], base))
+        if results.get("regvggt+regulate") and base:
+            summary.append((name, "regvggt+regulate", results["regvggt+regulate"], base))
         del q, k, v, kc, vc, qh, kh, vh
         torch.cuda.empty_cache()
 
     if summary:
-        print("\nregvggt vs cuDNN SDPA (median):")
-        for name, ours_us, cudnn_us in summary:
-            print(f"  {name:20s} {ours_us:9.1f} us vs {cudnn_us:9.1f} us  -> {cudnn_us / ours_us:.2f}x")
+        print("\nvs cuDNN SDPA, medians (do_bench | CUDA graph):")
+        for name, impl, ours_t, cudnn_t in summary:
+            print(f"  {name:20s} {impl:17s} {ours_t[0]:8.1f} vs {cudnn_t[0]:8.1f} us -> {cudnn_t[0] / ours_t[0]:.2f}x"
+                  f" | {ours_t[3]:8.1f} vs {cudnn_t[3]:8.1f} us -> {cudnn_t[3] / ours_t[3]:.2f}x")
 
     path = Path(args.csv)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -2,9 +2,13 @@
 
 Shape: B=1, H=16, D=64, one 518x392 frame (N = 5 + 28*37 = 1041 tokens), a memory
 of L=1041 tokens, sampled queries = the 2x2 grid of the 28x37 patches (266),
-topk=10, bf16. Rows timed with triton.testing.do_bench (L2 flushed between calls):
+topk=10, bf16. Every row is timed twice: ``triton.testing.do_bench`` (L2 flushed
+between calls; host launch cost shows when it exceeds the GPU work) and CUDA-graph
+replays (``do_bench_cudagraph``: the GPU work alone, which the "<= 15% of attention"
+target is about):
 
-* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep)
+* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
+                         ``_1lvl`` rows: one-level selection, the tail alone ranks all keys)
 * triton_saliency     -- the saliency pass alone, for context
 * eager_reference     -- regulate_reference on the GPU (materializes the scores)
 * cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
@@ -30,7 +34,8 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
-SWEEP = [dict(block_n=bn, num_warps=w) for bn in (32, 64, 128) for w in (4, 8)]
+SWEEP = [dict(block_n=bn, num_warps=w, max_candidates=c)
+         for bn in (32, 64, 128) for w in (4, 8) for c in (None, 0)]
 
 
 def query_grid(h, w, stride=2, offset=5, device="cuda"):
@@ -49,7 +54,7 @@ def main() -> int:
         return 0
 
     import triton
-    from triton.testing import do_bench
+    from triton.testing import do_bench, do_bench_cudagraph
 
     from regvggt import _ext
     from regvggt.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
@@ -120,7 +125,11 @@ def main() -> int:
     # ---- timings
     def bench(fn):
         ms = do_bench(fn, quantiles=[0.5, 0.2, 0.8])
-        return [1000.0 * x for x in ms]
+        try:
+            graph = 1000.0 * do_bench_cudagraph(fn, rep=50, return_mode="median")
+        except RuntimeError:  # not capturable (e.g. a host sync): no GPU-only time
+            graph = float("nan")
+        return [1000.0 * x for x in ms] + [graph]
 
     rows = []
     rows.append(("triton_fused", bench(lambda: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
@@ -128,6 +137,7 @@ def main() -> int:
     if not args.no_sweep:
         for cfg in SWEEP:
             name = "triton_fused_bn{block_n}_w{num_warps}".format(**cfg)
+            name += "_1lvl" if cfg["max_candidates"] == 0 else ""
             rows.append((name, bench(lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
                                                                  softmax_scale=scale, _config=cfg))))
     rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
@@ -139,20 +149,23 @@ def main() -> int:
         print(f"cpp_gather_append: skipped ({_ext.unavailable_reason(cuda=True)})")
     rows.append((attention_name, bench(attention)))
 
-    times = dict((name, t[0]) for name, t in rows)
+    times = dict((name, t) for name, t in rows)
     eager, att = times["eager_reference"], times[attention_name]
-    print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'vs eager':>9s} {'/ attn':>7s}")
-    for name, (med, p20, p80) in rows:
-        print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {eager / med:8.1f}x {med / att:7.3f}")
+    print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'vs eager':>9s} {'/ attn':>7s}"
+          f" {'graph us':>9s} {'vs eager':>9s} {'/ attn':>7s}   (graph: CUDA-graph replay, GPU work alone)")
+    for name, (med, p20, p80, graph) in rows:
+        print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {eager[0] / med:8.1f}x {med / att[0]:7.3f}"
+              f" {graph:9.2f} {eager[3] / graph:8.1f}x {graph / att[3]:7.3f}")
 
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)
     card = torch.cuda.get_device_name()
     with out.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["card", "torch", "triton", "impl", "median_us", "p20_us", "p80_us"])
-        for name, (med, p20, p80) in rows:
-            w.writerow([card, torch.__version__, triton.__version__, name, f"{med:.3f}", f"{p20:.3f}", f"{p80:.3f}"])
+        w.writerow(["card", "torch", "triton", "impl", "median_us", "p20_us", "p80_us", "graph_median_us"])
+        for name, (med, p20, p80, graph) in rows:
+            w.writerow([card, torch.__version__, triton.__version__, name, f"{med:.3f}", f"{p20:.3f}", f"{p80:.3f}",
+                        f"{graph:.3f}"])
     print(f"\nwrote {out}")
     return 0
 

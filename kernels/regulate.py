@@ -18,15 +18,23 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
    for the next launch (no memset launch per call).
 3. Top-k: saliency is >= 0, so its fp32 bit pattern orders like its value;
    packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
-   key unique and makes "max key" mean "largest value, then lowest index" -
-   exactly ``topk_reference``'s tie rule - with a single ``tl.max`` per pick
-   (k picks over ``next_pow2(Sk)`` keys held in registers). The picks are
-   ranked by index in registers (topk <= 64) so rows land in ascending token
-   order, and the chosen K/V rows are copied straight into the arena.
+   key unique and makes "larger key" mean "larger value, then lower index" -
+   exactly ``topk_reference``'s tie rule. Selection is two-level, so that no
+   chain of dependent reductions sits on the tail's critical path:
 
-Larger problems keep the same launch but fall back to slower tails: topk > 64
-ranks with a cumsum and gathers through the index output; Sk > 4096 (the
-register budget of the tail) selects by streaming the scratch row from L2.
+   * each program ranks its own BLOCK_N keys pairwise (a BLOCK_N^2 compare
+     tile, one reduction) and writes its local top-k as candidates: every
+     global pick is in its block's local top-k;
+   * the tail ranks the ``blocks * topk`` candidates pairwise the same way,
+     writes the winners' indices, re-ranks those (<= 64) by index so rows land
+     in ascending token order, and copies the chosen K/V rows into the arena.
+
+Problems whose candidates outgrow one compare tile (topk > BLOCK_N, or more
+than ``_MAX_CANDIDATES``) keep the same launch with slower tails: the
+saliency row goes to a float32 scratch and the tail selects with topk
+max-reductions over keys held in registers (Sk <= 4096), or by streaming the
+row from L2 for every pick, ranks with a cumsum and gathers through the
+index output.
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
-_MAX_SMALL_TOPK = 64  # picks ranked in registers; above that, via global memory
+_MAX_CANDIDATES = 256  # two-level selection: candidates per head ranked in one compare tile
 _GATHER_BLOCK = 32
 
 
@@ -79,9 +87,15 @@ def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base
         _copy_rows(v_base, sv_s, av_base, sav_c, rows, start + r, m, D)
 
 
+@triton.jit
+def _rank_desc(keys_row, keys_col):
+    """rank[i] = number of keys_col larger than keys_row[i] (unique keys: a permutation)."""
+    return tl.sum((keys_col[None, :] > keys_row[:, None]).to(tl.int32), axis=1)
+
+
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
 def _regulate_kernel(
-    q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
+    q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, cand_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
     Sk, Nq, H, topk, start,
     sq_b, sq_s, sq_h,
     sk_b, sk_s, sk_h,
@@ -96,10 +110,11 @@ def _regulate_kernel(
     IEEE: tl.constexpr,
     UPCAST: tl.constexpr,  # the interpreter multiplies bf16 as raw uint16: do it in fp32 (exact products)
     REGULATE: tl.constexpr,
+    TWO_LEVEL: tl.constexpr,
+    CAND_PAD: tl.constexpr,
+    TOPK_PAD: tl.constexpr,
     TAIL_BLOCK: tl.constexpr,
     SINGLE_TAIL: tl.constexpr,
-    TOPK_PAD: tl.constexpr,
-    SMALL_TOPK: tl.constexpr,
     GATHER_BLOCK: tl.constexpr,
 ):
     pid_bh = tl.program_id(0)
@@ -132,7 +147,15 @@ def _regulate_kernel(
         p = tl.exp2(s * qk_scale - lse2[:, None])
         acc += tl.sum(p, axis=0)
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
-    tl.store(sal_row + offs_n, acc, mask=mask_n)
+    if TWO_LEVEL:
+        # this block's local top-k become candidates; padding keys get distinct negative
+        # keys, so the local ranks are a permutation and all topk slots are written
+        keys = tl.where(mask_n, _pack_keys(acc, offs_n, mask_n), -1 - offs_n.to(tl.int64))
+        local_rank = _rank_desc(keys, keys)
+        cand_row = cand_ptr + pid_bh.to(tl.int64) * (tl.num_programs(1) * topk)
+        tl.store(cand_row + pid_n * topk + local_rank, keys, mask=local_rank < topk)
+    else:
+        tl.store(sal_row + offs_n, acc, mask=mask_n)
 
     if REGULATE:
         # ---- phase 2: the last program of this head picks and gathers ----
@@ -143,37 +166,39 @@ def _regulate_kernel(
             v_base = v_ptr + b * sv_b + h * sv_h
             ak_base = ak_ptr + b * sak_b + h * sak_h
             av_base = av_ptr + b * sav_b + h * sav_h
-            if SINGLE_TAIL:
+            if TWO_LEVEL:
+                # global rank of every candidate; valid keys are unique and outrank the
+                # negative padding, and there are >= topk of them
+                n_cand = tl.num_programs(1) * topk
+                offs_c = tl.arange(0, CAND_PAD)
+                # .cg: the candidates were written by other SMs; read them from L2, not a stale L1
+                cand = tl.load(cand_row + offs_c, mask=offs_c < n_cand, other=-1, cache_modifier=".cg")
+                rank = _rank_desc(cand, cand)
+                tl.store(idx_row + rank, _unpack_index(cand).to(tl.int64), mask=rank < topk)
+                tl.debug_barrier()
+                # the picks, re-ranked by token index: ascending rows in the arena
+                slot = tl.arange(0, TOPK_PAD)
+                valid = slot < topk
+                chosen = tl.load(idx_row + slot, mask=valid, other=2147483647, cache_modifier=".cg").to(tl.int32)
+                order = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
+                tl.debug_barrier()  # every thread has read the picks before they are overwritten
+                tl.store(idx_row + order, chosen.to(tl.int64), mask=valid)
+                _copy_rows(k_base, sk_s, ak_base, sak_c, chosen, start + order, valid, D)
+                _copy_rows(v_base, sv_s, av_base, sav_c, chosen, start + order, valid, D)
+            elif SINGLE_TAIL:
                 offs = tl.arange(0, TAIL_BLOCK)
                 msk = offs < Sk
-                # .cg: the row was written by other SMs; read it from L2, not a stale L1
                 sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
                 keys = _pack_keys(sal, offs, msk)
-                if SMALL_TOPK:
-                    # topk max-reductions over the keys in registers (tl.topk's partial sort
-                    # measured slower: 28.5 vs 16-18 us for the whole kernel, H100/H200)
-                    slot = tl.arange(0, TOPK_PAD)
-                    chosen = tl.full([TOPK_PAD], 2147483647, tl.int32)
-                    for t in range(topk):
-                        best = tl.max(keys, axis=0)
-                        keys = tl.where(keys == best, -1, keys)
-                        chosen = tl.where(slot == t, _unpack_index(best), chosen)
-                    # ascending order: rank = number of picks with a lower index
-                    rank = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
-                    valid = slot < topk
-                    tl.store(idx_row + rank, chosen.to(tl.int64), mask=valid)
-                    _copy_rows(k_base, sk_s, ak_base, sak_c, chosen, start + rank, valid, D)
-                    _copy_rows(v_base, sv_s, av_base, sav_c, chosen, start + rank, valid, D)
-                else:
-                    for t in range(topk):
-                        best = tl.max(keys, axis=0)
-                        keys = tl.where(keys == best, -2, keys)
-                    sel = keys == -2
-                    rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
-                    tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
-                    tl.debug_barrier()
-                    _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
-                                       ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+                for t in range(topk):
+                    best = tl.max(keys, axis=0)
+                    keys = tl.where(keys == best, -2, keys)
+                sel = keys == -2
+                rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
+                tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
+                tl.debug_barrier()
+                _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
+                                   ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
             else:
                 # Sk beyond the register budget: stream the row from L2 for every pick
                 # and mark picks in the scratch with -1.0 (saliency is never negative).
@@ -223,10 +248,12 @@ def _tickets(device: torch.device, n: int) -> torch.Tensor:
     return buf
 
 
-def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, topk, start, softmax_scale,
-            regulate, block_n=None, block_m=None, num_warps=None, tail_block=None):
+def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
+            block_n=None, block_m=None, num_warps=None, tail_block=None, max_candidates=None):
+    """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
     Sk = k.shape[1]
+    regulate = index is not None
     interp = q.device.type == "cpu" or interpreting()
     # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
     # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
@@ -239,14 +266,20 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
         num_warps = 4
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
-    topk_pad = max(16, _next_power_of_2(max(topk, 1)))
-    dummy = sal
-    grid = (B * H, _cdiv(Sk, block_n))
+    blocks = _cdiv(Sk, block_n)
+    cand_pad = _next_power_of_2(blocks * topk)
+    two_level = regulate and topk <= block_n and cand_pad <= (
+        _MAX_CANDIDATES if max_candidates is None else max_candidates)
+    cand = dummy = index if regulate else sal
+    if two_level:
+        cand = torch.empty(B * H * blocks * topk, dtype=torch.int64, device=q.device)
+    elif regulate:
+        sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     _launch_regulate(
-        grid,
+        (B * H, blocks),
         (
-            q, k, v if regulate else dummy, lse, query_index, sal,
-            tickets if regulate else dummy, index if regulate else dummy,
+            q, k, v if regulate else dummy, lse, query_index, sal if sal is not None else dummy, cand,
+            _tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
             Sk, query_index.numel(), H, topk, start,
             *q.stride()[:3],
@@ -257,15 +290,16 @@ def _launch(q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v, to
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, TOPK_PAD, SMALL_TOPK, GATHER_BLOCK
-            D, block_m, block_n, q.dtype == torch.float32, interp and q.dtype == torch.bfloat16, regulate,
-            tail, Sk <= tail, topk_pad, topk <= _MAX_SMALL_TOPK, _GATHER_BLOCK,
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TWO_LEVEL, CAND_PAD, TOPK_PAD, TAIL_BLOCK, SINGLE_TAIL,
+            # GATHER_BLOCK
+            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate,
+            two_level, max(cand_pad, 16), max(16, _next_power_of_2(topk)), tail, Sk <= tail, _GATHER_BLOCK,
         ),
         num_warps=num_warps, num_stages=3,
     )
 
 
-_launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
+_launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=11)
 
 
 def _check_common(q, k, lse, query_index):
@@ -294,8 +328,8 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float) -> torch.Tensor:
     sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     if B * H * Sk == 0:
         return sal
-    _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None, None,
-            0, 0, softmax_scale, regulate=False)
+    _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
+            0, 0, softmax_scale)
     return sal
 
 
@@ -306,7 +340,8 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, tail_block) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, tail_block, max_candidates; 0 = one-level
+    selection) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape
@@ -325,10 +360,8 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     index = torch.empty((B, H, topk), dtype=torch.int64, device=q.device)
     if B * H * topk == 0:
         return index
-    sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
-    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), sal,
-            _tickets(q.device, B * H), index, arena_k, arena_v, topk, start, softmax_scale,
-            regulate=True, **(_config or {}))
+    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), None,
+            index, arena_k, arena_v, topk, start, softmax_scale, **(_config or {}))
     return index
 
 

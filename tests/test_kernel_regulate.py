@@ -182,14 +182,21 @@ def test_regulate_all_dtypes_and_head_dims(dtype, D):
     check_regulate(q, k, v, lse, grid_index(4, 7), topk, 2, 10, D**-0.5)
 
 
+ONE_LEVEL = {"max_candidates": 0}
+
+
 @pytest.mark.parametrize(
     "topk,config",
     [
-        (70, None),  # topk > 64: ranked with a cumsum, gathered through the index output
-        (97, None),  # topk = Sk on that path
-        (10, {"tail_block": 16}),  # Sk beyond the register tail: streamed selection
-        (70, {"tail_block": 32}),
-        (1, {"tail_block": 16}),
+        (10, None),  # two-level: 7 blocks x 10 local candidates
+        (16, {"block_n": 16}),  # topk = BLOCK_N: a block's every key is a candidate
+        (97, None),  # topk = Sk > BLOCK_N: one-level, keys in registers
+        (70, ONE_LEVEL),  # topk > 64: ranked with a cumsum, gathered through the index output
+        (10, ONE_LEVEL),
+        (10, {"tail_block": 16, **ONE_LEVEL}),  # Sk beyond the register tail: streamed selection
+        (70, {"tail_block": 32, **ONE_LEVEL}),
+        (1, {"tail_block": 16, **ONE_LEVEL}),
+        (30, {"max_candidates": 128}),  # 7 x 30 candidates > 128: one-level
     ],
 )
 def test_regulate_large_tails(topk, config):
@@ -197,6 +204,20 @@ def test_regulate_large_tails(topk, config):
     q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=topk)
     idx = torch.arange(5, S, 2, device=DEVICE)
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
+
+
+@pytest.mark.parametrize("block_n", [16, 32, 64])
+def test_regulate_two_level_candidates_from_one_block(block_n):
+    """All of the top-k sit in one block (here the last, partial one): the local
+    candidates of that block alone must carry the whole selection."""
+    B, S, H, D, topk = 1, 75, 2, 16, 9
+    q, k, v, lse = make_inputs(B, S, H, D, torch.float32, seed=block_n)
+    hot = torch.arange(S - topk, S)
+    k[:, hot] = q[:, 5:6] * 3.0 + 0.1 * torch.randn_like(k[:, hot])  # far above the rest
+    _, lse = attention_reference(q, k, v)
+    idx = torch.arange(5, S, 2, device=DEVICE)
+    chosen = check_regulate(q, k, v, lse, idx, topk, 0, topk, D**-0.5, {"block_n": block_n})
+    assert torch.equal(chosen, hot.to(DEVICE).expand(B, H, topk))
 
 
 def test_regulate_ties_break_toward_lower_index():
