@@ -1,4 +1,5 @@
-"""Shared by the Triton kernels: interpreter detection and compatibility, input layout.
+"""Shared by the Triton kernels: interpreter detection and compatibility, input layout,
+the ticket counters of the kernels whose last program per group finishes the work.
 
 CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``). The Triton 3.6 interpreter turns a computed scalar into a loop bound with
 ``int(array)``, but its scalars are 1-element 1-D arrays, which NumPy >= 2.4
@@ -30,6 +31,26 @@ def next_power_of_2(n: int) -> int:
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
     """The kernels take any strides but a unit one on the last (head) dim."""
     return t if t.stride(-1) == 1 else t.contiguous()
+
+
+_TICKETS: dict = {}
+
+
+def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
+    """A zeroed int32 buffer of >= n atomic tickets, cached per (device, stream).
+
+    A kernel that elects the last program of a group with an atomic ticket has
+    that program re-zero the ticket, so the buffer is zero again between launches
+    ordered on one stream (no memset launch per call); kernels share it because
+    they never overlap on one stream, and separate streams get separate buffers.
+    """
+    stream = torch.cuda.current_stream(device).stream_id if device.type == "cuda" else 0
+    key = (device.type, device.index, stream)
+    buf = _TICKETS.get(key)
+    if buf is None or buf.numel() < n:
+        buf = torch.zeros(max(n, 256), dtype=torch.int32, device=device)
+        _TICKETS[key] = buf
+    return buf
 
 
 def patch_interpreter_index() -> None:

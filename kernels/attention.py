@@ -7,8 +7,9 @@ Layers, top to bottom:
   of them, or one *split*); it walks the cache tiles, then the current-frame
   tiles, with an online base-2 softmax in fp32. A whole-range program writes
   ``out`` and the natural-log LSE; a split writes a normalized fp32 partial
-  output and a base-2 partial LSE.
-* ``_attn_merge_kernel`` combines the partials of the split rows by their LSE.
+  output and a base-2 partial LSE, and the last split of a query tile to
+  finish (an atomic ticket elects it) combines the partials by their LSE
+  (``_merge_partials``): no merge launch.
 * ``_attn_decode_kernel`` one query per head (the camera trunk's cached
   attention): elementwise scores over split KV ranges, merged as above.
 * ``_launch_attention`` / ``_launch_decode`` pick blocks / splits and launch them.
@@ -34,6 +35,7 @@ import triton.language as tl
 from ._common import interpreting as _interpreting
 from ._common import cdiv as _cdiv
 from ._common import unit_last_stride as _unit_last_stride
+from ._common import zeroed_tickets
 from ._launch import KernelLauncher
 
 LOG2E = 1.4426950408889634
@@ -136,9 +138,53 @@ def _attn_source(
     return acc, m_i, l_i
 
 
-@triton.jit(do_not_specialize=["Sq", "Sk", "L", "splits_main", "tiles_main", "tiles_tail", "merge_lo"])
+@triton.jit
+def _merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, r_valid,
+                    HEAD_DIM: tl.constexpr):
+    """Combine ``n_splits`` normalized fp32 partials of the rows ``offs_r`` by their base-2 LSE.
+
+    Row r of split s is OP[row0 + s * split_rows + r, :] (D floats), LP[...] its LSE
+    -> (out fp32 (R, D), lse natural log (R,)):
+    ``out = sum_s 2^(lse_s - lse) * out_s`` with ``lse = log2 sum_s 2^lse_s``.
+    Partials come from other SMs: read from L2 (.cg), never a stale L1.
+    """
+    offs_d = tl.arange(0, HEAD_DIM)
+    m = tl.full(offs_r.shape, float("-inf"), dtype=tl.float32)
+    l = tl.zeros(offs_r.shape, dtype=tl.float32)
+    acc = tl.zeros([offs_r.shape[0], HEAD_DIM], dtype=tl.float32)
+    for s in range(n_splits):
+        rows = row0 + s * split_rows + offs_r
+        lse_s = tl.load(LP + rows, mask=r_valid, other=float("-inf"), cache_modifier=".cg")
+        o_s = tl.load(OP + rows[:, None] * HEAD_DIM + offs_d[None, :], mask=r_valid[:, None], other=0.0,
+                      cache_modifier=".cg")
+        m_new = tl.maximum(m, lse_s)
+        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
+        alpha = tl.math.exp2(m - m_ref)
+        w = tl.math.exp2(lse_s - m_ref)
+        l = l * alpha + w
+        acc = acc * alpha[:, None] + w[:, None] * o_s
+        m = m_new
+    l_ref = tl.where(l == 0.0, 1.0, l)
+    out = acc * (1.0 / l_ref)[:, None]
+    lse = tl.where(l == 0.0, float("-inf"), (m + tl.math.log2(l_ref)) * 0.6931471805599453)
+    return out, lse
+
+
+@triton.jit
+def _last_to_finish(ticket_ptr, group_size):
+    """True in the program that completes its group; it re-zeroes the ticket for the next launch.
+    The caller's partial stores precede the acq_rel ticket, the winner's loads follow it."""
+    tl.debug_barrier()  # every thread's stores are issued before the release
+    last = tl.atomic_add(ticket_ptr, 1, sem="acq_rel", scope="gpu") == group_size - 1
+    if last:
+        tl.store(ticket_ptr, 0)
+    return last
+
+
+@triton.jit(do_not_specialize=["Sq", "Sk", "L", "splits_main", "tiles_main", "splits_tail", "tiles_tail",
+                               "merge_lo"])
 def _attn_fwd_kernel(
-    Q, K, V, KC, VC, O, LSE, OP, LP,
+    Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
     stride_qb, stride_qs, stride_qh,
     stride_kb, stride_ks, stride_kh,
     stride_vb, stride_vs, stride_vh,
@@ -147,7 +193,7 @@ def _attn_fwd_kernel(
     stride_ob, stride_os, stride_oh,
     stride_lb, stride_lh,
     H, BH, Sq, Sk, L, qk_scale,
-    splits_main, tiles_main, tiles_tail, merge_lo,
+    splits_main, tiles_main, splits_tail, tiles_tail, merge_lo,
     HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     HAS_CACHE: tl.constexpr, CAUSAL: tl.constexpr, SPLIT: tl.constexpr,
     PRECISION: tl.constexpr, UPCAST: tl.constexpr,
@@ -155,9 +201,10 @@ def _attn_fwd_kernel(
     """One (query tile, KV split) work item of one (batch, head).
 
     Q (B,Sq,H,D), K/V (B,Sk,H,D), KC/VC (B,H,L,D), all with unit last stride
-    -> O (B,Sq,H,D) in the output dtype, LSE (B,H,Sq) natural log, for rows < merge_lo;
-       OP (splits,B*H,Sq-merge_lo,D) fp32 normalized partials and LP (splits,B*H,Sq-merge_lo)
-       base-2 partial LSE for rows >= merge_lo (SPLIT only).
+    -> O (B,Sq,H,D) in the output dtype, LSE (B,H,Sq) natural log. Rows >= merge_lo
+       (SPLIT only) first go through OP (splits,B*H,Sq-merge_lo,D) fp32 normalized
+       partials and LP (splits,B*H,Sq-merge_lo) base-2 partial LSE; the last split of
+       each query tile (ticket TICKETS[b*h * m_tiles + m_tile]) merges them into O / LSE.
 
     The context's KV tiles are numbered cache first (cdiv(L, BLOCK_N) of them), then
     current frame. 1-D grids:
@@ -169,20 +216,22 @@ def _attn_fwd_kernel(
       is dispatched before the short ones (longest first balances the SMs).
     """
     pid = tl.program_id(0)
+    m_tiles = tl.cdiv(Sq, BLOCK_M)
     if SPLIT:
         pid_bh = pid % BH
         pid_item = pid // BH
-        n_main = (tl.cdiv(Sq, BLOCK_M) - 1) * splits_main
+        n_main = (m_tiles - 1) * splits_main
         if pid_item < n_main:
             m_tile = pid_item // splits_main
             t_lo = (pid_item % splits_main) * tiles_main
             t_len = tiles_main
+            n_splits = splits_main
         else:
-            m_tile = tl.cdiv(Sq, BLOCK_M) - 1
+            m_tile = m_tiles - 1
             t_lo = (pid_item - n_main) * tiles_tail
             t_len = tiles_tail
+            n_splits = splits_tail
     else:
-        m_tiles = tl.cdiv(Sq, BLOCK_M)
         m_tile = pid % m_tiles
         pid_bh = pid // m_tiles
         t_lo = 0
@@ -236,74 +285,25 @@ def _attn_fwd_kernel(
 
     o_ptrs = O + off_b * stride_ob + off_h * stride_oh + offs_m[:, None] * stride_os + offs_d[None, :]
     l_ptrs = LSE + off_b * stride_lb + off_h * stride_lh + offs_m
-    if SPLIT:
-        if start_m >= merge_lo:
-            rows = Sq - merge_lo
-            row_off = (t_lo // t_len * BH + pid_bh).to(tl.int64) * rows
-            offs_r = offs_m - merge_lo
-            tl.store(OP + (row_off + offs_r[:, None]) * HEAD_DIM + offs_d[None, :], out, mask=m_valid[:, None])
-            tl.store(LP + row_off + offs_r, lse2, mask=m_valid)
-        else:
+    if SPLIT and start_m >= merge_lo:
+        rows = Sq - merge_lo
+        row0 = pid_bh.to(tl.int64) * rows
+        offs_r = offs_m - merge_lo
+        part = row0 + (t_lo // t_len) * BH * rows + offs_r
+        tl.store(OP + part[:, None] * HEAD_DIM + offs_d[None, :], out, mask=m_valid[:, None])
+        tl.store(LP + part, lse2, mask=m_valid)
+        if _last_to_finish(TICKETS + pid_bh * m_tiles + m_tile, n_splits):
+            out, lse = _merge_partials(OP, LP, row0, BH * rows, n_splits, offs_r, m_valid, HEAD_DIM)
             tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=m_valid[:, None])
-            tl.store(l_ptrs, lse2 * 0.6931471805599453, mask=m_valid)
+            tl.store(l_ptrs, lse, mask=m_valid)
     else:
         tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=m_valid[:, None])
         tl.store(l_ptrs, lse2 * 0.6931471805599453, mask=m_valid)
 
 
-@triton.jit(do_not_specialize=["Sq", "merge_lo", "tail_lo", "splits_main", "splits_tail"])
-def _attn_merge_kernel(
-    OP, LP, O, LSE,
-    stride_ob, stride_os, stride_oh,
-    stride_lb, stride_lh,
-    H, BH, Sq, merge_lo, tail_lo, splits_main, splits_tail,
-    HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr,
-):
-    """1-D grid of cdiv(Sq - merge_lo, BLOCK_M) * B*H: combine the partials of rows >= merge_lo.
-
-    OP (splits,B*H,R,D) fp32 normalized partials, LP (splits,B*H,R) base-2 LSE, with
-    R = Sq - merge_lo; a row has ``splits_tail`` partials if it is >= tail_lo, else
-    ``splits_main`` -> O (B,Sq,H,D) out dtype, LSE (B,H,Sq) natural log:
-    ``out = sum_s 2^(lse_s - lse) * out_s`` with ``lse = log2 sum_s 2^lse_s``.
-    """
-    rows = Sq - merge_lo
-    r_tiles = tl.cdiv(rows, BLOCK_M)
-    pid_bh = tl.program_id(0) // r_tiles
-    off_b = (pid_bh // H).to(tl.int64)
-    off_h = (pid_bh % H).to(tl.int64)
-    offs_r = (tl.program_id(0) % r_tiles) * BLOCK_M + tl.arange(0, BLOCK_M)
-    offs_m = merge_lo + offs_r
-    offs_d = tl.arange(0, HEAD_DIM)
-    r_valid = offs_r < rows
-    n_splits = tl.where(offs_m >= tail_lo, splits_tail, splits_main)
-
-    m = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
-    l = tl.zeros([BLOCK_M], dtype=tl.float32)
-    acc = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
-    for s in range(tl.maximum(splits_main, splits_tail)):
-        valid = r_valid & (s < n_splits)
-        row_off = (s * BH + pid_bh).to(tl.int64) * rows
-        lse_s = tl.load(LP + row_off + offs_r, mask=valid, other=float("-inf"))
-        o_s = tl.load(OP + (row_off + offs_r[:, None]) * HEAD_DIM + offs_d[None, :], mask=valid[:, None], other=0.0)
-        m_new = tl.maximum(m, lse_s)
-        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
-        alpha = tl.math.exp2(m - m_ref)
-        w = tl.math.exp2(lse_s - m_ref)
-        l = l * alpha + w
-        acc = acc * alpha[:, None] + w[:, None] * o_s
-        m = m_new
-
-    l_ref = tl.where(l == 0.0, 1.0, l)
-    out = acc * (1.0 / l_ref)[:, None]
-    lse = tl.where(l == 0.0, float("-inf"), (m + tl.math.log2(l_ref)) * 0.6931471805599453)
-    o_ptrs = O + off_b * stride_ob + off_h * stride_oh + offs_m[:, None] * stride_os + offs_d[None, :]
-    tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=r_valid[:, None])
-    tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_m, lse, mask=r_valid)
-
-
 @triton.jit(do_not_specialize=["L", "tiles_per_split"])  # both move every frame: no mid-stream recompiles
 def _attn_decode_kernel(
-    Q, K, V, KC, VC, O, LSE, OP, LP,
+    Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
     stride_qb, stride_qh,
     stride_kb, stride_ks, stride_kh,
     stride_vb, stride_vs, stride_vh,
@@ -316,8 +316,9 @@ def _attn_decode_kernel(
 ):
     """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
 
-    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1) when not SPLIT; else OP (splits,B*H,1,D)
-    normalized fp32 partials and LP (splits,B*H,1) base-2 LSE for ``_attn_merge_kernel``.
+    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1). When SPLIT, through OP (splits,B*H,D)
+    normalized fp32 partials and LP (splits,B*H) base-2 LSE, merged by the last split
+    of the head to finish (ticket TICKETS[b*h]).
     A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
     so scores and the weighted sum are elementwise products reduced over D and keys.
     """
@@ -357,13 +358,23 @@ def _attn_decode_kernel(
         m_i = m_new
 
     out = acc / l_i
+    o_ptr = O + off_b * stride_ob + off_h * stride_oh
+    l_ptr = LSE + off_b * stride_lb + off_h * stride_lh
     if SPLIT:
         row = split.to(tl.int64) * BH + pid_bh
         tl.store(OP + row * HEAD_DIM + offs_d, out)
         tl.store(LP + row, m_i + tl.math.log2(l_i))
+        if _last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
+            offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
+            first = offs_r < 1
+            merged, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH, tl.num_programs(1), offs_r, first,
+                                          HEAD_DIM)
+            tl.store(o_ptr + offs_r[:, None] * 0 + offs_d[None, :], merged.to(O.dtype.element_ty),
+                     mask=first[:, None])
+            tl.store(l_ptr + offs_r * 0, lse, mask=first)
     else:
-        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_d, out.to(O.dtype.element_ty))
-        tl.store(LSE + off_b * stride_lb + off_h * stride_lh, (m_i + tl.math.log2(l_i)) * 0.6931471805599453)
+        tl.store(o_ptr + offs_d, out.to(O.dtype.element_ty))
+        tl.store(l_ptr, (m_i + tl.math.log2(l_i)) * 0.6931471805599453)
 
 
 # --------------------------------------------------------------------------- heuristics
@@ -404,7 +415,6 @@ _CONFIGS_FP32 = {
 # cover multi-tile loops, partial tiles and splits on short sequences.
 _CONFIG_INTERPRET = (16, 16, 4, 1)
 
-_MERGE_BLOCK_M = 32
 # single-query (decode) kernel: key tile per head dim, and enough splits to fill the card
 _DECODE_BLOCK_N = {16: 64, 32: 64, 64: 64, 128: 32}
 _DECODE_PROGRAMS_PER_SM = 4
@@ -413,7 +423,8 @@ _SPLIT_CANDIDATES = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
 _MIN_TILES_PER_SPLIT = 2
 # Cost model (H100-class): fp32-accumulated tile throughput per SM by input width,
 # per-item fixed cost (Q load, pipeline fill, epilogue) in tiles, bandwidth for the
-# fp32 partials (written once, read once), and the merge launch.
+# fp32 partials (written once, read once), and the fixed cost of a merge (tuned when it
+# was a launch of its own; now the last split's ticket and reads, still on its critical path).
 _TILE_FLOPS_PER_S_PER_SM = {16: 3.0e12, 32: 0.35e12}
 _ITEM_OVERHEAD_TILES = 2
 _PARTIAL_BYTES_PER_S = 2.5e12
@@ -547,9 +558,8 @@ def attention_plan(
     return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
 
 
-_launch_fwd = KernelLauncher(_attn_fwd_kernel, num_tensors=9)
-_launch_merge = KernelLauncher(_attn_merge_kernel, num_tensors=4)
-_launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=9)
+_launch_fwd = KernelLauncher(_attn_fwd_kernel, num_tensors=10)
+_launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
 
 
 def _on_device(device: torch.device):
@@ -571,23 +581,6 @@ def _new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, devic
     """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
     return (torch.empty((splits, batch_heads, rows, head_dim), dtype=torch.float32, device=device),
             torch.empty((splits, batch_heads, rows), dtype=torch.float32, device=device))
-
-
-def _merge_partials(o_part, l_part, out, lse, merge_lo, tail_lo, splits_main, splits_tail):
-    """Combine the partials of rows >= merge_lo (``splits_tail`` of them for rows >= tail_lo) into out / lse."""
-    B, Sq, H, D = out.shape
-    mb = 16 if _interpreting() else _MERGE_BLOCK_M
-    _launch_merge(
-        (_cdiv(Sq - merge_lo, mb) * B * H,),
-        (
-            o_part, l_part, out, lse,
-            *out.stride()[:3],
-            *lse.stride()[:2],
-            H, B * H, Sq, merge_lo, tail_lo, splits_main, splits_tail,
-        ),
-        (D, mb),  # HEAD_DIM, BLOCK_M
-        num_warps=4, num_stages=2,
-    )
 
 
 def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
@@ -613,11 +606,12 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
     split = splits > 1
     o_part, l_part = _new_partials(splits, BH, 1, D, q.device) if split else (out, lse)  # else: not written
+    tickets = zeroed_tickets(q.device, BH) if split else lse
     with _on_device(q.device):
         _launch_decode_kernel(
             (BH, splits),
             (
-                q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets,
                 q.stride(0), q.stride(2),
                 *k.stride()[:3],
                 *v.stride()[:3],
@@ -629,8 +623,6 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
             (D, bn, has_cache, split),  # HEAD_DIM, BLOCK_N, HAS_CACHE, SPLIT
             num_warps=4, num_stages=2,
         )
-        if split:
-            _merge_partials(o_part, l_part, out, lse, 0, 0, splits, splits)
     return out, lse
 
 
@@ -646,16 +638,16 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
         B, Sq, H, D, Sk, L, q.dtype, q.device, **overrides)
     m_tiles = _cdiv(Sq, bm)
     split = s_main > 1 or s_tail > 1
-    tail_lo = (m_tiles - 1) * bm
-    merge_lo = 0 if s_main > 1 else tail_lo if split else Sq  # rows >= merge_lo are merged
+    merge_lo = 0 if s_main > 1 else (m_tiles - 1) * bm if split else Sq  # rows >= merge_lo are merged
 
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if split:
         o_part, l_part = _new_partials(max(s_main, s_tail), BH, Sq - merge_lo, D, q.device)
+        tickets = zeroed_tickets(q.device, BH * m_tiles)
         grid = (BH * ((m_tiles - 1) * s_main + s_tail),)
     else:
-        o_part, l_part = out, lse  # not written
+        o_part, l_part, tickets = out, lse, lse  # not written
         grid = (m_tiles * BH,)
 
     interp = _interpreting()
@@ -663,7 +655,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
         _launch_fwd(
             grid,
             (
-                q, k, v, k_cache, v_cache, out, lse, o_part, l_part,
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets,
                 *q.stride()[:3],
                 *k.stride()[:3],
                 *v.stride()[:3],
@@ -671,7 +663,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
                 *out.stride()[:3],
                 *lse.stride()[:2],
                 H, BH, Sq, Sk, L, qk_scale,
-                s_main, per_main, per_tail, merge_lo,
+                s_main, per_main, s_tail, per_tail, merge_lo,
             ),
             (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST
                 D, bm, bn, has_cache, bool(causal), split,
@@ -680,8 +672,6 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
             ),
             num_warps=nw, num_stages=ns,
         )
-        if split:
-            _merge_partials(o_part, l_part, out, lse, merge_lo, tail_lo, s_main, s_tail)
     return out, lse
 
 

@@ -45,7 +45,7 @@ import triton.language as tl
 
 from ._common import cdiv as _cdiv
 from ._common import next_power_of_2 as _next_power_of_2
-from ._common import interpreting, unit_last_stride
+from ._common import interpreting, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
@@ -229,25 +229,6 @@ def _regulate_kernel(
 
 # ---------------------------------------------------------------- launcher
 
-_TICKETS: dict = {}
-
-
-def _tickets(device: torch.device, n: int) -> torch.Tensor:
-    """A zeroed int32 buffer of >= n tickets, cached per (device, stream).
-
-    The tail program of every head re-zeroes its ticket, so the buffer stays
-    zero between launches that are ordered on one stream; separate streams get
-    separate buffers so concurrent launches never share tickets.
-    """
-    stream = torch.cuda.current_stream(device).stream_id if device.type == "cuda" else 0
-    key = (device.type, device.index, stream)
-    buf = _TICKETS.get(key)
-    if buf is None or buf.numel() < n:
-        buf = torch.zeros(max(n, 256), dtype=torch.int32, device=device)
-        _TICKETS[key] = buf
-    return buf
-
-
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
             block_n=None, block_m=None, num_warps=None, tail_block=None, max_candidates=None):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
@@ -279,7 +260,7 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
         (B * H, blocks),
         (
             q, k, v if regulate else dummy, lse, query_index, sal if sal is not None else dummy, cand,
-            _tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
+            zeroed_tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
             Sk, query_index.numel(), H, topk, start,
             *q.stride()[:3],

@@ -213,10 +213,12 @@ def test_split_invariance():
     # The merge must reproduce the single-pass result up to fp32 rounding.
     q, k, v, kc, vc = _make(1, 33, 27, 90, 2, 64, torch.float32, seed=5)
     base_out, base_lse = attention_with_lse(q, k, v, kc, vc, softmax_scale=0.125, num_splits=1)
-    for splits in (2, 7, (1, 3), (4, 2)):
+    for splits in (2, 7, (1, 3), (4, 2), (2, 1)):
         out, lse = attention_with_lse(q, k, v, kc, vc, softmax_scale=0.125, num_splits=splits)
         torch.testing.assert_close(out, base_out, atol=2e-6, rtol=2e-6)
         torch.testing.assert_close(lse, base_lse, atol=2e-6, rtol=2e-6)
+    # the last split of every query tile merges and re-zeroes its ticket: none left over
+    assert int(kattn.zeroed_tickets(q.device, 1).count_nonzero()) == 0
 
 
 @pytest.mark.parametrize("num_splits", [1, 3, (1, 4)])

@@ -253,8 +253,7 @@ def test_regulate_relaunch_reuses_tickets():
         S, topk = 5 + 4 * 7, 5
         q, k, v, lse = make_inputs(B, S, H, 16, torch.float32, topk=topk, seed=seed)
         check_regulate(q, k, v, lse, grid_index(4, 7), topk, 0, topk, 0.25)
-    for buf in kr._TICKETS.values():
-        assert int(buf.count_nonzero()) == 0
+    assert int(kr.zeroed_tickets(torch.device(DEVICE), 1).count_nonzero()) == 0
 
 
 def test_regulate_zero_topk_writes_nothing():
