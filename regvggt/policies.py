@@ -167,8 +167,7 @@ def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> tor
 
 def _attention(q, k, v, arena: KVArena, return_lse: bool):
     """Kernel-API attention of the frame over [arena ; frame] -> (out, lse or None)."""
-    cache = {} if len(arena) == 0 else {"k_cache": arena.k, "v_cache": arena.v}
-    res = regvggt.flash_attn_with_saliency(q, k, v, return_lse=return_lse, **cache)
+    res = regvggt.flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v, return_lse=return_lse)
     return (res.out, res.lse) if return_lse else (res, None)
 
 

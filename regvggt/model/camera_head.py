@@ -63,8 +63,7 @@ class CameraHead(nn.Module):
             b, _, h, d = k.shape
             cache[block] = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=64)
         arena = cache[block]
-        memory = {"k_cache": arena.k, "v_cache": arena.v} if len(arena) else {}
-        out = flash_attn_with_saliency(q, k, v, **memory)
+        out = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v)  # an empty arena: L = 0
         arena.append(k, v)
         return out
 
