@@ -34,8 +34,8 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
-SWEEP = [dict(block_n=bn, num_warps=w, max_candidates=c)
-         for bn in (32, 64, 128) for w in (4, 8) for c in (None, 0)]
+SWEEP = [dict(block_n=bn, block_m=bm, num_warps=w, max_candidates=c)
+         for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8) for c in (None, 0)]
 
 
 def query_grid(h, w, stride=2, offset=5, device="cuda"):
@@ -136,10 +136,13 @@ def main() -> int:
                                                            softmax_scale=scale))))
     if not args.no_sweep:
         for cfg in SWEEP:
-            name = "triton_fused_bn{block_n}_w{num_warps}".format(**cfg)
+            name = "triton_fused_bn{block_n}_bm{block_m}_w{num_warps}".format(**cfg)
             name += "_1lvl" if cfg["max_candidates"] == 0 else ""
-            rows.append((name, bench(lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
-                                                                 softmax_scale=scale, _config=cfg))))
+            run = lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
+                                              softmax_scale=scale, _config=cfg)
+            if not torch.equal(run(), chosen):
+                print(f"{name}: indices differ from the default config's")
+            rows.append((name, bench(run)))
     rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
     rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
                                                                      start, scale))))

@@ -9,7 +9,7 @@
 # they are written to a scratch folder and packed into $OUT/suite.tar.gz.
 #   bash benchmarks/gpu_suite.sh
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh
-#   SWEEP=1 also times alternative launch settings; STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
+#   SWEEP=1 also times alternative launch settings (SWEEP=regulate: kernel 2's only); STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 bash benchmarks/gpu_suite.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -22,7 +22,7 @@ step() { echo "== $1 ($(( $(date +%s) - t0 )) s)"; }
 bench() {
   local sweep_attn sweep_reg
   sweep_attn=$([ "${SWEEP:-0}" = 1 ] && echo --sweep)
-  sweep_reg=$([ "${SWEEP:-0}" = 1 ] || echo --no-sweep)
+  sweep_reg=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
   python benchmarks/bench_attention.py $sweep_attn --csv "$OUT/attention.csv" 2>&1 | tee "$OUT/bench_attention.txt"
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
 }

@@ -1,7 +1,8 @@
 """Shared by the Triton kernels: interpreter detection and compatibility, input layout,
 the ticket counters of the kernels whose last program per group finishes the work.
 
-CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``). The Triton 3.6 interpreter turns a computed scalar into a loop bound with
+CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``). The Triton 3.6
+interpreter turns a computed scalar into a loop bound with
 ``int(array)``, but its scalars are 1-element 1-D arrays, which NumPy >= 2.4
 refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
 ``.item()`` restores it; a no-op where NumPy still accepts the conversion.

@@ -382,20 +382,20 @@ def _attn_decode_kernel(
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim for 16-bit inputs on Hopper.
 # D <= 64: one warpgroup per 128-row tile, < 256 registers and 64 KiB of shared
 # memory, so two CTAs share an SM and one's softmax overlaps the other's wgmma.
-# D = 128: two warpgroups keep the (128, 128) fp32 accumulator in registers; 128-key
-# tiles halve the per-tile softmax/barrier overhead (160 KiB, one CTA per SM).
+# D = 128: two warpgroups share the (128, 128) fp32 accumulator; 64-key tiles with a
+# 3-deep pipeline measured 4% faster than 128-key tiles at B=4 8192^2 (H100 run 5).
 _CONFIGS_16BIT = {
     16: (128, 64, 4, 3),
     32: (128, 64, 4, 3),
     64: (128, 64, 4, 3),
-    128: (128, 128, 8, 2),
+    128: (128, 64, 8, 3),
 }
-# Short query / long memory (a regulated layer late in a stream, 1041 x 12072): with
-# 128-row tiles 16 heads give 144 programs, about one wave, so 64-row tiles (twice the
-# programs, several CTAs per SM) plus KV splits of the last tile fill the card better
-# (H200 sweep: 166 vs 235 us at 1041 x 12072).
-_CONFIG_LONG_CONTEXT = (64, 64, 4, 3)
-_LONG_CONTEXT = 4  # context >= this many times the queries
+# Short grids (a StreamVGGT frame: 1041 queries x 16 heads): 128-row tiles give 144
+# programs, about one wave, so 64-row tiles (twice the programs, several CTAs per SM)
+# plus KV splits of the last tile fill the card better, at any context length
+# (H100 run 5, GPU time: 17.9 vs 22.2 us at 1041^2, 32.4 vs 40.3 us at 1041 x 2082;
+# H200 run 1: 166 vs 235 us at 1041 x 12072).
+_CONFIG_SHORT_GRID = (64, 64, 4, 3)
 
 
 def _short_grid(programs: int, device: torch.device) -> bool:
@@ -536,9 +536,8 @@ def attention_plan(
         bm, bn, nw, ns = _CONFIGS_FP32[headdim]
     else:
         bm, bn, nw, ns = _CONFIGS_16BIT[headdim]
-        if headdim <= 64 and _short_grid(_cdiv(seqlen_q, bm) * batch * nheads, device) \
-                and cache_len + seqlen_k >= _LONG_CONTEXT * seqlen_q:
-            bm, bn, nw, ns = _CONFIG_LONG_CONTEXT
+        if headdim <= 64 and _short_grid(_cdiv(seqlen_q, bm) * batch * nheads, device):
+            bm, bn, nw, ns = _CONFIG_SHORT_GRID
     bm, bn = block_m or bm, block_n or bn
     nw, ns = num_warps or nw, num_stages or ns
 

@@ -52,6 +52,7 @@ _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
 _MAX_CANDIDATES = 256  # two-level selection: candidates per head ranked in one compare tile
 _GATHER_BLOCK = 32
+_MAX_UNROLLED_Q_TILES = 8
 
 
 @triton.jit
@@ -88,6 +89,27 @@ def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base
 
 
 @triton.jit
+def _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale,
+                 D: tl.constexpr, BLOCK_M: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
+    """Per key j of kt (BLOCK_N, D): sum_i exp2(q_i.k_j * qk_scale - lse_i * log2e) over the
+    sampled queries i in [m0, m0 + BLOCK_M)."""
+    offs_m = m0 + tl.arange(0, BLOCK_M)
+    mask_m = offs_m < Nq
+    offs_d = tl.arange(0, D)
+    rows = tl.load(qidx_ptr + offs_m, mask=mask_m, other=0)
+    qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
+    # padded query rows get lse = +inf, hence exp2(-inf) = 0
+    lse2 = tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
+    if UPCAST:
+        s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
+    elif IEEE:
+        s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
+    else:
+        s = tl.dot(qt, tl.trans(kt))
+    return tl.sum(tl.exp2(s * qk_scale - lse2[:, None]), axis=0)
+
+
+@triton.jit
 def _rank_desc(keys_row, keys_col):
     """rank[i] = number of keys_col larger than keys_row[i] (unique keys: a permutation)."""
     return tl.sum((keys_col[None, :] > keys_row[:, None]).to(tl.int32), axis=1)
@@ -107,6 +129,7 @@ def _regulate_kernel(
     D: tl.constexpr,
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
+    Q_TILES: tl.constexpr,  # cdiv(Nq, BLOCK_M) when few enough to unroll, else 0 (a loop)
     IEEE: tl.constexpr,
     UPCAST: tl.constexpr,  # the interpreter multiplies bf16 as raw uint16: do it in fp32 (exact products)
     REGULATE: tl.constexpr,
@@ -131,21 +154,16 @@ def _regulate_kernel(
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
     acc = tl.zeros([BLOCK_N], dtype=tl.float32)
-    for m0 in range(0, Nq, BLOCK_M):
-        offs_m = m0 + tl.arange(0, BLOCK_M)
-        mask_m = offs_m < Nq
-        rows = tl.load(qidx_ptr + offs_m, mask=mask_m, other=0)
-        qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
-        # padded query rows get lse = +inf, hence exp2(-inf) = 0
-        lse2 = tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
-        if UPCAST:
-            s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
-        elif IEEE:
-            s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
-        else:
-            s = tl.dot(qt, tl.trans(kt))
-        p = tl.exp2(s * qk_scale - lse2[:, None])
-        acc += tl.sum(p, axis=0)
+    if Q_TILES > 0:
+        # unrolled: every tile's index -> row gather chain is independent, so the
+        # loads of all tiles are in flight together instead of one chain per tile
+        for t in tl.static_range(Q_TILES):
+            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, t * BLOCK_M, Nq, kt, qk_scale,
+                                D, BLOCK_M, IEEE, UPCAST)
+    else:
+        for m0 in range(0, Nq, BLOCK_M):
+            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale,
+                                D, BLOCK_M, IEEE, UPCAST)
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
     if TWO_LEVEL:
         # this block's local top-k become candidates; padding keys get distinct negative
@@ -248,6 +266,7 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
     blocks = _cdiv(Sk, block_n)
+    q_tiles = _cdiv(query_index.numel(), block_m)
     cand_pad = _next_power_of_2(blocks * topk)
     two_level = regulate and topk <= block_n and cand_pad <= (
         _MAX_CANDIDATES if max_candidates is None else max_candidates)
@@ -271,9 +290,10 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TWO_LEVEL, CAND_PAD, TOPK_PAD, TAIL_BLOCK, SINGLE_TAIL,
-            # GATHER_BLOCK
-            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate,
+        (  # D, BLOCK_M, BLOCK_N, Q_TILES, IEEE, UPCAST, REGULATE, TWO_LEVEL, CAND_PAD, TOPK_PAD, TAIL_BLOCK,
+            # SINGLE_TAIL, GATHER_BLOCK
+            D, block_m, block_n, q_tiles if q_tiles <= _MAX_UNROLLED_Q_TILES else 0,
+            fp32, interp and q.dtype == torch.bfloat16, regulate,
             two_level, max(cand_pad, 16), max(16, _next_power_of_2(topk)), tail, Sk <= tail, _GATHER_BLOCK,
         ),
         num_warps=num_warps, num_stages=3,

@@ -206,6 +206,13 @@ def test_regulate_large_tails(topk, config):
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
 
 
+@pytest.mark.parametrize("block_m", [16, 32])  # 10 query tiles: a loop; 5: unrolled
+def test_regulate_many_query_tiles(block_m):
+    B, S, H, D, topk = 1, 150, 2, 16, 6
+    q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=block_m)
+    check_regulate(q, k, v, lse, torch.arange(S, device=DEVICE), topk, 0, topk, D**-0.5, {"block_m": block_m})
+
+
 @pytest.mark.parametrize("block_n", [16, 32, 64])
 def test_regulate_two_level_candidates_from_one_block(block_n):
     """All of the top-k sit in one block (here the last, partial one): the local
