@@ -50,7 +50,9 @@ from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
-_MAX_CANDIDATES = 256  # two-level selection: candidates per head ranked in one compare tile
+# two-level selection: candidates per head ranked in one compare tile; a 256^2 tile cost
+# more than the max-reductions it replaces (H100 run 5: 24.2 vs 18.9 us), 128^2 less
+_MAX_CANDIDATES = 128
 _GATHER_BLOCK = 32
 _MAX_UNROLLED_Q_TILES = 8
 
@@ -257,12 +259,14 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
     # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
     # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
     fp32 = q.dtype == torch.float32
+    # 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041) with 8 warps were
+    # the fastest of the H100 run-5 sweep (16.2 us GPU time at the StreamVGGT layer)
     if block_n is None:
-        block_n = 16 if interp else 32 if fp32 else 64
+        block_n = 16 if interp else 32
     if block_m is None:
         block_m = 16 if interp or fp32 else 64
     if num_warps is None:
-        num_warps = 4
+        num_warps = 4 if interp or fp32 else 8
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
     blocks = _cdiv(Sk, block_n)
