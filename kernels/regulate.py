@@ -159,8 +159,8 @@ def _regulate_kernel(
     if Q_TILES > 0:
         # unrolled: every tile's index -> row gather chain is independent, so the
         # loads of all tiles are in flight together instead of one chain per tile
-        for t in tl.static_range(Q_TILES):
-            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, t * BLOCK_M, Nq, kt, qk_scale,
+        for tile in tl.static_range(Q_TILES):
+            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, tile * BLOCK_M, Nq, kt, qk_scale,
                                 D, BLOCK_M, IEEE, UPCAST)
     else:
         for m0 in range(0, Nq, BLOCK_M):
