@@ -7,8 +7,7 @@ between calls; host launch cost shows when it exceeds the GPU work) and CUDA-gra
 replays (``do_bench_cudagraph``: the GPU work alone, which the "<= 15% of attention"
 target is about):
 
-* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
-                         ``_1lvl`` rows: one-level selection, the tail alone ranks all keys)
+* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep)
 * triton_saliency     -- the saliency pass alone, for context
 * eager_reference     -- regulate_reference on the GPU (materializes the scores)
 * cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
@@ -34,8 +33,7 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
-SWEEP = [dict(block_n=bn, block_m=bm, num_warps=w, max_candidates=c)
-         for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8) for c in (None, 0)]
+SWEEP = [dict(block_n=bn, block_m=bm, num_warps=w) for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8)]
 
 
 def query_grid(h, w, stride=2, offset=5, device="cuda"):
@@ -137,7 +135,6 @@ def main() -> int:
     if not args.no_sweep:
         for cfg in SWEEP:
             name = "triton_fused_bn{block_n}_bm{block_m}_w{num_warps}".format(**cfg)
-            name += "_1lvl" if cfg["max_candidates"] == 0 else ""
             run = lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
                                               softmax_scale=scale, _config=cfg)
             if not torch.equal(run(), chosen):

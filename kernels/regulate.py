@@ -18,23 +18,14 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
    for the next launch (no memset launch per call).
 3. Top-k: saliency is >= 0, so its fp32 bit pattern orders like its value;
    packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
-   key unique and makes "larger key" mean "larger value, then lower index" -
-   exactly ``topk_reference``'s tie rule. Selection is two-level, so that no
-   chain of dependent reductions sits on the tail's critical path:
+   key unique and makes "max key" mean "largest value, then lowest index" -
+   exactly ``topk_reference``'s tie rule - with a single ``tl.max`` per pick
+   (topk picks over ``next_pow2(Sk)`` keys held in registers). A cumsum over the
+   picked flags ranks them by token index, so rows land in ascending order,
+   and the chosen K/V rows are copied straight into the arena.
 
-   * each program ranks its own BLOCK_N keys pairwise (a BLOCK_N^2 compare
-     tile, one reduction) and writes its local top-k as candidates: every
-     global pick is in its block's local top-k;
-   * the tail ranks the ``blocks * topk`` candidates pairwise the same way,
-     writes the winners' indices, re-ranks those (<= 64) by index so rows land
-     in ascending token order, and copies the chosen K/V rows into the arena.
-
-Problems whose candidates outgrow one compare tile (topk > BLOCK_N, or more
-than ``_MAX_CANDIDATES``) keep the same launch with slower tails: the
-saliency row goes to a float32 scratch and the tail selects with topk
-max-reductions over keys held in registers (Sk <= 4096), or by streaming the
-row from L2 for every pick, ranks with a cumsum and gathers through the
-index output.
+Sk > 4096 (the register budget of the tail) keeps the same launch but selects
+by streaming the scratch row from L2 for every pick.
 """
 
 from __future__ import annotations
@@ -50,11 +41,7 @@ from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
-# two-level selection: candidates per head ranked in one compare tile; a 256^2 tile cost
-# more than the max-reductions it replaces (H100 run 5: 24.2 vs 18.9 us), 128^2 less
-_MAX_CANDIDATES = 128
 _GATHER_BLOCK = 32
-_MAX_UNROLLED_Q_TILES = 8
 
 
 @triton.jit
@@ -111,15 +98,9 @@ def _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale,
     return tl.sum(tl.exp2(s * qk_scale - lse2[:, None]), axis=0)
 
 
-@triton.jit
-def _rank_desc(keys_row, keys_col):
-    """rank[i] = number of keys_col larger than keys_row[i] (unique keys: a permutation)."""
-    return tl.sum((keys_col[None, :] > keys_row[:, None]).to(tl.int32), axis=1)
-
-
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
 def _regulate_kernel(
-    q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, cand_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
+    q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
     Sk, Nq, H, topk, start,
     sq_b, sq_s, sq_h,
     sk_b, sk_s, sk_h,
@@ -131,13 +112,9 @@ def _regulate_kernel(
     D: tl.constexpr,
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
-    Q_TILES: tl.constexpr,  # cdiv(Nq, BLOCK_M) when few enough to unroll, else 0 (a loop)
     IEEE: tl.constexpr,
     UPCAST: tl.constexpr,  # the interpreter multiplies bf16 as raw uint16: do it in fp32 (exact products)
     REGULATE: tl.constexpr,
-    TWO_LEVEL: tl.constexpr,
-    CAND_PAD: tl.constexpr,
-    TOPK_PAD: tl.constexpr,
     TAIL_BLOCK: tl.constexpr,
     SINGLE_TAIL: tl.constexpr,
     GATHER_BLOCK: tl.constexpr,
@@ -156,26 +133,10 @@ def _regulate_kernel(
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
     acc = tl.zeros([BLOCK_N], dtype=tl.float32)
-    if Q_TILES > 0:
-        # unrolled: every tile's index -> row gather chain is independent, so the
-        # loads of all tiles are in flight together instead of one chain per tile
-        for tile in tl.static_range(Q_TILES):
-            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, tile * BLOCK_M, Nq, kt, qk_scale,
-                                D, BLOCK_M, IEEE, UPCAST)
-    else:
-        for m0 in range(0, Nq, BLOCK_M):
-            acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale,
-                                D, BLOCK_M, IEEE, UPCAST)
+    for m0 in range(0, Nq, BLOCK_M):
+        acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale, D, BLOCK_M, IEEE, UPCAST)
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
-    if TWO_LEVEL:
-        # this block's local top-k become candidates; padding keys get distinct negative
-        # keys, so the local ranks are a permutation and all topk slots are written
-        keys = tl.where(mask_n, _pack_keys(acc, offs_n, mask_n), -1 - offs_n.to(tl.int64))
-        local_rank = _rank_desc(keys, keys)
-        cand_row = cand_ptr + pid_bh.to(tl.int64) * (tl.num_programs(1) * topk)
-        tl.store(cand_row + pid_n * topk + local_rank, keys, mask=local_rank < topk)
-    else:
-        tl.store(sal_row + offs_n, acc, mask=mask_n)
+    tl.store(sal_row + offs_n, acc, mask=mask_n)
 
     if REGULATE:
         # ---- phase 2: the last program of this head picks and gathers ----
@@ -186,28 +147,10 @@ def _regulate_kernel(
             v_base = v_ptr + b * sv_b + h * sv_h
             ak_base = ak_ptr + b * sak_b + h * sak_h
             av_base = av_ptr + b * sav_b + h * sav_h
-            if TWO_LEVEL:
-                # global rank of every candidate; valid keys are unique and outrank the
-                # negative padding, and there are >= topk of them
-                n_cand = tl.num_programs(1) * topk
-                offs_c = tl.arange(0, CAND_PAD)
-                # .cg: the candidates were written by other SMs; read them from L2, not a stale L1
-                cand = tl.load(cand_row + offs_c, mask=offs_c < n_cand, other=-1, cache_modifier=".cg")
-                rank = _rank_desc(cand, cand)
-                tl.store(idx_row + rank, _unpack_index(cand).to(tl.int64), mask=rank < topk)
-                tl.debug_barrier()
-                # the picks, re-ranked by token index: ascending rows in the arena
-                slot = tl.arange(0, TOPK_PAD)
-                valid = slot < topk
-                chosen = tl.load(idx_row + slot, mask=valid, other=2147483647, cache_modifier=".cg").to(tl.int32)
-                order = tl.sum((chosen[None, :] < chosen[:, None]).to(tl.int32), axis=1)
-                tl.debug_barrier()  # every thread has read the picks before they are overwritten
-                tl.store(idx_row + order, chosen.to(tl.int64), mask=valid)
-                _copy_rows(k_base, sk_s, ak_base, sak_c, chosen, start + order, valid, D)
-                _copy_rows(v_base, sv_s, av_base, sav_c, chosen, start + order, valid, D)
-            elif SINGLE_TAIL:
+            if SINGLE_TAIL:
                 offs = tl.arange(0, TAIL_BLOCK)
                 msk = offs < Sk
+                # .cg: the row was written by other SMs; read it from L2, not a stale L1
                 sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
                 keys = _pack_keys(sal, offs, msk)
                 for t in range(topk):
@@ -250,7 +193,7 @@ def _regulate_kernel(
 # ---------------------------------------------------------------- launcher
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
-            block_n=None, block_m=None, num_warps=None, tail_block=None, max_candidates=None):
+            block_n=None, block_m=None, num_warps=None, tail_block=None):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
     Sk = k.shape[1]
@@ -269,20 +212,13 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
         num_warps = 4 if interp or fp32 else 8
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
-    blocks = _cdiv(Sk, block_n)
-    q_tiles = _cdiv(query_index.numel(), block_m)
-    cand_pad = _next_power_of_2(blocks * topk)
-    two_level = regulate and topk <= block_n and cand_pad <= (
-        _MAX_CANDIDATES if max_candidates is None else max_candidates)
-    cand = dummy = index if regulate else sal
-    if two_level:
-        cand = torch.empty(B * H * blocks * topk, dtype=torch.int64, device=q.device)
-    elif regulate:
+    dummy = sal if sal is not None else index
+    if regulate:
         sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     _launch_regulate(
-        (B * H, blocks),
+        (B * H, _cdiv(Sk, block_n)),
         (
-            q, k, v if regulate else dummy, lse, query_index, sal if sal is not None else dummy, cand,
+            q, k, v if regulate else dummy, lse, query_index, sal,
             zeroed_tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
             Sk, query_index.numel(), H, topk, start,
@@ -294,17 +230,14 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, Q_TILES, IEEE, UPCAST, REGULATE, TWO_LEVEL, CAND_PAD, TOPK_PAD, TAIL_BLOCK,
-            # SINGLE_TAIL, GATHER_BLOCK
-            D, block_m, block_n, q_tiles if q_tiles <= _MAX_UNROLLED_Q_TILES else 0,
-            fp32, interp and q.dtype == torch.bfloat16, regulate,
-            two_level, max(cand_pad, 16), max(16, _next_power_of_2(topk)), tail, Sk <= tail, _GATHER_BLOCK,
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, GATHER_BLOCK
+            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail, _GATHER_BLOCK,
         ),
         num_warps=num_warps, num_stages=3,
     )
 
 
-_launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=11)
+_launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
 
 
 def _check_common(q, k, lse, query_index):
@@ -345,8 +278,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, tail_block, max_candidates; 0 = one-level
-    selection) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, tail_block) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape

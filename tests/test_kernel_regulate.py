@@ -182,21 +182,15 @@ def test_regulate_all_dtypes_and_head_dims(dtype, D):
     check_regulate(q, k, v, lse, grid_index(4, 7), topk, 2, 10, D**-0.5)
 
 
-ONE_LEVEL = {"max_candidates": 0}
-
-
 @pytest.mark.parametrize(
     "topk,config",
     [
-        (10, None),  # two-level: 7 blocks x 10 local candidates
-        (16, {"block_n": 16}),  # topk = BLOCK_N: a block's every key is a candidate
-        (97, None),  # topk = Sk > BLOCK_N: one-level, keys in registers
-        (70, ONE_LEVEL),  # topk > 64: ranked with a cumsum, gathered through the index output
-        (10, ONE_LEVEL),
-        (10, {"tail_block": 16, **ONE_LEVEL}),  # Sk beyond the register tail: streamed selection
-        (70, {"tail_block": 32, **ONE_LEVEL}),
-        (1, {"tail_block": 16, **ONE_LEVEL}),
-        (30, {"max_candidates": 128}),  # 7 x 30 candidates > 128: one-level
+        (10, None),
+        (70, None),  # topk > BLOCK_N
+        (97, None),  # topk = Sk
+        (10, {"tail_block": 16}),  # Sk beyond the register tail: streamed selection
+        (70, {"tail_block": 32}),
+        (1, {"tail_block": 16}),
     ],
 )
 def test_regulate_large_tails(topk, config):
@@ -206,7 +200,7 @@ def test_regulate_large_tails(topk, config):
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
 
 
-@pytest.mark.parametrize("block_m", [16, 32])  # 10 query tiles: a loop; 5: unrolled
+@pytest.mark.parametrize("block_m", [16, 32])
 def test_regulate_many_query_tiles(block_m):
     B, S, H, D, topk = 1, 150, 2, 16, 6
     q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=block_m)
@@ -214,9 +208,8 @@ def test_regulate_many_query_tiles(block_m):
 
 
 @pytest.mark.parametrize("block_n", [16, 32, 64])
-def test_regulate_two_level_candidates_from_one_block(block_n):
-    """All of the top-k sit in one block (here the last, partial one): the local
-    candidates of that block alone must carry the whole selection."""
+def test_regulate_topk_all_in_one_block(block_n):
+    """All of the top-k sit in one block (here the last, partial one)."""
     B, S, H, D, topk = 1, 75, 2, 16, 9
     q, k, v, lse = make_inputs(B, S, H, D, torch.float32, seed=block_n)
     hot = torch.arange(S - topk, S)
