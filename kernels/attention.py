@@ -312,13 +312,14 @@ def _attn_decode_kernel(
     stride_ob, stride_oh,
     stride_lb, stride_lh,
     H, BH, Sk, L, qk_scale, tiles_per_split,
-    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr, SPLIT: tl.constexpr,
+    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr,
 ):
     """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
 
-    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1). When SPLIT, through OP (splits,B*H,D)
-    normalized fp32 partials and LP (splits,B*H) base-2 LSE, merged by the last split
-    of the head to finish (ticket TICKETS[b*h]).
+    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1), through OP (splits,B*H,D) normalized fp32
+    partials and LP (splits,B*H) base-2 LSE, merged by the last split of the head to
+    finish (ticket TICKETS[b*h]). Always this way, even with one split: the stream's
+    growing memory then never switches variants (a mid-stream compile, ~0.4 s).
     A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
     so scores and the weighted sum are elementwise products reduced over D and keys.
     """
@@ -357,24 +358,16 @@ def _attn_decode_kernel(
         acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
         m_i = m_new
 
-    out = acc / l_i
-    o_ptr = O + off_b * stride_ob + off_h * stride_oh
-    l_ptr = LSE + off_b * stride_lb + off_h * stride_lh
-    if SPLIT:
-        row = split.to(tl.int64) * BH + pid_bh
-        tl.store(OP + row * HEAD_DIM + offs_d, out)
-        tl.store(LP + row, m_i + tl.math.log2(l_i))
-        if _last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
-            offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
-            first = offs_r < 1
-            merged, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH, tl.num_programs(1), offs_r, first,
-                                          HEAD_DIM)
-            tl.store(o_ptr + offs_r[:, None] * 0 + offs_d[None, :], merged.to(O.dtype.element_ty),
-                     mask=first[:, None])
-            tl.store(l_ptr + offs_r * 0, lse, mask=first)
-    else:
-        tl.store(o_ptr + offs_d, out.to(O.dtype.element_ty))
-        tl.store(l_ptr, (m_i + tl.math.log2(l_i)) * 0.6931471805599453)
+    row = split.to(tl.int64) * BH + pid_bh
+    tl.store(OP + row * HEAD_DIM + offs_d, acc / l_i)
+    tl.store(LP + row, m_i + tl.math.log2(l_i))
+    if _last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
+        offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
+        first = offs_r < 1
+        out, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH, tl.num_programs(1), offs_r, first, HEAD_DIM)
+        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
+                 out.to(O.dtype.element_ty), mask=first[:, None])
+        tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
 
 
 # --------------------------------------------------------------------------- heuristics
@@ -603,14 +596,12 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
         splits, per = _even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
     out = torch.empty_like(q)
     lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
-    split = splits > 1
-    o_part, l_part = _new_partials(splits, BH, 1, D, q.device) if split else (out, lse)  # else: not written
-    tickets = zeroed_tickets(q.device, BH) if split else lse
+    o_part, l_part = _new_partials(splits, BH, 1, D, q.device)
     with _on_device(q.device):
         _launch_decode_kernel(
             (BH, splits),
             (
-                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets,
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, zeroed_tickets(q.device, BH),
                 q.stride(0), q.stride(2),
                 *k.stride()[:3],
                 *v.stride()[:3],
@@ -619,7 +610,7 @@ def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
                 *lse.stride()[:2],
                 H, BH, Sk, L, qk_scale, per,
             ),
-            (D, bn, has_cache, split),  # HEAD_DIM, BLOCK_N, HAS_CACHE, SPLIT
+            (D, bn, has_cache),  # HEAD_DIM, BLOCK_N, HAS_CACHE
             num_warps=4, num_stages=2,
         )
     return out, lse

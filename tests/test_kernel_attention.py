@@ -155,6 +155,22 @@ def test_decode_splits_fill_the_card_and_never_go_empty():
     assert decode_splits(4096, 1251, cpu)[0] == 1         # enough heads already
 
 
+def test_decode_variant_stays_fixed_while_the_memory_grows(monkeypatch):
+    """One compiled decode kernel for a whole stream: from 1 split to many, no new
+    constexpr or launch option appears (each would be a mid-stream compile)."""
+    variants = set()
+
+    def record(grid, args, constexprs, **options):
+        variants.add((constexprs, tuple(sorted(options.items()))))
+
+    monkeypatch.setattr(kattn, "_launch_decode_kernel", record)
+    q, k, v = (torch.randn(1, 1, 2, 32, device=DEVICE) for _ in range(3))
+    for L in range(1, 2000, 37):
+        kc = torch.randn(1, 2, L, 32, device=DEVICE)
+        kattn._launch_decode(q, k, v, kc, kc, 1.0)
+    assert len(variants) == 1
+
+
 @pytest.mark.parametrize("D", [16, 32, 64, 128])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 def test_head_dims_split(D, dtype):
