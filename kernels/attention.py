@@ -143,7 +143,8 @@ def _merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, r_valid,
                     HEAD_DIM: tl.constexpr):
     """Combine ``n_splits`` normalized fp32 partials of the rows ``offs_r`` by their base-2 LSE.
 
-    Row r of split s is OP[row0 + s * split_rows + r, :] (D floats), LP[...] its LSE
+    Row r of split s is OP[row0 + s * split_rows + r, :] (D floats), LP[...] its LSE;
+    row0 and split_rows are int64
     -> (out fp32 (R, D), lse natural log (R,)):
     ``out = sum_s 2^(lse_s - lse) * out_s`` with ``lse = log2 sum_s 2^lse_s``.
     Partials come from other SMs: read from L2 (.cg), never a stale L1.
@@ -288,12 +289,13 @@ def _attn_fwd_kernel(
     if SPLIT and start_m >= merge_lo:
         rows = Sq - merge_lo
         row0 = pid_bh.to(tl.int64) * rows
+        split_rows = BH.to(tl.int64) * rows  # int64: splits x B*H x rows may pass 2^31
         offs_r = offs_m - merge_lo
-        part = row0 + (t_lo // t_len) * BH * rows + offs_r
+        part = row0 + (t_lo // t_len) * split_rows + offs_r
         tl.store(OP + part[:, None] * HEAD_DIM + offs_d[None, :], out, mask=m_valid[:, None])
         tl.store(LP + part, lse2, mask=m_valid)
         if _last_to_finish(TICKETS + pid_bh * m_tiles + m_tile, n_splits):
-            out, lse = _merge_partials(OP, LP, row0, BH * rows, n_splits, offs_r, m_valid, HEAD_DIM)
+            out, lse = _merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, m_valid, HEAD_DIM)
             tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=m_valid[:, None])
             tl.store(l_ptrs, lse, mask=m_valid)
     else:
@@ -364,7 +366,8 @@ def _attn_decode_kernel(
     if _last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
         offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
         first = offs_r < 1
-        out, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH, tl.num_programs(1), offs_r, first, HEAD_DIM)
+        out, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), offs_r, first,
+                                   HEAD_DIM)
         tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
                  out.to(O.dtype.element_ty), mask=first[:, None])
         tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
