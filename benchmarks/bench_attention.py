@@ -53,13 +53,15 @@ CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us"
 GRID_H, GRID_W, SPECIAL, TOPK = 28, 37, 5, 10  # the 518x392 frame: 5 special tokens + 28 x 37 patches
 
 
-def _import_kernel():
+def _import_kernel(name: str = "attention"):
+    """kernels/<name>.py, installed (regvggt.kernels) or from a source checkout."""
+    import importlib
+
     try:
-        from regvggt.kernels import attention
+        return importlib.import_module(f"regvggt.kernels.{name}")
     except ImportError:  # source checkout
         sys.path.insert(0, str(ROOT))
-        from kernels import attention
-    return attention
+        return importlib.import_module(f"kernels.{name}")
 
 
 def _bench(fn, graph=True):
@@ -81,15 +83,6 @@ def _bench(fn, graph=True):
         except Exception as e:  # not capturable: no GPU-only time
             print(f"    (no CUDA-graph time: {type(e).__name__})")
     return tuple(1e3 * t for t in ms) + (1e3 * g,)
-
-
-def _import_regulate():
-    try:
-        from regvggt.kernels import regulate
-    except ImportError:  # source checkout
-        sys.path.insert(0, str(ROOT))
-        from kernels import regulate
-    return regulate
 
 
 def _baselines(qh, kh, vh, scale):
@@ -127,11 +120,11 @@ def _max_err(a, b):
 
 def _regulated_layer(q, k, v, kc, vc, scale):
     """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call)."""
-    kattn, kreg = _import_kernel(), _import_regulate()
+    kattn, kreg = _import_kernel(), _import_kernel("regulate")
+    from regvggt import grid_query_index  # importable once _import_kernel has found the checkout
+
     B, _, H, D = q.shape
-    rows = torch.arange(0, GRID_H, 2, device=q.device)
-    cols = torch.arange(0, GRID_W, 2, device=q.device)
-    idx = (SPECIAL + rows[:, None] * GRID_W + cols[None, :]).reshape(-1)
+    idx = grid_query_index(GRID_H, GRID_W, stride=2, offset=SPECIAL, device=q.device)
     arena_k = torch.zeros(B, H, TOPK, D, device=q.device, dtype=q.dtype)
     arena_v = torch.zeros_like(arena_k)
 

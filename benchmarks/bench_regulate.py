@@ -36,12 +36,6 @@ B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 SWEEP = [dict(block_n=bn, block_m=bm, num_warps=w) for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8)]
 
 
-def query_grid(h, w, stride=2, offset=5, device="cuda"):
-    rows = torch.arange(0, h, stride, device=device)
-    cols = torch.arange(0, w, stride, device=device)
-    return (offset + rows[:, None] * w + cols[None, :]).reshape(-1)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--csv", default="benchmarks/out/regulate.csv", help="where to write the CSV")
@@ -54,7 +48,7 @@ def main() -> int:
     import triton
     from triton.testing import do_bench, do_bench_cudagraph
 
-    from regvggt import _ext
+    from regvggt import _ext, grid_query_index
     from regvggt.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
 
     try:
@@ -70,7 +64,7 @@ def main() -> int:
     dt = torch.bfloat16
     q, k, v = (torch.randn(B, S, H, D, device=dev).to(dt) for _ in range(3))
     mem_k, mem_v = (torch.randn(B, H, L, D, device=dev).to(dt) for _ in range(2))
-    idx = query_grid(PH, PW, offset=SPECIAL)
+    idx = grid_query_index(PH, PW, stride=2, offset=SPECIAL, device=dev)
     capacity = L + 64 * TOPK
     arena_k = torch.zeros(B, H, capacity, D, device=dev, dtype=dt)
     arena_v = torch.zeros_like(arena_k)
