@@ -33,7 +33,13 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
-SWEEP = [dict(block_n=bn, block_m=bm, num_warps=w) for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8)]
+SWEEP = (
+    [dict(block_n=bn, block_m=bm, num_warps=8, num_stages=st) for bn in (32, 64) for bm in (32, 64, 128)
+     for st in (2, 3, 4, 5)]
+    + [dict(block_n=32, block_m=64, num_warps=4, num_stages=st) for st in (3, 4)]
+    + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
+)
+SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks")
 
 
 def main() -> int:
@@ -128,7 +134,7 @@ def main() -> int:
                                                            softmax_scale=scale))))
     if not args.no_sweep:
         for cfg in SWEEP:
-            name = "triton_fused_bn{block_n}_bm{block_m}_w{num_warps}".format(**cfg)
+            name = "triton_fused_" + "_".join(f"{SHORT[key]}{val}" for key, val in cfg.items())
             run = lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
                                               softmax_scale=scale, _config=cfg)
             if not torch.equal(run(), chosen):

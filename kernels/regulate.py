@@ -10,6 +10,8 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
    all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
    IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, column sum.
+   The index -> LSE gather of the next tile is prefetched by hand (Triton
+   pipelines the Q tiles, not the dependent loads).
    The ``(Nq, Sk)`` attention map never exists; the column sums go to a
    ``(B, H, Sk)`` float32 scratch.
 2. An acq_rel atomic ticket per ``(b, h)`` elects the program that arrives last
@@ -20,9 +22,11 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
    packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
    key unique and makes "max key" mean "largest value, then lowest index" -
    exactly ``topk_reference``'s tie rule - with a single ``tl.max`` per pick
-   (topk picks over ``next_pow2(Sk)`` keys held in registers). A cumsum over the
-   picked flags ranks them by token index, so rows land in ascending order,
-   and the chosen K/V rows are copied straight into the arena.
+   (topk picks over ``next_pow2(Sk)`` keys held in registers). For topk <= 64
+   the picks stay in registers and a pairwise count ranks them by token index;
+   beyond that a cumsum over the picked flags ranks them through the index row.
+   Either way rows land in ascending order, and the chosen K/V rows are copied
+   straight into the arena.
 
 Sk > 4096 (the register budget of the tail) keeps the same launch but selects
 by streaming the scratch row from L2 for every pick.
@@ -42,6 +46,7 @@ from ._launch import KernelLauncher
 _LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
 _GATHER_BLOCK = 32
+_MAX_PICKS = 64  # topk up to this keeps its picks in registers (a P x P rank)
 
 
 @triton.jit
@@ -66,6 +71,20 @@ def _copy_rows(src, src_stride, dst, dst_stride, src_rows, dst_rows, mask, D: tl
 
 
 @triton.jit
+def _store_picks(picks, valid, idx_row, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
+                 D: tl.constexpr):
+    """picks (P,) packed keys in pick order, valid (P,) -> index row and arena rows in ascending token order.
+
+    A pick's rank is the number of picks with a lower token index (pairwise, P x P), so
+    the rows go straight from registers to their arena slots: no index round trip."""
+    rows = _unpack_index(picks)
+    rank = tl.sum(((rows[None, :] < rows[:, None]) & valid[None, :]).to(tl.int32), axis=1)
+    tl.store(idx_row + rank, rows.to(tl.int64), mask=valid)
+    _copy_rows(k_base, sk_s, ak_base, sak_c, rows, start + rank, valid, D)
+    _copy_rows(v_base, sv_s, av_base, sav_c, rows, start + rank, valid, D)
+
+
+@triton.jit
 def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
                        D: tl.constexpr, GATHER_BLOCK: tl.constexpr):
     """Copy the rows listed in idx_row[0:topk] (written by this program) to arena rows start + r."""
@@ -78,17 +97,21 @@ def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base
 
 
 @triton.jit
-def _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale,
+def _sampled_lse2(lse_base, sl_s, rows, mask_m):
+    """LSE of the sampled query rows in base-2 units; padded rows get +inf, hence exp2(-inf) = 0."""
+    return tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
+
+
+@triton.jit
+def _column_sums(q_base, sq_s, qidx_ptr, m0, Nq, kt, lse2, qk_scale,
                  D: tl.constexpr, BLOCK_M: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
-    """Per key j of kt (BLOCK_N, D): sum_i exp2(q_i.k_j * qk_scale - lse_i * log2e) over the
-    sampled queries i in [m0, m0 + BLOCK_M)."""
+    """Per key j of kt (BLOCK_N, D): sum_i exp2(q_i.k_j * qk_scale - lse2_i) over the
+    sampled queries i in [m0, m0 + BLOCK_M); lse2 (BLOCK_M,) from ``_sampled_lse2``."""
     offs_m = m0 + tl.arange(0, BLOCK_M)
     mask_m = offs_m < Nq
     offs_d = tl.arange(0, D)
     rows = tl.load(qidx_ptr + offs_m, mask=mask_m, other=0)
     qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
-    # padded query rows get lse = +inf, hence exp2(-inf) = 0
-    lse2 = tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
     if UPCAST:
         s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
     elif IEEE:
@@ -117,6 +140,7 @@ def _regulate_kernel(
     REGULATE: tl.constexpr,
     TAIL_BLOCK: tl.constexpr,
     SINGLE_TAIL: tl.constexpr,
+    PICK_BLOCK: tl.constexpr,  # > 0: topk <= PICK_BLOCK, picks held in registers (single tail only)
     GATHER_BLOCK: tl.constexpr,
 ):
     pid_bh = tl.program_id(0)
@@ -126,15 +150,25 @@ def _regulate_kernel(
     offs_d = tl.arange(0, D)
 
     # ---- phase 1: saliency of BLOCK_N keys over all sampled queries ----
+    # Triton pipelines the Q tiles; the LSE gather (index -> lse, two dependent loads)
+    # it does not, so that is fetched one tile ahead by hand: the next tile's index load
+    # hides under this tile's dot, its lse load under the next tile's. The first index
+    # load goes out before the key block's, so the two latencies overlap.
+    offs_t = tl.arange(0, BLOCK_M)
+    rows = tl.load(qidx_ptr + offs_t, mask=offs_t < Nq, other=0)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     mask_n = offs_n < Sk
     k_base = k_ptr + b * sk_b + h * sk_h
     kt = tl.load(k_base + offs_n[:, None] * sk_s + offs_d[None, :], mask=mask_n[:, None], other=0.0)
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
+    lse2 = _sampled_lse2(lse_base, sl_s, rows, offs_t < Nq)
     acc = tl.zeros([BLOCK_N], dtype=tl.float32)
     for m0 in range(0, Nq, BLOCK_M):
-        acc += _column_sums(q_base, sq_s, lse_base, sl_s, qidx_ptr, m0, Nq, kt, qk_scale, D, BLOCK_M, IEEE, UPCAST)
+        offs_next = m0 + BLOCK_M + offs_t
+        rows_next = tl.load(qidx_ptr + offs_next, mask=offs_next < Nq, other=0)
+        acc += _column_sums(q_base, sq_s, qidx_ptr, m0, Nq, kt, lse2, qk_scale, D, BLOCK_M, IEEE, UPCAST)
+        lse2 = _sampled_lse2(lse_base, sl_s, rows_next, offs_next < Nq)
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
     tl.store(sal_row + offs_n, acc, mask=mask_n)
 
@@ -153,15 +187,25 @@ def _regulate_kernel(
                 # .cg: the row was written by other SMs; read it from L2, not a stale L1
                 sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
                 keys = _pack_keys(sal, offs, msk)
-                for t in range(topk):
-                    best = tl.max(keys, axis=0)
-                    keys = tl.where(keys == best, -2, keys)
-                sel = keys == -2
-                rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
-                tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
-                tl.debug_barrier()
-                _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
-                                   ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+                if PICK_BLOCK > 0:  # topk <= PICK_BLOCK: the picks stay in registers
+                    slot = tl.arange(0, PICK_BLOCK)
+                    picks = tl.zeros([PICK_BLOCK], dtype=tl.int64)
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -2, keys)
+                        picks = tl.where(slot == t, best, picks)
+                    _store_picks(picks, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
+                                 ak_base, sak_c, av_base, sav_c, D)
+                else:
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -2, keys)
+                    sel = keys == -2
+                    rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
+                    tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
+                    tl.debug_barrier()
+                    _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
+                                       ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
             else:
                 # Sk beyond the register budget: stream the row from L2 for every pick
                 # and mark picks in the scratch with -1.0 (saliency is never negative).
@@ -193,7 +237,7 @@ def _regulate_kernel(
 # ---------------------------------------------------------------- launcher
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
-            block_n=None, block_m=None, num_warps=None, tail_block=None):
+            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
     Sk = k.shape[1]
@@ -210,6 +254,8 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
         block_m = 16 if interp or fp32 else 64
     if num_warps is None:
         num_warps = 4 if interp or fp32 else 8
+    if num_stages is None:  # the Q tiles' pipeline depth (the LSE gather is prefetched by hand)
+        num_stages = 3 if interp or fp32 else 4
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
     dummy = sal if sal is not None else index
@@ -230,10 +276,11 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, GATHER_BLOCK
-            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail, _GATHER_BLOCK,
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
+            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
+            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
         ),
-        num_warps=num_warps, num_stages=3,
+        num_warps=num_warps, num_stages=num_stages,
     )
 
 
@@ -278,7 +325,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, tail_block) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape

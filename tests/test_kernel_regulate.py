@@ -186,7 +186,9 @@ def test_regulate_all_dtypes_and_head_dims(dtype, D):
     "topk,config",
     [
         (10, None),
-        (70, None),  # topk > BLOCK_N
+        (64, None),  # the most picks held in registers
+        (10, {"max_picks": 0}),  # picks ranked by a cumsum over the row, via the index
+        (70, None),  # topk > BLOCK_N, beyond the register picks
         (97, None),  # topk = Sk
         (10, {"tail_block": 16}),  # Sk beyond the register tail: streamed selection
         (70, {"tail_block": 32}),
