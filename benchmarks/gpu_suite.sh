@@ -4,7 +4,8 @@
 # against the baselines, the kernel launch profile, where a streamed frame's
 # time goes (eager vs CUDA graphs), bf16 accuracy against float32, the whole
 # test suite on CUDA tensors (every backend), the full-size streaming
-# benchmark (+ its PNG plot). Logs and CSVs go to
+# benchmark (+ its PNG plot); ncu_regulate (not in the default) reads kernel 2's
+# hardware counters. Logs and CSVs go to
 # benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
 # they are written to a scratch folder and packed into $OUT/suite.tar.gz.
 #   bash benchmarks/gpu_suite.sh
@@ -28,6 +29,13 @@ bench() {
 }
 profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
 frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | grep -v "^USDT" | tail -14; }
+ncu_regulate() {  # kernel 2's hardware counters: what bounds it (Nsight Compute, where the machine allows it)
+  command -v ncu >/dev/null || { echo "ncu not found"; return; }
+  timeout 200 ncu --clock-control none -k regex:_regulate_kernel -c 2 --section SpeedOfLight --section Occupancy \
+    --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
+    python benchmarks/bench_regulate.py --no-sweep --csv /tmp/ncu_regulate.csv 2>&1 | grep -v "^USDT" >"$OUT/ncu_regulate.txt"
+  grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$OUT/ncu_regulate.txt" | head -40
+}
 precision() { python benchmarks/check_precision.py 2>&1 | tee "$OUT/precision.txt"; }
 tests() {
   timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" --maxfail=30 tests \
