@@ -10,8 +10,8 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
    all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
    IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, column sum.
-   The index -> LSE gather of the next tile is prefetched by hand (Triton
-   pipelines the Q tiles, not the dependent loads).
+   Each tile's query index is loaded once, one tile ahead, and its LSE is
+   gathered one tile ahead too (dependent loads Triton does not pipeline).
    The ``(Nq, Sk)`` attention map never exists; the column sums go to a
    ``(B, H, Sk)`` float32 scratch.
 2. An acq_rel atomic ticket per ``(b, h)`` elects the program that arrives last
@@ -103,14 +103,12 @@ def _sampled_lse2(lse_base, sl_s, rows, mask_m):
 
 
 @triton.jit
-def _column_sums(q_base, sq_s, qidx_ptr, m0, Nq, kt, lse2, qk_scale,
-                 D: tl.constexpr, BLOCK_M: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
+def _column_sums(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
+                 D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
     """Per key j of kt (BLOCK_N, D): sum_i exp2(q_i.k_j * qk_scale - lse2_i) over the
-    sampled queries i in [m0, m0 + BLOCK_M); lse2 (BLOCK_M,) from ``_sampled_lse2``."""
-    offs_m = m0 + tl.arange(0, BLOCK_M)
-    mask_m = offs_m < Nq
+    sampled query rows (BLOCK_M,) of q in ``rows`` (``mask_m``: not padding);
+    lse2 (BLOCK_M,) from ``_sampled_lse2``."""
     offs_d = tl.arange(0, D)
-    rows = tl.load(qidx_ptr + offs_m, mask=mask_m, other=0)
     qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
     if UPCAST:
         s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
@@ -150,25 +148,28 @@ def _regulate_kernel(
     offs_d = tl.arange(0, D)
 
     # ---- phase 1: saliency of BLOCK_N keys over all sampled queries ----
-    # Triton pipelines the Q tiles; the LSE gather (index -> lse, two dependent loads)
-    # it does not, so that is fetched one tile ahead by hand: the next tile's index load
-    # hides under this tile's dot, its lse load under the next tile's. The first index
-    # load goes out before the key block's, so the two latencies overlap.
+    # The query tiles are gathered through the index (index -> q rows and lse, two
+    # dependent loads), so both are fetched one tile ahead by hand: the next tile's
+    # index load hides under this tile's dot, its lse load under the next tile's. The
+    # first index load goes out before the key block's, so the two latencies overlap.
     offs_t = tl.arange(0, BLOCK_M)
-    rows = tl.load(qidx_ptr + offs_t, mask=offs_t < Nq, other=0)
+    mask_t = offs_t < Nq
+    rows = tl.load(qidx_ptr + offs_t, mask=mask_t, other=0)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     mask_n = offs_n < Sk
     k_base = k_ptr + b * sk_b + h * sk_h
     kt = tl.load(k_base + offs_n[:, None] * sk_s + offs_d[None, :], mask=mask_n[:, None], other=0.0)
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
-    lse2 = _sampled_lse2(lse_base, sl_s, rows, offs_t < Nq)
+    lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
     acc = tl.zeros([BLOCK_N], dtype=tl.float32)
     for m0 in range(0, Nq, BLOCK_M):
         offs_next = m0 + BLOCK_M + offs_t
-        rows_next = tl.load(qidx_ptr + offs_next, mask=offs_next < Nq, other=0)
-        acc += _column_sums(q_base, sq_s, qidx_ptr, m0, Nq, kt, lse2, qk_scale, D, BLOCK_M, IEEE, UPCAST)
-        lse2 = _sampled_lse2(lse_base, sl_s, rows_next, offs_next < Nq)
+        mask_next = offs_next < Nq
+        rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
+        acc += _column_sums(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
+        lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
+        rows, mask_t = rows_next, mask_next
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
     tl.store(sal_row + offs_n, acc, mask=mask_n)
 
