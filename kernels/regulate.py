@@ -9,7 +9,8 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 
 1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
    all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
-   IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, column sum.
+   IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, summed over
+   the tiles elementwise in registers and over the query rows once at the end.
    Each tile's query index is loaded once, one tile ahead, and its LSE is
    gathered one tile ahead too (dependent loads Triton does not pipeline).
    The ``(Nq, Sk)`` attention map never exists; the column sums go to a
@@ -103,11 +104,11 @@ def _sampled_lse2(lse_base, sl_s, rows, mask_m):
 
 
 @triton.jit
-def _column_sums(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
-                 D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
-    """Per key j of kt (BLOCK_N, D): sum_i exp2(q_i.k_j * qk_scale - lse2_i) over the
-    sampled query rows (BLOCK_M,) of q in ``rows`` (``mask_m``: not padding);
-    lse2 (BLOCK_M,) from ``_sampled_lse2``."""
+def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
+                    D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
+    """Normalized attention p (BLOCK_M, BLOCK_N) of the sampled query rows (BLOCK_M,) of q in
+    ``rows`` (``mask_m``: not padding) to the keys kt (BLOCK_N, D): exp2(q_i.k_j * qk_scale - lse2_i),
+    lse2 (BLOCK_M,) from ``_sampled_lse2`` (padded rows give 0)."""
     offs_d = tl.arange(0, D)
     qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
     if UPCAST:
@@ -116,7 +117,7 @@ def _column_sums(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
         s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
     else:
         s = tl.dot(qt, tl.trans(kt))
-    return tl.sum(tl.exp2(s * qk_scale - lse2[:, None]), axis=0)
+    return tl.exp2(s * qk_scale - lse2[:, None])
 
 
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
@@ -162,16 +163,18 @@ def _regulate_kernel(
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
     lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
-    acc = tl.zeros([BLOCK_N], dtype=tl.float32)
+    # p is summed over the query tiles elementwise, in registers, and over the rows once
+    # at the end: a row reduction per tile would cross warps through shared memory.
+    acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
     for m0 in range(0, Nq, BLOCK_M):
         offs_next = m0 + BLOCK_M + offs_t
         mask_next = offs_next < Nq
         rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
-        acc += _column_sums(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
+        acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
         lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
         rows, mask_t = rows_next, mask_next
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
-    tl.store(sal_row + offs_n, acc, mask=mask_n)
+    tl.store(sal_row + offs_n, tl.sum(acc, axis=0), mask=mask_n)
 
     if REGULATE:
         # ---- phase 2: the last program of this head picks and gathers ----
