@@ -118,8 +118,9 @@ def _max_err(a, b):
     return (a.float() - b.float()).abs().max().item()
 
 
-def _regulated_layer(q, k, v, kc, vc, scale):
-    """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call)."""
+def _regulated_layer(q, k, v, kc, vc, scale, pdl=None):
+    """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call);
+    ``pdl=False``: kernel 2 without programmatic dependent launch (default: on where supported)."""
     kattn, kreg = _import_kernel(), _import_kernel("regulate")
     from regvggt import grid_query_index  # importable once _import_kernel has found the checkout
 
@@ -130,7 +131,7 @@ def _regulated_layer(q, k, v, kc, vc, scale):
 
     def layer():
         out, lse = kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        kreg.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, 0, softmax_scale=scale)
+        kreg.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, 0, softmax_scale=scale, _config=dict(pdl=pdl))
         return out, lse
 
     return layer
@@ -168,6 +169,7 @@ def run(args):
         impls = {"regvggt": ours, **_baselines(qh, kh, vh, scale)}
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
+            impls["regvggt+regulate (no PDL)"] = _regulated_layer(q, k, v, kc, vc, scale, pdl=False)
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()

@@ -10,6 +10,7 @@ refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
 
 from __future__ import annotations
 
+import functools
 import os
 
 import torch
@@ -27,6 +28,21 @@ def cdiv(a: int, b: int) -> int:
 def next_power_of_2(n: int) -> int:
     """Smallest power of two >= n (n >= 1), host side, like ``cdiv``."""
     return 1 << (n - 1).bit_length()
+
+
+@functools.cache
+def _capability(index: int) -> tuple[int, int]:
+    return torch.cuda.get_device_capability(index)
+
+
+def dependent_launch(device: torch.device) -> bool:
+    """Programmatic dependent launch (sm_90+): a kernel launched with it may start while
+    the kernel before it on the stream finishes, and waits for it with ``gdc_wait``
+    (``griddepcontrol.wait``). ``REGVGGT_PDL=0`` turns it off."""
+    if device.type != "cuda" or interpreting() or os.environ.get("REGVGGT_PDL", "1") == "0":
+        return False
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return _capability(index)[0] >= 9
 
 
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:

@@ -41,7 +41,8 @@ def fast_launch_enabled() -> bool:
 
 
 class KernelLauncher:
-    """``launcher(grid, args, constexprs, num_warps=, num_stages=)`` == ``kernel[grid](*args, *constexprs, ...)``.
+    """``launcher(grid, args, constexprs, num_warps=, num_stages=, launch_pdl=False)``
+    == ``kernel[grid](*args, *constexprs, num_warps=, ...)``.
 
     ``args`` are the runtime parameters, the first ``num_tensors`` of them
     tensors, and ``constexprs`` the compile-time ones, together in the
@@ -65,14 +66,18 @@ class KernelLauncher:
             not ints or (min(ints) >= _I32_MIN and max(ints) <= _I32_MAX),  # 32- vs 64-bit
         )
 
-    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int):
+    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int,
+                 launch_pdl: bool = False):
+        options = dict(num_warps=num_warps, num_stages=num_stages)
+        if launch_pdl:  # programmatic dependent launch (see _common.dependent_launch)
+            options["launch_pdl"] = True
         if not fast_launch_enabled() or _hooked():
-            return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+            return self.kernel[grid](*args, *constexprs, **options)
         device = torch.cuda.current_device()
-        key = (device, constexprs, num_warps, num_stages, self.variant_key(args))
+        key = (device, constexprs, num_warps, num_stages, launch_pdl, self.variant_key(args))
         compiled = self._compiled.get(key)
         if compiled is None:
-            compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+            compiled = self.kernel[grid](*args, *constexprs, **options)
             self._compiled[key] = compiled
             return compiled
         g1 = grid[1] if len(grid) > 1 else 1

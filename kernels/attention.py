@@ -31,11 +31,12 @@ from typing import NamedTuple
 import torch
 import triton
 import triton.language as tl
+from triton.language.extra.cuda import gdc_launch_dependents
 
 from ._common import interpreting as _interpreting
 from ._common import cdiv as _cdiv
 from ._common import unit_last_stride as _unit_last_stride
-from ._common import zeroed_tickets
+from ._common import dependent_launch, zeroed_tickets
 from ._launch import KernelLauncher
 
 LOG2E = 1.4426950408889634
@@ -197,7 +198,7 @@ def _attn_fwd_kernel(
     splits_main, tiles_main, splits_tail, tiles_tail, merge_lo,
     HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     HAS_CACHE: tl.constexpr, CAUSAL: tl.constexpr, SPLIT: tl.constexpr,
-    PRECISION: tl.constexpr, UPCAST: tl.constexpr,
+    PRECISION: tl.constexpr, UPCAST: tl.constexpr, GDC: tl.constexpr,
 ):
     """One (query tile, KV split) work item of one (batch, head).
 
@@ -216,6 +217,8 @@ def _attn_fwd_kernel(
       last (partial) query tile into pieces of ``tiles_tail`` KV tiles. Every long item
       is dispatched before the short ones (longest first balances the SMs).
     """
+    if GDC:  # a dependent-launched successor (kernel 2) may take the SMs this grid frees
+        gdc_launch_dependents()
     pid = tl.program_id(0)
     m_tiles = tl.cdiv(Sq, BLOCK_M)
     if SPLIT:
@@ -658,10 +661,10 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
                 H, BH, Sq, Sk, L, qk_scale,
                 s_main, per_main, s_tail, per_tail, merge_lo,
             ),
-            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST
+            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST, GDC
                 D, bm, bn, has_cache, bool(causal), split,
                 "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
-                interp and q.dtype == torch.bfloat16,
+                interp and q.dtype == torch.bfloat16, dependent_launch(q.device),
             ),
             num_warps=nw, num_stages=ns,
         )

@@ -38,10 +38,11 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from triton.language.extra.cuda import gdc_wait
 
 from ._common import cdiv as _cdiv
 from ._common import next_power_of_2 as _next_power_of_2
-from ._common import interpreting, unit_last_stride, zeroed_tickets
+from ._common import dependent_launch, interpreting, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
@@ -141,7 +142,10 @@ def _regulate_kernel(
     SINGLE_TAIL: tl.constexpr,
     PICK_BLOCK: tl.constexpr,  # > 0: topk <= PICK_BLOCK, picks held in registers (single tail only)
     GATHER_BLOCK: tl.constexpr,
+    GDC: tl.constexpr,  # launched dependent on the previous kernel (kernel 1): wait for it first
 ):
+    if GDC:  # every read below may be of that kernel's output, every write may alias its scratch
+        gdc_wait()
     pid_bh = tl.program_id(0)
     pid_n = tl.program_id(1)
     b = (pid_bh // H).to(tl.int64)
@@ -241,7 +245,8 @@ def _regulate_kernel(
 # ---------------------------------------------------------------- launcher
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
-            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS):
+            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS,
+            pdl=None):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
     Sk = k.shape[1]
@@ -260,6 +265,7 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
         num_warps = 4 if interp or fp32 else 8
     if num_stages is None:  # the Q tiles' pipeline depth (the LSE gather is prefetched by hand)
         num_stages = 3 if interp or fp32 else 4
+    pdl = dependent_launch(q.device) if pdl is None else pdl and dependent_launch(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
     dummy = sal if sal is not None else index
@@ -280,11 +286,11 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC
             D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
-            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
+            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl,
         ),
-        num_warps=num_warps, num_stages=num_stages,
+        num_warps=num_warps, num_stages=num_stages, launch_pdl=pdl,
     )
 
 
@@ -329,7 +335,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape

@@ -291,3 +291,35 @@ def test_regulate_repeated_launches_are_deterministic():
         assert torch.equal(again, first)
     torch.cuda.synchronize()
     assert bitwise_equal(ak[:, :, 10:20], ak[:, :, :10]) and bitwise_equal(av[:, :, -10:], av[:, :, :10])
+
+
+@pytest.mark.skipif(DEVICE != "cuda", reason="dependent launches overlap only on a GPU")
+def test_regulate_waits_for_the_attention_before_it():
+    """Kernel 2 is launched dependent on kernel 1 (sm_90+): it must read the LSE that this
+    kernel 1 writes, not what the buffer held. Two frames alternate with no sync between
+    the 2 x 20 launch pairs; every choice must equal that frame's own, taken with the
+    dependent launch off and a sync."""
+    try:
+        from regvggt.kernels import attention as ka
+    except ImportError:
+        from kernels import attention as ka
+    B, h, w, H, D, L = 1, 28, 37, 16, 64, 1041
+    S, scale = 5 + h * w, D**-0.5
+    idx = grid_index(h, w)
+    frames = [make_inputs(B, S, H, D, torch.bfloat16, L=0, topk=10, seed=s)[:3] for s in (21, 22)]
+    kc, vc = (torch.randn(B, H, L, D, device=DEVICE).to(torch.bfloat16) for _ in range(2))
+    ak, av = poisoned_arena(B, H, 10, D, torch.bfloat16), poisoned_arena(B, H, 10, D, torch.bfloat16)
+    expected = []
+    for q, k, v in frames:
+        _, lse = ka.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
+        torch.cuda.synchronize()
+        expected.append(kr.regulate(q, k, v, lse, idx, 10, ak, av, 0, softmax_scale=scale, _config=dict(pdl=False)))
+    got = []
+    for i in range(40):
+        q, k, v = frames[i % 2]
+        _, lse = ka.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
+        got.append(kr.regulate(q, k, v, lse, idx, 10, ak, av, 0, softmax_scale=scale))
+    torch.cuda.synchronize()
+    assert not torch.equal(expected[0], expected[1])
+    for i, chosen in enumerate(got):
+        assert torch.equal(chosen, expected[i % 2]), f"launch pair {i}"
