@@ -38,8 +38,9 @@ def _capability(index: int) -> tuple[int, int]:
 def dependent_launch(device: torch.device) -> bool:
     """Programmatic dependent launch (sm_90+): a kernel launched with it may start while
     the kernel before it on the stream finishes, and waits for it with ``gdc_wait``
-    (``griddepcontrol.wait``). ``REGVGGT_PDL=0`` turns it off."""
-    if device.type != "cuda" or interpreting() or os.environ.get("REGVGGT_PDL", "1") == "0":
+    (``griddepcontrol.wait``). Opt-in for now, ``REGVGGT_PDL=1``: not yet timed or
+    tested on a GPU."""
+    if device.type != "cuda" or interpreting() or os.environ.get("REGVGGT_PDL", "0") != "1":
         return False
     index = device.index if device.index is not None else torch.cuda.current_device()
     return _capability(index)[0] >= 9

@@ -32,9 +32,10 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 Sk > 4096 (the register budget of the tail) keeps the same launch but selects
 by streaming the scratch row from L2 for every pick.
 
-On sm_90+ the launch is a programmatic dependent one: its programs may be
-scheduled while the kernel before it (kernel 1, which signals early) drains,
-and wait for it with ``griddepcontrol.wait`` before their first load.
+With ``REGVGGT_PDL=1`` on sm_90+ the launch is a programmatic dependent one:
+its programs may be scheduled while the kernel before it (kernel 1, which
+signals early) drains, and wait for it with ``griddepcontrol.wait`` before
+their first load.
 """
 
 from __future__ import annotations

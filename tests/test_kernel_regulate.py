@@ -293,12 +293,13 @@ def test_regulate_repeated_launches_are_deterministic():
     assert bitwise_equal(ak[:, :, 10:20], ak[:, :, :10]) and bitwise_equal(av[:, :, -10:], av[:, :, :10])
 
 
-@pytest.mark.skipif(DEVICE != "cuda", reason="dependent launches overlap only on a GPU")
-def test_regulate_waits_for_the_attention_before_it():
+@pytest.mark.skipif(DEVICE != "cuda", reason="dependent launches overlap only on a GPU (sm_90+)")
+def test_regulate_waits_for_the_attention_before_it(monkeypatch):
     """Kernel 2 is launched dependent on kernel 1 (sm_90+): it must read the LSE that this
     kernel 1 writes, not what the buffer held. Two frames alternate with no sync between
     the 2 x 20 launch pairs; every choice must equal that frame's own, taken with the
     dependent launch off and a sync."""
+    monkeypatch.setenv("REGVGGT_PDL", "1")
     try:
         from regvggt.kernels import attention as ka
     except ImportError:
