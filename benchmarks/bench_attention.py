@@ -27,6 +27,7 @@ import math
 import os
 import sys
 from pathlib import Path
+from unittest import mock
 
 import torch
 
@@ -118,9 +119,8 @@ def _max_err(a, b):
     return (a.float() - b.float()).abs().max().item()
 
 
-def _regulated_layer(q, k, v, kc, vc, scale, pdl=None):
-    """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call);
-    ``pdl=False``: kernel 2 without programmatic dependent launch (default: on where supported)."""
+def _regulated_layer(q, k, v, kc, vc, scale):
+    """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call)."""
     kattn, kreg = _import_kernel(), _import_kernel("regulate")
     from regvggt import grid_query_index  # importable once _import_kernel has found the checkout
 
@@ -131,7 +131,7 @@ def _regulated_layer(q, k, v, kc, vc, scale, pdl=None):
 
     def layer():
         out, lse = kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        kreg.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, 0, softmax_scale=scale, _config=dict(pdl=pdl))
+        kreg.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, 0, softmax_scale=scale)
         return out, lse
 
     return layer
@@ -169,7 +169,7 @@ def run(args):
         impls = {"regvggt": ours, **_baselines(qh, kh, vh, scale)}
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
-            impls["regvggt+regulate (no PDL)"] = _regulated_layer(q, k, v, kc, vc, scale, pdl=False)
+            impls["regvggt+regulate (PDL)"] = impls["regvggt+regulate"]  # timed with REGVGGT_PDL=1
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()
@@ -185,7 +185,8 @@ def run(args):
 
         results = {}
         for impl, fn in impls.items():
-            results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
+            with mock.patch.dict(os.environ, {"REGVGGT_PDL": "1"} if impl.endswith("(PDL)") else {}):
+                results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if args.sweep:
             for bm, bn, nw, ns in SWEEP_CONFIGS:
                 for splits in [None] + (SWEEP_SPLITS if Sq * B * H <= 4 * 1041 * 16 else []):
@@ -213,15 +214,20 @@ def run(args):
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
         if results.get("regvggt") and base:
             summary.append((name, "regvggt", results["regvggt"], base))
-        if results.get("regvggt+regulate") and base:
-            summary.append((name, "regvggt+regulate", results["regvggt+regulate"], base))
+        for impl in ("regvggt+regulate", "regvggt+regulate (PDL)"):
+            if results.get(impl) and base:
+                summary.append((name, impl, results[impl], base))
+            if results.get(impl) and results.get("regvggt"):
+                layer, alone = results[impl][3], results["regvggt"][3]
+                print(f"  {impl}: kernel 2 adds {layer - alone:.1f} us = {(layer - alone) / alone:.2f} of"
+                      f" kernel 1's {alone:.1f} us (CUDA graph)")
         del q, k, v, kc, vc, qh, kh, vh
         torch.cuda.empty_cache()
 
     if summary:
         print("\nvs cuDNN SDPA, medians (do_bench | CUDA graph):")
         for name, impl, ours_t, cudnn_t in summary:
-            print(f"  {name:20s} {impl:17s} {ours_t[0]:8.1f} vs {cudnn_t[0]:8.1f} us -> {cudnn_t[0] / ours_t[0]:.2f}x"
+            print(f"  {name:20s} {impl:27s} {ours_t[0]:8.1f} vs {cudnn_t[0]:8.1f} us -> {cudnn_t[0] / ours_t[0]:.2f}x"
                   f" | {ours_t[3]:8.1f} vs {cudnn_t[3]:8.1f} us -> {cudnn_t[3] / ours_t[3]:.2f}x")
 
     path = Path(args.csv)

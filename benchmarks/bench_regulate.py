@@ -38,7 +38,7 @@ SWEEP = (
      for st in (2, 3, 4, 5)]
     + [dict(block_n=32, block_m=64, num_warps=4, num_stages=st) for st in (3, 4)]
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
-    + [dict(pdl=False)]  # launched after the previous kernel has finished, not dependent on it
+    + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
 SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
 

@@ -35,15 +35,20 @@ def _capability(index: int) -> tuple[int, int]:
     return torch.cuda.get_device_capability(index)
 
 
-def dependent_launch(device: torch.device) -> bool:
-    """Programmatic dependent launch (sm_90+): a kernel launched with it may start while
-    the kernel before it on the stream finishes, and waits for it with ``gdc_wait``
-    (``griddepcontrol.wait``). Opt-in for now, ``REGVGGT_PDL=1``: not yet timed or
-    tested on a GPU."""
-    if device.type != "cuda" or interpreting() or os.environ.get("REGVGGT_PDL", "0") != "1":
+def dependent_launch_supported(device: torch.device) -> bool:
+    """Programmatic dependent launch needs sm_90+ (``griddepcontrol``) and a real launch."""
+    if device.type != "cuda" or interpreting():
         return False
     index = device.index if device.index is not None else torch.cuda.current_device()
     return _capability(index)[0] >= 9
+
+
+def dependent_launch(device: torch.device) -> bool:
+    """Whether kernel 2 launches dependent on the kernel before it: its programs may
+    start while that kernel finishes, and wait for it with ``gdc_wait``
+    (``griddepcontrol.wait``). Opt-in for now, ``REGVGGT_PDL=1``: not yet timed or
+    tested on a GPU."""
+    return os.environ.get("REGVGGT_PDL", "0") == "1" and dependent_launch_supported(device)
 
 
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:

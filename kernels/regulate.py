@@ -47,7 +47,7 @@ from triton.language.extra.cuda import gdc_wait
 
 from ._common import cdiv as _cdiv
 from ._common import next_power_of_2 as _next_power_of_2
-from ._common import dependent_launch, interpreting, unit_last_stride, zeroed_tickets
+from ._common import dependent_launch, dependent_launch_supported, interpreting, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634
@@ -270,7 +270,7 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
         num_warps = 4 if interp or fp32 else 8
     if num_stages is None:  # the Q tiles' pipeline depth (the LSE gather is prefetched by hand)
         num_stages = 3 if interp or fp32 else 4
-    pdl = dependent_launch(q.device) if pdl is None else pdl and dependent_launch(q.device)
+    pdl = dependent_launch(q.device) if pdl is None else bool(pdl) and dependent_launch_supported(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
     dummy = sal if sal is not None else index
