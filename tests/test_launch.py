@@ -77,6 +77,33 @@ def test_options_are_part_of_the_variant(fast):
     assert len(kernel.launches) == 2
 
 
+def test_dependent_launch_is_an_option_of_the_variant(fast):
+    kernel = FakeKernel()
+    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
+    args = (torch.zeros(64), 32, 2.0)
+    launcher((1,), args, (64,), num_warps=4, num_stages=2)
+    launcher((1,), args, (64,), num_warps=4, num_stages=2, launch_pdl=True)
+    launcher((1,), args, (64,), num_warps=4, num_stages=2, launch_pdl=True)
+    assert [options for _, _, options in kernel.launches] == [
+        {"num_warps": 4, "num_stages": 2}, {"num_warps": 4, "num_stages": 2, "launch_pdl": True}]
+    assert len(kernel.compiled[1].runs) == 1
+
+
+def test_dependent_launch_needs_a_gpu_and_opt_in(monkeypatch):
+    from kernels import _common
+
+    monkeypatch.setenv("REGVGGT_PDL", "1")
+    assert not _common.dependent_launch(torch.device("cpu"))
+    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
+    monkeypatch.setattr(_common, "interpreting", lambda: False)
+    assert _common.dependent_launch(torch.device("cuda", 0))
+    monkeypatch.setattr(_common, "_capability", lambda index: (8, 0))
+    assert not _common.dependent_launch(torch.device("cuda", 0))
+    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
+    monkeypatch.setenv("REGVGGT_PDL", "0")
+    assert not _common.dependent_launch(torch.device("cuda", 0))
+
+
 def test_disabled_launches_go_through_triton(monkeypatch):
     kernel = FakeKernel()
     launcher = _launch.KernelLauncher(kernel, num_tensors=1)
