@@ -15,6 +15,11 @@ import os
 
 import torch
 
+try:  # grid dependency control (programmatic dependent launch), Triton >= 3.3
+    from triton.language.extra.cuda import gdc_launch_dependents, gdc_wait
+except ImportError:
+    gdc_launch_dependents = gdc_wait = None
+
 
 def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
@@ -37,7 +42,7 @@ def _capability(index: int) -> tuple[int, int]:
 
 def dependent_launch_supported(device: torch.device) -> bool:
     """Programmatic dependent launch needs sm_90+ (``griddepcontrol``) and a real launch."""
-    if device.type != "cuda" or interpreting():
+    if device.type != "cuda" or interpreting() or gdc_wait is None:
         return False
     index = device.index if device.index is not None else torch.cuda.current_device()
     return _capability(index)[0] >= 9

@@ -31,12 +31,11 @@ from typing import NamedTuple
 import torch
 import triton
 import triton.language as tl
-from triton.language.extra.cuda import gdc_launch_dependents
 
 from ._common import interpreting as _interpreting
 from ._common import cdiv as _cdiv
 from ._common import unit_last_stride as _unit_last_stride
-from ._common import dependent_launch, zeroed_tickets
+from ._common import dependent_launch, gdc_launch_dependents, zeroed_tickets
 from ._launch import KernelLauncher
 
 LOG2E = 1.4426950408889634

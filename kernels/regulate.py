@@ -43,11 +43,11 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
-from triton.language.extra.cuda import gdc_wait
 
 from ._common import cdiv as _cdiv
 from ._common import next_power_of_2 as _next_power_of_2
-from ._common import dependent_launch, dependent_launch_supported, interpreting, unit_last_stride, zeroed_tickets
+from ._common import dependent_launch, dependent_launch_supported, gdc_wait, interpreting
+from ._common import unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
 
 _LOG2E = 1.4426950408889634

@@ -102,6 +102,9 @@ def test_dependent_launch_needs_a_gpu_and_opt_in(monkeypatch):
     monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
     monkeypatch.setenv("REGVGGT_PDL", "0")
     assert not _common.dependent_launch(torch.device("cuda", 0))
+    monkeypatch.setenv("REGVGGT_PDL", "1")
+    monkeypatch.setattr(_common, "gdc_wait", None)  # a Triton without grid dependency control
+    assert not _common.dependent_launch(torch.device("cuda", 0))
 
 
 def test_disabled_launches_go_through_triton(monkeypatch):
