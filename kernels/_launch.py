@@ -40,6 +40,15 @@ def fast_launch_enabled() -> bool:
     return os.environ.get("REGVGGT_TRITON_FAST_LAUNCH", "1") != "0" and not interpreting()
 
 
+def _options(num_warps: int, num_stages: int, launch_pdl: bool) -> dict:
+    """Triton's launch options; ``launch_pdl`` (programmatic dependent launch, see
+    ``_common.dependent_launch``) only when set, so Tritons without it still launch."""
+    options = dict(num_warps=num_warps, num_stages=num_stages)
+    if launch_pdl:
+        options["launch_pdl"] = True
+    return options
+
+
 class KernelLauncher:
     """``launcher(grid, args, constexprs, num_warps=, num_stages=, launch_pdl=False)``
     == ``kernel[grid](*args, *constexprs, num_warps=, ...)``.
@@ -68,16 +77,13 @@ class KernelLauncher:
 
     def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int,
                  launch_pdl: bool = False):
-        options = dict(num_warps=num_warps, num_stages=num_stages)
-        if launch_pdl:  # programmatic dependent launch (see _common.dependent_launch)
-            options["launch_pdl"] = True
         if not fast_launch_enabled() or _hooked():
-            return self.kernel[grid](*args, *constexprs, **options)
+            return self.kernel[grid](*args, *constexprs, **_options(num_warps, num_stages, launch_pdl))
         device = torch.cuda.current_device()
         key = (device, constexprs, num_warps, num_stages, launch_pdl, self.variant_key(args))
         compiled = self._compiled.get(key)
         if compiled is None:
-            compiled = self.kernel[grid](*args, *constexprs, **options)
+            compiled = self.kernel[grid](*args, *constexprs, **_options(num_warps, num_stages, launch_pdl))
             self._compiled[key] = compiled
             return compiled
         g1 = grid[1] if len(grid) > 1 else 1
