@@ -70,25 +70,29 @@ def _unpack_index(key):
 
 
 @triton.jit
-def _copy_rows(src, src_stride, dst, dst_stride, src_rows, dst_rows, mask, D: tl.constexpr):
-    """dst[dst_rows[r], :] = src[src_rows[r], :] for the rows r in mask; rows are D contiguous elements."""
-    offs_d = tl.arange(0, D)
-    x = tl.load(src + src_rows[:, None].to(tl.int64) * src_stride + offs_d[None, :], mask=mask[:, None])
-    tl.store(dst + dst_rows[:, None].to(tl.int64) * dst_stride + offs_d[None, :], x, mask=mask[:, None])
+def _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, src_rows, dst_rows, mask,
+                  D: tl.constexpr):
+    """arena_k/v[dst_rows[r], :] = k/v[src_rows[r], :] for the rows r in mask; rows are D contiguous elements.
+    Both loads go out before either store (the stores may alias them, for all the compiler knows)."""
+    offs_d = tl.arange(0, D)[None, :]
+    src = src_rows[:, None].to(tl.int64)
+    dst = dst_rows[:, None].to(tl.int64)
+    kx = tl.load(k_base + src * sk_s + offs_d, mask=mask[:, None])
+    vx = tl.load(v_base + src * sv_s + offs_d, mask=mask[:, None])
+    tl.store(ak_base + dst * sak_c + offs_d, kx, mask=mask[:, None])
+    tl.store(av_base + dst * sav_c + offs_d, vx, mask=mask[:, None])
 
 
 @triton.jit
-def _store_picks(picks, valid, idx_row, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
+def _store_picks(rows, valid, idx_row, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
                  D: tl.constexpr):
-    """picks (P,) packed keys in pick order, valid (P,) -> index row and arena rows in ascending token order.
+    """rows (P,) token indices in pick order, valid (P,) -> index row and arena rows in ascending token order.
 
     A pick's rank is the number of picks with a lower token index (pairwise, P x P), so
     the rows go straight from registers to their arena slots: no index round trip."""
-    rows = _unpack_index(picks)
     rank = tl.sum(((rows[None, :] < rows[:, None]) & valid[None, :]).to(tl.int32), axis=1)
     tl.store(idx_row + rank, rows.to(tl.int64), mask=valid)
-    _copy_rows(k_base, sk_s, ak_base, sak_c, rows, start + rank, valid, D)
-    _copy_rows(v_base, sv_s, av_base, sav_c, rows, start + rank, valid, D)
+    _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + rank, valid, D)
 
 
 @triton.jit
@@ -99,8 +103,7 @@ def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base
         r = g0 + tl.arange(0, GATHER_BLOCK)
         m = r < topk
         rows = tl.load(idx_row + r, mask=m, other=0, cache_modifier=".cg")
-        _copy_rows(k_base, sk_s, ak_base, sak_c, rows, start + r, m, D)
-        _copy_rows(v_base, sv_s, av_base, sav_c, rows, start + r, m, D)
+        _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + r, m, D)
 
 
 @triton.jit
@@ -202,12 +205,12 @@ def _regulate_kernel(
                 keys = _pack_keys(sal, offs, msk)
                 if PICK_BLOCK > 0:  # topk <= PICK_BLOCK: the picks stay in registers
                     slot = tl.arange(0, PICK_BLOCK)
-                    picks = tl.zeros([PICK_BLOCK], dtype=tl.int64)
+                    picked = tl.zeros([PICK_BLOCK], dtype=tl.int32)
                     for t in range(topk):
                         best = tl.max(keys, axis=0)
                         keys = tl.where(keys == best, -2, keys)
-                        picks = tl.where(slot == t, best, picks)
-                    _store_picks(picks, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
+                        picked = tl.where(slot == t, _unpack_index(best), picked)
+                    _store_picks(picked, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
                                  ak_base, sak_c, av_base, sav_c, D)
                 else:
                     for t in range(topk):
