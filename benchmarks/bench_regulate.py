@@ -7,7 +7,8 @@ between calls; host launch cost shows when it exceeds the GPU work) and CUDA-gra
 replays (``do_bench_cudagraph``: the GPU work alone, which the "<= 15% of attention"
 target is about):
 
-* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep)
+* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
+                         the sweep also times topk=1 and 20: the tail's fixed cost and cost per pick)
 * triton_saliency     -- the saliency pass alone, for context
 * eager_reference     -- regulate_reference on the GPU (materializes the scores)
 * cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
@@ -40,6 +41,7 @@ SWEEP = (
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
+TAIL_PICKS = (1, 20)
 SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
 
 
@@ -141,6 +143,10 @@ def main() -> int:
             if not torch.equal(run(), chosen):
                 print(f"{name}: indices differ from the default config's")
             rows.append((name, bench(run)))
+        for picks in TAIL_PICKS:  # where the tail's time goes: its fixed cost and its cost per pick
+            rows.append((f"triton_fused_topk{picks}", bench(
+                lambda picks=picks: kr.regulate(q, k, v, lse, idx, picks, arena_k, arena_v, start,
+                                                softmax_scale=scale))))
     rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
     rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
                                                                      start, scale))))
@@ -167,6 +173,10 @@ def main() -> int:
         for name, (med, p20, p80, graph) in rows:
             w.writerow([card, torch.__version__, triton.__version__, name, f"{med:.3f}", f"{p20:.3f}", f"{p80:.3f}",
                         f"{graph:.3f}"])
+    if not args.no_sweep:
+        lo, hi = (times[f"triton_fused_topk{p}"][3] for p in TAIL_PICKS)
+        print(f"\nkernel 2's tail (graph): {lo - times['triton_saliency'][3]:.2f} us beyond the saliency pass at "
+              f"topk={TAIL_PICKS[0]}, then {(hi - lo) / (TAIL_PICKS[1] - TAIL_PICKS[0]):.3f} us per pick")
     print(f"\nwrote {out}")
     return 0
 
