@@ -9,7 +9,8 @@ already concatenated (outside the timed region), in their (B, H, S, D) layout; o
 reads the two sources in place. Times are CUDA-event medians from
 ``triton.testing.do_bench`` (L2 flushed before each call; the host's launch cost shows
 where it exceeds the GPU work) and from CUDA-graph replays (``do_bench_cudagraph``:
-the GPU work alone). On the shapes with a memory, ``regvggt+regulate`` is one
+the GPU work alone). ``regvggt-ws`` is the warp-specialized variant (kernels/attention_ws.py)
+where it applies (no memory). On the shapes with a memory, ``regvggt+regulate`` is one
 regulated layer: kernel 1, then kernel 2 (saliency of the 2x2-grid queries, top-10,
 gather into an arena) on its LSE.
 
@@ -47,6 +48,8 @@ SWEEP_CONFIGS = [
     (128, 64, 4, 3), (128, 64, 4, 4), (128, 64, 8, 3), (128, 128, 8, 2),
     (128, 128, 8, 3), (64, 64, 4, 3), (64, 128, 4, 3),
 ]
+# The warp-specialized kernel (no memory, non-causal shapes): (block_m, block_n, producer warps, stages).
+WS_CONFIGS = [(128, 64, 4, 2), (128, 64, 4, 3), (128, 128, 4, 2)]
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
 CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops",
@@ -140,7 +143,7 @@ def _regulated_layer(q, k, v, kc, vc, scale):
 def run(args):
     import triton
 
-    kattn = _import_kernel()
+    kattn, kws = _import_kernel(), _import_kernel("attention_ws")
     card = torch.cuda.get_device_name()
     meta = dict(card=card, torch=torch.__version__, triton=triton.__version__)
     print(f"{card} | torch {torch.__version__} | triton {triton.__version__} | "
@@ -167,6 +170,8 @@ def run(args):
 
         ours = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
         impls = {"regvggt": ours, **_baselines(qh, kh, vh, scale)}
+        if kws.supported(q, k, kc):
+            impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
             impls["regvggt+regulate (PDL)"] = impls["regvggt+regulate"]  # timed with REGVGGT_PDL=1
@@ -182,11 +187,19 @@ def run(args):
                 break
             except Exception as e:
                 print(f"  check vs {ref_name} failed: {type(e).__name__}: {str(e)[:120]}")
+        if "regvggt-ws" in impls:
+            ws_out, ws_lse = impls["regvggt-ws"]()
+            print(f"  regvggt-ws max |err| vs regvggt: out {_max_err(ws_out, out):.3e}  lse {_max_err(ws_lse, lse):.3e}")
 
         results = {}
         for impl, fn in impls.items():
             with mock.patch.dict(os.environ, {"REGVGGT_PDL": "1"} if impl.endswith("(PDL)") else {}):
                 results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
+        if "regvggt-ws" in impls and Sq >= 4096:  # new: its tiles are timed in every run until chosen
+            for bm, bn, nw, ns in WS_CONFIGS:
+                fn = lambda bm=bm, bn=bn, nw=nw, ns=ns: kws.attention_ws(
+                    q, k, v, softmax_scale=scale, block_m=bm, block_n=bn, num_warps=nw, num_stages=ns)
+                results[f"regvggt-ws[bm{bm}/bn{bn}/w{nw}/s{ns}]"] = _bench(fn)
         if args.sweep:
             for bm, bn, nw, ns in SWEEP_CONFIGS:
                 for splits in [None] + (SWEEP_SPLITS if Sq * B * H <= 4 * 1041 * 16 else []):
@@ -212,8 +225,9 @@ def run(args):
                   f" {graph:9.1f} {graph_speed:>8s}")
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
-        if results.get("regvggt") and base:
-            summary.append((name, "regvggt", results["regvggt"], base))
+        for impl in ("regvggt", "regvggt-ws"):
+            if results.get(impl) and base:
+                summary.append((name, impl, results[impl], base))
         for impl in ("regvggt+regulate", "regvggt+regulate (PDL)"):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))

@@ -46,6 +46,7 @@ tests() {
 }
 quicktests() {  # the kernels and the graphed stream only, for a call that must leave time to stream
   timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" tests/test_kernel_attention.py \
+    tests/test_kernel_attention_ws.py \
     tests/test_kernel_regulate.py tests/test_launch.py tests/test_model_streaming.py tests/test_api.py \
     >"$OUT/pytest_quick.log" 2>&1
   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest_quick.log" | tail -20

@@ -1,0 +1,152 @@
+"""Kernel 1, Hopper warp-specialized variant: attention with LSE for long queries, no memory.
+
+Same result as ``attention.attention_with_lse(q, k, v)`` (non-causal, no cache), for
+the shapes where the grid of query tiles spans many waves (B=4 x 8192^2 and up).
+The KV loop is a ``tl.range(..., warp_specialize=True)`` over TMA tensor
+descriptors, which Triton (>= 3.5) on sm_90 splits into a producer warpgroup
+issuing the K/V tile copies and two consumer warpgroups of 64 query rows each,
+with registers moved to the consumers (``setmaxnreg``). The consumers' QK^T /
+softmax / PV run out of phase with each other, so one's softmax overlaps the
+other's wgmma, which the uniform kernel of ``attention.py`` cannot do at D = 128
+(its two warpgroups issue in lockstep).
+
+The descriptors view q/k/v (B, S, H, D) as 2-D (B*S, H*D) row tables, so a tile
+is BLOCK rows of one head: no reshape (Triton's warp specialization rejects one).
+A tile may run past its batch's last row into the next batch: keys there are
+masked to -inf (unless S divides into whole tiles), query rows there are computed
+and never stored.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from ._common import cdiv, interpreting
+
+try:  # host-side TMA descriptors, Triton >= 3.4
+    from triton.tools.tensor_descriptor import TensorDescriptor
+except ImportError:
+    TensorDescriptor = None
+
+LOG2E = 1.4426950408889634
+LN2 = 0.6931471805599453
+
+# (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
+# the producer's; the two consumer warpgroups come on top (12 warps in all).
+_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 64, 4, 2)}
+_CONFIG_INTERPRET = (16, 16, 4, 1)
+
+
+@triton.jit
+def _attn_ws_kernel(
+    q_desc, k_desc, v_desc, O, LSE,
+    stride_os, stride_lb, stride_lh,
+    H, Sq, Sk, qk_scale,
+    HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+    EVEN_N: tl.constexpr,  # Sk % BLOCK_N == 0: no tile reaches past the batch's keys
+    UPCAST: tl.constexpr,  # interpreter + bf16: the interpreter's dot multiplies raw bf16 bits
+):
+    """grid (cdiv(Sq, BLOCK_M), B*H). q_desc (B*Sq, H*D) blocks (BLOCK_M, D), k/v_desc
+    (B*Sk, H*D) blocks (BLOCK_N, D); O (B,Sq,H,D) with head stride D, LSE (B,H,Sq) fp32.
+    qk_scale = softmax_scale * log2(e) > 0."""
+    pid_m = tl.program_id(0)
+    pid_bh = tl.program_id(1)
+    b = pid_bh // H
+    h = pid_bh % H
+    col = h * HEAD_DIM
+    q = q_desc.load([b * Sq + pid_m * BLOCK_M, col])
+    offs_n = tl.arange(0, BLOCK_N)
+    m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
+    l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
+    acc = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
+    kv_row = b * Sk
+    for start_n in tl.range(0, Sk, BLOCK_N, warp_specialize=True):
+        k = k_desc.load([kv_row + start_n, col])
+        if UPCAST:
+            qk = tl.dot(q.to(tl.float32), tl.trans(k.to(tl.float32)), input_precision="ieee")
+        else:
+            qk = tl.dot(q, tl.trans(k))
+        if EVEN_N:  # scale > 0, so max(qk) * scale == max(qk * scale): one FMA per score
+            m_new = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
+            p = tl.math.exp2(qk * qk_scale - m_new[:, None])
+        else:  # every tile has a visible key (tiles start below Sk): m_new is finite
+            qk = tl.where((start_n + offs_n < Sk)[None, :], qk * qk_scale, float("-inf"))
+            m_new = tl.maximum(m_i, tl.max(qk, 1))
+            p = tl.math.exp2(qk - m_new[:, None])
+        alpha = tl.math.exp2(m_i - m_new)
+        l_i = l_i * alpha + tl.sum(p, 1)
+        acc = acc * alpha[:, None]
+        v = v_desc.load([kv_row + start_n, col])
+        if UPCAST:
+            acc = tl.dot(p.to(v.dtype).to(tl.float32), v.to(tl.float32), acc, input_precision="ieee")
+        else:
+            acc = tl.dot(p.to(v.dtype), v, acc)
+        m_i = m_new
+    acc = acc / l_i[:, None]
+    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    valid = offs_m < Sq
+    rows = (b * Sq + offs_m).to(tl.int64)
+    o_ptrs = O + rows[:, None] * stride_os + col + tl.arange(0, HEAD_DIM)[None, :]
+    tl.store(o_ptrs, acc.to(O.dtype.element_ty), mask=valid[:, None])
+    lse_ptrs = LSE + b.to(tl.int64) * stride_lb + h * stride_lh + offs_m
+    tl.store(lse_ptrs, (m_i + tl.math.log2(l_i)) * 0.6931471805599453, mask=valid)
+
+
+def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
+    """(B, S, H, D) with heads packed (stride(2) == D, unit last) and batches back to back
+    -> (shape, strides) of its (B*S, H*D) row-table view, else None."""
+    B, S, H, D = x.shape
+    if x.stride(3) != 1 or x.stride(2) != D or (B > 1 and x.stride(0) != S * x.stride(1)):
+        return None
+    return [B * S, H * D], [x.stride(1), 1]
+
+
+def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
+    """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
+    non-causal, row-table layouts (16-byte aligned rows), and sm_90 (or the interpreter)."""
+    if TensorDescriptor is None or causal or (k_cache is not None and k_cache.shape[2] > 0):
+        return False
+    if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
+        return False
+    if not interpreting() and (q.device.type != "cuda" or torch.cuda.get_device_capability(q.device)[0] != 9):
+        return False
+    for x in (q, k):
+        table = _row_table(x)
+        if table is None or (table[1][0] * x.element_size()) % 16 or x.data_ptr() % 16:
+            return False
+    return True
+
+
+def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_scale: float,
+                 block_m: int | None = None, block_n: int | None = None,
+                 num_warps: int | None = None, num_stages: int | None = None):
+    """q (B,Sq,H,D), k/v (B,Sk,H,D) -> out (B,Sq,H,D) in q.dtype, lse float32 (B,H,Sq), natural log.
+
+    Non-causal attention of q over k/v, where :func:`supported` holds (checked here)."""
+    if not supported(q, k) or _row_table(v) is None or v.dtype != k.dtype or v.shape != k.shape:
+        raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
+                         "no memory, non-causal, on sm_90; use attention.attention_with_lse")
+    B, Sq, H, D = q.shape
+    Sk = k.shape[1]
+    scale = float(softmax_scale)
+    if scale < 0.0:  # the kernel applies the scale after a row max: keep it positive
+        q, scale = -q, -scale
+    bm, bn, nw, ns = _CONFIG_INTERPRET if interpreting() else _CONFIGS[D]
+    bm, bn, nw, ns = block_m or bm, block_n or bn, num_warps or nw, num_stages or ns
+    out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
+    lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
+    descs = [TensorDescriptor(x, *_row_table(x), [rows, D]) for x, rows in ((q, bm), (k, bn), (v, bn))]
+    _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
+        *descs, out, lse,
+        out.stride(1), *lse.stride()[:2],
+        H, Sq, Sk, scale * LOG2E,
+        HEAD_DIM=D, BLOCK_M=bm, BLOCK_N=bn, EVEN_N=Sk % bn == 0,
+        UPCAST=interpreting() and q.dtype == torch.bfloat16,
+        num_warps=nw, num_stages=ns,
+    )
+    return out, lse
+
+
+__all__ = ["attention_ws", "supported"]
