@@ -33,7 +33,7 @@ profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
 frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | grep -v "^USDT" | tail -14; }
 ncu_regulate() {  # kernel 2's hardware counters: what bounds it (Nsight Compute, where the machine allows it)
   command -v ncu >/dev/null || { echo "ncu not found"; return; }
-  timeout 200 ncu --clock-control none -k regex:_regulate_kernel -c 2 --section SpeedOfLight --section Occupancy \
+  timeout 150 ncu --clock-control none -k regex:_regulate_kernel -c 2 --section SpeedOfLight --section Occupancy \
     --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
     python benchmarks/bench_regulate.py --no-sweep --csv /tmp/ncu_regulate.csv 2>&1 | grep -v "^USDT" >"$OUT/ncu_regulate.txt"
   grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$OUT/ncu_regulate.txt" | head -40
