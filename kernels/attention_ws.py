@@ -96,11 +96,15 @@ def _attn_ws_kernel(
 
 def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
     """(B, S, H, D) with heads packed (stride(2) == D, unit last) and batches back to back
-    -> (shape, strides) of its (B*S, H*D) row-table view, else None."""
+    -> (shape, strides) of its (B*S, H*D) row-table view, else None. Size-1 dims may
+    carry any stride: they are never stepped over."""
     B, S, H, D = x.shape
-    if x.stride(3) != 1 or x.stride(2) != D or (B > 1 and x.stride(0) != S * x.stride(1)):
+    if x.stride(3) != 1 or (H > 1 and x.stride(2) != D):
         return None
-    return [B * S, H * D], [x.stride(1), 1]
+    row = x.stride(1) if S > 1 else x.stride(0) if B > 1 else H * D
+    if B > 1 and S > 1 and x.stride(0) != S * row:
+        return None
+    return [B * S, H * D], [row, 1]
 
 
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:

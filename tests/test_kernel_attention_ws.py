@@ -76,6 +76,13 @@ def test_negative_scale_and_strided_rows():
     _check(q, k, v, -0.3)
 
 
+def test_size_one_dims_with_any_stride():
+    """A single query row per batch, its S stride arbitrary (as PyTorch allows for size-1 dims)."""
+    q, k, v = _make(2, 1, 37, 2, 64, torch.float16, seed=4)
+    q = q.as_strided(q.shape, (q.stride(0), 7, q.stride(2), 1))
+    _check(q, k, v, 0.125)
+
+
 def test_does_not_write_past_its_rows():
     """out/lse are fresh tensors: what a tile computes for rows past Sq goes nowhere."""
     q, k, v = _make(2, 19, 23, 2, 64, torch.float16, seed=5)
