@@ -6,23 +6,13 @@ loops, partial tiles, splits and their merge. With CUDA the same cases run on
 the GPU with the production block sizes.
 """
 
-import os
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-if not torch.cuda.is_available():
-    os.environ.setdefault("TRITON_INTERPRET", "1")  # must precede the first triton import
-pytest.importorskip("triton")
-
-try:
-    from regvggt.kernels import attention as kattn
-except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from kernels import attention as kattn
+from helpers import import_kernel
 from regvggt.reference import attention_reference
+
+kattn = import_kernel("attention")
 
 attention_with_lse = kattn.attention_with_lse
 

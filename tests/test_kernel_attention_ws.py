@@ -4,23 +4,13 @@ On the CPU it runs in the Triton interpreter with 16 x 16 tiles; on an sm_90 GPU
 the production tiles (TMA descriptors, warp specialization).
 """
 
-import os
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-if not torch.cuda.is_available():
-    os.environ.setdefault("TRITON_INTERPRET", "1")  # must precede the first triton import
-pytest.importorskip("triton")
-
-try:
-    from regvggt.kernels import attention_ws as kws
-except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from kernels import attention_ws as kws
+from helpers import import_kernel
 from regvggt.reference import attention_reference
+
+kws = import_kernel("attention_ws")
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 if DEVICE == "cuda" and torch.cuda.get_device_capability()[0] != 9:

@@ -4,31 +4,18 @@ On a machine without CUDA the Triton kernel runs under TRITON_INTERPRET=1 on
 CPU tensors, with small blocks.
 """
 
-import os
-import sys
-from pathlib import Path
-
+import pytest
 import torch
 
-if not torch.cuda.is_available():
-    os.environ.setdefault("TRITON_INTERPRET", "1")
-
-import pytest
-
-pytest.importorskip("triton")
-
-from regvggt.reference import (  # noqa: E402
+from helpers import import_kernel
+from regvggt.reference import (
     attention_reference,
     gather_append_reference,
     saliency_reference,
     topk_reference,
 )
 
-try:
-    from regvggt.kernels import regulate as kr
-except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from kernels import regulate as kr
+kr = import_kernel("regulate")
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 
