@@ -287,10 +287,7 @@ def test_regulate_waits_for_the_attention_before_it(monkeypatch):
     the 2 x 20 launch pairs; every choice must equal that frame's own, taken with the
     dependent launch off and a sync."""
     monkeypatch.setenv("REGVGGT_PDL", "1")
-    try:
-        from regvggt.kernels import attention as ka
-    except ImportError:
-        from kernels import attention as ka
+    ka = import_kernel("attention")
     B, h, w, H, D, L = 1, 28, 37, 16, 64, 1041
     S, scale = 5 + h * w, D**-0.5
     idx = grid_index(h, w)
