@@ -48,8 +48,9 @@ SWEEP_CONFIGS = [
     (128, 64, 4, 3), (128, 64, 4, 4), (128, 64, 8, 3), (128, 128, 8, 2),
     (128, 128, 8, 3), (64, 64, 4, 3), (64, 128, 4, 3),
 ]
-# The warp-specialized kernel (no memory, non-causal shapes): (block_m, block_n, producer warps, stages).
-WS_CONFIGS = [(128, 64, 4, 2), (128, 64, 4, 3), (128, 128, 4, 2)]
+# The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
+# (block_m, block_n, producer warps, stages).
+WS_CONFIGS = {64: [(128, 64, 4, 3), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (128, 128, 4, 2)]}
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
 CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops",
@@ -196,7 +197,7 @@ def run(args):
             with mock.patch.dict(os.environ, {"REGVGGT_PDL": "1"} if impl.endswith("(PDL)") else {}):
                 results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if "regvggt-ws" in impls and Sq >= 4096:  # new: its tiles are timed in every run until chosen
-            for bm, bn, nw, ns in WS_CONFIGS:
+            for bm, bn, nw, ns in WS_CONFIGS[D]:
                 fn = lambda bm=bm, bn=bn, nw=nw, ns=ns: kws.attention_ws(
                     q, k, v, softmax_scale=scale, block_m=bm, block_n=bn, num_warps=nw, num_stages=ns)
                 results[f"regvggt-ws[bm{bm}/bn{bn}/w{nw}/s{ns}]"] = _bench(fn)
