@@ -90,6 +90,9 @@ def _bench(fn, graph=True):
     return tuple(1e3 * t for t in ms) + (1e3 * g,)
 
 
+BASELINES = ("cudnn-sdpa", "flash-sdpa", "flex")
+
+
 def _baselines(qh, kh, vh, scale):
     """Callables returning (out (B,H,Sq,D), lse) on the concatenated (B,H,S,D) inputs."""
     aten = torch.ops.aten
@@ -170,7 +173,8 @@ def run(args):
         print(f"\n== {name}: B={B} H={H} D={D} Sq={Sq} L={L} Sk={Sk} (Lk={Lk}) | plan {tuple(plan)}")
 
         ours = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        impls = {"regvggt": ours, **_baselines(qh, kh, vh, scale)}
+        impls = {"regvggt": ours, **{n: f for n, f in _baselines(qh, kh, vh, scale).items()
+                                     if n in args.baselines}}
         if kws.supported(q, k, kc):
             impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
@@ -259,6 +263,8 @@ def main(argv=None):
     p.add_argument("--csv", default=str(ROOT / "benchmarks" / "out" / "attention.csv"))
     p.add_argument("--shapes", nargs="*", choices=list(SHAPES), help="subset of shapes (default: all)")
     p.add_argument("--sweep", action="store_true", help="also time alternative launch settings of ours")
+    p.add_argument("--baselines", nargs="*", default=list(BASELINES), choices=list(BASELINES),
+                   help="baselines to time (default: all; cuDNN is what the targets compare with)")
     args = p.parse_args(argv)
     if not torch.cuda.is_available() or os.environ.get("TRITON_INTERPRET") == "1":
         print("bench_attention: needs a CUDA GPU (and TRITON_INTERPRET unset); nothing to do.")

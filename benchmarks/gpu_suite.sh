@@ -11,7 +11,7 @@
 #   bash benchmarks/gpu_suite.sh
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh
 #   SWEEP=1 also times alternative launch settings (SWEEP=regulate: kernel 2's only); ATTN_SHAPES="1041x2082 ..."
-#   limits kernel 1's shapes; STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
+#   limits kernel 1's shapes, ATTN_BASELINES="cudnn-sdpa" its baselines; STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 bash benchmarks/gpu_suite.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -25,7 +25,8 @@ bench() {
   local sweep_attn sweep_reg
   sweep_attn=$([ "${SWEEP:-0}" = 1 ] && echo --sweep)
   sweep_reg=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
-  python benchmarks/bench_attention.py $sweep_attn ${ATTN_SHAPES:+--shapes $ATTN_SHAPES} --csv "$OUT/attention.csv" \
+  python benchmarks/bench_attention.py $sweep_attn ${ATTN_SHAPES:+--shapes $ATTN_SHAPES} \
+    ${ATTN_BASELINES:+--baselines $ATTN_BASELINES} --csv "$OUT/attention.csv" \
     2>&1 | tee "$OUT/bench_attention.txt"
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
 }
