@@ -116,11 +116,13 @@ def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = Fal
         return False
     if not interpreting() and (q.device.type != "cuda" or torch.cuda.get_device_capability(q.device)[0] != 9):
         return False
-    for x in (q, k):
-        table = _row_table(x)
-        if table is None or (table[1][0] * x.element_size()) % 16 or x.data_ptr() % 16:
-            return False
-    return True
+    return _tma_ready(q) and _tma_ready(k)
+
+
+def _tma_ready(x: torch.Tensor) -> bool:
+    """A row table whose base and row stride are 16-byte aligned (TMA's rule)."""
+    table = _row_table(x)
+    return table is not None and (table[1][0] * x.element_size()) % 16 == 0 and x.data_ptr() % 16 == 0
 
 
 def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_scale: float,
@@ -129,7 +131,7 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     """q (B,Sq,H,D), k/v (B,Sk,H,D) -> out (B,Sq,H,D) in q.dtype, lse float32 (B,H,Sq), natural log.
 
     Non-causal attention of q over k/v, where :func:`supported` holds (checked here)."""
-    if not supported(q, k) or _row_table(v) is None or v.dtype != k.dtype or v.shape != k.shape:
+    if not supported(q, k) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
                          "no memory, non-causal, on sm_90; use attention.attention_with_lse")
     B, Sq, H, D = q.shape
