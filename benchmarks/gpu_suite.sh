@@ -45,11 +45,10 @@ tests() {
     >"$OUT/pytest.log" 2>&1
   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40
 }
-quicktests() {  # the kernels and the graphed stream only, for a call that must leave time to stream
-  timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" tests/test_kernel_attention.py \
-    tests/test_kernel_attention_ws.py \
-    tests/test_kernel_regulate.py tests/test_launch.py tests/test_model_streaming.py tests/test_api.py \
-    >"$OUT/pytest_quick.log" 2>&1
+quicktests() {  # the kernels and the graphed stream only (QUICK_TESTS: other test ids), for a short call
+  timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" ${QUICK_TESTS:-tests/test_kernel_attention.py \
+    tests/test_kernel_attention_ws.py tests/test_kernel_regulate.py tests/test_launch.py tests/test_model_streaming.py \
+    tests/test_api.py} >"$OUT/pytest_quick.log" 2>&1
   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest_quick.log" | tail -20
 }
 stream() {
