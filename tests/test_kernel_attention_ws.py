@@ -46,7 +46,10 @@ SHAPES = [
     (2, 32, 32, 2, 128),  # whole tiles
     (3, 17, 5, 2, 128),   # fewer keys than a tile
     (2, 1, 70, 2, 64),    # one query row
+    (1, 100, 200, 2, 128),  # many KV tiles: the pipeline's stages wrap around
 ]
+if DEVICE == "cuda":  # the production tiles (128 rows): several query and KV tiles, partial ones
+    SHAPES += [(2, 515, 777, 3, 64), (2, 515, 777, 3, 128), (1, 512, 1024, 4, 128)]
 
 
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "B{}-Sq{}-Sk{}-H{}-D{}".format(*s))
