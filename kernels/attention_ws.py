@@ -3,12 +3,12 @@
 Same result as ``attention.attention_with_lse(q, k, v)`` (non-causal, no cache), for
 the shapes where the grid of query tiles spans many waves (B=4 x 8192^2 and up).
 The KV loop is a ``tl.range(..., warp_specialize=True)`` over TMA tensor
-descriptors, which Triton (>= 3.5) on sm_90 splits into a producer warpgroup
-issuing the K/V tile copies and two consumer warpgroups of 64 query rows each,
-with registers moved to the consumers (``setmaxnreg``). The consumers' QK^T /
-softmax / PV run out of phase with each other, so one's softmax overlaps the
-other's wgmma, which the uniform kernel of ``attention.py`` cannot do at D = 128
-(its two warpgroups issue in lockstep).
+descriptors. Triton documents that flag for Blackwell; 3.6's compile for sm_90a
+(checked offline) splits this loop into a producer warpgroup issuing the K/V tile
+copies and two consumer warpgroups of 64 query rows each, with registers moved to
+the consumers (``setmaxnreg``). The consumers are scheduled independently, so one's
+softmax can overlap the other's wgmma, which the uniform kernel of ``attention.py``
+cannot do at D = 128 (its two warpgroups issue in lockstep).
 
 The descriptors view q/k/v (B, S, H, D) as 2-D (B*S, H*D) row tables, so a tile
 is BLOCK rows of one head: no reshape (Triton's warp specialization rejects one).
@@ -18,6 +18,8 @@ and never stored.
 """
 
 from __future__ import annotations
+
+import inspect
 
 import torch
 import triton
@@ -29,6 +31,8 @@ try:  # host-side TMA descriptors, Triton >= 3.4
     from triton.tools.tensor_descriptor import TensorDescriptor
 except ImportError:
     TensorDescriptor = None
+# tl.range(warp_specialize=) arrived after the package's oldest Triton (3.2)
+_HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__).parameters
 
 LOG2E = 1.4426950408889634
 LN2 = 0.6931471805599453
@@ -110,7 +114,7 @@ def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
     non-causal, row-table layouts (16-byte aligned rows), and sm_90 (or the interpreter)."""
-    if TensorDescriptor is None or causal or (k_cache is not None and k_cache.shape[2] > 0):
+    if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal or (k_cache is not None and k_cache.shape[2] > 0):
         return False
     if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
         return False

@@ -15,8 +15,8 @@ kws = import_kernel("attention_ws")
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 if DEVICE == "cuda" and torch.cuda.get_device_capability()[0] != 9:
     pytest.skip("the warp-specialized kernel is for sm_90", allow_module_level=True)
-if kws.TensorDescriptor is None:
-    pytest.skip("this Triton has no host tensor descriptors", allow_module_level=True)
+if kws.TensorDescriptor is None or not kws._HAS_WARP_SPECIALIZE:
+    pytest.skip("this Triton has no host tensor descriptors or warp-specialized loops", allow_module_level=True)
 
 OUT_TOL = {torch.float16: (2e-3, 2e-3), torch.bfloat16: (1.6e-2, 1.6e-2)}
 LSE_TOL = 1e-4
