@@ -230,12 +230,10 @@ def run(args):
                   f" {graph:9.1f} {graph_speed:>8s}")
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
-        for impl in ("regvggt", "regvggt-ws"):
+        for impl in ("regvggt", "regvggt-ws", "regvggt+regulate", "regvggt+regulate (PDL)"):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))
         for impl in ("regvggt+regulate", "regvggt+regulate (PDL)"):
-            if results.get(impl) and base:
-                summary.append((name, impl, results[impl], base))
             if results.get(impl) and results.get("regvggt"):
                 layer, alone = results[impl][3], results["regvggt"][3]
                 print(f"  {impl}: kernel 2 adds {layer - alone:.1f} us = {(layer - alone) / alone:.2f} of"

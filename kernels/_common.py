@@ -40,12 +40,16 @@ def _capability(index: int) -> tuple[int, int]:
     return torch.cuda.get_device_capability(index)
 
 
+def capability(device: torch.device) -> tuple[int, int]:
+    """(major, minor) compute capability of a CUDA device, looked up once per device."""
+    return _capability(device.index if device.index is not None else torch.cuda.current_device())
+
+
 def dependent_launch_supported(device: torch.device) -> bool:
     """Programmatic dependent launch needs sm_90+ (``griddepcontrol``) and a real launch."""
     if device.type != "cuda" or interpreting() or gdc_wait is None:
         return False
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    return _capability(index)[0] >= 9
+    return capability(device)[0] >= 9
 
 
 def dependent_launch(device: torch.device) -> bool:

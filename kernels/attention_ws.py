@@ -25,7 +25,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import cdiv, interpreting
+from ._common import capability, cdiv, interpreting
+from .attention import LOG2E, _dot
 
 try:  # host-side TMA descriptors, Triton >= 3.4
     from triton.tools.tensor_descriptor import TensorDescriptor
@@ -33,9 +34,6 @@ except ImportError:
     TensorDescriptor = None
 # tl.range(warp_specialize=) arrived after the package's oldest Triton (3.2)
 _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__).parameters
-
-LOG2E = 1.4426950408889634
-LN2 = 0.6931471805599453
 
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
 # the producer's; the two consumer warpgroups come on top (12 warps in all).
@@ -68,10 +66,7 @@ def _attn_ws_kernel(
     kv_row = b * Sk
     for start_n in tl.range(0, Sk, BLOCK_N, warp_specialize=True):
         k = k_desc.load([kv_row + start_n, col])
-        if UPCAST:
-            qk = tl.dot(q.to(tl.float32), tl.trans(k.to(tl.float32)), input_precision="ieee")
-        else:
-            qk = tl.dot(q, tl.trans(k))
+        qk = _dot(q, tl.trans(k), None, "tf32", UPCAST)  # 16-bit inputs: the precision is ignored
         if EVEN_N:  # scale > 0, so max(qk) * scale == max(qk * scale): one FMA per score
             m_new = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
             p = tl.math.exp2(qk * qk_scale - m_new[:, None])
@@ -83,10 +78,7 @@ def _attn_ws_kernel(
         l_i = l_i * alpha + tl.sum(p, 1)
         acc = acc * alpha[:, None]
         v = v_desc.load([kv_row + start_n, col])
-        if UPCAST:
-            acc = tl.dot(p.to(v.dtype).to(tl.float32), v.to(tl.float32), acc, input_precision="ieee")
-        else:
-            acc = tl.dot(p.to(v.dtype), v, acc)
+        acc = _dot(p.to(v.dtype), v, acc, "tf32", UPCAST)
         m_i = m_new
     acc = acc / l_i[:, None]
     offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -114,11 +106,13 @@ def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
     non-causal, row-table layouts (16-byte aligned rows), and sm_90 (or the interpreter)."""
-    if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal or (k_cache is not None and k_cache.shape[2] > 0):
+    if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal:
+        return False
+    if k_cache is not None and k_cache.shape[2] > 0:
         return False
     if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
         return False
-    if not interpreting() and (q.device.type != "cuda" or torch.cuda.get_device_capability(q.device)[0] != 9):
+    if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9):
         return False
     return _tma_ready(q) and _tma_ready(k)
 
