@@ -9,7 +9,8 @@ target is about):
 
 * triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
                          the sweep also times topk=1 and 20: the tail's fixed cost and cost per pick)
-* triton_saliency     -- the saliency pass alone, for context
+* triton_saliency     -- the saliency pass alone, for context (the sweep also times it over the
+                         first 64 and 128 sampled queries: its fixed cost and cost per query tile)
 * eager_reference     -- regulate_reference on the GPU (materializes the scores)
 * cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
 * cudnn_attention_lse -- attention of the frame over [memory; frame] with LSE (context)
@@ -42,6 +43,7 @@ SWEEP = (
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
 TAIL_PICKS = (1, 20)
+SALIENCY_QUERIES = (64, 128)  # one and two 64-row query tiles
 SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
 
 
@@ -148,6 +150,10 @@ def main() -> int:
                 lambda picks=picks: kr.regulate(q, k, v, lse, idx, picks, arena_k, arena_v, start,
                                                 softmax_scale=scale))))
     rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
+    if not args.no_sweep:
+        for nq in SALIENCY_QUERIES:  # where the saliency pass's time goes: fixed cost, cost per query tile
+            rows.append((f"triton_saliency_q{nq}", bench(
+                lambda nq=nq: kr.saliency(q, k, lse, idx[:nq], softmax_scale=scale))))
     rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
                                                                      start, scale))))
     if _ext.cuda_available():
@@ -177,6 +183,9 @@ def main() -> int:
         lo, hi = (times[f"triton_fused_topk{p}"][3] for p in TAIL_PICKS)
         print(f"\nkernel 2's tail (graph): {lo - times['triton_saliency'][3]:.2f} us beyond the saliency pass at "
               f"topk={TAIL_PICKS[0]}, then {(hi - lo) / (TAIL_PICKS[1] - TAIL_PICKS[0]):.3f} us per pick")
+        one, two = (times[f"triton_saliency_q{nq}"][3] for nq in SALIENCY_QUERIES)
+        print(f"saliency pass (graph): {one:.2f} us over one 64-row query tile, then {two - one:.2f} us per tile "
+              f"({times['triton_saliency'][3]:.2f} us over all {idx.numel()} sampled queries)")
     print(f"\nwrote {out}")
     return 0
 
