@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call: build the CUDA extension, then the steps in order (default
 # "bench profile frame_profile precision tests stream"): kernel benchmarks
-# against the baselines, the kernel launch profile, where a streamed frame's
+# against the baselines (bench = bench_attention + bench_regulate), the kernel launch profile, where a streamed frame's
 # time goes (eager vs CUDA graphs), bf16 accuracy against float32, the whole
 # test suite on CUDA tensors (every backend), the full-size streaming
 # benchmark (+ its PNG plot); ncu_regulate (not in the default) reads kernel 2's
@@ -21,13 +21,17 @@ OUT=$([ -n "$PACK" ] && echo /tmp/regvggt_suite || echo benchmarks/out); mkdir -
 t0=$(date +%s)
 step() { echo "== $1 ($(( $(date +%s) - t0 )) s)"; }
 
-bench() {
-  local sweep_attn sweep_reg
+bench() { bench_attention; pack; bench_regulate; }  # packed in between: a call cut short keeps kernel 1's
+bench_attention() {
+  local sweep_attn
   sweep_attn=$([ "${SWEEP:-0}" = 1 ] && echo --sweep)
-  sweep_reg=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
   python benchmarks/bench_attention.py $sweep_attn ${ATTN_SHAPES:+--shapes $ATTN_SHAPES} \
     ${ATTN_BASELINES:+--baselines $ATTN_BASELINES} --csv "$OUT/attention.csv" \
     2>&1 | tee "$OUT/bench_attention.txt"
+}
+bench_regulate() {
+  local sweep_reg
+  sweep_reg=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
   python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
 }
 profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
