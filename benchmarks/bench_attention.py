@@ -10,7 +10,7 @@ reads the two sources in place. Times are CUDA-event medians from
 ``triton.testing.do_bench`` (L2 flushed before each call; the host's launch cost shows
 where it exceeds the GPU work) and from CUDA-graph replays (``do_bench_cudagraph``:
 the GPU work alone). ``regvggt-ws`` is the warp-specialized variant (kernels/attention_ws.py)
-where it applies (no memory). On the shapes with a memory, ``regvggt+regulate`` is one
+where it applies (no memory; GPU launches only with REGVGGT_EXPERIMENTAL_WS=1). On the shapes with a memory, ``regvggt+regulate`` is one
 regulated layer: kernel 1, then kernel 2 (saliency of the 2x2-grid queries, top-10,
 gather into an arena) on its LSE.
 
@@ -200,7 +200,7 @@ def run(args):
         for impl, fn in impls.items():
             with mock.patch.dict(os.environ, {"REGVGGT_PDL": "1"} if impl.endswith("(PDL)") else {}):
                 results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
-        if "regvggt-ws" in impls and Sq >= 4096:  # new: its tiles are timed in every run until chosen
+        if "regvggt-ws" in impls and Sq >= 4096:  # its alternative tiles too, while it is experimental
             for bm, bn, nw, ns in WS_CONFIGS[D]:
                 fn = lambda bm=bm, bn=bn, nw=nw, ns=ns: kws.attention_ws(
                     q, k, v, softmax_scale=scale, block_m=bm, block_n=bn, num_warps=nw, num_stages=ns)

@@ -55,8 +55,8 @@ def dependent_launch_supported(device: torch.device) -> bool:
 def dependent_launch(device: torch.device) -> bool:
     """Whether kernel 2 launches dependent on the kernel before it: its programs may
     start while that kernel finishes, and wait for it with ``gdc_wait``
-    (``griddepcontrol.wait``). Opt-in for now, ``REGVGGT_PDL=1``: not yet timed or
-    tested on a GPU."""
+    (``griddepcontrol.wait``). Opt-in, ``REGVGGT_PDL=1``: on an H100 it made the
+    regulated layer slower (47.9 vs 45.5 us GPU time at 1041 x 2082, benchmarks/RESULTS.md run 6)."""
     return os.environ.get("REGVGGT_PDL", "0") == "1" and dependent_launch_supported(device)
 
 

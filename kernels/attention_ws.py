@@ -15,11 +15,17 @@ is BLOCK rows of one head: no reshape (Triton's warp specialization rejects one)
 A tile may run past its batch's last row into the next batch: keys there are
 masked to -inf (unless S divides into whole tiles), query rows there are computed
 and never stored.
+
+Not yet usable on a GPU: on an H100 (Triton 3.6, 2026-12-15) its first launch at
+B=4 8192^2 D=128 had not returned after ~250 s, where the offline compile takes 3 s,
+so it hangs there. GPU launches stay refused unless ``REGVGGT_EXPERIMENTAL_WS=1``
+(for debugging it); the interpreter runs it on the CPU, where the tests check it.
 """
 
 from __future__ import annotations
 
 import inspect
+import os
 
 import torch
 import triton
@@ -39,6 +45,7 @@ _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__)
 # the producer's; the two consumer warpgroups come on top (12 warps in all).
 _CONFIGS = {64: (128, 128, 4, 2), 128: (128, 64, 4, 2)}
 _CONFIG_INTERPRET = (16, 16, 4, 1)
+GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches (they hung on an H100, see above)
 
 
 @triton.jit
@@ -105,14 +112,16 @@ def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
 
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
-    non-causal, row-table layouts (16-byte aligned rows), and sm_90 (or the interpreter)."""
+    non-causal, row-table layouts (16-byte aligned rows), and the interpreter, or sm_90 with
+    ``REGVGGT_EXPERIMENTAL_WS=1``."""
     if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal:
         return False
     if k_cache is not None and k_cache.shape[2] > 0:
         return False
     if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
         return False
-    if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9):
+    if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9
+                               or os.environ.get(GPU_OPT_IN) != "1"):
         return False
     return _tma_ready(q) and _tma_ready(k)
 
@@ -131,7 +140,7 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     Non-causal attention of q over k/v, where :func:`supported` holds (checked here)."""
     if not supported(q, k) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
-                         "no memory, non-causal, on sm_90; use attention.attention_with_lse")
+                         f"no memory, non-causal, on sm_90 with {GPU_OPT_IN}=1; use attention.attention_with_lse")
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     scale = float(softmax_scale)

@@ -1,8 +1,11 @@
 """Kernel 1's warp-specialized variant (no memory, non-causal) against the reference.
 
 On the CPU it runs in the Triton interpreter with 16 x 16 tiles; on an sm_90 GPU with
-the production tiles (TMA descriptors, warp specialization).
+the production tiles (TMA descriptors, warp specialization) when REGVGGT_EXPERIMENTAL_WS=1
+(its GPU launch hung on an H100; see kernels/attention_ws.py).
 """
+
+import os
 
 import pytest
 import torch
@@ -15,6 +18,8 @@ kws = import_kernel("attention_ws")
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 if DEVICE == "cuda" and torch.cuda.get_device_capability()[0] != 9:
     pytest.skip("the warp-specialized kernel is for sm_90", allow_module_level=True)
+if DEVICE == "cuda" and os.environ.get(kws.GPU_OPT_IN) != "1":  # its GPU launch hung on an H100
+    pytest.skip(f"GPU launches of the warp-specialized kernel need {kws.GPU_OPT_IN}=1", allow_module_level=True)
 if kws.TensorDescriptor is None or not kws._HAS_WARP_SPECIALIZE:
     pytest.skip("this Triton has no host tensor descriptors or warp-specialized loops", allow_module_level=True)
 
