@@ -51,6 +51,7 @@ SWEEP_CONFIGS = [
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
 WS_CONFIGS = {64: [(128, 64, 4, 3), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (128, 128, 4, 2)]}
+PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
 CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops",
@@ -179,7 +180,8 @@ def run(args):
             impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
-            impls["regvggt+regulate (PDL)"] = impls["regvggt+regulate"]  # timed with REGVGGT_PDL=1
+            for signal in PDL_SIGNALS:  # the same layer, timed with REGVGGT_PDL=<signal>
+                impls[f"regvggt+regulate (PDL {signal})"] = impls["regvggt+regulate"]
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()
@@ -198,7 +200,8 @@ def run(args):
 
         results = {}
         for impl, fn in impls.items():
-            with mock.patch.dict(os.environ, {"REGVGGT_PDL": "1"} if impl.endswith("(PDL)") else {}):
+            pdl = impl.partition("(PDL ")[2].rstrip(")")
+            with mock.patch.dict(os.environ, {"REGVGGT_PDL": pdl} if pdl else {}):
                 results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if "regvggt-ws" in impls and Sq >= 4096:  # its alternative tiles too, while it is experimental
             for bm, bn, nw, ns in WS_CONFIGS[D]:
@@ -230,10 +233,11 @@ def run(args):
                   f" {graph:9.1f} {graph_speed:>8s}")
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
-        for impl in ("regvggt", "regvggt-ws", "regvggt+regulate", "regvggt+regulate (PDL)"):
+        layers = ("regvggt+regulate", *(f"regvggt+regulate (PDL {signal})" for signal in PDL_SIGNALS))
+        for impl in ("regvggt", "regvggt-ws", *layers):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))
-        for impl in ("regvggt+regulate", "regvggt+regulate (PDL)"):
+        for impl in layers:
             if results.get(impl) and results.get("regvggt"):
                 layer, alone = results[impl][3], results["regvggt"][3]
                 print(f"  {impl}: kernel 2 adds {layer - alone:.1f} us = {(layer - alone) / alone:.2f} of"

@@ -5,7 +5,7 @@
 # time goes (eager vs CUDA graphs), bf16 accuracy against float32, the whole
 # test suite on CUDA tensors (every backend), the full-size streaming
 # benchmark (+ its PNG plot); ncu_regulate (not in the default) reads kernel 2's
-# hardware counters. Logs and CSVs go to
+# hardware counters; ws_probe (not in the default) probes the warp-specialized kernel 1. Logs and CSVs go to
 # benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
 # they are written to a scratch folder and packed into $OUT/suite.tar.gz.
 #   bash benchmarks/gpu_suite.sh
@@ -42,6 +42,18 @@ ncu_regulate() {  # kernel 2's hardware counters: what bounds it (Nsight Compute
     --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
     python benchmarks/bench_regulate.py --no-sweep --csv /tmp/ncu_regulate.csv 2>&1 | grep -v "^USDT" >"$OUT/ncu_regulate.txt"
   grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$OUT/ncu_regulate.txt" | head -40
+}
+ws_probe() {  # the warp-specialized kernel 1, stage by stage; each case in its own process under a timeout
+  local d shape rc
+  for d in device host; do  # host descriptors hung on an H100: last
+    for shape in ${WS_PROBE_SHAPES:-1,1024,64 1,1024,128 4,8192,128}; do
+      REGVGGT_EXPERIMENTAL_WS=1 timeout "${WS_PROBE_SECONDS:-45}" python benchmarks/probe_ws.py --descriptors $d \
+        --shape "$shape" 2>&1 | grep -v "^USDT" | tee -a "$OUT/probe_ws.txt"
+      rc=${PIPESTATUS[0]}
+      echo "  exit $rc (124: timed out)" | tee -a "$OUT/probe_ws.txt"
+      [ "$rc" = 0 ] || break
+    done
+  done
 }
 precision() { python benchmarks/check_precision.py 2>&1 | tee "$OUT/precision.txt"; }
 tests() {

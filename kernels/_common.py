@@ -52,12 +52,30 @@ def dependent_launch_supported(device: torch.device) -> bool:
     return capability(device)[0] >= 9
 
 
+# REGVGGT_PDL -> where kernel 1 signals ``griddepcontrol.launch_dependents``
+_PDL_SIGNALS = {"0": 0, "1": 1, "early": 1, "late": 2}
+PDL_OFF, PDL_EARLY, PDL_LATE = 0, 1, 2
+
+
+def dependent_launch_signal(device: torch.device) -> int:
+    """``REGVGGT_PDL``: 0 (unset, ``0``) no dependent launch; ``1``/``early``: kernel 1
+    lets kernel 2 launch at its start; ``late``: after its KV loop, before its epilogue
+    (kernel 2's programs are then placed on a nearly idle card, not beside kernel 1's).
+    Either way kernel 2 waits for kernel 1's completion with ``gdc_wait`` before its first load."""
+    value = os.environ.get("REGVGGT_PDL", "0")
+    if value not in _PDL_SIGNALS:
+        raise ValueError(f"REGVGGT_PDL must be one of {sorted(_PDL_SIGNALS)}, got {value!r}")
+    signal = _PDL_SIGNALS[value]
+    return signal if signal and dependent_launch_supported(device) else PDL_OFF
+
+
 def dependent_launch(device: torch.device) -> bool:
     """Whether kernel 2 launches dependent on the kernel before it: its programs may
     start while that kernel finishes, and wait for it with ``gdc_wait``
-    (``griddepcontrol.wait``). Opt-in, ``REGVGGT_PDL=1``: on an H100 it made the
-    regulated layer slower (47.9 vs 45.5 us GPU time at 1041 x 2082, benchmarks/RESULTS.md run 6)."""
-    return os.environ.get("REGVGGT_PDL", "0") == "1" and dependent_launch_supported(device)
+    (``griddepcontrol.wait``). Opt-in (``dependent_launch_signal``): on an H100 the early
+    signal made the regulated layer slower (47.9 vs 45.5 us GPU time at 1041 x 2082,
+    benchmarks/RESULTS.md run 6)."""
+    return dependent_launch_signal(device) != PDL_OFF
 
 
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:

@@ -35,10 +35,11 @@ import triton.language as tl
 from ._common import interpreting as _interpreting
 from ._common import cdiv as _cdiv
 from ._common import unit_last_stride as _unit_last_stride
-from ._common import dependent_launch, gdc_launch_dependents, zeroed_tickets
+from ._common import PDL_EARLY, PDL_LATE, dependent_launch_signal, gdc_launch_dependents, zeroed_tickets
 from ._launch import KernelLauncher
 
 LOG2E = 1.4426950408889634
+_GDC_EARLY, _GDC_LATE = tl.constexpr(PDL_EARLY), tl.constexpr(PDL_LATE)  # in-kernel names of the signal
 
 
 
@@ -216,7 +217,9 @@ def _attn_fwd_kernel(
       last (partial) query tile into pieces of ``tiles_tail`` KV tiles. Every long item
       is dispatched before the short ones (longest first balances the SMs).
     """
-    if GDC:  # a dependent-launched successor (kernel 2) may take the SMs this grid frees
+    # GDC (``_common.dependent_launch_signal``): where a dependent-launched successor
+    # (kernel 2) may start launching: at the start, or after the KV loop.
+    if GDC == _GDC_EARLY:
         gdc_launch_dependents()
     pid = tl.program_id(0)
     m_tiles = tl.cdiv(Sq, BLOCK_M)
@@ -279,6 +282,8 @@ def _attn_fwd_kernel(
         s_lo, s_hi, Sk, L, start_m, offs_m, offs_n, causal_shift, qk_scale,
         CAUSAL, PRECISION, UPCAST, BLOCK_M, BLOCK_N,
     )
+    if GDC == _GDC_LATE:
+        gdc_launch_dependents()
 
     # Rows that saw no key (causal, or an empty split) have l_i == 0 and m_i == -inf:
     # they get out = 0 and lse = -inf.
@@ -663,7 +668,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
             (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST, GDC
                 D, bm, bn, has_cache, bool(causal), split,
                 "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
-                interp and q.dtype == torch.bfloat16, dependent_launch(q.device),
+                interp and q.dtype == torch.bfloat16, dependent_launch_signal(q.device),
             ),
             num_warps=nw, num_stages=ns,
         )

@@ -24,6 +24,7 @@ so it hangs there. GPU launches stay refused unless ``REGVGGT_EXPERIMENTAL_WS=1`
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 
@@ -38,6 +39,10 @@ try:  # host-side TMA descriptors, Triton >= 3.4
     from triton.tools.tensor_descriptor import TensorDescriptor
 except ImportError:
     TensorDescriptor = None
+try:  # the launch-time allocator of in-kernel descriptors' scratch, Triton >= 3.3
+    from triton.runtime import _allocation
+except ImportError:
+    _allocation = None
 # tl.range(warp_specialize=) arrived after the package's oldest Triton (3.2)
 _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__).parameters
 
@@ -51,15 +56,21 @@ GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches (they hung on 
 @triton.jit
 def _attn_ws_kernel(
     q_desc, k_desc, v_desc, O, LSE,
-    stride_os, stride_lb, stride_lh,
-    H, Sq, Sk, qk_scale,
+    stride_qs, stride_ks, stride_vs, stride_os, stride_lb, stride_lh,
+    B, H, Sq, Sk, qk_scale,
     HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     EVEN_N: tl.constexpr,  # Sk % BLOCK_N == 0: no tile reaches past the batch's keys
     UPCAST: tl.constexpr,  # interpreter + bf16: the interpreter's dot multiplies raw bf16 bits
+    DEVICE_DESC: tl.constexpr,  # q/k/v_desc are the tensors: build the descriptors here
 ):
     """grid (cdiv(Sq, BLOCK_M), B*H). q_desc (B*Sq, H*D) blocks (BLOCK_M, D), k/v_desc
-    (B*Sk, H*D) blocks (BLOCK_N, D); O (B,Sq,H,D) with head stride D, LSE (B,H,Sq) fp32.
-    qk_scale = softmax_scale * log2(e) > 0."""
+    (B*Sk, H*D) blocks (BLOCK_N, D), host-built, or with ``DEVICE_DESC`` the q/k/v tensors
+    whose row strides are stride_qs/ks/vs; O (B,Sq,H,D) with head stride D, LSE (B,H,Sq)
+    fp32. qk_scale = softmax_scale * log2(e) > 0."""
+    if DEVICE_DESC:  # in global scratch, written by this kernel (what Hopper's data partitioning expects)
+        q_desc = tl.make_tensor_descriptor(q_desc, [B * Sq, H * HEAD_DIM], [stride_qs, 1], [BLOCK_M, HEAD_DIM])
+        k_desc = tl.make_tensor_descriptor(k_desc, [B * Sk, H * HEAD_DIM], [stride_ks, 1], [BLOCK_N, HEAD_DIM])
+        v_desc = tl.make_tensor_descriptor(v_desc, [B * Sk, H * HEAD_DIM], [stride_vs, 1], [BLOCK_N, HEAD_DIM])
     pid_m = tl.program_id(0)
     pid_bh = tl.program_id(1)
     b = pid_bh // H
@@ -132,15 +143,38 @@ def _tma_ready(x: torch.Tensor) -> bool:
     return table is not None and (table[1][0] * x.element_size()) % 16 == 0 and x.data_ptr() % 16 == 0
 
 
+def _scratch(size: int, alignment: int, stream) -> torch.Tensor:
+    """Global scratch for the in-kernel descriptors (128 bytes each), on the current device."""
+    return torch.empty(size, dtype=torch.int8, device="cuda")
+
+
+@contextlib.contextmanager
+def _scratch_allocator():
+    """Triton allocates in-kernel descriptors' scratch through ``triton.set_allocator``;
+    install ours for the launch only, where none is set (the caller's stays in place)."""
+    if _allocation is None or _allocation._allocator.get() is not _allocation._NULL_ALLOCATOR:
+        yield
+        return
+    token = _allocation._allocator.set(_scratch)
+    try:
+        yield
+    finally:
+        _allocation._allocator.reset(token)
+
+
 def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_scale: float,
                  block_m: int | None = None, block_n: int | None = None,
-                 num_warps: int | None = None, num_stages: int | None = None):
+                 num_warps: int | None = None, num_stages: int | None = None, descriptors: str = "device"):
     """q (B,Sq,H,D), k/v (B,Sk,H,D) -> out (B,Sq,H,D) in q.dtype, lse float32 (B,H,Sq), natural log.
 
-    Non-causal attention of q over k/v, where :func:`supported` holds (checked here)."""
+    Non-causal attention of q over k/v, where :func:`supported` holds (checked here).
+    ``descriptors``: the TMA descriptors are built in the kernel (``"device"``) or on the
+    host (``"host"``: the variant that hung on an H100)."""
     if not supported(q, k) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
                          f"no memory, non-causal, on sm_90 with {GPU_OPT_IN}=1; use attention.attention_with_lse")
+    if descriptors not in ("device", "host"):
+        raise ValueError(f"descriptors must be 'device' or 'host', got {descriptors!r}")
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     scale = float(softmax_scale)
@@ -150,15 +184,20 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     bm, bn, nw, ns = block_m or bm, block_n or bn, num_warps or nw, num_stages or ns
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
-    descs = [TensorDescriptor(x, *_row_table(x), [rows, D]) for x, rows in ((q, bm), (k, bn), (v, bn))]
-    _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
-        *descs, out, lse,
-        out.stride(1), *lse.stride()[:2],
-        H, Sq, Sk, scale * LOG2E,
-        HEAD_DIM=D, BLOCK_M=bm, BLOCK_N=bn, EVEN_N=Sk % bn == 0,
-        UPCAST=interpreting() and q.dtype == torch.bfloat16,
-        num_warps=nw, num_stages=ns,
-    )
+    tables = [(x, *_row_table(x), rows) for x, rows in ((q, bm), (k, bn), (v, bn))]
+    if descriptors == "host":
+        sources = [TensorDescriptor(x, shape, strides, [rows, D]) for x, shape, strides, rows in tables]
+    else:
+        sources = [x for x, *_ in tables]
+    with _scratch_allocator():
+        _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
+            *sources, out, lse,
+            *(strides[0] for _, _, strides, _ in tables), out.stride(1), *lse.stride()[:2],
+            B, H, Sq, Sk, scale * LOG2E,
+            HEAD_DIM=D, BLOCK_M=bm, BLOCK_N=bn, EVEN_N=Sk % bn == 0,
+            UPCAST=interpreting() and q.dtype == torch.bfloat16, DEVICE_DESC=descriptors == "device",
+            num_warps=nw, num_stages=ns,
+        )
     return out, lse
 
 

@@ -32,9 +32,9 @@ def _make(B, Sq, Sk, H, D, dtype, seed=0):
     return [torch.randn(B, S, H, D, generator=g).to(dtype).to(DEVICE) for S in (Sq, Sk, Sk)]
 
 
-def _check(q, k, v, scale):
+def _check(q, k, v, scale, descriptors="device"):
     assert kws.supported(q, k)
-    out, lse = kws.attention_ws(q, k, v, softmax_scale=scale)
+    out, lse = kws.attention_ws(q, k, v, softmax_scale=scale, descriptors=descriptors)
     ref_out, ref_lse = attention_reference(q.double(), k.double(), v.double(), softmax_scale=scale)
     assert out.shape == q.shape and out.dtype == q.dtype and lse.dtype == torch.float32
     assert lse.shape == (q.shape[0], q.shape[2], q.shape[1])
@@ -62,6 +62,13 @@ if DEVICE == "cuda":  # the production tiles (128 rows): several query and KV ti
 def test_matches_reference(shape, dtype):
     q, k, v = _make(*shape, dtype)
     _check(q, k, v, shape[-1] ** -0.5)
+
+
+@pytest.mark.skipif(DEVICE == "cuda", reason="host descriptors hung on an H100 (benchmarks/probe_ws.py probes them)")
+@pytest.mark.parametrize("shape", SHAPES[:3], ids=lambda s: "B{}-Sq{}-Sk{}-H{}-D{}".format(*s))
+def test_host_descriptors_match_reference(shape):
+    q, k, v = _make(*shape, torch.bfloat16, seed=1)
+    _check(q, k, v, shape[-1] ** -0.5, descriptors="host")
 
 
 def test_negative_scale_and_strided_rows():
@@ -104,3 +111,5 @@ def test_unsupported_inputs_are_refused():
     for args in (f32, d32, (heads_apart, k, v)):
         with pytest.raises(ValueError, match="attention_ws"):
             kws.attention_ws(*args, softmax_scale=0.125)
+    with pytest.raises(ValueError, match="descriptors"):
+        kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="global")

@@ -281,12 +281,13 @@ def test_regulate_repeated_launches_are_deterministic():
 
 
 @pytest.mark.skipif(DEVICE != "cuda", reason="dependent launches overlap only on a GPU (sm_90+)")
-def test_regulate_waits_for_the_attention_before_it(monkeypatch):
+@pytest.mark.parametrize("signal", ["early", "late"])
+def test_regulate_waits_for_the_attention_before_it(monkeypatch, signal):
     """Kernel 2 is launched dependent on kernel 1 (sm_90+): it must read the LSE that this
     kernel 1 writes, not what the buffer held. Two frames alternate with no sync between
     the 2 x 20 launch pairs; every choice must equal that frame's own, taken with the
-    dependent launch off and a sync."""
-    monkeypatch.setenv("REGVGGT_PDL", "1")
+    dependent launch off and a sync. Kernel 1 signals at its start or after its KV loop."""
+    monkeypatch.setenv("REGVGGT_PDL", signal)
     ka = import_kernel("attention")
     B, h, w, H, D, L = 1, 28, 37, 16, 64, 1041
     S, scale = 5 + h * w, D**-0.5

@@ -107,6 +107,23 @@ def test_dependent_launch_needs_a_gpu_and_opt_in(monkeypatch):
     assert not _common.dependent_launch(torch.device("cuda", 0))
 
 
+def test_dependent_launch_signal_placement(monkeypatch):
+    from kernels import _common
+
+    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
+    monkeypatch.setattr(_common, "interpreting", lambda: False)
+    gpu = torch.device("cuda", 0)
+    for value, signal in (("0", _common.PDL_OFF), ("1", _common.PDL_EARLY), ("early", _common.PDL_EARLY),
+                          ("late", _common.PDL_LATE)):
+        monkeypatch.setenv("REGVGGT_PDL", value)
+        assert _common.dependent_launch_signal(gpu) == signal
+        assert _common.dependent_launch(gpu) == (signal != _common.PDL_OFF)
+        assert _common.dependent_launch_signal(torch.device("cpu")) == _common.PDL_OFF
+    monkeypatch.setenv("REGVGGT_PDL", "yes")
+    with pytest.raises(ValueError, match="REGVGGT_PDL"):
+        _common.dependent_launch_signal(gpu)
+
+
 def test_disabled_launches_go_through_triton(monkeypatch):
     kernel = FakeKernel()
     launcher = _launch.KernelLauncher(kernel, num_tensors=1)
