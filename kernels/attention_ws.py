@@ -17,9 +17,15 @@ masked to -inf (unless S divides into whole tiles), query rows there are compute
 and never stored.
 
 Not yet usable on a GPU: on an H100 (Triton 3.6, 2026-12-15) its first launch at
-B=4 8192^2 D=128 had not returned after ~250 s, where the offline compile takes 3 s,
-so it hangs there. GPU launches stay refused unless ``REGVGGT_EXPERIMENTAL_WS=1``
-(for debugging it); the interpreter runs it on the CPU, where the tests check it.
+B=4 8192^2 D=128, with TMA descriptors built on the host, had not returned after
+~250 s, where the offline compile takes 3 s, so it hangs there. Triton's Hopper warp
+specialization does not support splitting the data between consumers over host-built
+descriptors (a maintainer's note in triton-lang/triton#7658), though it compiles
+without complaint; descriptors built in the kernel are now the default
+(``descriptors="device"``, 128 bytes of global scratch each, allocated at launch);
+not yet run on a GPU. GPU launches stay refused unless ``REGVGGT_EXPERIMENTAL_WS=1``
+(benchmarks/probe_ws.py probes both kinds stage by stage); the interpreter runs it on
+the CPU, where the tests check it.
 """
 
 from __future__ import annotations
