@@ -10,7 +10,8 @@ reads the two sources in place. Times are CUDA-event medians from
 ``triton.testing.do_bench`` (L2 flushed before each call; the host's launch cost shows
 where it exceeds the GPU work) and from CUDA-graph replays (``do_bench_cudagraph``:
 the GPU work alone). ``regvggt-ws`` is the warp-specialized variant (kernels/attention_ws.py)
-where it applies (no memory; GPU launches only with REGVGGT_EXPERIMENTAL_WS=1). On the shapes with a memory, ``regvggt+regulate`` is one
+where it applies (no memory); where ``regvggt`` itself routes to it (long D = 128 grids),
+``regvggt-uniform`` is the uniform kernel 1. On the shapes with a memory, ``regvggt+regulate`` is one
 regulated layer: kernel 1, then kernel 2 (saliency of the 2x2-grid queries, top-10,
 gather into an arena) on its LSE.
 
@@ -50,7 +51,7 @@ SWEEP_CONFIGS = [
 ]
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
-WS_CONFIGS = {64: [(128, 64, 4, 3), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (128, 128, 4, 2)]}
+WS_CONFIGS = {64: [(128, 64, 4, 3), (128, 128, 4, 3), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (256, 64, 4, 2)]}
 PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
@@ -178,6 +179,9 @@ def run(args):
                                      if n in args.baselines}}
         if kws.supported(q, k, kc):
             impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
+        if kws.preferred(q, k, v, kc):  # "regvggt" is the warp-specialized kernel here: the uniform one too
+            impls["regvggt-uniform"] = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale,
+                                                                        num_splits=1)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
             for signal in PDL_SIGNALS:  # the same layer, timed with REGVGGT_PDL=<signal>
@@ -234,7 +238,7 @@ def run(args):
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
         layers = ("regvggt+regulate", *(f"regvggt+regulate (PDL {signal})" for signal in PDL_SIGNALS))
-        for impl in ("regvggt", "regvggt-ws", *layers):
+        for impl in ("regvggt", "regvggt-ws", "regvggt-uniform", *layers):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))
         for impl in layers:

@@ -73,8 +73,8 @@ def dependent_launch(device: torch.device) -> bool:
     """Whether kernel 2 launches dependent on the kernel before it: its programs may
     start while that kernel finishes, and wait for it with ``gdc_wait``
     (``griddepcontrol.wait``). Opt-in (``dependent_launch_signal``): on an H100 the early
-    signal made the regulated layer slower (47.9 vs 45.5 us GPU time at 1041 x 2082,
-    benchmarks/RESULTS.md run 6)."""
+    signal made the regulated layer slower (47.9 vs 45.4 us GPU time at 1041 x 2082) and
+    the late one gained nothing (45.4 us; benchmarks/RESULTS.md runs 6 and 7)."""
     return dependent_launch_signal(device) != PDL_OFF
 
 

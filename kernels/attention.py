@@ -13,7 +13,8 @@ Layers, top to bottom:
 * ``_attn_decode_kernel`` one query per head (the camera trunk's cached
   attention): elementwise scores over split KV ranges, merged as above.
 * ``_launch_attention`` / ``_launch_decode`` pick blocks / splits and launch them.
-* ``attention_with_lse``  the public entry point.
+* ``attention_with_lse``  the public entry point; long D = 128 grids without a memory
+  go to the warp-specialized variant (``attention_ws.py``).
 
 The KV context is ``[k_cache ; k]`` of length ``Lk = L + Sk``; it is never
 concatenated. Causal masking is bottom-right aligned over that whole context
@@ -715,8 +716,14 @@ def attention_with_lse(
     scale = float(softmax_scale)
     if scale < 0.0:  # the kernel applies the scale after a row max: keep it positive
         q, scale = -q, -scale
-    if Sq == 1 and block_m is None and block_n is None and num_warps is None and num_stages is None:
+    default_tiles = block_m is None and block_n is None and num_warps is None and num_stages is None
+    if Sq == 1 and default_tiles:
         return _launch_decode(q, k, v, k_cache, v_cache, scale * LOG2E, num_splits=num_splits)
+    if default_tiles and num_splits is None and D == 128:
+        from . import attention_ws  # it builds on this module: imported on first use
+
+        if attention_ws.preferred(q, k, v, k_cache, causal):  # long D = 128 grids, no memory
+            return attention_ws.attention_ws(q, k, v, softmax_scale=scale)
     return _launch_attention(
         q, k, v, k_cache, v_cache, scale * LOG2E, causal,
         num_splits=num_splits, block_m=block_m, block_n=block_n,

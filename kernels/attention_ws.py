@@ -16,16 +16,17 @@ A tile may run past its batch's last row into the next batch: keys there are
 masked to -inf (unless S divides into whole tiles), query rows there are computed
 and never stored.
 
-Not yet usable on a GPU: on an H100 (Triton 3.6, 2026-12-15) its first launch at
-B=4 8192^2 D=128, with TMA descriptors built on the host, had not returned after
-~250 s, where the offline compile takes 3 s, so it hangs there. Triton's Hopper warp
-specialization does not support splitting the data between consumers over host-built
-descriptors (a maintainer's note in triton-lang/triton#7658), though it compiles
-without complaint; descriptors built in the kernel are now the default
-(``descriptors="device"``, 128 bytes of global scratch each, allocated at launch);
-not yet run on a GPU. GPU launches stay refused unless ``REGVGGT_EXPERIMENTAL_WS=1``
-(benchmarks/probe_ws.py probes both kinds stage by stage); the interpreter runs it on
-the CPU, where the tests check it.
+On an H100 (Triton 3.6) its first launch with TMA descriptors built on the host
+never returned (run 6, B=4 8192^2 D=128; run 7 at B=1 1024^2 D=64 too). Triton's
+Hopper warp specialization does not support splitting the data between consumers over
+host-built descriptors (a maintainer's note in triton-lang/triton#7658), though it
+compiles without complaint. Descriptors built in the kernel (``descriptors="device"``,
+the default; 128 bytes of global scratch each, allocated at launch) run, and match
+kernel 1 exactly at B=4 8192^2 D=128, where (128, 128) tiles take 3850 us against
+kernel 1's 4385 and cuDNN's 3479 (H100 run 7). ``attention.attention_with_lse``
+routes long D = 128 grids without a memory here (:func:`preferred`). Host-built
+descriptors stay refused on a GPU unless ``REGVGGT_EXPERIMENTAL_WS=1``
+(benchmarks/probe_ws.py probes both kinds stage by stage).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import triton
 import triton.language as tl
 
 from ._common import capability, cdiv, interpreting
-from .attention import LOG2E, _dot
+from .attention import LOG2E, _dot, _num_sms
 
 try:  # host-side TMA descriptors, Triton >= 3.4
     from triton.tools.tensor_descriptor import TensorDescriptor
@@ -53,10 +54,16 @@ except ImportError:
 _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__).parameters
 
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
-# the producer's; the two consumer warpgroups come on top (12 warps in all).
-_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 64, 4, 2)}
+# the producer's; the two consumer warpgroups come on top (12 warps in all). D = 128:
+# (128, 128) tiles, 2 stages (176 KiB) were the fastest at B=4 8192^2 (H100 run 7:
+# 3850 us against 4157 with (128, 64) x 3 stages and 4602 with (128, 64) x 2).
+_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 128, 4, 2)}
 _CONFIG_INTERPRET = (16, 16, 4, 1)
-GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches (they hung on an H100, see above)
+GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches with host-built descriptors (they hung)
+# attention_with_lse takes this kernel for D = 128 grids of >= this many waves of query
+# tiles over >= this many keys: where it was timed ahead of kernel 1 (B=4 8192^2).
+_ROUTE_MIN_WAVES = 4
+_ROUTE_MIN_KEYS = 4096
 
 
 @triton.jit
@@ -129,18 +136,33 @@ def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
 
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
-    non-causal, row-table layouts (16-byte aligned rows), and the interpreter, or sm_90 with
-    ``REGVGGT_EXPERIMENTAL_WS=1``."""
+    non-causal, row-table layouts (16-byte aligned rows), and the interpreter or sm_90."""
     if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal:
         return False
     if k_cache is not None and k_cache.shape[2] > 0:
         return False
     if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
         return False
-    if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9
-                               or os.environ.get(GPU_OPT_IN) != "1"):
+    if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9):
         return False
     return _tma_ready(q) and _tma_ready(k)
+
+
+def preferred(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
+    """Whether ``attention.attention_with_lse`` should take this kernel: a GPU launch it
+    supports at D = 128 over a :func:`long_grid`."""
+    if q.shape[-1] != 128 or q.device.type != "cuda" or interpreting():
+        return False
+    if not supported(q, k, k_cache, causal) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
+        return False
+    B, Sq, H, _ = q.shape
+    return long_grid(B, Sq, H, k.shape[1], _num_sms(q.device))
+
+
+def long_grid(batch: int, seqlen_q: int, nheads: int, seqlen_k: int, num_sms: int) -> bool:
+    """At least ``_ROUTE_MIN_WAVES`` waves of 128-row query tiles over ``_ROUTE_MIN_KEYS`` keys or more."""
+    return (cdiv(seqlen_q, 128) * batch * nheads >= _ROUTE_MIN_WAVES * num_sms
+            and seqlen_k >= _ROUTE_MIN_KEYS)
 
 
 def _tma_ready(x: torch.Tensor) -> bool:
@@ -178,9 +200,11 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     host (``"host"``: the variant that hung on an H100)."""
     if not supported(q, k) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
-                         f"no memory, non-causal, on sm_90 with {GPU_OPT_IN}=1; use attention.attention_with_lse")
+                         "no memory, non-causal, on sm_90; use attention.attention_with_lse")
     if descriptors not in ("device", "host"):
         raise ValueError(f"descriptors must be 'device' or 'host', got {descriptors!r}")
+    if descriptors == "host" and not interpreting() and os.environ.get(GPU_OPT_IN) != "1":
+        raise ValueError(f"attention_ws: host-built descriptors hung on an H100; {GPU_OPT_IN}=1 launches them anyway")
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     scale = float(softmax_scale)
@@ -207,4 +231,4 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     return out, lse
 
 
-__all__ = ["attention_ws", "supported"]
+__all__ = ["attention_ws", "supported", "preferred"]

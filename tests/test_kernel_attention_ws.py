@@ -1,8 +1,8 @@
 """Kernel 1's warp-specialized variant (no memory, non-causal) against the reference.
 
 On the CPU it runs in the Triton interpreter with 16 x 16 tiles; on an sm_90 GPU with
-the production tiles (TMA descriptors, warp specialization) when REGVGGT_EXPERIMENTAL_WS=1
-(its GPU launch hung on an H100; see kernels/attention_ws.py).
+the production tiles (TMA descriptors built in the kernel, warp specialization). The
+host-built descriptors hung on an H100 and are checked on the CPU only.
 """
 
 import os
@@ -18,8 +18,6 @@ kws = import_kernel("attention_ws")
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 if DEVICE == "cuda" and torch.cuda.get_device_capability()[0] != 9:
     pytest.skip("the warp-specialized kernel is for sm_90", allow_module_level=True)
-if DEVICE == "cuda" and os.environ.get(kws.GPU_OPT_IN) != "1":  # its GPU launch hung on an H100
-    pytest.skip(f"GPU launches of the warp-specialized kernel need {kws.GPU_OPT_IN}=1", allow_module_level=True)
 if kws.TensorDescriptor is None or not kws._HAS_WARP_SPECIALIZE:
     pytest.skip("this Triton has no host tensor descriptors or warp-specialized loops", allow_module_level=True)
 
@@ -64,7 +62,8 @@ def test_matches_reference(shape, dtype):
     _check(q, k, v, shape[-1] ** -0.5)
 
 
-@pytest.mark.skipif(DEVICE == "cuda", reason="host descriptors hung on an H100 (benchmarks/probe_ws.py probes them)")
+@pytest.mark.skipif(DEVICE == "cuda" and os.environ.get(kws.GPU_OPT_IN) != "1",
+                    reason="host descriptors hung on an H100 (benchmarks/probe_ws.py probes them)")
 @pytest.mark.parametrize("shape", SHAPES[:3], ids=lambda s: "B{}-Sq{}-Sk{}-H{}-D{}".format(*s))
 def test_host_descriptors_match_reference(shape):
     q, k, v = _make(*shape, torch.bfloat16, seed=1)
@@ -113,3 +112,35 @@ def test_unsupported_inputs_are_refused():
             kws.attention_ws(*args, softmax_scale=0.125)
     with pytest.raises(ValueError, match="descriptors"):
         kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="global")
+
+
+def test_attention_with_lse_takes_it_on_long_d128_grids_only():
+    assert kws.long_grid(4, 8192, 16, 8192, num_sms=132)  # 4096 query tiles: 31 waves
+    assert kws.long_grid(1, 8192, 16, 4096, num_sms=132)
+    assert not kws.long_grid(1, 1041, 16, 12072, num_sms=132)  # the StreamVGGT frame: split-KV kernel 1
+    assert not kws.long_grid(4, 8192, 16, 1024, num_sms=132)  # too few keys for the pipeline to pay
+    q, k, v = _make(1, 16, 16, 2, 128, torch.bfloat16)
+    if DEVICE == "cpu":
+        assert not kws.preferred(q, k, v)  # the interpreter keeps the uniform kernel
+
+
+@pytest.mark.skipif(DEVICE != "cuda", reason="routing happens for GPU launches")
+def test_attention_with_lse_routes_and_matches_reference():
+    ka = import_kernel("attention")
+    q, k, v = _make(1, 8192, 4096, 16, 128, torch.bfloat16, seed=6)
+    assert kws.preferred(q, k, v)
+    out, lse = ka.attention_with_lse(q, k, v, softmax_scale=128**-0.5)
+    uniform_out, uniform_lse = ka.attention_with_lse(q, k, v, softmax_scale=128**-0.5, num_splits=1)
+    ref_out, ref_lse = attention_reference(q.float(), k.float(), v.float(), softmax_scale=128**-0.5)
+    torch.testing.assert_close(out.float(), ref_out, atol=1.6e-2, rtol=1.6e-2)
+    torch.testing.assert_close(lse, ref_lse, atol=LSE_TOL, rtol=LSE_TOL)
+    torch.testing.assert_close(out, uniform_out, atol=1.6e-2, rtol=1.6e-2)
+    torch.testing.assert_close(lse, uniform_lse, atol=LSE_TOL, rtol=LSE_TOL)
+
+
+@pytest.mark.skipif(DEVICE != "cuda", reason="the opt-in guards GPU launches only")
+def test_host_descriptors_need_the_opt_in(monkeypatch):
+    monkeypatch.delenv(kws.GPU_OPT_IN, raising=False)
+    q, k, v = _make(1, 64, 64, 2, 64, torch.bfloat16)
+    with pytest.raises(ValueError, match=kws.GPU_OPT_IN):
+        kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="host")
