@@ -184,8 +184,8 @@ def _last_to_finish(ticket_ptr, group_size):
     return last
 
 
-@triton.jit(do_not_specialize=["Sq", "Sk", "L", "splits_main", "tiles_main", "splits_tail", "tiles_tail",
-                               "merge_lo"])
+@triton.jit(do_not_specialize=["BH", "Sq", "Sk", "L", "splits_main", "tiles_main", "splits_tail", "tiles_tail",
+                               "merge_lo"])  # BH: a tensor even at B*H = 1 (the int64 offsets call .to on it)
 def _attn_fwd_kernel(
     Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
     stride_qb, stride_qs, stride_qh,
@@ -311,7 +311,7 @@ def _attn_fwd_kernel(
         tl.store(l_ptrs, lse2 * 0.6931471805599453, mask=m_valid)
 
 
-@triton.jit(do_not_specialize=["L", "tiles_per_split"])  # both move every frame: no mid-stream recompiles
+@triton.jit(do_not_specialize=["BH", "L", "tiles_per_split"])  # L, tiles: move every frame (no recompiles); BH as above
 def _attn_decode_kernel(
     Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
     stride_qb, stride_qh,

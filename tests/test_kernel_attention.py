@@ -123,6 +123,7 @@ DECODE = [
     (1, 1, 201, 2, 16, 3),        # splits over cache tiles only
     (1, 5, 47, 4, 128, 4),        # a split spans cache and current tiles
     (3, 1, 333, 2, 64, None),     # auto splits over a long memory
+    (1, 1, 40, 1, 64, 2),         # B*H = 1 (a GPU compile would make it a constant)
 ]
 
 
