@@ -51,7 +51,7 @@ ws_probe() {  # the warp-specialized kernel 1, stage by stage; each case in its 
       REGVGGT_EXPERIMENTAL_WS=1 timeout "${WS_PROBE_SECONDS:-45}" python benchmarks/probe_ws.py --descriptors $d \
         --shape "$shape" 2>&1 | grep -v "^USDT" | tee -a "$OUT/probe_ws.txt"
       rc=${PIPESTATUS[0]}
-      echo "  exit $rc (124: timed out)" | tee -a "$OUT/probe_ws.txt"
+      echo "  exit $rc$([ "$rc" = 124 ] && echo ': timed out')" | tee -a "$OUT/probe_ws.txt"
       [ "$rc" = 0 ] || { [ $d = device ] && passed=0; break; }
     done
     [ $d = device ] && [ $passed = 1 ] && export REGVGGT_EXPERIMENTAL_WS=1

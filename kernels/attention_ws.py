@@ -40,7 +40,7 @@ import triton
 import triton.language as tl
 
 from ._common import capability, cdiv, interpreting
-from .attention import LOG2E, _dot, _num_sms
+from .attention import LOG2E, _dot, _num_sms, _on_device
 
 try:  # host-side TMA descriptors, Triton >= 3.4
     from triton.tools.tensor_descriptor import TensorDescriptor
@@ -172,7 +172,7 @@ def _tma_ready(x: torch.Tensor) -> bool:
 
 
 def _scratch(size: int, alignment: int, stream) -> torch.Tensor:
-    """Global scratch for the in-kernel descriptors (128 bytes each), on the current device."""
+    """Global scratch for the in-kernel descriptors (128 bytes each), on the current device (the inputs')."""
     return torch.empty(size, dtype=torch.int8, device="cuda")
 
 
@@ -219,7 +219,7 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
         sources = [TensorDescriptor(x, shape, strides, [rows, D]) for x, shape, strides, rows in tables]
     else:
         sources = [x for x, *_ in tables]
-    with _scratch_allocator():
+    with _on_device(q.device), _scratch_allocator():  # Triton launches (and allocates) on the current device
         _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
             *sources, out, lse,
             *(strides[0] for _, _, strides, _ in tables), out.stride(1), *lse.stride()[:2],
