@@ -55,7 +55,7 @@ WS_CONFIGS = {64: [(128, 64, 4, 3), (128, 128, 4, 3), (256, 64, 4, 2)], 128: [(1
 PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
-CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops",
+CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops", "gbps",
                "graph_median_us"]
 GRID_H, GRID_W, SPECIAL, TOPK = 28, 37, 5, 10  # the 518x392 frame: 5 special tokens + 28 x 37 patches
 
@@ -160,7 +160,8 @@ def run(args):
     for name in names:
         B, Sq, Sk, L, H, D = SHAPES[name]
         Lk = L + Sk
-        flops = 4.0 * B * H * Sq * Lk * D
+        flops = 4.0 * B * H * Sq * Lk * D  # QK^T and PV, 2 flops per multiply-add
+        hbm_bytes = 2.0 * (2 * B * Sq * H * D + 2 * B * Lk * H * D) + 4.0 * B * H * Sq  # bf16 q, out, k, v once; fp32 LSE
         scale = 1.0 / math.sqrt(D)
         gen = torch.Generator(device="cuda").manual_seed(0)
         mk = lambda *s: torch.randn(*s, device="cuda", dtype=torch.bfloat16, generator=gen)
@@ -223,20 +224,22 @@ def run(args):
                     results[tag] = _bench(fn)
 
         base = results.get("cudnn-sdpa")
-        print(f"  {'impl':44s} {'median us':>10s} {'p20':>9s} {'p80':>9s} {'TFLOP/s':>8s} {'vs cuDNN':>8s}"
-              f" {'graph us':>9s} {'vs cuDNN':>8s}")
+        print(f"  {'impl':44s} {'median us':>10s} {'p20':>9s} {'p80':>9s} {'TFLOP/s':>8s} {'GB/s':>7s}"
+              f" {'vs cuDNN':>8s} {'graph us':>9s} {'vs cuDNN':>8s}   (TFLOP/s, GB/s: kernel 1's work over the median)")
         for impl, r in results.items():
             if r is None:
                 print(f"  {impl:44s} {'n/a':>10s}")
                 continue
             med, p20, p80, graph = r
             tflops = flops / (med * 1e-6) / 1e12
+            gbps = hbm_bytes / (med * 1e-6) / 1e9
             speed = f"{base[0] / med:.2f}x" if base else "n/a"
             graph_speed = f"{base[3] / graph:.2f}x" if base else "n/a"
-            print(f"  {impl:44s} {med:10.1f} {p20:9.1f} {p80:9.1f} {tflops:8.1f} {speed:>8s}"
+            print(f"  {impl:44s} {med:10.1f} {p20:9.1f} {p80:9.1f} {tflops:8.1f} {gbps:7.0f} {speed:>8s}"
                   f" {graph:9.1f} {graph_speed:>8s}")
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
-                             p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", graph_median_us=f"{graph:.2f}"))
+                             p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", gbps=f"{gbps:.0f}",
+                             graph_median_us=f"{graph:.2f}"))
         layers = ("regvggt+regulate", *(f"regvggt+regulate (PDL {signal})" for signal in PDL_SIGNALS))
         for impl in ("regvggt", "regvggt-ws", "regvggt-uniform", *layers):
             if results.get(impl) and base:

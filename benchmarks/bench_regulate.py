@@ -5,7 +5,7 @@ of L=1041 tokens, sampled queries = the 2x2 grid of the 28x37 patches (266),
 topk=10, bf16. Every row is timed twice: ``triton.testing.do_bench`` (L2 flushed
 between calls; host launch cost shows when it exceeds the GPU work) and CUDA-graph
 replays (``do_bench_cudagraph``: the GPU work alone, which the "<= 15% of attention"
-target is about):
+target is about), with TFLOP/s and GB/s from the explicit counts of ``_work``:
 
 * triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
                          the sweep also times topk=1 and 20: the tail's fixed cost and cost per pick)
@@ -45,6 +45,28 @@ SWEEP = (
 TAIL_PICKS = (1, 20)
 SALIENCY_QUERIES = (64, 128)  # one and two 64-row query tiles
 SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
+
+
+def _work(name: str, nq: int, sk: int, attention_name: str) -> tuple[float, float]:
+    """(flops, HBM bytes) of one row's call, each tensor crossing once (bf16 = 2 bytes):
+
+    * regulate (topk picks): 2*B*H*Nq*Sk*D flops for the sampled scores (the exp and sums
+      not counted); reads the Nq sampled q rows, the Sk keys, Nq LSE floats and the topk
+      chosen K/V rows, writes those rows into the arena and topk int64 indices;
+    * saliency: the same scores; reads q rows, keys and LSE, writes Sk floats;
+    * gather-append: topk K/V rows read and written, the indices read;
+    * attention: 4*B*H*Sq*(L+Sq)*D flops; q, out, [memory; frame] K/V, fp32 LSE.
+    """
+    bh, row = B * H, 2.0 * D
+    if name == attention_name:
+        return 4.0 * bh * sk * (L + sk) * D, bh * (2 * sk * row + 2 * (L + sk) * row + 4.0 * sk)
+    if name == "cpp_gather_append":
+        return 0.0, bh * (4 * TOPK * row + 8.0 * TOPK)
+    if name.startswith("triton_saliency"):
+        nq = int(name[len("triton_saliency_q"):]) if name.startswith("triton_saliency_q") else nq
+        return 2.0 * bh * nq * sk * D, bh * (nq * row + sk * row + 4.0 * nq + 4.0 * sk)
+    topk = int(name[len("triton_fused_topk"):]) if name.startswith("triton_fused_topk") else TOPK
+    return 2.0 * bh * nq * sk * D, bh * (nq * row + sk * row + 4.0 * nq + 4 * topk * row + 8.0 * topk)
 
 
 def main() -> int:
@@ -164,21 +186,26 @@ def main() -> int:
 
     times = dict((name, t) for name, t in rows)
     eager, att = times["eager_reference"], times[attention_name]
-    print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'vs eager':>9s} {'/ attn':>7s}"
-          f" {'graph us':>9s} {'vs eager':>9s} {'/ attn':>7s}   (graph: CUDA-graph replay, GPU work alone)")
+    work = {name: _work(name, idx.numel(), S, attention_name) for name in times}
+    print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'TFLOP/s':>8s} {'GB/s':>6s}"
+          f" {'vs eager':>9s} {'/ attn':>7s} {'graph us':>9s} {'vs eager':>9s} {'/ attn':>7s}"
+          f"   (graph: CUDA-graph replay, GPU work alone; TFLOP/s, GB/s: _work's counts over the median)")
     for name, (med, p20, p80, graph) in rows:
-        print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {eager[0] / med:8.1f}x {med / att[0]:7.3f}"
-              f" {graph:9.2f} {eager[3] / graph:8.1f}x {graph / att[3]:7.3f}")
+        flops, nbytes = work[name]
+        print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {flops / med / 1e6:8.2f} {nbytes / med / 1e3:6.0f}"
+              f" {eager[0] / med:8.1f}x {med / att[0]:7.3f} {graph:9.2f} {eager[3] / graph:8.1f}x {graph / att[3]:7.3f}")
 
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)
     card = torch.cuda.get_device_name()
     with out.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["card", "torch", "triton", "impl", "median_us", "p20_us", "p80_us", "graph_median_us"])
+        w.writerow(["card", "torch", "triton", "impl", "median_us", "p20_us", "p80_us", "tflops", "gbps",
+                    "graph_median_us"])
         for name, (med, p20, p80, graph) in rows:
+            flops, nbytes = work[name]
             w.writerow([card, torch.__version__, triton.__version__, name, f"{med:.3f}", f"{p20:.3f}", f"{p80:.3f}",
-                        f"{graph:.3f}"])
+                        f"{flops / med / 1e6:.3f}", f"{nbytes / med / 1e3:.1f}", f"{graph:.3f}"])
     if not args.no_sweep:
         lo, hi = (times[f"triton_fused_topk{p}"][3] for p in TAIL_PICKS)
         print(f"\nkernel 2's tail (graph): {lo - times['triton_saliency'][3]:.2f} us beyond the saliency pass at "
