@@ -51,7 +51,7 @@ SWEEP_CONFIGS = [
 ]
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
-WS_CONFIGS = {64: [(128, 64, 4, 3), (128, 128, 4, 3), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (256, 64, 4, 2)]}
+WS_CONFIGS = {64: [(128, 64, 4, 3), (128, 128, 4, 2), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (256, 64, 4, 2)]}
 PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 

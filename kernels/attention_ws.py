@@ -56,8 +56,9 @@ _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__)
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
 # the producer's; the two consumer warpgroups come on top (12 warps in all). D = 128:
 # (128, 128) tiles, 2 stages (176 KiB) were the fastest at B=4 8192^2 (H100 run 7:
-# 3850 us against 4157 with (128, 64) x 3 stages and 4602 with (128, 64) x 2).
-_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 128, 4, 2)}
+# 3850 us against 4157 with (128, 64) x 3 stages and 4602 with (128, 64) x 2); D = 64:
+# (128, 128) x 3 stages, 2593 us against 2673 with 2 stages and 2765 with (256, 64).
+_CONFIGS = {64: (128, 128, 4, 3), 128: (128, 128, 4, 2)}
 _CONFIG_INTERPRET = (16, 16, 4, 1)
 GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches with host-built descriptors (they hung)
 # attention_with_lse takes this kernel for D = 128 grids of >= this many waves of query
