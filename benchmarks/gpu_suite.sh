@@ -43,18 +43,16 @@ ncu_regulate() {  # kernel 2's hardware counters: what bounds it (Nsight Compute
     python benchmarks/bench_regulate.py --no-sweep --csv /tmp/ncu_regulate.csv 2>&1 | grep -v "^USDT" >"$OUT/ncu_regulate.txt"
   grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$OUT/ncu_regulate.txt" | head -40
 }
-ws_probe() {  # the warp-specialized kernel 1, stage by stage; each case in its own process under a timeout.
-  # Where every in-kernel-descriptor case passes, the later steps time it too (REGVGGT_EXPERIMENTAL_WS=1).
-  local d shape rc passed=1
-  for d in device host; do  # host descriptors hung on an H100: last
+ws_probe() {  # the warp-specialized kernel 1, stage by stage; each case in its own process under a timeout
+  local d shape rc
+  for d in device host; do  # host descriptors (opted in here only) hung on an H100: last
     for shape in ${WS_PROBE_SHAPES:-1,1024,64 1,1024,128 4,8192,128}; do
       REGVGGT_EXPERIMENTAL_WS=1 timeout "${WS_PROBE_SECONDS:-45}" python benchmarks/probe_ws.py --descriptors $d \
         --shape "$shape" 2>&1 | grep -v "^USDT" | tee -a "$OUT/probe_ws.txt"
       rc=${PIPESTATUS[0]}
       echo "  exit $rc$([ "$rc" = 124 ] && echo ': timed out')" | tee -a "$OUT/probe_ws.txt"
-      [ "$rc" = 0 ] || { [ $d = device ] && passed=0; break; }
+      [ "$rc" = 0 ] || break
     done
-    [ $d = device ] && [ $passed = 1 ] && export REGVGGT_EXPERIMENTAL_WS=1
   done
 }
 precision() { python benchmarks/check_precision.py 2>&1 | tee "$OUT/precision.txt"; }

@@ -6,7 +6,8 @@ the compile alone (``warmup``), the first launch and its sync, the result agains
 ``attention_with_lse``, then do_bench medians of both. Run each case in its own
 process with a timeout (benchmarks/gpu_suite.sh step ``ws_probe``):
 
-    REGVGGT_EXPERIMENTAL_WS=1 timeout 60 python benchmarks/probe_ws.py --descriptors device --shape 1,1024,64
+    timeout 60 python benchmarks/probe_ws.py --descriptors device --shape 1,1024,64
+    REGVGGT_EXPERIMENTAL_WS=1 timeout 60 python benchmarks/probe_ws.py --descriptors host --shape 1,1024,64
 """
 
 from __future__ import annotations
