@@ -51,7 +51,7 @@ SWEEP_CONFIGS = [
 ]
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
-WS_CONFIGS = {64: [(128, 64, 4, 3), (128, 128, 4, 2), (256, 64, 4, 2)], 128: [(128, 64, 4, 3), (256, 64, 4, 2)]}
+WS_CONFIGS = {64: [(128, 64, 4, 2), (256, 64, 4, 2)], 128: [(128, 64, 4, 2), (256, 64, 4, 2)]}  # <= 2 stages
 PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
@@ -126,6 +126,16 @@ def _baselines(qh, kh, vh, scale):
 
 def _max_err(a, b):
     return (a.float() - b.float()).abs().max().item()
+
+
+def _agrees(tag, fn, out, lse, tol=1.6e-2):
+    """Whether an alternative launch returns our default's result (bf16 rounding apart); says so if not."""
+    alt_out, alt_lse = fn()
+    err_out, err_lse = _max_err(alt_out, out), _max_err(alt_lse, lse)
+    if not (err_out <= tol and err_lse <= 1e-3):  # NaN fails too
+        print(f"  {tag}: WRONG (max |err| vs the default: out {err_out:.3e}, lse {err_lse:.3e}); not timed")
+        return False
+    return True
 
 
 def _regulated_layer(q, k, v, kc, vc, scale):
@@ -212,7 +222,8 @@ def run(args):
             for bm, bn, nw, ns in WS_CONFIGS[D]:
                 fn = lambda bm=bm, bn=bn, nw=nw, ns=ns: kws.attention_ws(
                     q, k, v, softmax_scale=scale, block_m=bm, block_n=bn, num_warps=nw, num_stages=ns)
-                results[f"regvggt-ws[bm{bm}/bn{bn}/w{nw}/s{ns}]"] = _bench(fn)
+                tag = f"regvggt-ws[bm{bm}/bn{bn}/w{nw}/s{ns}]"
+                results[tag] = _bench(fn) if _agrees(tag, fn, out, lse) else None
         if args.sweep:
             for bm, bn, nw, ns in SWEEP_CONFIGS:
                 for splits in [None] + (SWEEP_SPLITS if Sq * B * H <= 4 * 1041 * 16 else []):
@@ -221,7 +232,7 @@ def run(args):
                     fn = lambda bm=bm, bn=bn, nw=nw, ns=ns, sp=splits: kattn.attention_with_lse(
                         q, k, v, kc, vc, softmax_scale=scale, num_splits=sp,
                         block_m=bm, block_n=bn, num_warps=nw, num_stages=ns)
-                    results[tag] = _bench(fn)
+                    results[tag] = _bench(fn) if _agrees(tag, fn, out, lse) else None
 
         base = results.get("cudnn-sdpa")
         print(f"  {'impl':44s} {'median us':>10s} {'p20':>9s} {'p80':>9s} {'TFLOP/s':>8s} {'GB/s':>7s}"

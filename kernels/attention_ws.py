@@ -56,9 +56,10 @@ _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__)
 # (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
 # the producer's; the two consumer warpgroups come on top (12 warps in all). D = 128:
 # (128, 128) tiles, 2 stages (176 KiB) were the fastest at B=4 8192^2 (H100 run 7:
-# 3850 us against 4157 with (128, 64) x 3 stages and 4602 with (128, 64) x 2); D = 64:
-# (128, 128) x 3 stages, 2593 us against 2673 with 2 stages and 2765 with (256, 64).
-_CONFIGS = {64: (128, 128, 4, 3), 128: (128, 128, 4, 2)}
+# 3850 us against 4602 with (128, 64) x 2). More than 2 stages is refused on a GPU: at D = 64
+# (128, 128) x 3 stages returned wrong values (NaN at B=4 8192^2; H100 run 7, Triton 3.6).
+_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 128, 4, 2)}
+_MAX_STAGES = 2
 _CONFIG_INTERPRET = (16, 16, 4, 1)
 GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches with host-built descriptors (they hung)
 # attention_with_lse takes this kernel for D = 128 grids of >= this many waves of query
@@ -213,6 +214,8 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
         q, scale = -q, -scale
     bm, bn, nw, ns = _CONFIG_INTERPRET if interpreting() else _CONFIGS[D]
     bm, bn, nw, ns = block_m or bm, block_n or bn, num_warps or nw, num_stages or ns
+    if ns > _MAX_STAGES and not interpreting():
+        raise ValueError(f"attention_ws: num_stages={ns} > {_MAX_STAGES} gave wrong results on an H100 (Triton 3.6)")
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     tables = [(x, *_row_table(x), rows) for x, rows in ((q, bm), (k, bn), (v, bn))]

@@ -144,3 +144,10 @@ def test_host_descriptors_need_the_opt_in(monkeypatch):
     q, k, v = _make(1, 64, 64, 2, 64, torch.bfloat16)
     with pytest.raises(ValueError, match=kws.GPU_OPT_IN):
         kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="host")
+
+
+@pytest.mark.skipif(DEVICE != "cuda", reason="the interpreter has no pipeline stages")
+def test_more_than_two_stages_are_refused():
+    q, k, v = _make(1, 64, 64, 2, 64, torch.bfloat16)
+    with pytest.raises(ValueError, match="num_stages"):
+        kws.attention_ws(q, k, v, softmax_scale=0.125, num_stages=3)
