@@ -183,14 +183,16 @@ def run(args):
         vh = torch.cat([vc, v.transpose(1, 2)], 2) if L else v.transpose(1, 2).contiguous()
 
         plan = kattn.attention_plan(B, Sq, H, D, Sk, L, q.dtype, q.device)
-        print(f"\n== {name}: B={B} H={H} D={D} Sq={Sq} L={L} Sk={Sk} (Lk={Lk}) | plan {tuple(plan)}")
+        routed = kws.preferred(q, k, v, kc)  # "regvggt" is then the warp-specialized kernel
+        print(f"\n== {name}: B={B} H={H} D={D} Sq={Sq} L={L} Sk={Sk} (Lk={Lk}) | "
+              + ("routed to the warp-specialized kernel" if routed else f"plan {tuple(plan)}"))
 
         ours = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
         impls = {"regvggt": ours, **{n: f for n, f in _baselines(qh, kh, vh, scale).items()
                                      if n in args.baselines}}
         if kws.supported(q, k, kc):
             impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
-        if kws.preferred(q, k, v, kc):  # "regvggt" is the warp-specialized kernel here: the uniform one too
+        if routed:  # the uniform kernel 1 too
             impls["regvggt-uniform"] = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale,
                                                                         num_splits=1)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
