@@ -52,7 +52,8 @@ SWEEP_CONFIGS = [
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
 WS_CONFIGS = {64: [(128, 64, 4, 2), (256, 64, 4, 2)], 128: [(128, 64, 4, 2), (256, 64, 4, 2)]}  # <= 2 stages
-PDL_SIGNALS = ("early", "late")  # REGVGGT_PDL: where kernel 1 lets kernel 2 launch
+# The regulated layer again with REGVGGT_PDL=<signal> (where kernel 1 lets kernel 2 launch).
+PDL_LAYERS = {f"regvggt+regulate (PDL {signal})": signal for signal in ("early", "late")}
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
 CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops", "gbps",
@@ -197,8 +198,7 @@ def run(args):
                                                                         num_splits=1)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
-            for signal in PDL_SIGNALS:  # the same layer, timed with REGVGGT_PDL=<signal>
-                impls[f"regvggt+regulate (PDL {signal})"] = impls["regvggt+regulate"]
+            impls.update(dict.fromkeys(PDL_LAYERS, impls["regvggt+regulate"]))
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()
@@ -217,8 +217,7 @@ def run(args):
 
         results = {}
         for impl, fn in impls.items():
-            pdl = impl.partition("(PDL ")[2].rstrip(")")
-            with mock.patch.dict(os.environ, {"REGVGGT_PDL": pdl} if pdl else {}):
+            with mock.patch.dict(os.environ, {"REGVGGT_PDL": PDL_LAYERS[impl]} if impl in PDL_LAYERS else {}):
                 results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if "regvggt-ws" in impls and Sq >= 4096:  # its alternative tiles too, while it is experimental
             for bm, bn, nw, ns in WS_CONFIGS[D]:
@@ -253,7 +252,7 @@ def run(args):
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", gbps=f"{gbps:.0f}",
                              graph_median_us=f"{graph:.2f}"))
-        layers = ("regvggt+regulate", *(f"regvggt+regulate (PDL {signal})" for signal in PDL_SIGNALS))
+        layers = ("regvggt+regulate", *PDL_LAYERS)
         for impl in ("regvggt", "regvggt-ws", "regvggt-uniform", *layers):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))

@@ -52,9 +52,9 @@ def dependent_launch_supported(device: torch.device) -> bool:
     return capability(device)[0] >= 9
 
 
-# REGVGGT_PDL -> where kernel 1 signals ``griddepcontrol.launch_dependents``
-_PDL_SIGNALS = {"0": 0, "1": 1, "early": 1, "late": 2}
 PDL_OFF, PDL_EARLY, PDL_LATE = 0, 1, 2
+# REGVGGT_PDL -> where kernel 1 signals ``griddepcontrol.launch_dependents``
+_PDL_SIGNALS = {"0": PDL_OFF, "1": PDL_EARLY, "early": PDL_EARLY, "late": PDL_LATE}
 
 
 def dependent_launch_signal(device: torch.device) -> int:

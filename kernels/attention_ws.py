@@ -150,20 +150,23 @@ def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = Fal
     return _tma_ready(q) and _tma_ready(k)
 
 
+def _runnable(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
+    """:func:`supported`, and v laid out and typed like k."""
+    return supported(q, k, k_cache, causal) and _tma_ready(v) and v.dtype == k.dtype and v.shape == k.shape
+
+
 def preferred(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether ``attention.attention_with_lse`` should take this kernel: a GPU launch it
     supports at D = 128 over a :func:`long_grid`."""
-    if q.shape[-1] != 128 or q.device.type != "cuda" or interpreting():
-        return False
-    if not supported(q, k, k_cache, causal) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
+    if q.shape[-1] != 128 or q.device.type != "cuda" or interpreting() or not _runnable(q, k, v, k_cache, causal):
         return False
     B, Sq, H, _ = q.shape
     return long_grid(B, Sq, H, k.shape[1], _num_sms(q.device))
 
 
 def long_grid(batch: int, seqlen_q: int, nheads: int, seqlen_k: int, num_sms: int) -> bool:
-    """At least ``_ROUTE_MIN_WAVES`` waves of 128-row query tiles over ``_ROUTE_MIN_KEYS`` keys or more."""
-    return (cdiv(seqlen_q, 128) * batch * nheads >= _ROUTE_MIN_WAVES * num_sms
+    """At least ``_ROUTE_MIN_WAVES`` waves of D = 128 query tiles over ``_ROUTE_MIN_KEYS`` keys or more."""
+    return (cdiv(seqlen_q, _CONFIGS[128][0]) * batch * nheads >= _ROUTE_MIN_WAVES * num_sms
             and seqlen_k >= _ROUTE_MIN_KEYS)
 
 
@@ -200,7 +203,7 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     Non-causal attention of q over k/v, where :func:`supported` holds (checked here).
     ``descriptors``: the TMA descriptors are built in the kernel (``"device"``) or on the
     host (``"host"``: the variant that hung on an H100)."""
-    if not supported(q, k) or not _tma_ready(v) or v.dtype != k.dtype or v.shape != k.shape:
+    if not _runnable(q, k, v):
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
                          "no memory, non-causal, on sm_90; use attention.attention_with_lse")
     if descriptors not in ("device", "host"):
