@@ -36,15 +36,22 @@ except ImportError:  # run from a source checkout without an install
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 SWEEP = (
-    [dict(block_n=bn, block_m=bm, num_warps=8, num_stages=st) for bn in (32, 64) for bm in (32, 64, 128)
-     for st in (2, 3, 4, 5)]
-    + [dict(block_n=32, block_m=64, num_warps=4, num_stages=st) for st in (3, 4)]
+    # score tiles as (keys, queries): a key's sum over the queries stays inside its warp
+    [dict(key_rows=True, block_n=bn, block_m=bm, num_warps=w, num_stages=st)
+     for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8) for st in (2, 3) if not (bn == 128 and w == 4)]
+    + [dict(pick_round=r) for r in (2, 4)]  # the tail takes 2 or 4 keys per block reduction
+    + [dict(block_n=32, block_m=64, num_warps=4, num_stages=3)]  # run 7's best GPU time
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
-TAIL_PICKS = (1, 20)
-SALIENCY_QUERIES = (64, 128)  # one and two 64-row query tiles
-SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
+TAIL_PICKS = (1, 20)  # timed with the fastest config
+SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages", "key_rows")  # the saliency pass's settings
+SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl", key_rows="kr",
+             pick_round="pr")
+
+
+def _config_name(cfg: dict) -> str:
+    return "_".join(SHORT[key] if val is True else f"{SHORT[key]}{val}" for key, val in cfg.items())
 
 
 def _work(name: str, nq: int, sk: int, attention_name: str) -> tuple[float, float]:
@@ -159,23 +166,49 @@ def main() -> int:
     rows = []
     rows.append(("triton_fused", bench(lambda: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
                                                            softmax_scale=scale))))
+
+    def fused(cfg, topk=TOPK):
+        return lambda: kr.regulate(q, k, v, lse, idx, topk, arena_k, arena_v, start, softmax_scale=scale,
+                                   _config=cfg)
+
+    best = (rows[0][1][3], {})  # (graph time, config): the sweep's fastest, default included
     if not args.no_sweep:
         for cfg in SWEEP:
-            name = "triton_fused_" + "_".join(f"{SHORT[key]}{val}" for key, val in cfg.items())
-            run = lambda cfg=cfg: kr.regulate(q, k, v, lse, idx, TOPK, arena_k, arena_v, start,
-                                              softmax_scale=scale, _config=cfg)
-            if not torch.equal(run(), chosen):
-                print(f"{name}: indices differ from the default config's")
-            rows.append((name, bench(run)))
+            name = "triton_fused_" + _config_name(cfg)
+            try:
+                agrees = torch.equal(fused(cfg)(), chosen)
+            except Exception as exc:  # a config this card cannot compile (shared memory, registers)
+                print(f"{name}: failed: {str(exc).splitlines()[0][:200]}")
+                continue
+            if not agrees:
+                print(f"{name}: indices differ from the default config's; not timed")
+                continue
+            rows.append((name, bench(fused(cfg))))
+            if "pdl" not in cfg and rows[-1][1][3] < best[0]:
+                best = (rows[-1][1][3], cfg)
+        best_cfg = best[1]
+        if best_cfg and "pick_round" not in best_cfg:  # the fastest tiles with the wider tail picks
+            print(f"fastest sweep config (graph): {_config_name(best_cfg)} ({best[0]:.2f} us)")
+            for r in (2, 4):
+                cfg = dict(best_cfg, pick_round=r)
+                if cfg != best_cfg and torch.equal(fused(cfg)(), chosen):
+                    rows.append(("triton_fused_" + _config_name(cfg), bench(fused(cfg))))
+                    if rows[-1][1][3] < best[0]:
+                        best = (rows[-1][1][3], cfg)
+            best_cfg = best[1]
         for picks in TAIL_PICKS:  # where the tail's time goes: its fixed cost and its cost per pick
-            rows.append((f"triton_fused_topk{picks}", bench(
-                lambda picks=picks: kr.regulate(q, k, v, lse, idx, picks, arena_k, arena_v, start,
-                                                softmax_scale=scale))))
-    rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale))))
+            rows.append((f"triton_fused_topk{picks}", bench(fused(best_cfg, picks))))
+    else:
+        best_cfg = {}
+    saliency_cfg = {key: val for key, val in best_cfg.items() if key in SALIENCY_KEYS}
+    rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale,
+                                                               _config=saliency_cfg))))
+    tile = saliency_cfg.get("block_m", 64)
+    saliency_queries = (tile, 2 * tile)  # one and two query tiles
     if not args.no_sweep:
-        for nq in SALIENCY_QUERIES:  # where the saliency pass's time goes: fixed cost, cost per query tile
+        for nq in saliency_queries:  # where the saliency pass's time goes: fixed cost, cost per query tile
             rows.append((f"triton_saliency_q{nq}", bench(
-                lambda nq=nq: kr.saliency(q, k, lse, idx[:nq], softmax_scale=scale))))
+                lambda nq=nq: kr.saliency(q, k, lse, idx[:nq], softmax_scale=scale, _config=saliency_cfg))))
     rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
                                                                      start, scale))))
     if _ext.cuda_available():
@@ -210,8 +243,8 @@ def main() -> int:
         lo, hi = (times[f"triton_fused_topk{p}"][3] for p in TAIL_PICKS)
         print(f"\nkernel 2's tail (graph): {lo - times['triton_saliency'][3]:.2f} us beyond the saliency pass at "
               f"topk={TAIL_PICKS[0]}, then {(hi - lo) / (TAIL_PICKS[1] - TAIL_PICKS[0]):.3f} us per pick")
-        one, two = (times[f"triton_saliency_q{nq}"][3] for nq in SALIENCY_QUERIES)
-        print(f"saliency pass (graph): {one:.2f} us over one 64-row query tile, then {two - one:.2f} us per tile "
+        one, two = (times[f"triton_saliency_q{nq}"][3] for nq in saliency_queries)
+        print(f"saliency pass (graph): {one:.2f} us over one {tile}-row query tile, then {two - one:.2f} us per tile "
               f"({times['triton_saliency'][3]:.2f} us over all {idx.numel()} sampled queries)")
     print(f"\nwrote {out}")
     return 0

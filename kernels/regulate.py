@@ -70,6 +70,45 @@ def _unpack_index(key):
 
 
 @triton.jit
+def _top2(a1, a2, b1, b2):
+    """Two descending pairs -> the top 2 of the four, descending (a bitonic merge)."""
+    c1 = tl.maximum(a1, b2)
+    c2 = tl.maximum(a2, b1)
+    return tl.maximum(c1, c2), tl.minimum(c1, c2)
+
+
+@triton.jit
+def _top4(a1, a2, a3, a4, b1, b2, b3, b4):
+    """Two descending quads -> the top 4 of the eight, descending: the elementwise max of a and
+    reversed b holds the top 4 as a bitonic sequence, which two compare-exchange stages sort."""
+    c1 = tl.maximum(a1, b4)
+    c2 = tl.maximum(a2, b3)
+    c3 = tl.maximum(a3, b2)
+    c4 = tl.maximum(a4, b1)
+    d1, d3 = tl.maximum(c1, c3), tl.minimum(c1, c3)
+    d2, d4 = tl.maximum(c2, c4), tl.minimum(c2, c4)
+    return tl.maximum(d1, d2), tl.minimum(d1, d2), tl.maximum(d3, d4), tl.minimum(d3, d4)
+
+
+@triton.jit
+def _pick_round(keys, ROUND: tl.constexpr):
+    """The ROUND (1, 2 or 4) largest keys in one block reduction, descending, and keys with them
+    marked taken (-2). Fewer dependent reductions than ROUND single max-picks: each costs
+    shared-memory round trips and barriers, which a wider combine does not add to."""
+    if ROUND == 1:
+        p1 = tl.max(keys, axis=0)
+        return tl.where(keys == p1, -2, keys), p1, p1, p1, p1
+    elif ROUND == 2:
+        empty = tl.full(keys.shape, -3, tl.int64)
+        p1, p2 = tl.reduce((keys, empty), 0, _top2)
+        return tl.where((keys == p1) | (keys == p2), -2, keys), p1, p2, p2, p2
+    else:
+        empty = tl.full(keys.shape, -3, tl.int64)
+        p1, p2, p3, p4 = tl.reduce((keys, empty, empty, empty), 0, _top4)
+        return tl.where((keys == p1) | (keys == p2) | (keys == p3) | (keys == p4), -2, keys), p1, p2, p3, p4
+
+
+@triton.jit
 def _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, src_rows, dst_rows, mask,
                   D: tl.constexpr):
     """arena_k/v[dst_rows[r], :] = k/v[src_rows[r], :] for the rows r in mask; rows are D contiguous elements.
@@ -113,20 +152,29 @@ def _sampled_lse2(lse_base, sl_s, rows, mask_m):
 
 
 @triton.jit
+def _dot_nt(a, b, IEEE: tl.constexpr, UPCAST: tl.constexpr):
+    """a (M, D) . b (N, D)^T -> (M, N) float32; products of 16-bit inputs are exact in fp32."""
+    if UPCAST:
+        return tl.dot(a.to(tl.float32), tl.trans(b.to(tl.float32)), input_precision="ieee")
+    elif IEEE:
+        return tl.dot(a, tl.trans(b), input_precision="ieee")
+    else:
+        return tl.dot(a, tl.trans(b))
+
+
+@triton.jit
 def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
-                    D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
-    """Normalized attention p (BLOCK_M, BLOCK_N) of the sampled query rows (BLOCK_M,) of q in
-    ``rows`` (``mask_m``: not padding) to the keys kt (BLOCK_N, D): exp2(q_i.k_j * qk_scale - lse2_i),
-    lse2 (BLOCK_M,) from ``_sampled_lse2`` (padded rows give 0)."""
+                    D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr, KEY_ROWS: tl.constexpr):
+    """Normalized attention of the sampled query rows (BLOCK_M,) of q in ``rows`` (``mask_m``:
+    not padding) to the keys kt (BLOCK_N, D): exp2(q_i.k_j * qk_scale - lse2_i), lse2 (BLOCK_M,)
+    from ``_sampled_lse2`` (padded rows give 0). (BLOCK_M, BLOCK_N), or (BLOCK_N, BLOCK_M) with
+    KEY_ROWS: the keys are then the dot's M, so a key's sum over the queries stays inside a warp."""
     offs_d = tl.arange(0, D)
     qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
-    if UPCAST:
-        s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
-    elif IEEE:
-        s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
+    if KEY_ROWS:
+        return tl.exp2(_dot_nt(kt, qt, IEEE, UPCAST) * qk_scale - lse2[None, :])
     else:
-        s = tl.dot(qt, tl.trans(kt))
-    return tl.exp2(s * qk_scale - lse2[:, None])
+        return tl.exp2(_dot_nt(qt, kt, IEEE, UPCAST) * qk_scale - lse2[:, None])
 
 
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
@@ -151,6 +199,8 @@ def _regulate_kernel(
     PICK_BLOCK: tl.constexpr,  # > 0: topk <= PICK_BLOCK, picks held in registers (single tail only)
     GATHER_BLOCK: tl.constexpr,
     GDC: tl.constexpr,  # launched dependent on the previous kernel (kernel 1): wait for it first
+    KEY_ROWS: tl.constexpr,  # score tiles are (keys, queries): see _attention_tile
+    PICK_ROUND: tl.constexpr,  # keys taken per reduction by the register picks (1, 2 or 4)
 ):
     if GDC:  # every read below may be of that kernel's output, every write may alias its scratch
         gdc_wait()
@@ -175,18 +225,21 @@ def _regulate_kernel(
     q_base = q_ptr + b * sq_b + h * sq_h
     lse_base = lse_ptr + b * sl_b + h * sl_h
     lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
-    # p is summed over the query tiles elementwise, in registers, and over the rows once
-    # at the end: a row reduction per tile would cross warps through shared memory.
-    acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+    # p is summed over the query tiles elementwise, in registers, and over the queries once
+    # at the end: a reduction per tile would cross warps through shared memory.
+    if KEY_ROWS:
+        acc = tl.zeros([BLOCK_N, BLOCK_M], dtype=tl.float32)
+    else:
+        acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
     for m0 in range(0, Nq, BLOCK_M):
         offs_next = m0 + BLOCK_M + offs_t
         mask_next = offs_next < Nq
         rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
-        acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
+        acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST, KEY_ROWS)
         lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
         rows, mask_t = rows_next, mask_next
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
-    tl.store(sal_row + offs_n, tl.sum(acc, axis=0), mask=mask_n)
+    tl.store(sal_row + offs_n, tl.sum(acc, axis=1 if KEY_ROWS else 0), mask=mask_n)
 
     if REGULATE:
         # ---- phase 2: the last program of this head picks and gathers ----
@@ -206,10 +259,14 @@ def _regulate_kernel(
                 if PICK_BLOCK > 0:  # topk <= PICK_BLOCK: the picks stay in registers
                     slot = tl.arange(0, PICK_BLOCK)
                     picked = tl.zeros([PICK_BLOCK], dtype=tl.int32)
-                    for t in range(topk):
-                        best = tl.max(keys, axis=0)
-                        keys = tl.where(keys == best, -2, keys)
-                        picked = tl.where(slot == t, _unpack_index(best), picked)
+                    for t in range(0, topk, PICK_ROUND):
+                        keys, p1, p2, p3, p4 = _pick_round(keys, PICK_ROUND)
+                        picked = tl.where(slot == t, _unpack_index(p1), picked)
+                        if PICK_ROUND > 1:
+                            picked = tl.where(slot == t + 1, _unpack_index(p2), picked)
+                        if PICK_ROUND > 2:
+                            picked = tl.where(slot == t + 2, _unpack_index(p3), picked)
+                            picked = tl.where(slot == t + 3, _unpack_index(p4), picked)
                     _store_picks(picked, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
                                  ak_base, sak_c, av_base, sav_c, D)
                 else:
@@ -254,8 +311,10 @@ def _regulate_kernel(
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
             block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS,
-            pdl=None):
+            pdl=None, key_rows=False, pick_round=1):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
+    if pick_round not in (1, 2, 4):
+        raise ValueError(f"pick_round must be 1, 2 or 4, got {pick_round}")
     B, _, H, D = q.shape
     Sk = k.shape[1]
     regulate = index is not None
@@ -294,9 +353,11 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC,
+            # KEY_ROWS, PICK_ROUND
             D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
-            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl,
+            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl, bool(key_rows),
+            pick_round,
         ),
         num_warps=num_warps, num_stages=num_stages, launch_pdl=pdl,
     )
@@ -319,11 +380,12 @@ def _check_common(q, k, lse, query_index):
         raise ValueError(f"query_index must be int64 (Nq,), got {query_index.dtype} {tuple(query_index.shape)}")
 
 
-def saliency(q, k, lse, query_index, *, softmax_scale: float) -> torch.Tensor:
+def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
     """Column sums of the normalized attention of the sampled queries.
 
     q (B,Sq,H,D), k (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
     -> saliency float32 (B,H,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index.
+    ``_config`` (block_n, block_m, num_warps, num_stages, key_rows) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, _ = q.shape
@@ -332,7 +394,7 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float) -> torch.Tensor:
     if B * H * Sk == 0:
         return sal
     _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
-            0, 0, softmax_scale)
+            0, 0, softmax_scale, **(_config or {}))
     return sal
 
 
@@ -343,7 +405,8 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl, key_rows, pick_round) is
+    for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape

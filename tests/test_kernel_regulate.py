@@ -122,7 +122,21 @@ def test_saliency_sq_ne_sk_and_empty_queries():
     assert torch.equal(none, torch.zeros_like(none))
 
 
+@pytest.mark.parametrize("dtype,D", [(torch.float32, 16), (torch.bfloat16, 64), (torch.float16, 128)], ids=str)
+@pytest.mark.parametrize("config", [{"key_rows": True}, {"key_rows": True, "block_n": 32, "block_m": 32}])
+def test_saliency_key_rows_matches_reference(dtype, D, config):
+    """Score tiles laid out (keys, queries) instead of (queries, keys): the same sums."""
+    B, h, w, H = 2, 5, 7, 2
+    S = 5 + h * w
+    q, k, _, lse = make_inputs(B, S, H, D, dtype, seed=D + 2)
+    idx = grid_index(h, w)
+    got = kr.saliency(q, k, lse, idx, softmax_scale=D**-0.5, _config=config)
+    torch.testing.assert_close(got, saliency_reference(q, k, lse, idx, D**-0.5), **TOL[dtype])
+
+
 # ---------------------------------------------------------------- regulate
+
+SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages", "key_rows")
 
 
 def check_regulate(q, k, v, lse, idx, topk, start, C, scale, config=None):
@@ -131,8 +145,9 @@ def check_regulate(q, k, v, lse, idx, topk, start, C, scale, config=None):
     chosen = kr.regulate(q, k, v, lse, idx, topk, ak, av, start, softmax_scale=scale, _config=config)
     assert chosen.dtype == torch.int64 and chosen.shape == (B, H, topk)
     assert bool((chosen[..., 1:] > chosen[..., :-1]).all()), "indices must be strictly ascending"
-    # exact: the same top-k rule on the very values the kernel computed
-    same = kr.saliency(q, k, lse, idx, softmax_scale=scale)
+    # exact: the same top-k rule on the very values the kernel computed (same tiles, same sums)
+    pass_config = {key: val for key, val in (config or {}).items() if key in SALIENCY_SETTINGS}
+    same = kr.saliency(q, k, lse, idx, softmax_scale=scale, _config=pass_config)
     assert torch.equal(chosen, topk_reference(same, topk))
     # and the reference's own saliency picks the same set (inputs are well separated)
     assert torch.equal(chosen, topk_reference(saliency_reference(q, k, lse, idx, scale), topk))
@@ -189,6 +204,32 @@ def test_regulate_large_tails(topk, config):
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
 
 
+@pytest.mark.parametrize("topk", [1, 10, 37])
+@pytest.mark.parametrize(
+    "config",
+    [
+        {"pick_round": 2},  # 2 keys per block reduction; topk = 1 and 37 end mid-round
+        {"pick_round": 4},
+        {"key_rows": True},  # (keys, queries) score tiles
+        {"key_rows": True, "block_n": 32, "block_m": 32, "pick_round": 4},
+    ],
+    ids=str,
+)
+def test_regulate_alternative_launches(topk, config):
+    B, S, H, D = 2, 97, 2, 16
+    q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=topk + 1)
+    idx = torch.arange(5, S, 2, device=DEVICE)
+    check_regulate(q, k, v, lse, idx, topk, 3, 3 + topk, D**-0.5, config)
+
+
+def test_regulate_rejects_bad_pick_round():
+    q, k, v, lse = make_inputs(1, 20, 2, 16, torch.float32, seed=9)
+    ak = poisoned_arena(1, 2, 4, 16, k.dtype)
+    with pytest.raises(ValueError, match="pick_round"):
+        kr.regulate(q, k, v, lse, torch.arange(20, device=DEVICE), 3, ak, ak.clone(), 0, softmax_scale=0.25,
+                    _config={"pick_round": 3})
+
+
 @pytest.mark.parametrize("block_m", [16, 32])
 def test_regulate_many_query_tiles(block_m):
     B, S, H, D, topk = 1, 150, 2, 16, 6
@@ -226,8 +267,11 @@ def test_regulate_ties_break_toward_lower_index():
     sal = kr.saliency(q, k, lse, idx, softmax_scale=D**-0.5)
     assert int((sal == 0).sum()) >= B * H * (S - 3)  # the ties really are exact
     ak, av = poisoned_arena(B, H, 8, D, k.dtype), poisoned_arena(B, H, 8, D, k.dtype)
-    chosen = kr.regulate(q, k, v, lse, idx, 7, ak, av, 1, softmax_scale=D**-0.5)
     expect = torch.tensor([0, 1, 2, 3, 4, 30, 44], device=DEVICE).expand(B, H, 7)
+    for config in ({"pick_round": 4}, {"key_rows": True, "pick_round": 2}):
+        assert torch.equal(kr.regulate(q, k, v, lse, idx, 7, ak, av, 1, softmax_scale=D**-0.5, _config=config),
+                           expect)
+    chosen = kr.regulate(q, k, v, lse, idx, 7, ak, av, 1, softmax_scale=D**-0.5)
     assert torch.equal(chosen, expect)
     assert torch.equal(chosen, topk_reference(sal, 7))
     # no sampled queries: every saliency is 0, so the lowest indices win
