@@ -65,7 +65,7 @@ def _work(name: str, nq: int, sk: int, attention_name: str) -> tuple[float, floa
     * attention: 4*B*H*Sq*(L+Sq)*D flops; q, out, [memory; frame] K/V, fp32 LSE.
     """
     bh, row = B * H, 2.0 * D
-    if name == attention_name:
+    if name in (attention_name, "regvggt_attention_lse"):
         return 4.0 * bh * sk * (L + sk) * D, bh * (2 * sk * row + 2 * (L + sk) * row + 4.0 * sk)
     if name == "cpp_gather_append":
         return 0.0, bh * (4 * TOPK * row + 8.0 * TOPK)
@@ -92,9 +92,11 @@ def main() -> int:
     from regvggt.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
 
     try:
+        from regvggt.kernels import attention as ka
         from regvggt.kernels import regulate as kr
     except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
         sys.path.insert(0, str(ROOT))
+        from kernels import attention as ka
         from kernels import regulate as kr
 
     dev = torch.device("cuda")
@@ -216,17 +218,22 @@ def main() -> int:
     else:
         print(f"cpp_gather_append: skipped ({_ext.unavailable_reason(cuda=True)})")
     rows.append((attention_name, bench(attention)))
+    # kernel 1 on the same frame: kernel 2's budget is 15% of its time
+    rows.append(("regvggt_attention_lse", bench(lambda: ka.attention_with_lse(q, k, v, mem_k, mem_v,
+                                                                             softmax_scale=scale))))
 
     times = dict((name, t) for name, t in rows)
-    eager, att = times["eager_reference"], times[attention_name]
+    eager, att, ours = times["eager_reference"], times[attention_name], times["regvggt_attention_lse"]
     work = {name: _work(name, idx.numel(), S, attention_name) for name in times}
     print(f"\n{'impl':34s} {'median us':>10s} {'p20 us':>9s} {'p80 us':>9s} {'TFLOP/s':>8s} {'GB/s':>6s}"
-          f" {'vs eager':>9s} {'/ attn':>7s} {'graph us':>9s} {'vs eager':>9s} {'/ attn':>7s}"
-          f"   (graph: CUDA-graph replay, GPU work alone; TFLOP/s, GB/s: _work's counts over the median)")
+          f" {'vs eager':>9s} {'/ attn':>7s} {'graph us':>9s} {'vs eager':>9s} {'/ attn':>7s} {'/ k1':>6s}"
+          f"   (graph: CUDA-graph replay, GPU work alone; attn: {attention_name}; k1: regvggt_attention_lse;"
+          f" TFLOP/s, GB/s: _work's counts over the median)")
     for name, (med, p20, p80, graph) in rows:
         flops, nbytes = work[name]
         print(f"{name:34s} {med:10.2f} {p20:9.2f} {p80:9.2f} {flops / med / 1e6:8.2f} {nbytes / med / 1e3:6.0f}"
-              f" {eager[0] / med:8.1f}x {med / att[0]:7.3f} {graph:9.2f} {eager[3] / graph:8.1f}x {graph / att[3]:7.3f}")
+              f" {eager[0] / med:8.1f}x {med / att[0]:7.3f} {graph:9.2f} {eager[3] / graph:8.1f}x {graph / att[3]:7.3f}"
+              f" {graph / ours[3]:6.3f}")
 
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)
