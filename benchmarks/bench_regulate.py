@@ -35,19 +35,22 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
+TILES = [  # (block_n, block_m, num_warps, num_stages); the first is the default
+    (32, 64, 8, 4), (32, 64, 4, 3), (16, 64, 4, 3), (16, 64, 8, 4), (64, 64, 4, 3), (32, 128, 4, 3),
+    (16, 64, 2, 3), (32, 64, 2, 3), (16, 64, 1, 3), (32, 32, 1, 3),  # tails with one or no cross-warp step
+    # (1 warp: no query splits, whose partial-row loads would spill)
+]
 SWEEP = (
-    # score tiles as (keys, queries): a key's sum over the queries stays inside its warp
-    [dict(key_rows=True, block_n=bn, block_m=bm, num_warps=w, num_stages=st)
-     for bn in (32, 64, 128) for bm in (64, 128) for w in (4, 8) for st in (2, 3) if not (bn == 128 and w == 4)]
-    + [dict(pick_round=r) for r in (2, 4)]  # the tail takes 2 or 4 keys per block reduction
-    + [dict(block_n=32, block_m=64, num_warps=4, num_stages=3)]  # run 7's best GPU time
+    # query splits: programs over runs of the query tiles, more of them in flight per SM
+    [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st, query_splits=qs) for bn, bm, w, st in TILES
+     for qs in ((1,) if w == 1 else (1, 3) if bm == 128 else (1, 2, 5)) if (bn, bm, w, st, qs) != (*TILES[0], 1)]
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
 TAIL_PICKS = (1, 20)  # timed with the fastest config
-SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages", "key_rows")  # the saliency pass's settings
-SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl", key_rows="kr",
-             pick_round="pr")
+SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages", "query_splits")  # the saliency pass's settings
+SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl",
+             query_splits="qs")
 
 
 def _config_name(cfg: dict) -> str:
@@ -189,15 +192,7 @@ def main() -> int:
             if "pdl" not in cfg and rows[-1][1][3] < best[0]:
                 best = (rows[-1][1][3], cfg)
         best_cfg = best[1]
-        if best_cfg and "pick_round" not in best_cfg:  # the fastest tiles with the wider tail picks
-            print(f"fastest sweep config (graph): {_config_name(best_cfg)} ({best[0]:.2f} us)")
-            for r in (2, 4):
-                cfg = dict(best_cfg, pick_round=r)
-                if cfg != best_cfg and torch.equal(fused(cfg)(), chosen):
-                    rows.append(("triton_fused_" + _config_name(cfg), bench(fused(cfg))))
-                    if rows[-1][1][3] < best[0]:
-                        best = (rows[-1][1][3], cfg)
-            best_cfg = best[1]
+        print(f"fastest sweep config (graph): {_config_name(best_cfg) or 'the default'} ({best[0]:.2f} us)")
         for picks in TAIL_PICKS:  # where the tail's time goes: its fixed cost and its cost per pick
             rows.append((f"triton_fused_topk{picks}", bench(fused(best_cfg, picks))))
     else:
