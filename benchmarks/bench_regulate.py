@@ -36,21 +36,20 @@ except ImportError:  # run from a source checkout without an install
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 TILES = [  # (block_n, block_m, num_warps, num_stages); the first is the default
-    (32, 64, 8, 4), (32, 64, 4, 3), (16, 64, 4, 3), (16, 64, 8, 4), (64, 64, 4, 3), (32, 128, 4, 3),
-    (16, 64, 2, 3), (32, 64, 2, 3), (16, 64, 1, 3), (32, 32, 1, 3),  # tails with one or no cross-warp step
-    # (1 warp: no query splits, whose partial-row loads would spill)
+    (32, 64, 8, 4), (32, 64, 4, 3),
+    # taller query tiles: 3 (or 2) dependent tile steps per program instead of 5
+    (32, 128, 4, 2), (32, 128, 4, 3), (32, 128, 4, 4), (32, 128, 8, 3), (32, 128, 8, 4),
+    (16, 128, 4, 3), (16, 128, 8, 3), (64, 128, 4, 3), (64, 128, 8, 3),
+    (32, 256, 4, 2), (32, 256, 8, 2), (32, 256, 8, 3), (16, 256, 4, 3), (16, 256, 8, 3),
 ]
 SWEEP = (
-    # query splits: programs over runs of the query tiles, more of them in flight per SM
-    [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st, query_splits=qs) for bn, bm, w, st in TILES
-     for qs in ((1,) if w == 1 else (1, 3) if bm == 128 else (1, 2, 5)) if (bn, bm, w, st, qs) != (*TILES[0], 1)]
+    [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st) for bn, bm, w, st in TILES[1:]]
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
 TAIL_PICKS = (1, 20)  # timed with the fastest config
-SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages", "query_splits")  # the saliency pass's settings
-SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl",
-             query_splits="qs")
+SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages")  # the saliency pass's settings
+SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
 
 
 def _config_name(cfg: dict) -> str:
@@ -68,7 +67,7 @@ def _work(name: str, nq: int, sk: int, attention_name: str) -> tuple[float, floa
     * attention: 4*B*H*Sq*(L+Sq)*D flops; q, out, [memory; frame] K/V, fp32 LSE.
     """
     bh, row = B * H, 2.0 * D
-    if name in (attention_name, "regvggt_attention_lse"):
+    if name in (attention_name, "regvggt_attention_lse") or name.startswith("layer_"):
         return 4.0 * bh * sk * (L + sk) * D, bh * (2 * sk * row + 2 * (L + sk) * row + 4.0 * sk)
     if name == "cpp_gather_append":
         return 0.0, bh * (4 * TOPK * row + 8.0 * TOPK)
@@ -193,6 +192,7 @@ def main() -> int:
                 best = (rows[-1][1][3], cfg)
         best_cfg = best[1]
         print(f"fastest sweep config (graph): {_config_name(best_cfg) or 'the default'} ({best[0]:.2f} us)")
+        rows.append(("triton_fused_again", bench(fused({}))))  # the default once more: the spread between rows
         for picks in TAIL_PICKS:  # where the tail's time goes: its fixed cost and its cost per pick
             rows.append((f"triton_fused_topk{picks}", bench(fused(best_cfg, picks))))
     else:
@@ -216,6 +216,15 @@ def main() -> int:
     # kernel 1 on the same frame: kernel 2's budget is 15% of its time
     rows.append(("regvggt_attention_lse", bench(lambda: ka.attention_with_lse(q, k, v, mem_k, mem_v,
                                                                              softmax_scale=scale))))
+
+    def layer(cfg):  # kernel 1, then kernel 2 on its LSE: the regulated layer's two launches
+        def run():
+            lse1 = ka.attention_with_lse(q, k, v, mem_k, mem_v, softmax_scale=scale)[1]
+            return kr.regulate(q, k, v, lse1, idx, TOPK, arena_k, arena_v, start, softmax_scale=scale, _config=cfg)
+        return run
+
+    for cfg in [{}] + ([best_cfg] if best_cfg else []):
+        rows.append(("layer_" + (_config_name(cfg) or "default"), bench(layer(cfg))))
 
     times = dict((name, t) for name, t in rows)
     eager, att, ours = times["eager_reference"], times[attention_name], times["regvggt_attention_lse"]

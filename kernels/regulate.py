@@ -5,22 +5,20 @@ saliency float32 ``(B, H, Sk)``, arena ``(B, H, C, D)``, chosen ``(B, H, topk)``
 Reference: ``regvggt.reference.saliency_reference`` / ``topk_reference`` /
 ``gather_append_reference``.
 
-Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N), QSPLIT)``):
+Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 
 1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
-   its share of the sampled queries (all of them, or one of ``QSPLIT`` contiguous
-   runs of query tiles) in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
+   all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
    IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, summed over
    the tiles elementwise in registers and over the query rows once at the end.
    Each tile's query index is loaded once, one tile ahead, and its LSE is
    gathered one tile ahead too (dependent loads Triton does not pipeline).
    The ``(Nq, Sk)`` attention map never exists; the column sums go to a
-   ``(QSPLIT, B, H, Sk)`` float32 scratch.
+   ``(B, H, Sk)`` float32 scratch.
 2. An acq_rel atomic ticket per ``(b, h)`` elects the program that arrives last
-   for its head; it alone sees the whole saliency row (the ``QSPLIT`` partial
-   rows summed in a fixed order: deterministic) and runs the top-k and the
-   gather, then re-zeroes its ticket so the cached ticket buffer is ready for
-   the next launch (no memset launch per call).
+   for its head; it alone sees the whole saliency row and runs the top-k and
+   the gather, then re-zeroes its ticket so the cached ticket buffer is ready
+   for the next launch (no memset launch per call).
 3. Top-k: saliency is >= 0, so its fp32 bit pattern orders like its value;
    packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
    key unique and makes "max key" mean "largest value, then lowest index" -
@@ -32,7 +30,7 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N), QSPLIT)``):
    straight into the arena.
 
 Sk > 4096 (the register budget of the tail) keeps the same launch but selects
-by streaming the scratch row from L2 for every pick (``QSPLIT`` = 1 there).
+by streaming the scratch row from L2 for every pick.
 
 With ``REGVGGT_PDL=1`` on sm_90+ the launch is a programmatic dependent one:
 its programs may be scheduled while the kernel before it (kernel 1, which
@@ -134,7 +132,7 @@ def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
 def _regulate_kernel(
     q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
-    Sk, Nq, H, topk, start, q_per_split,
+    Sk, Nq, H, topk, start,
     sq_b, sq_s, sq_h,
     sk_b, sk_s, sk_h,
     sv_b, sv_s, sv_h,
@@ -153,13 +151,11 @@ def _regulate_kernel(
     PICK_BLOCK: tl.constexpr,  # > 0: topk <= PICK_BLOCK, picks held in registers (single tail only)
     GATHER_BLOCK: tl.constexpr,
     GDC: tl.constexpr,  # launched dependent on the previous kernel (kernel 1): wait for it first
-    QSPLIT: tl.constexpr,  # programs sharing a key block, each over q_per_split sampled queries
 ):
     if GDC:  # every read below may be of that kernel's output, every write may alias its scratch
         gdc_wait()
     pid_bh = tl.program_id(0)
     pid_n = tl.program_id(1)
-    pid_q = tl.program_id(2)
     b = (pid_bh // H).to(tl.int64)
     h = (pid_bh % H).to(tl.int64)
     offs_d = tl.arange(0, D)
@@ -169,10 +165,8 @@ def _regulate_kernel(
     # dependent loads), so both are fetched one tile ahead by hand: the next tile's
     # index load hides under this tile's dot, its lse load under the next tile's. The
     # first index load goes out before the key block's, so the two latencies overlap.
-    q_lo = pid_q * q_per_split
-    q_hi = tl.minimum(q_lo + q_per_split, Nq)
-    offs_t = q_lo + tl.arange(0, BLOCK_M)
-    mask_t = offs_t < q_hi
+    offs_t = tl.arange(0, BLOCK_M)
+    mask_t = offs_t < Nq
     rows = tl.load(qidx_ptr + offs_t, mask=mask_t, other=0)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     mask_n = offs_n < Sk
@@ -184,22 +178,21 @@ def _regulate_kernel(
     # p is summed over the query tiles elementwise, in registers, and over the rows once
     # at the end: a row reduction per tile would cross warps through shared memory.
     acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
-    for m0 in range(q_lo, q_hi, BLOCK_M):
-        offs_next = m0 + BLOCK_M + tl.arange(0, BLOCK_M)
-        mask_next = offs_next < q_hi
+    for m0 in range(0, Nq, BLOCK_M):
+        offs_next = m0 + BLOCK_M + offs_t
+        mask_next = offs_next < Nq
         rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
         acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
         lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
         rows, mask_t = rows_next, mask_next
-    sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk  # partial row 0; row s is s * B*H rows further
-    split_stride = tl.num_programs(0).to(tl.int64) * Sk
-    tl.store(sal_row + pid_q * split_stride + offs_n, tl.sum(acc, axis=0), mask=mask_n)
+    sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
+    tl.store(sal_row + offs_n, tl.sum(acc, axis=0), mask=mask_n)
 
-    if REGULATE or QSPLIT > 1:
-        # ---- phase 2: the last program of this head sums the partial rows, picks and gathers ----
+    if REGULATE:
+        # ---- phase 2: the last program of this head picks and gathers ----
         tl.debug_barrier()  # all threads' scratch stores precede the release below
         ticket = tl.atomic_add(ticket_ptr + pid_bh, 1, sem="acq_rel", scope="gpu")
-        if ticket == tl.num_programs(1) * QSPLIT - 1:
+        if ticket == tl.num_programs(1) - 1:
             idx_row = index_ptr + pid_bh.to(tl.int64) * topk
             v_base = v_ptr + b * sv_b + h * sv_h
             ak_base = ak_ptr + b * sak_b + h * sak_h
@@ -207,33 +200,28 @@ def _regulate_kernel(
             if SINGLE_TAIL:
                 offs = tl.arange(0, TAIL_BLOCK)
                 msk = offs < Sk
-                # .cg: the rows were written by other SMs; read them from L2, not a stale L1
+                # .cg: the row was written by other SMs; read it from L2, not a stale L1
                 sal = tl.load(sal_row + offs, mask=msk, other=0.0, cache_modifier=".cg")
-                for s in tl.static_range(1, QSPLIT):
-                    sal += tl.load(sal_row + s * split_stride + offs, mask=msk, other=0.0, cache_modifier=".cg")
-                if not REGULATE:  # saliency() over split queries: the summed row is its output
-                    tl.store(sal_row + offs, sal, mask=msk)
+                keys = _pack_keys(sal, offs, msk)
+                if PICK_BLOCK > 0:  # topk <= PICK_BLOCK: the picks stay in registers
+                    slot = tl.arange(0, PICK_BLOCK)
+                    picked = tl.zeros([PICK_BLOCK], dtype=tl.int32)
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -2, keys)
+                        picked = tl.where(slot == t, _unpack_index(best), picked)
+                    _store_picks(picked, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
+                                 ak_base, sak_c, av_base, sav_c, D)
                 else:
-                    keys = _pack_keys(sal, offs, msk)
-                    if PICK_BLOCK > 0:  # topk <= PICK_BLOCK: the picks stay in registers
-                        slot = tl.arange(0, PICK_BLOCK)
-                        picked = tl.zeros([PICK_BLOCK], dtype=tl.int32)
-                        for t in range(topk):
-                            best = tl.max(keys, axis=0)
-                            keys = tl.where(keys == best, -2, keys)
-                            picked = tl.where(slot == t, _unpack_index(best), picked)
-                        _store_picks(picked, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
-                                     ak_base, sak_c, av_base, sav_c, D)
-                    else:
-                        for t in range(topk):
-                            best = tl.max(keys, axis=0)
-                            keys = tl.where(keys == best, -2, keys)
-                        sel = keys == -2
-                        rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
-                        tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
-                        tl.debug_barrier()
-                        _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
-                                           ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+                    for t in range(topk):
+                        best = tl.max(keys, axis=0)
+                        keys = tl.where(keys == best, -2, keys)
+                    sel = keys == -2
+                    rank = tl.cumsum(sel.to(tl.int32), axis=0) - 1
+                    tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
+                    tl.debug_barrier()
+                    _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
+                                       ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
             else:
                 # Sk beyond the register budget: stream the row from L2 for every pick
                 # and mark picks in the scratch with -1.0 (saliency is never negative).
@@ -264,12 +252,12 @@ def _regulate_kernel(
 
 # ---------------------------------------------------------------- launcher
 
-def _launch(q, k, v, lse, query_index, index, arena_k, arena_v, topk, start, softmax_scale,
+def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
             block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS,
-            pdl=None, query_splits=1):
-    """Saliency -> (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
+            pdl=None):
+    """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
-    Sk, Nq = k.shape[1], query_index.numel()
+    Sk = k.shape[1]
     regulate = index is not None
     interp = q.device.type == "cpu" or interpreting()
     # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
@@ -288,19 +276,16 @@ def _launch(q, k, v, lse, query_index, index, arena_k, arena_v, topk, start, sof
     pdl = dependent_launch(q.device) if pdl is None else bool(pdl) and dependent_launch_supported(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
-    # query splits: contiguous runs of whole query tiles, none empty; one where the tail streams the row
-    q_tiles = max(_cdiv(Nq, block_m), 1)
-    q_per_split = _cdiv(q_tiles, max(1, min(int(query_splits), q_tiles) if Sk <= tail else 1)) * block_m
-    splits = max(_cdiv(Nq, q_per_split), 1)
-    sal = torch.empty((splits, B, H, Sk), dtype=torch.float32, device=q.device)  # partial rows
-    tickets = zeroed_tickets(q.device, B * H) if regulate or splits > 1 else sal
-    dummy = sal if index is None else index
+    dummy = sal if sal is not None else index
+    if regulate:
+        sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     _launch_regulate(
-        (B * H, _cdiv(Sk, block_n), splits),
+        (B * H, _cdiv(Sk, block_n)),
         (
-            q, k, v if regulate else dummy, lse, query_index, sal, tickets, index if regulate else dummy,
+            q, k, v if regulate else dummy, lse, query_index, sal,
+            zeroed_tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
-            Sk, Nq, H, topk, start, q_per_split,
+            Sk, query_index.numel(), H, topk, start,
             *q.stride()[:3],
             *k.stride()[:3],
             *(v.stride()[:3] if regulate else (0, 0, 0)),
@@ -309,13 +294,12 @@ def _launch(q, k, v, lse, query_index, index, arena_k, arena_v, topk, start, sof
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * _LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC, QSPLIT
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC
             D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
-            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl, splits,
+            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl,
         ),
         num_warps=num_warps, num_stages=num_stages, launch_pdl=pdl,
     )
-    return sal[0]
 
 
 _launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
@@ -340,15 +324,17 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
 
     q (B,Sq,H,D), k (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
     -> saliency float32 (B,H,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, query_splits) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, _ = q.shape
     Sk = k.shape[1]
+    sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     if B * H * Sk == 0:
-        return torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
-    return _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), None, None, None,
-                   0, 0, softmax_scale, **(_config or {}))
+        return sal
+    _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
+            0, 0, softmax_scale, **(_config or {}))
+    return sal
 
 
 def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int, *,
@@ -358,8 +344,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl, query_splits) is for
-    benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape
@@ -378,7 +363,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     index = torch.empty((B, H, topk), dtype=torch.int64, device=q.device)
     if B * H * topk == 0:
         return index
-    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(),
+    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), None,
             index, arena_k, arena_v, topk, start, softmax_scale, **(_config or {}))
     return index
 

@@ -122,20 +122,9 @@ def test_saliency_sq_ne_sk_and_empty_queries():
     assert torch.equal(none, torch.zeros_like(none))
 
 
-@pytest.mark.parametrize("dtype,D", [(torch.float32, 16), (torch.bfloat16, 64), (torch.float16, 128)], ids=str)
-@pytest.mark.parametrize("splits", [2, 3, 50])
-def test_saliency_query_splits_match_reference(dtype, D, splits):
-    """Programs over runs of the query tiles, partial rows summed by the last one: the same sums."""
-    B, S, H = 2, 75, 2
-    q, k, _, lse = make_inputs(B, S, H, D, dtype, seed=D + 2)
-    idx = torch.arange(S, device=DEVICE).flip(0)  # 5 tiles of 16 queries: 3 + 2, 2 + 2 + 1, 5 x 1
-    got = kr.saliency(q, k, lse, idx, softmax_scale=D**-0.5, _config={"query_splits": splits, "block_m": 16})
-    torch.testing.assert_close(got, saliency_reference(q, k, lse, idx, D**-0.5), **TOL[dtype])
-
-
 # ---------------------------------------------------------------- regulate
 
-SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages", "query_splits")
+SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages")
 
 
 def check_regulate(q, k, v, lse, idx, topk, start, C, scale, config=None):
@@ -203,24 +192,6 @@ def test_regulate_large_tails(topk, config):
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
 
 
-@pytest.mark.parametrize("topk", [1, 10, 37])
-@pytest.mark.parametrize(
-    "config",
-    [
-        {"query_splits": 2},  # programs over runs of the query tiles, partial rows summed by the tail
-        {"query_splits": 3, "block_m": 16},  # 46 queries: 3 tiles, one each
-        {"query_splits": 7, "block_m": 16, "block_n": 32},  # more splits than tiles: one per tile
-        {"query_splits": 3, "tail_block": 16},  # streamed tail: one split
-    ],
-    ids=str,
-)
-def test_regulate_alternative_launches(topk, config):
-    B, S, H, D = 2, 97, 2, 16
-    q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=topk + 1)
-    idx = torch.arange(5, S, 2, device=DEVICE)
-    check_regulate(q, k, v, lse, idx, topk, 3, 3 + topk, D**-0.5, config)
-
-
 @pytest.mark.parametrize("block_m", [16, 32])
 def test_regulate_many_query_tiles(block_m):
     B, S, H, D, topk = 1, 150, 2, 16, 6
@@ -259,7 +230,7 @@ def test_regulate_ties_break_toward_lower_index():
     assert int((sal == 0).sum()) >= B * H * (S - 3)  # the ties really are exact
     ak, av = poisoned_arena(B, H, 8, D, k.dtype), poisoned_arena(B, H, 8, D, k.dtype)
     expect = torch.tensor([0, 1, 2, 3, 4, 30, 44], device=DEVICE).expand(B, H, 7)
-    for config in ({"query_splits": 2, "block_m": 16}, {"max_picks": 0, "query_splits": 2}):
+    for config in ({"max_picks": 0}, {"block_n": 32, "block_m": 32}):
         assert torch.equal(kr.regulate(q, k, v, lse, idx, 7, ak, av, 1, softmax_scale=D**-0.5, _config=config),
                            expect)
     chosen = kr.regulate(q, k, v, lse, idx, 7, ak, av, 1, softmax_scale=D**-0.5)
