@@ -7,13 +7,18 @@ between calls; host launch cost shows when it exceeds the GPU work) and CUDA-gra
 replays (``do_bench_cudagraph``: the GPU work alone, which the "<= 15% of attention"
 target is about), with TFLOP/s and GB/s from the explicit counts of ``_work``:
 
-* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep;
-                         the sweep also times topk=1 and 20: the tail's fixed cost and cost per pick)
+* triton_fused        -- kernels/regulate.py, one launch (default config, then a sweep, each
+                         setting checked against the default's choice before it is timed, then
+                         the default again; with the sweep's fastest setting it also times topk=1
+                         and 20: the tail's fixed cost and cost per pick)
 * triton_saliency     -- the saliency pass alone, for context (the sweep also times it over the
-                         first 64 and 128 sampled queries: its fixed cost and cost per query tile)
+                         first one and two query tiles: its fixed cost and cost per query tile)
 * eager_reference     -- regulate_reference on the GPU (materializes the scores)
 * cpp_gather_append   -- the C++/CUDA gather-append alone (if regvggt._C has CUDA)
 * cudnn_attention_lse -- attention of the frame over [memory; frame] with LSE (context)
+* regvggt_attention_lse -- kernel 1 on the same frame: "/ k1" is each row's GPU time over it
+* layer_*             -- the regulated layer: kernel 1, then kernel 2 on its LSE (default and
+                         the sweep's fastest setting); its flop and byte counts are kernel 1's
 
     python benchmarks/bench_regulate.py [--csv benchmarks/out/regulate.csv]
 """
