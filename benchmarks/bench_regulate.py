@@ -41,11 +41,9 @@ except ImportError:  # run from a source checkout without an install
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 TILES = [  # (block_n, block_m, num_warps, num_stages); the first is the default
-    (32, 64, 8, 4), (32, 64, 4, 3),
-    # taller query tiles: 3 (or 2) dependent tile steps per program instead of 5
-    (32, 128, 4, 2), (32, 128, 4, 3), (32, 128, 4, 4), (32, 128, 8, 3), (32, 128, 8, 4),
-    (16, 128, 4, 3), (16, 128, 8, 3), (64, 128, 4, 3), (64, 128, 8, 3),
-    (32, 256, 4, 2), (32, 256, 8, 2), (32, 256, 8, 3), (16, 256, 4, 3), (16, 256, 8, 3),
+    (32, 128, 4, 3), (32, 64, 8, 4), (32, 64, 4, 3),  # the default until H200 run 8, and its 4-warp variant
+    (32, 128, 4, 2), (32, 128, 4, 4), (32, 128, 8, 3), (16, 128, 4, 3), (64, 128, 4, 3),
+    (32, 256, 4, 2), (32, 256, 8, 3), (16, 256, 8, 3),  # 2 tile steps
 ]
 SWEEP = (
     [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st) for bn, bm, w, st in TILES[1:]]
