@@ -263,18 +263,20 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
     # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
     # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
     fp32 = q.dtype == torch.float32
-    # 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041) with 128-query tiles
-    # (3 dependent tile steps for 266 sampled queries instead of 5) and 4 warps were the fastest
-    # of the H200 run-8 sweep: 11.5 us GPU time at the StreamVGGT layer against 12.9 us for
-    # run 5's 64-query tiles with 8 warps
+    # 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041). Up to D = 64, 128-query
+    # tiles with 4 warps (3 dependent tile steps for 266 sampled queries instead of 5) were the
+    # fastest of the H200 run-8 sweep: 11.5 us GPU time at the StreamVGGT layer against 12.9 us
+    # for run 5's 64-query tiles with 8 warps, which D = 128 keeps (its 3 stages of 128-query
+    # tiles would need 107 KiB of shared memory, more than sm_86/sm_89 give a block)
+    tall = not (interp or fp32) and D <= 64
     if block_n is None:
         block_n = 16 if interp else 32
     if block_m is None:
-        block_m = 16 if interp or fp32 else 128
+        block_m = 16 if interp or fp32 else 128 if tall else 64
     if num_warps is None:
-        num_warps = 4
+        num_warps = 4 if interp or fp32 or tall else 8
     if num_stages is None:  # the Q tiles' pipeline depth (the LSE gather is prefetched by hand)
-        num_stages = 3
+        num_stages = 3 if interp or fp32 or tall else 4
     pdl = dependent_launch(q.device) if pdl is None else bool(pdl) and dependent_launch_supported(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
