@@ -192,7 +192,7 @@ def test_regulate_large_tails(topk, config):
     check_regulate(q, k, v, lse, idx, topk, 4, 4 + topk, D**-0.5, config)
 
 
-@pytest.mark.parametrize("block_m", [16, 32])
+@pytest.mark.parametrize("block_m", [16, 32, 128])  # 128: the GPU default up to D = 64
 def test_regulate_many_query_tiles(block_m):
     B, S, H, D, topk = 1, 150, 2, 16, 6
     q, k, v, lse = make_inputs(B, S, H, D, torch.float32, topk=topk, seed=block_m)
