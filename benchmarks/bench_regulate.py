@@ -40,18 +40,17 @@ except ImportError:  # run from a source checkout without an install
     sys.path.insert(0, str(ROOT))
 
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
-TILES = [  # (block_n, block_m, num_warps, num_stages); the first is the default
+TILES = [  # (block_n, block_m, num_warps, num_stages); the kernel's default for D = 64 is skipped
     (32, 128, 4, 3), (32, 64, 8, 4), (32, 64, 4, 3),  # the default until H200 run 8, and its 4-warp variant
     (32, 128, 4, 2), (32, 128, 4, 4), (32, 128, 8, 3), (16, 128, 4, 3), (64, 128, 4, 3),
     (32, 256, 4, 2), (32, 256, 8, 3), (16, 256, 8, 3),  # 2 tile steps
 ]
 SWEEP = (
-    [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st) for bn, bm, w, st in TILES[1:]]
+    [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st) for bn, bm, w, st in TILES]
     + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
     + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
 )
 TAIL_PICKS = (1, 20)  # timed with the fastest config
-SALIENCY_KEYS = ("block_n", "block_m", "num_warps", "num_stages")  # the saliency pass's settings
 SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
 
 
@@ -179,8 +178,9 @@ def main() -> int:
                                    _config=cfg)
 
     best = (rows[0][1][3], {})  # (graph time, config): the sweep's fastest, default included
+    default = dict(zip(kr.SALIENCY_SETTINGS, kr.default_tiles(dt, D, interpreted=False)))
     if not args.no_sweep:
-        for cfg in SWEEP:
+        for cfg in (cfg for cfg in SWEEP if cfg != default):
             name = "triton_fused_" + _config_name(cfg)
             try:
                 agrees = torch.equal(fused(cfg)(), chosen)
@@ -200,10 +200,10 @@ def main() -> int:
             rows.append((f"triton_fused_topk{picks}", bench(fused(best_cfg, picks))))
     else:
         best_cfg = {}
-    saliency_cfg = {key: val for key, val in best_cfg.items() if key in SALIENCY_KEYS}
+    saliency_cfg = {key: val for key, val in best_cfg.items() if key in kr.SALIENCY_SETTINGS}
     rows.append(("triton_saliency", bench(lambda: kr.saliency(q, k, lse, idx, softmax_scale=scale,
                                                                _config=saliency_cfg))))
-    tile = saliency_cfg.get("block_m", 64)
+    tile = saliency_cfg.get("block_m", default["block_m"])
     saliency_queries = (tile, 2 * tile)  # one and two query tiles
     if not args.no_sweep:
         for nq in saliency_queries:  # where the saliency pass's time goes: fixed cost, cost per query tile

@@ -252,6 +252,28 @@ def _regulate_kernel(
 
 # ---------------------------------------------------------------- launcher
 
+SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages")  # the _config keys of the saliency pass
+
+
+def default_tiles(dtype: torch.dtype, head_dim: int, *, interpreted: bool) -> tuple[int, int, int, int]:
+    """(block_n, block_m, num_warps, num_stages) of a launch that overrides none of them.
+
+    The interpreter takes small tiles. fp32 IEEE dots run on FMA units and need far more
+    registers than tensor-core dots: (16 x 32) tiles keep them spill-free up to D = 128 on
+    sm_90. 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041). Up to D = 64,
+    128-query tiles with 4 warps (3 dependent tile steps for 266 sampled queries instead of 5)
+    were the fastest of the H200 run-8 sweep: 11.5 us GPU time at the StreamVGGT layer against
+    12.9 us for run 5's 64-query tiles with 8 warps, which D = 128 keeps (its 3 stages of
+    128-query tiles would need 107 KiB of shared memory, more than sm_86/sm_89 give a block).
+    The stages are the Q tiles' pipeline depth (the LSE gather is prefetched by hand).
+    """
+    if interpreted:
+        return 16, 16, 4, 3
+    if dtype == torch.float32:
+        return 32, 16, 4, 3
+    return (32, 128, 4, 3) if head_dim <= 64 else (32, 64, 8, 4)
+
+
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
             block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS,
             pdl=None):
@@ -260,23 +282,10 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
     Sk = k.shape[1]
     regulate = index is not None
     interp = q.device.type == "cpu" or interpreting()
-    # fp32 IEEE dots run on FMA units and need far more registers than tensor-core
-    # dots: (16 x 32) tiles keep them spill-free up to D = 128 on sm_90
     fp32 = q.dtype == torch.float32
-    # 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041). Up to D = 64, 128-query
-    # tiles with 4 warps (3 dependent tile steps for 266 sampled queries instead of 5) were the
-    # fastest of the H200 run-8 sweep: 11.5 us GPU time at the StreamVGGT layer against 12.9 us
-    # for run 5's 64-query tiles with 8 warps, which D = 128 keeps (its 3 stages of 128-query
-    # tiles would need 107 KiB of shared memory, more than sm_86/sm_89 give a block)
-    tall = not (interp or fp32) and D <= 64
-    if block_n is None:
-        block_n = 16 if interp else 32
-    if block_m is None:
-        block_m = 16 if interp or fp32 else 128 if tall else 64
-    if num_warps is None:
-        num_warps = 4 if interp or fp32 or tall else 8
-    if num_stages is None:  # the Q tiles' pipeline depth (the LSE gather is prefetched by hand)
-        num_stages = 3 if interp or fp32 or tall else 4
+    tiles = default_tiles(q.dtype, D, interpreted=interp)
+    block_n, block_m, num_warps, num_stages = (given if given is not None else default for given, default in
+                                               zip((block_n, block_m, num_warps, num_stages), tiles))
     pdl = dependent_launch(q.device) if pdl is None else bool(pdl) and dependent_launch_supported(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(_next_power_of_2(Sk), 16), max_tail)
@@ -328,7 +337,7 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
 
     q (B,Sq,H,D), k (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
     -> saliency float32 (B,H,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index.
-    ``_config`` (block_n, block_m, num_warps, num_stages) is for benchmarks and tests.
+    ``_config`` (``SALIENCY_SETTINGS``) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, _ = q.shape

@@ -124,8 +124,6 @@ def test_saliency_sq_ne_sk_and_empty_queries():
 
 # ---------------------------------------------------------------- regulate
 
-SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages")
-
 
 def check_regulate(q, k, v, lse, idx, topk, start, C, scale, config=None):
     B, S, H, D = k.shape
@@ -134,7 +132,7 @@ def check_regulate(q, k, v, lse, idx, topk, start, C, scale, config=None):
     assert chosen.dtype == torch.int64 and chosen.shape == (B, H, topk)
     assert bool((chosen[..., 1:] > chosen[..., :-1]).all()), "indices must be strictly ascending"
     # exact: the same top-k rule on the very values the kernel computed (same tiles, same sums)
-    pass_config = {key: val for key, val in (config or {}).items() if key in SALIENCY_SETTINGS}
+    pass_config = {key: val for key, val in (config or {}).items() if key in kr.SALIENCY_SETTINGS}
     same = kr.saliency(q, k, lse, idx, softmax_scale=scale, _config=pass_config)
     assert torch.equal(chosen, topk_reference(same, topk))
     # and the reference's own saliency picks the same set (inputs are well separated)
