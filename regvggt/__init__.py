@@ -1,38 +1,44 @@
 """regvggt: regulated KV memory for streaming 3D reconstruction.
 
-Kernel API (DESIGN §3): ``flash_attn_with_saliency``, ``grid_query_index``,
-``KVArena``, ``regulated_attention``. Model API: ``StreamVGGT`` and the memory
-policies (``FullCache``, ``RegVGGT`` and the baselines), loaded on first use.
+Layers, each importing only those below it:
+
+* ``regvggt.kernels`` -- Triton kernels (the top-level ``kernels/`` folder).
+* ``regvggt.ops``     -- one file per op: checks, custom op, dispatch; ``ops.reference``.
+* ``regvggt.memory``  -- ``KVArena``, the memory policies, ``regulated_attention``.
+* ``regvggt.model``   -- StreamVGGT, streaming through a policy.
+* ``regvggt.app``     -- command line, demo, inputs/outputs, metrics.
+
+Kernel API: ``flash_attn_with_saliency``, ``grid_query_index``, ``KVArena``,
+``regulated_attention``. Model API: ``StreamVGGT`` and the memory policies
+(``FullCache``, ``RegVGGT`` and the baselines); the model loads on first use.
 """
 
-from .arena import KVArena
-from .attention import AttentionResult, flash_attn_with_saliency
-from .query_index import grid_query_index
-from .regulated import regulated_attention
+from .memory import (
+    BudgetPolicy,
+    Evict3R,
+    FullCache,
+    InfiniteVGGT,
+    KVArena,
+    MemoryPolicy,
+    RegulatedEvict3R,
+    RegVGGT,
+    XStreamVGGT,
+    regulated_attention,
+    regvggt_budget,
+)
+from .ops import reference
+from .ops.attention import AttentionResult, flash_attn_with_saliency
+from .ops.query_index import grid_query_index
 
 __version__ = "0.1.0"
 
-_MODEL_NAMES = {"StreamVGGT": "regvggt.model"}
-_POLICY_NAMES = (
-    "MemoryPolicy",
-    "FullCache",
-    "RegVGGT",
-    "XStreamVGGT",
-    "InfiniteVGGT",
-    "Evict3R",
-    "RegulatedEvict3R",
-    "regvggt_budget",
-)
-
 
 def __getattr__(name):
-    # The model and policies import lazily so that the kernel API stays light.
-    import importlib
+    # The model imports lazily so that the kernel API stays light.
+    if name == "StreamVGGT":
+        from .model import StreamVGGT
 
-    if name in _MODEL_NAMES:
-        return getattr(importlib.import_module(_MODEL_NAMES[name]), name)
-    if name in _POLICY_NAMES:
-        return getattr(importlib.import_module("regvggt.policies"), name)
+        return StreamVGGT
     raise AttributeError(f"module 'regvggt' has no attribute {name!r}")
 
 
@@ -42,6 +48,15 @@ __all__ = [
     "flash_attn_with_saliency",
     "grid_query_index",
     "regulated_attention",
+    "reference",
     "StreamVGGT",
-    *_POLICY_NAMES,
+    "MemoryPolicy",
+    "FullCache",
+    "RegVGGT",
+    "BudgetPolicy",
+    "XStreamVGGT",
+    "InfiniteVGGT",
+    "Evict3R",
+    "RegulatedEvict3R",
+    "regvggt_budget",
 ]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from regvggt.backends import BACKENDS
+from regvggt.ops.dispatch import BACKENDS
 
 # Tolerances per dtype for outputs in that dtype, against the reference run on the same inputs.
 OUT_TOL = {

@@ -4,8 +4,9 @@ import pytest
 import torch
 
 import regvggt
-from regvggt import reference
-from regvggt.backends import select_backend
+from regvggt import settings
+from regvggt.ops import reference
+from regvggt.ops.dispatch import select_backend
 
 from helpers import OUT_TOL, STAT_TOL, backends_to_test, qkv, separated_qkv
 
@@ -82,17 +83,32 @@ def test_grid_query_index():
 
 
 def test_select_backend_env(monkeypatch):
+    """$REGVGGT_BACKEND is read once (settings.reload() re-reads it), never on the call path."""
     cpu = torch.device("cpu")
-    monkeypatch.setenv("REGVGGT_BACKEND", "reference")
-    assert select_backend(cpu, torch.float32).name == "reference"
-    monkeypatch.setenv("REGVGGT_BACKEND", "bogus")
-    with pytest.raises(ValueError, match="bogus"):
-        select_backend(cpu, torch.float32)
-    monkeypatch.setenv("REGVGGT_BACKEND", "triton")
-    with pytest.raises(RuntimeError, match="float64"):
-        select_backend(cpu, torch.float64)
-    monkeypatch.delenv("REGVGGT_BACKEND")
-    assert select_backend(cpu, torch.float64).name in ("cuda", "reference")
+
+    def use(value):
+        if value is None:
+            monkeypatch.delenv("REGVGGT_BACKEND", raising=False)
+        else:
+            monkeypatch.setenv("REGVGGT_BACKEND", value)
+        settings.reload()
+
+    try:
+        use("reference")
+        assert select_backend(cpu, torch.float32).name == "reference"
+        use("bogus")
+        with pytest.raises(ValueError, match="bogus"):
+            select_backend(cpu, torch.float32)
+        use("triton")
+        with pytest.raises(RuntimeError, match="float64"):
+            select_backend(cpu, torch.float64)
+        with pytest.raises(RuntimeError, match="head dim 48"):
+            select_backend(cpu, torch.float32, headdim=48)
+        use(None)
+        assert select_backend(cpu, torch.float64).name in ("cuda", "reference")
+    finally:
+        monkeypatch.undo()
+        settings.reload()
 
 
 def test_info_lists_every_backend(capsys):

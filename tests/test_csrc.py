@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from regvggt import _ext
-from regvggt.reference import gather_append_reference
+from regvggt.ops import gather_append as _ext
+from regvggt.ops.reference import gather_append_reference
 
 CSRC = Path(__file__).resolve().parents[1] / "csrc"
 needs_ext = pytest.mark.skipif(not _ext.available(), reason=_ext.unavailable_reason() or "extension not built")
@@ -61,7 +61,7 @@ def test_matches_reference(device, dtype, kind, D, n, start):
     k, v, index, ak, av = case(D=D, n=n, dtype=dtype, device=device, seed=D + n)
     k, v = layout(k, kind), layout(v, kind)
     rk, rv = ak.clone(), av.clone()
-    _ext.gather_append(k, v, index, ak, av, start)
+    _ext.gather_append_native(k, v, index, ak, av, start)
     gather_append_reference(k, v, index, rk, rv, start)
     assert bitwise_equal(ak, rk) and bitwise_equal(av, rv)  # rows outside [start, start+n) untouched
 
@@ -75,7 +75,7 @@ def test_strided_index_and_arena_view(device):
     big_v = big_k.clone()
     ak, av = big_k[:, :, 4:13], big_v[:, :, 4:13]  # arena views into larger storage
     rk, rv = big_k.clone(), big_v.clone()
-    _ext.gather_append(k, v, index, ak, av, 2)
+    _ext.gather_append_native(k, v, index, ak, av, 2)
     gather_append_reference(k, v, index, rk[:, :, 4:13], rv[:, :, 4:13], 2)
     assert torch.equal(big_k, rk) and torch.equal(big_v, rv)
 
@@ -84,7 +84,7 @@ def test_strided_index_and_arena_view(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_empty_index_is_a_no_op(device):
     k, v, index, ak, av = case(n=0, C=4, device=device)
-    _ext.gather_append(k, v, index, ak, av, 4)
+    _ext.gather_append_native(k, v, index, ak, av, 4)
     assert bool((ak == -777).all()) and bool((av == -777).all())
 
 
@@ -124,7 +124,7 @@ def _bad_calls(device):
 def test_argument_errors(device, which):
     exc, msg, args = _bad_calls(device)[which]
     with pytest.raises(exc, match=msg):
-        _ext.gather_append(*args)
+        _ext.gather_append_native(*args)
 
 
 @needs_ext
@@ -132,10 +132,10 @@ def test_index_values_checked_on_cpu_before_any_write():
     k, v, index, ak, av = case()
     index[1, 2, 3] = 37
     with pytest.raises(ValueError, match=r"index values must be in \[0, Sk\) = \[0, 37\), got min \d+ and max 37"):
-        _ext.gather_append(k, v, index, ak, av, 0)
+        _ext.gather_append_native(k, v, index, ak, av, 0)
     index[1, 2, 3] = -2
     with pytest.raises(ValueError, match=r"got min -2 and max"):
-        _ext.gather_append(k, v, index, ak, av, 0)
+        _ext.gather_append_native(k, v, index, ak, av, 0)
     assert bool((ak == -777).all()) and bool((av == -777).all())
 
 
@@ -144,9 +144,9 @@ def test_index_values_checked_on_cpu_before_any_write():
 def test_cuda_device_mismatch_and_out_of_range_rows():
     k, v, index, ak, av = case(device="cuda")
     with pytest.raises(ValueError, match=r"index must be on k's device cuda:0, got cpu"):
-        _ext.gather_append(k, v, index.cpu(), ak, av, 0)
+        _ext.gather_append_native(k, v, index.cpu(), ak, av, 0)
     index[0, 0, 2] = 1000  # skipped on the device: that arena row keeps its old value
-    _ext.gather_append(k, v, index, ak, av, 1)
+    _ext.gather_append_native(k, v, index, ak, av, 1)
     assert bool((ak[0, 0, 3] == -777).all()) and bool((av[0, 0, 3] == -777).all())
     assert torch.equal(ak[0, 0, 2], k[0, index[0, 0, 1], 0])
 

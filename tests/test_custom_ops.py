@@ -4,8 +4,9 @@ import pytest
 import torch
 
 import regvggt
-from regvggt.arena import regulate_op
-from regvggt.attention import attention_lse, saliency_op
+from regvggt.ops.regulate import regulate_op
+from regvggt.ops.attention import attention_lse
+from regvggt.ops.saliency import saliency_op
 
 
 def _inputs(cache_len=5):

@@ -37,9 +37,16 @@ def test_k_v_shape_mismatch():
 
 
 def test_unsupported_headdim():
+    """The Triton kernels take head dims 16/32/64/128; a call naming that backend says why not."""
     q, k, v = _qkv(d=48)
-    with pytest.raises(ValueError, match="headdim 48.*supported head dims are 16, 32, 64, 128"):
-        regvggt.flash_attn_with_saliency(q, k, v)
+    with pytest.raises(RuntimeError, match="backend 'triton' is unavailable.*head dim 48 unsupported"):
+        regvggt.flash_attn_with_saliency(q, k, v, backend="triton")
+
+
+def test_any_headdim_on_the_reference():
+    q, k, v = _qkv(d=48)
+    out = regvggt.flash_attn_with_saliency(q, k, v, backend="reference")
+    torch.testing.assert_close(out, regvggt.reference.attention_reference(q, k, v)[0])
 
 
 def test_dtype_mismatch():

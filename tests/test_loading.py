@@ -6,12 +6,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from regvggt.model import CheckpointError, CheckpointMismatchError, StreamVGGT
+from regvggt.model import CheckpointError, CheckpointMismatchError, StreamVGGT, StreamVGGTConfig
 
-TINY = dict(
-    img_size=28, embed_dim=32, depth=2, num_heads=2, dino_depth=1, trunk_depth=1, camera_heads=2,
-    features=8, out_channels=[8, 8, 16, 16], intermediate_layer_idx=[0, 1, 1, 1],
-)
+TINY = StreamVGGTConfig.tiny(img_size=28, depth=2).to_dict()
 
 
 @pytest.fixture(scope="module")
@@ -86,15 +83,15 @@ def test_unexpected_key(tmp_path, source):
 def test_shape_mismatch(tmp_path, source):
     path = tmp_path / "ckpt.pth"
     torch.save(source.state_dict(), path)
-    with pytest.raises(CheckpointMismatchError, match=r"shape mismatches: .*camera_token \(checkpoint \[1, 2, 1, 32\] vs model \[1, 2, 1, 64\]\)"):
-        StreamVGGT.from_pretrained(path, config={**TINY, "embed_dim": 64})
+    with pytest.raises(CheckpointMismatchError, match=r"shape mismatches: .*camera_token \(checkpoint \[1, 2, 1, 64\] vs model \[1, 2, 1, 32\]\)"):
+        StreamVGGT.from_pretrained(path, config={**TINY, "embed_dim": 32})
 
 
 def test_wrong_config_lists_every_kind(tmp_path, source):
     path = tmp_path / "ckpt.pth"
     torch.save(source.state_dict(), path)
     with pytest.raises(CheckpointMismatchError, match=r"(?s)missing keys.*shape mismatches.*more\)") as info:
-        StreamVGGT.from_pretrained(path, config={**TINY, "depth": 3, "features": 16})
+        StreamVGGT.from_pretrained(path, config={**TINY, "depth": 3, "features": 8})
     assert "aggregator.global_blocks.2.attn.qkv.weight" in info.value.missing
     assert len(info.value.mismatched) > 20  # listed up to 20, then counted
 

@@ -15,11 +15,10 @@ from regvggt.model import StreamVGGT
 
 _NAME = "streamvggt_tiny_s0.pt"
 _CANDIDATES = [
+    Path(__file__).resolve().parent / "data" / _NAME,  # the copy kept with the tests
     Path(os.environ.get("REGVGGT_FIXTURES", "/nonexistent")) / _NAME,
-    Path(__file__).resolve().parents[1] / "shared" / "fixtures" / _NAME,  # shared/ inside the checkout
-    Path(__file__).resolve().parents[2] / "shared" / "fixtures" / _NAME,  # shared/ beside it
 ]
-FIXTURE = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[-1])
+FIXTURE = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[0])
 
 RTOL = 1e-6
 
@@ -30,6 +29,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def fixture():
     if not FIXTURE.exists():
+        if os.environ.get("CI"):  # the golden comparison is the model's proof: CI never skips it
+            pytest.fail(f"golden fixture not found: {FIXTURE}")
         pytest.skip(f"fixture not found: {FIXTURE}")
     return torch.load(FIXTURE, weights_only=False)
 

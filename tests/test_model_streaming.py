@@ -4,15 +4,12 @@ import pytest
 import torch
 
 import regvggt
-from regvggt.model import StreamVGGT
-from regvggt.policies import Evict3R, FullCache, InfiniteVGGT, RegVGGT, XStreamVGGT
+from regvggt.model import StreamVGGT, StreamVGGTConfig
+from regvggt.memory import Evict3R, FullCache, InfiniteVGGT, RegVGGT, XStreamVGGT
 
 # head dim 16 (global), 32 (camera): sizes the kernels support
-TINY = dict(
-    img_size=56, embed_dim=32, depth=4, num_heads=2, dino_depth=1, trunk_depth=2, camera_heads=2,
-    features=8, out_channels=[8, 8, 16, 16], intermediate_layer_idx=[0, 1, 2, 3],
-)
-DEEP = dict(TINY, depth=24, intermediate_layer_idx=[4, 11, 17, 23])  # layers 10..16 exist
+TINY = StreamVGGTConfig.tiny().to_dict()
+DEEP = StreamVGGTConfig.tiny(depth=24).to_dict()  # layers 10..16 exist
 HW = (56, 70)  # 4 x 5 patches
 N = 5 + 20
 OUTPUTS = ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -105,7 +102,7 @@ def test_regvggt_memory_formula(deep):
         assert rep.camera_tokens == 4 * t  # camera trunk: every refinement iteration appends
         assert rep.frames == t
         assert rep.bytes == sum(rep.bytes_per_layer) + rep.camera_bytes
-        row = 2 * 1 * 2 * 16 * 8  # K+V, B=1, H=2, D=16, float64
+        row = 2 * 1 * TINY["embed_dim"] * 8  # K+V, B=1, all heads x head dim, float64
         assert rep.used_bytes_per_layer == [n * row for n in want]
 
 

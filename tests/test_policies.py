@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import regvggt
-from regvggt.policies import (
+from regvggt.memory import (
     Evict3R,
     FrameInfo,
     FullCache,
@@ -17,7 +17,7 @@ from regvggt.policies import (
     regvggt_budget,
     retained_per_frame,
 )
-from regvggt.reference import attention_reference, saliency_reference, topk_reference
+from regvggt.ops.reference import attention_reference, saliency_reference, topk_reference
 
 B, H, D = 2, 2, 16
 PH, PW = 4, 5
@@ -311,8 +311,7 @@ def test_budget_argument(bad):
 
 def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():
     """The paper's layers 10..16 do not exist in a 4-layer model: every layer keeps frame 1 only."""
-    cfg = dict(img_size=56, embed_dim=32, depth=4, num_heads=2, dino_depth=1, trunk_depth=1, camera_heads=2,
-               features=8, out_channels=[8, 8, 16, 16], intermediate_layer_idx=[0, 1, 2, 3])
+    cfg = regvggt.model.StreamVGGTConfig.tiny(trunk_depth=1)
     model = regvggt.StreamVGGT.from_config(cfg).eval()
     with pytest.warns(UserWarning, match="default regulated layers"):
         session = model.stream(policy=regvggt.RegVGGT(retention=0.2))

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from regvggt import reference
+from regvggt.ops import reference
 
 
 def test_attention_reference_matches_explicit_softmax():

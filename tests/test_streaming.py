@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import regvggt
-from regvggt import reference
+from regvggt.ops import reference
 
 from helpers import OUT_TOL, backends_to_test, separated_qkv
 

@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..arena import KVArena
-from ..attention import flash_attn_with_saliency
+from ..memory.arena import KVArena
+from ..ops.attention import flash_attn_with_saliency
 from .layers import AttentionSteps, Block, Mlp, run_steps
 
 POSE_DIM = 9  # translation (3), quaternion XYZW (4), fov_h, fov_w

@@ -88,6 +88,23 @@ class StreamVGGTConfig:
         return tuple(sorted(set(layers)))
 
     @classmethod
+    def tiny(cls, **overrides: Any) -> "StreamVGGTConfig":
+        """A few-MB model for tests, demos and CPU runs: the golden fixture's sizes.
+
+        Width 64 with 4 heads (head dim 16; camera head dim 32), 4 frame + 4
+        global blocks, a 2-block DINOv2, small DPT heads. ``overrides`` replace
+        any field; with another ``depth`` the DPT heads read the official
+        layers at depth 24 and the last four layers otherwise.
+        """
+        depth = overrides.get("depth", 4)
+        layers = cls.intermediate_layer_idx if depth == 24 else tuple(max(0, depth - 4 + i) for i in range(4))
+        sizes = dict(
+            img_size=56, embed_dim=64, depth=4, num_heads=4, dino_depth=2, trunk_depth=4, camera_heads=4,
+            features=16, out_channels=(16, 32, 64, 64), intermediate_layer_idx=layers,
+        )
+        return cls(**{**sizes, **overrides})
+
+    @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | "StreamVGGTConfig" | None) -> "StreamVGGTConfig":
         """Build from a dict such as a fixture's ``config``; unknown keys are ignored, missing keys default."""
         if cfg is None:

@@ -18,6 +18,7 @@ from typing import Any, Mapping, Optional, Union
 import torch
 from torch import nn
 
+from ..memory.policy import FrameInfo, MemoryPolicy, RegVGGT
 from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .config import StreamVGGTConfig
@@ -72,7 +73,7 @@ class StreamVGGT(nn.Module):
         """Open a streaming session.
 
         Args:
-            policy: a ``regvggt.policies.MemoryPolicy`` (default ``RegVGGT()``).
+            policy: a ``regvggt.memory.MemoryPolicy`` (default ``RegVGGT()``).
             device: where to run (default: where the model is); the model is moved there.
             dtype: float32 / float64: the model is cast to it. bfloat16 /
                 float16: the aggregator runs under autocast, its Linear/Conv
@@ -157,11 +158,9 @@ class StreamSession:
 
     def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False,
                  cuda_graphs=None):
-        from .. import policies as _policies
-
         if policy is None:
-            policy = _policies.RegVGGT()
-        if not isinstance(policy, _policies.MemoryPolicy):
+            policy = RegVGGT()
+        if not isinstance(policy, MemoryPolicy):
             raise TypeError(f"policy must be a regvggt MemoryPolicy (e.g. RegVGGT(), FullCache()), got {type(policy).__name__}")
         if dtype is not None and dtype not in (torch.float32, torch.float64, *_HALF):
             raise TypeError(f"dtype must be float32, float64, bfloat16, float16 or None, got {dtype}")
@@ -302,8 +301,6 @@ class StreamSession:
         ``world_points_conf`` (B,H,W); with ``return_tokens`` also
         ``last_tokens`` (B,N,2C), the last aggregator layer's output.
         """
-        from ..policies import FrameInfo
-
         images = self._prepare(image)
         model, cfg = self.model, self.model.config
         b, _, height, width = images.shape

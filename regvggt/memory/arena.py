@@ -13,38 +13,10 @@ from typing import Optional
 
 import torch
 
-from . import _checks
-from .backends import BACKENDS, calls_backend_directly, select_backend
-from .reference import default_scale
-
-
-@torch.library.custom_op("regvggt::regulate", mutates_args=("arena_k", "arena_v"))
-def regulate_op(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    lse: torch.Tensor,
-    query_index: torch.Tensor,
-    topk: int,
-    arena_k: torch.Tensor,
-    arena_v: torch.Tensor,
-    start: int,
-    softmax_scale: float,
-    head_specific: bool,
-    backend: str,
-) -> torch.Tensor:
-    """Checked-input regulation: saliency -> top-k -> gather into arena rows [start, start+topk).
-
-    -> chosen indices (B,H,topk) int64, ascending.
-    """
-    return BACKENDS[backend].regulate(
-        q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific
-    )
-
-
-@regulate_op.register_fake
-def _(q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific, backend):
-    return q.new_empty((k.shape[0], k.shape[2], topk), dtype=torch.long)
+from ..ops import checks
+from ..ops.dispatch import select_backend
+from ..ops.reference import default_scale
+from ..ops.regulate import regulate_into
 
 
 class KVArena:
@@ -65,10 +37,10 @@ class KVArena:
         device=None,
         capacity: int = 0,
     ):
-        self.batch = _checks.check_positive_int("batch", batch)
-        self.nheads = _checks.check_positive_int("nheads", nheads)
-        self.headdim = _checks.check_positive_int("headdim", headdim)
-        _checks.check_positive_int("capacity", capacity, minimum=0)
+        self.batch = checks.check_positive_int("batch", batch)
+        self.nheads = checks.check_positive_int("nheads", nheads)
+        self.headdim = checks.check_positive_int("headdim", headdim)
+        checks.check_positive_int("capacity", capacity, minimum=0)
         if not isinstance(dtype, torch.dtype):
             raise TypeError(f"dtype must be a torch.dtype, got {type(dtype).__name__}")
         self.dtype = dtype
@@ -95,7 +67,7 @@ class KVArena:
 
     def reserve(self, capacity: int) -> None:
         """Preallocate room for ``capacity`` rows in total (no-op if already there)."""
-        _checks.check_positive_int("capacity", capacity, minimum=0)
+        checks.check_positive_int("capacity", capacity, minimum=0)
         if capacity > self.capacity:
             self._resize(capacity)
 
@@ -157,14 +129,14 @@ class KVArena:
 
     # -- writes ----------------------------------------------------------------------
 
-    def _check_kv(self, k, v) -> None:
-        """k/v (B,S,H,D) must fit this arena."""
+    def check_fits(self, k, v) -> None:
+        """k/v (B,S,H,D) must fit this arena: its batch, heads, head dim, dtype and device."""
         for name, t in (("k", k), ("v", v)):
-            _checks.check_tensor(name, t)
+            checks.check_tensor(name, t)
             if t.dim() != 4 or (t.shape[0], t.shape[2], t.shape[3]) != (self.batch, self.nheads, self.headdim):
                 raise ValueError(
                     f"{name} must be (batch={self.batch}, seqlen, nheads={self.nheads}, headdim={self.headdim}) "
-                    f"for this arena, got {_checks.describe(t)}"
+                    f"for this arena, got {checks.describe(t)}"
                 )
             if t.dtype != self.dtype:
                 raise TypeError(f"{name} has dtype {t.dtype} but the arena holds {self.dtype}")
@@ -175,7 +147,10 @@ class KVArena:
 
     def append(self, k: torch.Tensor, v: torch.Tensor) -> None:
         """Append every token: k, v (B, S, H, D) -> rows [len, len+S)."""
-        self._check_kv(k, v)
+        self.check_fits(k, v)
+        self._append(k, v)
+
+    def _append(self, k: torch.Tensor, v: torch.Tensor) -> None:
         s = k.shape[1]
         self._make_room(s)
         self._k[:, :, self._length : self._length + s] = k.transpose(1, 2)
@@ -207,20 +182,21 @@ class KVArena:
         Returns:
             (B, H, topk) int64 token indices, ascending, now at rows [len-topk, len).
         """
-        _checks.check_qkv(q, k, v)
-        self._check_kv(k, v)
-        _checks.check_lse(lse, q)
-        topk = _checks.check_topk(topk, k.shape[1])
+        checks.check_qkv(q, k, v)
+        self.check_fits(k, v)
+        checks.check_lse(lse, q)
+        topk = checks.check_topk(topk, k.shape[1])
         if saliency_queries is None:
             saliency_queries = torch.arange(q.shape[1], device=q.device)
-        index = _checks.check_query_index(saliency_queries, q.shape[1], q.device)
+        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
         scale = default_scale(q.shape[-1], softmax_scale)
-        impl = select_backend(q.device, q.dtype, backend).name
+        impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
+        return self._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+
+    def _regulate(self, impl: str, q, k, v, lse, index, topk: int, scale: float, head_specific) -> torch.Tensor:
+        """``regulate`` on checked inputs with a chosen backend."""
         self._make_room(topk)
-        args = (q, k, v, lse, index, topk, self._k, self._v, self._length, scale, bool(head_specific))
-        if calls_backend_directly(q, k, v, lse, self._k):
-            chosen = BACKENDS[impl].regulate(*args)
-        else:
-            chosen = regulate_op(*args, impl)
+        chosen = regulate_into(impl, q, k, v, lse, index, topk, self._k, self._v, self._length, scale,
+                               bool(head_specific))
         self._length += topk
         return chosen

@@ -1,4 +1,4 @@
-"""Argument checks shared by the public API.
+"""Argument checks of the public API, made once per call.
 
 Every error names the argument and shows what was received; shape and value
 problems raise ``ValueError``, wrong types and dtypes ``TypeError``.
@@ -11,7 +11,6 @@ from collections.abc import Sequence
 import torch
 from torch.utils.weak import WeakIdKeyDictionary
 
-SUPPORTED_HEADDIMS = (16, 32, 64, 128)
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
@@ -37,14 +36,6 @@ def check_same(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor) -> 
         )
 
 
-def check_headdim(name: str, t: torch.Tensor) -> None:
-    if t.shape[-1] not in SUPPORTED_HEADDIMS:
-        raise ValueError(
-            f"{name} has headdim {t.shape[-1]} ({describe(t)}); supported head dims are "
-            f"{', '.join(map(str, SUPPORTED_HEADDIMS))}"
-        )
-
-
 def check_qkv(q, k, v) -> None:
     """q (B,Sq,H,D), k/v (B,Sk,H,D): one dtype, one device, matching B/H/D."""
     for name, t in (("q", q), ("k", k), ("v", v)):
@@ -57,7 +48,6 @@ def check_qkv(q, k, v) -> None:
         )
     check_same("k", k, "q", q)
     check_same("v", v, "q", q)
-    check_headdim("q", q)
     if k.shape != v.shape:
         raise ValueError(f"k and v must have one shape, got k {tuple(k.shape)} and v {tuple(v.shape)}")
     b, _, h, d = q.shape

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_positive_int
+from .checks import check_positive_int
 
 
 def grid_query_index(h: int, w: int, stride: int = 2, offset: int = 5, device=None) -> torch.Tensor:

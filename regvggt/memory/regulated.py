@@ -6,8 +6,11 @@ from typing import Optional
 
 import torch
 
+from ..ops import checks
+from ..ops.attention import attend
+from ..ops.dispatch import select_backend
+from ..ops.reference import default_scale
 from .arena import KVArena
-from .attention import flash_attn_with_saliency
 
 
 def regulated_attention(
@@ -26,7 +29,8 @@ def regulated_attention(
     The first frame (empty arena) attends to itself and is appended whole: the
     anchor. Every later frame attends to the memory plus itself, and the
     ``topk`` keys per head with the largest saliency (from that attention's
-    LSE) are appended to the arena.
+    LSE) are appended to the arena. Inputs are checked and the backend chosen
+    once for both kernels.
 
     Args:
         q, k, v: (B, S, H, D) current frame, already normed and rotated.
@@ -38,15 +42,18 @@ def regulated_attention(
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
+    checks.check_qkv(q, k, v)
+    arena.check_fits(k, v)
+    scale = default_scale(q.shape[-1], softmax_scale)
+    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
     if len(arena) == 0:
-        out = flash_attn_with_saliency(q, k, v, softmax_scale=softmax_scale, backend=backend)
-        arena.append(k, v)
+        out, _ = attend(impl, q, k, v, None, None, scale, False)
+        arena._append(k, v)
         return out
-    res = flash_attn_with_saliency(
-        q, k, v, k_cache=arena.k, v_cache=arena.v, softmax_scale=softmax_scale, return_lse=True, backend=backend
-    )
-    arena.regulate(
-        q, k, v, res.lse, saliency_queries=saliency_queries, topk=topk,
-        softmax_scale=softmax_scale, head_specific=head_specific, backend=backend,
-    )
-    return res.out
+    topk = checks.check_topk(topk, k.shape[1])
+    if saliency_queries is None:
+        saliency_queries = torch.arange(q.shape[1], device=q.device)
+    index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
+    out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False)
+    arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+    return out

@@ -4,6 +4,10 @@ A drop-in for ``flash_attn_func(q, k, v)`` that can also attend to a KV memory
 (``k_cache``/``v_cache``, e.g. ``arena.k``/``arena.v``) without concatenating
 it, and return the per-query log-sum-exp and the per-key saliency of sampled
 queries -- the two things RegVGGT's regulation needs.
+
+Layers: ``attend`` (checked inputs, a chosen backend) -> the ``regvggt::attention_lse``
+custom op (seen by torch.compile and fake tensors) or, in plain eager calls, the
+backend's implementation directly.
 """
 
 from __future__ import annotations
@@ -12,9 +16,10 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from . import _checks
-from .backends import BACKENDS, calls_backend_directly, select_backend
-from .reference import default_scale
+from . import checks
+from .dispatch import calls_backend_directly, select_backend
+from .reference import attention_reference, default_scale, stats_dtype
+from .saliency import saliency_of
 
 
 class AttentionResult(NamedTuple):
@@ -25,8 +30,14 @@ class AttentionResult(NamedTuple):
     saliency: Optional[torch.Tensor]
 
 
-def _stats_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
+def _triton_attention(q, k, v, k_cache, v_cache, softmax_scale, causal):
+    from ..kernels.attention import attention_with_lse
+
+    return attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=softmax_scale, causal=causal)
+
+
+# backend -> q, k, v, k_cache, v_cache, softmax_scale, causal -> (out, lse)
+IMPLEMENTATIONS = {"triton": _triton_attention, "cuda": attention_reference, "reference": attention_reference}
 
 
 @torch.library.custom_op("regvggt::attention_lse", mutates_args=())
@@ -41,26 +52,20 @@ def attention_lse(
     backend: str,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Checked-input attention op: -> out (B,Sq,H,D), lse (B,H,Sq). Visible to torch.compile."""
-    return BACKENDS[backend].attention(q, k, v, k_cache, v_cache, softmax_scale, causal)
+    return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal)
 
 
 @attention_lse.register_fake
 def _(q, k, v, k_cache, v_cache, softmax_scale, causal, backend):
     b, sq, h, _ = q.shape
-    return torch.empty_like(q), q.new_empty((b, h, sq), dtype=_stats_dtype(q.dtype))
+    return torch.empty_like(q), q.new_empty((b, h, sq), dtype=stats_dtype(q.dtype))
 
 
-@torch.library.custom_op("regvggt::saliency", mutates_args=())
-def saliency_op(
-    q: torch.Tensor, k: torch.Tensor, lse: torch.Tensor, query_index: torch.Tensor, softmax_scale: float, backend: str
-) -> torch.Tensor:
-    """Checked-input saliency op: -> (B,H,Sk) column sums of exp(q_i.k_j*scale - lse_i)."""
-    return BACKENDS[backend].saliency(q, k, lse, query_index, softmax_scale)
-
-
-@saliency_op.register_fake
-def _(q, k, lse, query_index, softmax_scale, backend):
-    return q.new_empty((k.shape[0], k.shape[2], k.shape[1]), dtype=_stats_dtype(q.dtype))
+def attend(backend: str, q, k, v, k_cache, v_cache, softmax_scale: float, causal: bool):
+    """Checked inputs, a chosen backend -> (out, lse); the memory is None or (B,H,L,D), L may be 0."""
+    if calls_backend_directly(q, k, v, k_cache, v_cache):
+        return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal)
+    return attention_lse(q, k, v, k_cache, v_cache, softmax_scale, causal, backend)
 
 
 def flash_attn_with_saliency(
@@ -81,7 +86,8 @@ def flash_attn_with_saliency(
 
     Args:
         q: (batch, seqlen_q, nheads, headdim), float16 / bfloat16 / float32
-            (float64 on the reference backend); headdim in {16, 32, 64, 128}.
+            (float64 on the reference backend); the Triton kernels take headdim
+            16, 32, 64 or 128, the reference any.
         k, v: (batch, seqlen_k, nheads, headdim), the current frame's keys/values.
         k_cache, v_cache: (batch, nheads, length, headdim) memory, or None;
             any strides (``arena.k`` views are fine), length may be 0.
@@ -98,10 +104,10 @@ def flash_attn_with_saliency(
         is asked for, else ``AttentionResult(out, lse, saliency)`` with
         lse (batch, nheads, seqlen_q) float32, natural log, and saliency
         (batch, nheads, seqlen_k) float32; unrequested fields are None.
-        (float64 inputs give float64 lse and saliency.)
+        (float64 inputs give float64 lse and saliency.) Saliency is not differentiable.
     """
-    _checks.check_qkv(q, k, v)
-    has_cache = _checks.check_cache(k_cache, v_cache, q)
+    checks.check_qkv(q, k, v)
+    has_cache = checks.check_cache(k_cache, v_cache, q)
     if dropout_p != 0.0:
         raise ValueError(f"dropout_p must be 0.0 (inference only), got {dropout_p}")
     scale = default_scale(q.shape[-1], softmax_scale)
@@ -109,16 +115,12 @@ def flash_attn_with_saliency(
     if saliency_queries is not None:
         if causal:
             raise ValueError("saliency_queries needs causal=False: saliency is defined over the unmasked frame")
-        index = _checks.check_query_index(saliency_queries, q.shape[1], q.device)
-    impl = select_backend(q.device, q.dtype, backend).name
-    k_cache, v_cache = (k_cache, v_cache) if has_cache else (None, None)
-    direct = calls_backend_directly(q, k, v, k_cache, v_cache)
-    args = (q, k, v, k_cache, v_cache, scale, bool(causal))
-    out, lse = BACKENDS[impl].attention(*args) if direct else attention_lse(*args, impl)
+        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
+    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
+    if not has_cache:
+        k_cache = v_cache = None
+    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, bool(causal))
     if index is None and not return_lse:
         return out
-    sal = None
-    if index is not None:
-        args = (q, k, lse, index, scale)
-        sal = BACKENDS[impl].saliency(*args) if direct else saliency_op(*args, impl)
+    sal = None if index is None else saliency_of(impl, q, k, lse, index, scale)
     return AttentionResult(out, lse if return_lse else None, sal)

@@ -1,19 +1,22 @@
-"""Python side of the C++/CUDA extension ``regvggt._C`` (built from csrc/ by setup.py).
+"""``gather_append``: write chosen K/V rows of the current frame into the arena (C++/CUDA op).
 
-Importing ``regvggt._C`` registers ``torch.ops.regvggt.gather_append`` (CPU always,
-CUDA when the extension was compiled with nvcc). This module says whether that
-happened and why not, and registers the op's fake (meta) implementation so
-torch.compile can trace through it.
+Importing ``regvggt._C`` (built from csrc/ by setup.py) registers
+``torch.ops.regvggt.gather_append`` (CPU always, CUDA when the extension was
+compiled with nvcc). This module says whether that happened and why not,
+registers the op's fake (meta) implementation so torch.compile can trace
+through it, and falls back to the reference where the extension cannot run.
 """
 
 from __future__ import annotations
 
 import torch
 
+from .reference import gather_append_reference
+
 _C = None
 _IMPORT_ERROR = ""
 try:
-    from . import _C  # noqa: F811  (the import registers the ops)
+    from .. import _C  # noqa: F811  (the import registers the ops)
 except ImportError as exc:  # not built, or built against another torch
     _IMPORT_ERROR = (
         f"regvggt._C is not built or failed to load ({exc}); build it with "
@@ -42,7 +45,7 @@ def unavailable_reason(cuda: bool = False) -> str:
     return ""
 
 
-def gather_append(k, v, index, arena_k, arena_v, start: int) -> None:
+def gather_append_native(k, v, index, arena_k, arena_v, start: int) -> None:
     """Write the chosen rows of the current frame into the arena, in place.
 
     k/v (B,Sk,H,D), index int64 (B,H,n) -> arena_k/arena_v (B,H,C,D) (k's dtype,
@@ -57,6 +60,14 @@ def gather_append(k, v, index, arena_k, arena_v, start: int) -> None:
     torch.ops.regvggt.gather_append(k, v, index, arena_k, arena_v, int(start))
 
 
+def gather_append(k, v, index, arena_k, arena_v, start: int) -> None:
+    """The native op where it runs, else the reference (same arguments and semantics)."""
+    if unavailable_reason(cuda=k.device.type == "cuda"):
+        gather_append_reference(k, v, index, arena_k, arena_v, start)
+    else:
+        torch.ops.regvggt.gather_append(k, v, index, arena_k, arena_v, int(start))
+
+
 if _C is not None:
 
     @torch.library.register_fake("regvggt::gather_append")
@@ -64,4 +75,4 @@ if _C is not None:
         return None
 
 
-__all__ = ["available", "cuda_available", "unavailable_reason", "gather_append"]
+__all__ = ["available", "cuda_available", "unavailable_reason", "gather_append", "gather_append_native"]

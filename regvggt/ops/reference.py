@@ -19,7 +19,8 @@ import math
 import torch
 
 
-def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+def stats_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Arithmetic, LSE and saliency dtype for inputs of ``dtype``: float64 for float64, else float32."""
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
@@ -43,7 +44,7 @@ def attention_reference(
     ``causal`` is bottom-right aligned over the whole context (as flash-attn):
     query i sees key j iff j <= i + (L + Sk - Sq).
     """
-    acc = _acc_dtype(q.dtype)
+    acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
     qh = q.transpose(1, 2).to(acc)  # (B,H,Sq,D)
     kh = k.transpose(1, 2).to(acc)
@@ -60,7 +61,7 @@ def attention_reference(
     lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq); -inf for a fully masked row
     probs = torch.exp(scores - lse[..., None]).nan_to_num(0.0)
     out = (probs @ vh).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
-    return out, lse.to(torch.float64 if acc == torch.float64 else torch.float32)
+    return out, lse.to(acc)
 
 
 def saliency_reference(
@@ -76,7 +77,7 @@ def saliency_reference(
     query_index (Nq,) rows of q -> saliency (B,H,Sk):
     ``S_j = sum_i exp(q_i . k_j * scale - lse_i)`` for i in query_index.
     """
-    acc = _acc_dtype(q.dtype)
+    acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
     qs = q[:, query_index].transpose(1, 2).to(acc)  # (B,H,Nq,D)
     kh = k.transpose(1, 2).to(acc)  # (B,H,Sk,D)
@@ -91,6 +92,17 @@ def topk_reference(saliency: torch.Tensor, topk: int) -> torch.Tensor:
     """
     order = torch.sort(saliency, dim=-1, descending=True, stable=True).indices
     return order[..., :topk].sort(dim=-1).values
+
+
+def select_reference(saliency: torch.Tensor, topk: int, head_specific: bool = True) -> torch.Tensor:
+    """The rows each head keeps: saliency (B,H,Sk) -> (B,H,topk) ascending.
+
+    ``head_specific=False`` ranks the head-averaged saliency, so every head keeps
+    the same rows (the paper's ablation).
+    """
+    if not head_specific:
+        saliency = saliency.mean(dim=1, keepdim=True).expand_as(saliency)
+    return topk_reference(saliency, topk)
 
 
 def gather_append_reference(
@@ -130,9 +142,6 @@ def regulate_reference(
     With ``head_specific=False`` the saliency is averaged over heads and every
     head keeps the same indices (the paper's ablation).
     """
-    sal = saliency_reference(q, k, lse, query_index, softmax_scale)
-    if not head_specific:
-        sal = sal.mean(dim=1, keepdim=True).expand_as(sal)
-    index = topk_reference(sal, topk)
+    index = select_reference(saliency_reference(q, k, lse, query_index, softmax_scale), topk, head_specific)
     gather_append_reference(k, v, index, arena_k, arena_v, start)
     return index

@@ -1,0 +1,35 @@
+"""KV memory: the growable arena, the policies that decide what it keeps, and one regulated layer step."""
+
+from .arena import KVArena
+from .baselines import BudgetPolicy, Evict3R, InfiniteVGGT, RegulatedEvict3R, XStreamVGGT
+from .policy import (
+    DEFAULT_REGULATED_LAYERS,
+    FrameInfo,
+    FullCache,
+    LayerMemory,
+    MemoryPolicy,
+    RegVGGT,
+    regulated_layers_for,
+    regvggt_budget,
+    retained_per_frame,
+)
+from .regulated import regulated_attention
+
+__all__ = [
+    "KVArena",
+    "regulated_attention",
+    "DEFAULT_REGULATED_LAYERS",
+    "FrameInfo",
+    "LayerMemory",
+    "MemoryPolicy",
+    "FullCache",
+    "RegVGGT",
+    "BudgetPolicy",
+    "XStreamVGGT",
+    "InfiniteVGGT",
+    "Evict3R",
+    "RegulatedEvict3R",
+    "regulated_layers_for",
+    "regvggt_budget",
+    "retained_per_frame",
+]

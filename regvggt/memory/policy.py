@@ -1,0 +1,311 @@
+"""Memory policies: which K/V of each global attention layer stay in memory.
+
+A policy is a small class that overrides one decision of ``MemoryPolicy``
+(in the spirit of kvpress presses): the attention itself always runs through
+``flash_attn_with_saliency`` over ``[arena ; current frame]`` and memory lives
+in one ``KVArena`` per layer.
+
+* ``FullCache()`` -- StreamVGGT: every token of every frame, in every layer.
+* ``RegVGGT(...)`` -- regulated memory: frame 1 whole (the anchor), then
+  ``floor(retention * N)`` LSE-salient tokens per head and frame in the
+  regulated layers, nothing more elsewhere.
+
+The fixed-budget baselines are in ``baselines.py``. A policy object holds
+only its settings; everything a stream accumulates lives in the
+``LayerMemory`` list that ``new_memory`` returns, so one policy can serve
+several streams.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Iterable, Optional, Union
+
+import torch
+
+from ..ops.attention import flash_attn_with_saliency
+from ..ops.query_index import grid_query_index
+from .arena import KVArena
+
+# L_qs of the paper: 0-based global layers 10..16 of the 24-layer model
+DEFAULT_REGULATED_LAYERS = range(10, 17)
+
+__all__ = [
+    "DEFAULT_REGULATED_LAYERS",
+    "FrameInfo",
+    "LayerMemory",
+    "MemoryPolicy",
+    "FullCache",
+    "RegVGGT",
+    "regulated_layers_for",
+    "regvggt_budget",
+    "retained_per_frame",
+]
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def retained_per_frame(retention: float, num_tokens: int) -> int:
+    """``floor(retention * num_tokens)``, exact for decimal retentions (0.29 * 100 -> 29, not 28)."""
+    return math.floor(Fraction(str(float(retention))) * int(num_tokens))
+
+
+def regvggt_budget(num_tokens: int, num_frames: int, retention: float = 0.01) -> int:
+    """Tokens per head a RegVGGT regulated layer holds after ``num_frames`` frames: N + (T-1)*floor(retention*N)."""
+    for name, value in (("num_tokens", num_tokens), ("num_frames", num_frames)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    _check_retention(retention)
+    return num_tokens + (num_frames - 1) * retained_per_frame(retention, num_tokens)
+
+
+def regulated_layers_for(depth: int) -> list[int]:
+    """The paper's regulated layers for a model of ``depth`` global layers.
+
+    10..16 (0-based) of the official 24; otherwise the same fraction of the
+    depth, 10/24 to 17/24, at least one layer.
+    """
+    if depth == 24:
+        return list(DEFAULT_REGULATED_LAYERS)
+    lo = min(depth - 1, round(10 * depth / 24))
+    hi = max(lo + 1, round(17 * depth / 24))
+    return list(range(lo, min(hi, depth)))
+
+
+def _check_retention(retention) -> float:
+    if isinstance(retention, bool) or not isinstance(retention, (int, float)) or not 0.0 <= retention <= 1.0:
+        raise ValueError(f"retention must be a number in [0, 1], got {retention!r}")
+    return float(retention)
+
+
+def _check_stride(query_stride) -> int:
+    if isinstance(query_stride, bool) or not isinstance(query_stride, int) or query_stride < 1:
+        raise ValueError(f"query_stride must be a positive int, got {query_stride!r}")
+    return query_stride
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    """What a policy knows about the frame being attended.
+
+    index: 0-based position of the frame in the stream; num_tokens: N;
+    patch_hw: (h, w) patch grid; patch_start_idx: special tokens before the
+    patches; num_layers: global layers of the model.
+    """
+
+    index: int
+    num_tokens: int
+    patch_hw: tuple[int, int]
+    patch_start_idx: int
+    num_layers: int
+
+    def query_index(self, stride: int, device) -> torch.Tensor:
+        """Sampled query rows: top-left patch of every stride x stride window."""
+        h, w = self.patch_hw
+        return grid_query_index(h, w, stride=stride, offset=self.patch_start_idx, device=device)
+
+
+class LayerMemory:
+    """One global layer's memory in one stream.
+
+    ``arena`` holds the K/V rows (allocated on the first frame, with the
+    K/V's batch, heads, head dim, dtype and device). ``rows`` holds per-row
+    bookkeeping tensors ``(B, G, len)`` (G = heads, or 1 when shared by
+    heads) that a policy wants to keep aligned with the arena: ``frame``
+    (0-based frame of origin) and ``token`` (index within its frame) are kept
+    by the budget policies. ``shared`` is one dict common to every layer of
+    the stream.
+    """
+
+    def __init__(self, layer: int, shared: dict):
+        self.layer = layer
+        self.shared = shared
+        self.arena: Optional[KVArena] = None
+        self.rows: dict[str, torch.Tensor] = {}
+
+    def arena_for(self, k: torch.Tensor) -> KVArena:
+        if self.arena is None:
+            b, s, h, d = k.shape
+            self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=s)
+        return self.arena
+
+    def __len__(self) -> int:
+        return 0 if self.arena is None else len(self.arena)
+
+    def append_rows(self, **values: torch.Tensor) -> None:
+        """Extend each bookkeeping tensor (B, G, n) at the end."""
+        for name, t in values.items():
+            self.rows[name] = t if name not in self.rows else torch.cat((self.rows[name], t), dim=-1)
+
+    def keep(self, index: torch.Tensor) -> None:
+        """Keep only rows ``index`` (B, G, n) ascending, G = 1 (same rows in every head) or heads."""
+        arena = self.arena
+        b, h, _, d = arena.k.shape
+        full = index.expand(b, h, -1)
+        gather = full[..., None].expand(-1, -1, -1, d)
+        k = arena.k.gather(2, gather)
+        v = arena.v.gather(2, gather)
+        arena.clear()  # storage is reused; the gathered copies are written back in order
+        arena.append(k.transpose(1, 2), v.transpose(1, 2))
+        for name, t in self.rows.items():
+            self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
+
+
+def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> torch.Tensor:
+    """The frame's sampled query rows, built once per stream: one tensor for every layer and frame,
+    so the kernel API validates it once instead of syncing the device on every call."""
+    key = ("query_index", frame.patch_hw, frame.patch_start_idx, stride, str(device))
+    if key not in mem.shared:
+        mem.shared[key] = frame.query_index(stride, device)
+    return mem.shared[key]
+
+
+def _attention(q, k, v, arena: KVArena, return_lse: bool):
+    """Kernel-API attention of the frame over [arena ; frame] -> (out, lse or None)."""
+    res = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v, return_lse=return_lse)
+    return (res.out, res.lse) if return_lse else (res, None)
+
+
+# ----------------------------------------------------------------------------- base
+
+
+class MemoryPolicy:
+    """Base class: attention over [memory ; current frame], then ``update`` decides what the memory keeps.
+
+    Subclasses override ``update`` (after attention); a policy that prunes
+    before attention overrides ``before_attention``; ``needs_lse`` asks the
+    kernel for the log-sum-exp when ``update`` uses it.
+    """
+
+    def new_memory(self, num_layers: int) -> list[LayerMemory]:
+        """Fresh per-layer memories for a stream through ``num_layers`` global layers."""
+        shared: dict = {}
+        return [LayerMemory(i, shared) for i in range(num_layers)]
+
+    def needs_lse(self, mem: LayerMemory, frame: FrameInfo) -> bool:
+        return False
+
+    def before_attention(self, mem: LayerMemory, q, k, v, frame: FrameInfo) -> None:
+        """Hook to prune ``mem`` before the frame attends to it (default: nothing)."""
+
+    def update(self, mem: LayerMemory, q, k, v, lse, frame: FrameInfo) -> None:
+        """Decide what of the current frame (q/k/v (B,N,H,D), lse (B,H,N) or None) enters ``mem``."""
+        raise NotImplementedError
+
+    def attend(self, mem: LayerMemory, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, frame: FrameInfo):
+        """q/k/v (B, N, H, D) of the current frame, normed and rotated -> attention output (B, N, H, D)."""
+        arena = mem.arena_for(k)
+        self.before_attention(mem, q, k, v, frame)
+        out, lse = _attention(q, k, v, arena, self.needs_lse(mem, frame))
+        self.update(mem, q, k, v, lse, frame)
+        return out
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
+        return f"{type(self).__name__}({fields})"
+
+
+class FullCache(MemoryPolicy):
+    """Official StreamVGGT: every token of every frame stays, in every global layer."""
+
+    def update(self, mem, q, k, v, lse, frame):
+        mem.arena.append(k, v)
+
+
+# ----------------------------------------------------------------------------- RegVGGT
+
+
+class RegVGGT(MemoryPolicy):
+    """Regulated memory: the anchor frame in every layer, top-k salient tokens per frame in the regulated ones.
+
+    Args:
+        retention: gamma; a regulated layer keeps ``floor(gamma * N)`` tokens
+            per head of every frame after the first.
+        regulated_layers: 0-based global layers that are regulated (default
+            10..16, the paper's L_qs), or ``"all"``. The other layers keep the
+            anchor only.
+        query_stride: sampled queries are the top-left patch of every
+            ``stride x stride`` window (1, 2, 3, 4 in the paper's ablation).
+        head_specific: each head keeps its own tokens; False averages the
+            saliency over heads and keeps the same tokens in every head.
+        anchor: keep all N tokens of frame 1 in every layer. With
+            ``anchor=False`` frame 1 is treated like any later frame: a
+            regulated layer admits its ``floor(gamma * N)`` most salient
+            tokens (saliency from its attention to itself), and the other
+            layers keep nothing, so they attend within the current frame only.
+
+    Memory per head: ``N + (t-1) * floor(gamma * N)`` in regulated layers and
+    ``N`` elsewhere (``t * floor(gamma * N)`` and 0 with ``anchor=False``).
+    """
+
+    def __init__(
+        self,
+        retention: float = 0.01,
+        regulated_layers: Union[str, Iterable[int]] = DEFAULT_REGULATED_LAYERS,
+        query_stride: int = 2,
+        head_specific: bool = True,
+        anchor: bool = True,
+    ):
+        self.retention = _check_retention(retention)
+        self._default_layers = regulated_layers is DEFAULT_REGULATED_LAYERS
+        if isinstance(regulated_layers, str):
+            if regulated_layers != "all":
+                raise ValueError(f"regulated_layers must be 'all' or an iterable of layer indices, got {regulated_layers!r}")
+            self.regulated_layers: Union[str, frozenset] = "all"
+        else:
+            try:
+                layers = list(regulated_layers)
+            except TypeError:
+                raise TypeError(
+                    f"regulated_layers must be 'all' or an iterable of ints, got {type(regulated_layers).__name__}"
+                ) from None
+            bad = [i for i in layers if isinstance(i, bool) or not isinstance(i, int) or i < 0]
+            if bad:
+                raise ValueError(f"regulated_layers must hold non-negative ints (0-based layers), got {bad}")
+            self.regulated_layers = frozenset(layers)
+        self.query_stride = _check_stride(query_stride)
+        self.head_specific = bool(head_specific)
+        self.anchor = bool(anchor)
+
+    def new_memory(self, num_layers):
+        if self.regulated_layers != "all":
+            out_of_range = sorted(i for i in self.regulated_layers if i >= num_layers)
+            if out_of_range and self._default_layers:
+                # a reduced model: the paper's middle layers are not there, so only those that exist are regulated
+                warnings.warn(
+                    f"RegVGGT: the model has {num_layers} global layers; of the default regulated layers 10..16 "
+                    f"only {sorted(set(self.regulated_layers) - set(out_of_range)) or 'none'} exist "
+                    "(pass regulated_layers to choose others)",
+                    stacklevel=3,
+                )
+            elif out_of_range:
+                raise ValueError(
+                    f"regulated_layers {out_of_range} do not exist in a model with {num_layers} global layers "
+                    f"(valid: 0..{num_layers - 1}); pass regulated_layers explicitly or 'all'"
+                )
+        return super().new_memory(num_layers)
+
+    def is_regulated(self, layer: int) -> bool:
+        return self.regulated_layers == "all" or layer in self.regulated_layers
+
+    def topk(self, frame: FrameInfo) -> int:
+        return retained_per_frame(self.retention, frame.num_tokens)
+
+    def needs_lse(self, mem, frame):
+        regulating = frame.index > 0 or not self.anchor
+        return regulating and self.is_regulated(mem.layer) and self.topk(frame) > 0
+
+    def update(self, mem, q, k, v, lse, frame):
+        if frame.index == 0 and self.anchor:
+            mem.arena.append(k, v)
+        elif lse is not None:
+            mem.arena.regulate(
+                q, k, v, lse,
+                saliency_queries=_query_index(mem, frame, self.query_stride, q.device),
+                topk=self.topk(frame),
+                head_specific=self.head_specific,
+            )
