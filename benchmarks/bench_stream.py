@@ -25,25 +25,15 @@ from pathlib import Path
 
 import torch
 
-try:
-    import regvggt  # noqa: F401
-except ImportError:  # run from a source checkout without an install
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import regvggt  # noqa: F401
-
-from regvggt.model import StreamVGGT
-from regvggt.policies import FullCache, RegVGGT
+import regvggt
+from regvggt.model import StreamVGGT, StreamVGGTConfig
 
 MIB = 2**20
-TINY = dict(
-    img_size=56, embed_dim=32, depth=24, num_heads=2, dino_depth=1, trunk_depth=2, camera_heads=2,
-    features=8, out_channels=[8, 8, 16, 16],
-)
 # key: (label, policy factory, extra stream() arguments)
 POLICIES = {
-    "regvggt": ("RegVGGT()", RegVGGT, {}),
-    "full": ("FullCache()", FullCache, {}),
-    "regvggt-eager": ("RegVGGT() eager", RegVGGT, {"cuda_graphs": False}),
+    "regvggt": ("RegVGGT()", regvggt.RegVGGT, {}),
+    "full": ("FullCache()", regvggt.FullCache, {}),
+    "regvggt-eager": ("RegVGGT() eager", regvggt.RegVGGT, {"cuda_graphs": False}),
 }
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_used_mib",
@@ -59,8 +49,9 @@ def bench_device(script: str, tiny: bool):
 
 
 def build_model(tiny: bool, device: torch.device) -> StreamVGGT:
+    """The full-size model, or with ``tiny`` the small test config at 24 layers (the official DPT layers)."""
     with torch.device(device):  # allocate the ~1.2B parameters where they run
-        return StreamVGGT.from_config(TINY if tiny else None)
+        return StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
 
 
 class Timer:

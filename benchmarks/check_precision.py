@@ -12,15 +12,27 @@ last frame, for ``FullCache()`` and ``RegVGGT()``.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench_stream import TINY, bench_device  # noqa: E402
+import regvggt
+from regvggt.model import StreamVGGTConfig
 
-import regvggt  # noqa: E402
+
+def pick_device(tiny: bool):
+    """-> (device, (height, width)), or None (after saying why) when the full-size model has no GPU."""
+    if not torch.cuda.is_available() and not tiny:
+        print("check_precision: the full-size model needs a CUDA GPU (--tiny checks the script on the CPU). "
+              "Nothing to do.")
+        return None
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu"), ((56, 70) if tiny else (392, 518))
+
+
+def build_model(tiny: bool, device: torch.device):
+    """The full-size model (random weights), or with ``tiny`` the small test config at 24 layers."""
+    with torch.device(device):
+        return regvggt.StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
+
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
@@ -39,7 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--tiny", action="store_true", help="tiny model on the CPU (checks the script)")
     args = ap.parse_args(argv)
-    found = bench_device("check_precision", args.tiny)
+    found = pick_device(args.tiny)
     if found is None:
         return 0
     device, (height, width) = found
@@ -51,8 +63,7 @@ def main(argv=None) -> int:
     print(f"{'policy':<12} {'output':<18} {'rel err frame 1':>16} {f'rel err frame {args.frames}':>18}")
     for name, make in (("FullCache", regvggt.FullCache), ("RegVGGT", regvggt.RegVGGT)):
         torch.manual_seed(0)
-        with torch.device(device):
-            model = regvggt.StreamVGGT.from_config(TINY if args.tiny else None)
+        model = build_model(args.tiny, device)
         ref = stream(model, make(), frames, dtype=torch.float32, cuda_graphs=False)
         fast = stream(model, make(), frames, dtype=torch.bfloat16)  # casts the matmul weights in place
         for out in OUTPUTS:

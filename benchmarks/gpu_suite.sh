@@ -1,92 +1,194 @@
 #!/usr/bin/env bash
-# One device call: build the CUDA extension, then the steps in order (default
-# "bench profile frame_profile precision tests stream"): kernel benchmarks
-# against the baselines (bench = bench_attention + bench_regulate), the kernel launch profile, where a streamed frame's
-# time goes (eager vs CUDA graphs), bf16 accuracy against float32, the whole
-# test suite on CUDA tensors (every backend), the full-size streaming
-# benchmark (+ its PNG plot); ncu_regulate (not in the default) reads kernel 2's
-# hardware counters; ws_probe (not in the default) probes the warp-specialized kernel 1. Logs and CSVs go to
-# benchmarks/out; when $OUT is set (the device tool returns at most 8 files)
-# they are written to a scratch folder and packed into $OUT/suite.tar.gz.
-#   bash benchmarks/gpu_suite.sh
-#   STEPS="tests stream" bash benchmarks/gpu_suite.sh
-#   SWEEP=1 also times alternative launch settings (SWEEP=regulate: kernel 2's only); ATTN_SHAPES="1041x2082 ..."
-#   limits kernel 1's shapes, ATTN_BASELINES="cudnn-sdpa" its baselines; STREAM_FRAMES / STREAM_SECONDS / STREAM_POLICIES size the stream:
-#   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 bash benchmarks/gpu_suite.sh
+# One GPU session: build the CUDA extension, run the steps in order, print a short table.
+#
+#   bash benchmarks/gpu_suite.sh                       # default steps
+#   STEPS="tests stream" bash benchmarks/gpu_suite.sh  # a subset, in this order
+#
+# Steps (default "bench profile frame_profile precision tests stream"):
+#   bench            bench_attention then bench_regulate
+#   bench_attention  kernel 1 (attention with LSE, the regulated layer) against cuDNN / SDPA / FlexAttention
+#   bench_regulate   kernel 2 (saliency + top-k + gather) against eager PyTorch and the C++ gather
+#   profile          profile_launch: host wall per call, do_bench and CUDA-graph times of each launch
+#   frame_profile    profile_stream: host vs GPU time per stage of a streamed frame, eager vs CUDA graphs
+#   precision        check_precision: the bf16 fast path against float32
+#   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
+#   stream           bench_stream over the full-size model (+ plot_stream's PNG)
+#   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
+#
+# Knobs: SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
+# ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
+# STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
+#   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
+#     bash benchmarks/gpu_suite.sh
+#
+# Logs and raw outputs never go into the tracked tree: they go to $SUITE_DIR (default benchmarks/out/suite,
+# which .gitignore lists). When $OUT is set (a device tool that copies back a few files from it) they go to
+# a scratch folder instead, packed into $OUT/suite.tar.gz after every step so that a call cut short keeps
+# what ran, and the final table is also written to $OUT/summary.txt and $OUT/summary.csv.
+# summary.csv has the columns of benchmarks/results/<card>.csv; copy its rows there by hand when they
+# replace the current numbers, and record tried-and-dropped changes in benchmarks/RESULTS.md's notes.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1 REGVGGT_CUDA_ARCH=${REGVGGT_CUDA_ARCH:-9.0}
 PACK=${OUT:-}
-OUT=$([ -n "$PACK" ] && echo /tmp/regvggt_suite || echo benchmarks/out); mkdir -p "$OUT"
+LOG=${SUITE_DIR:-$([ -n "$PACK" ] && echo /tmp/regvggt_suite || echo benchmarks/out/suite)}
+mkdir -p "$LOG"
 t0=$(date +%s)
 step() { echo "== $1 ($(( $(date +%s) - t0 )) s)"; }
+quiet() { grep -v "^USDT"; }  # a probe line some hosts print per process
 
 bench() { bench_attention; pack; bench_regulate; }  # packed in between: a call cut short keeps kernel 1's
 bench_attention() {
-  local sweep_attn
-  sweep_attn=$([ "${SWEEP:-0}" = 1 ] && echo --sweep)
-  python benchmarks/bench_attention.py $sweep_attn ${ATTN_SHAPES:+--shapes $ATTN_SHAPES} \
-    ${ATTN_BASELINES:+--baselines $ATTN_BASELINES} --csv "$OUT/attention.csv" \
-    2>&1 | tee "$OUT/bench_attention.txt"
+  local sweep
+  sweep=$([ "${SWEEP:-0}" = 1 ] && echo --sweep)
+  python benchmarks/bench_attention.py $sweep ${ATTN_SHAPES:+--shapes $ATTN_SHAPES} \
+    ${ATTN_BASELINES:+--baselines $ATTN_BASELINES} --csv "$LOG/attention.csv" 2>&1 | quiet | tee "$LOG/bench_attention.txt"
 }
 bench_regulate() {
-  local sweep_reg
-  sweep_reg=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
-  python benchmarks/bench_regulate.py $sweep_reg --csv "$OUT/regulate.csv" 2>&1 | tee "$OUT/bench_regulate.txt"
+  local sweep
+  sweep=$([ "${SWEEP:-0}" = 1 ] || [ "${SWEEP:-0}" = regulate ] || echo --no-sweep)
+  python benchmarks/bench_regulate.py $sweep --csv "$LOG/regulate.csv" 2>&1 | quiet | tee "$LOG/bench_regulate.txt"
 }
-profile() { python benchmarks/profile_launch.py 2>&1 | tee "$OUT/profile.txt"; }
-frame_profile() { python benchmarks/profile_stream.py 2>&1 | tee "$OUT/profile_stream.txt" | grep -v "^USDT" | tail -14; }
-ncu_regulate() {  # kernel 2's hardware counters: what bounds it (Nsight Compute, where the machine allows it)
+profile() { python benchmarks/profile_launch.py 2>&1 | quiet | tee "$LOG/profile.txt"; }
+frame_profile() { python benchmarks/profile_stream.py 2>&1 | quiet | tee "$LOG/profile_stream.txt" | tail -14; }
+precision() { python benchmarks/check_precision.py 2>&1 | quiet | tee "$LOG/precision.txt"; }
+ncu_regulate() {  # what bounds kernel 2 (where the machine allows Nsight Compute)
   command -v ncu >/dev/null || { echo "ncu not found"; return; }
   timeout 150 ncu --clock-control none -k regex:_regulate_kernel -c 2 --section SpeedOfLight --section Occupancy \
     --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
-    python benchmarks/bench_regulate.py --no-sweep --csv /tmp/ncu_regulate.csv 2>&1 | grep -v "^USDT" >"$OUT/ncu_regulate.txt"
-  grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$OUT/ncu_regulate.txt" | head -40
+    python benchmarks/bench_regulate.py --no-sweep --csv "$LOG/ncu_regulate.csv" 2>&1 | quiet >"$LOG/ncu_regulate.txt"
+  grep -E "Duration|Throughput|Achieved Occupancy|Registers Per|Stall|Warp Cycles Per Issued" "$LOG/ncu_regulate.txt" | head -40
 }
-ws_probe() {  # the warp-specialized kernel 1, stage by stage; each case in its own process under a timeout
-  local d shape rc
-  for d in device host; do  # host descriptors (opted in here only) hung on an H100: last
-    for shape in ${WS_PROBE_SHAPES:-1,1024,64 1,1024,128 4,8192,128}; do
-      REGVGGT_EXPERIMENTAL_WS=1 timeout "${WS_PROBE_SECONDS:-45}" python benchmarks/probe_ws.py --descriptors $d \
-        --shape "$shape" 2>&1 | grep -v "^USDT" | tee -a "$OUT/probe_ws.txt"
-      rc=${PIPESTATUS[0]}
-      echo "  exit $rc$([ "$rc" = 124 ] && echo ': timed out')" | tee -a "$OUT/probe_ws.txt"
-      [ "$rc" = 0 ] || break
-    done
-  done
-}
-precision() { python benchmarks/check_precision.py 2>&1 | tee "$OUT/precision.txt"; }
 tests() {
   timeout "${TEST_SECONDS:-300}" python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" --maxfail=30 tests \
-    >"$OUT/pytest.log" 2>&1
-  grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest.log" | tail -40
+    >"$LOG/pytest.log" 2>&1
+  grep -E "^(FAILED|ERROR)|passed|failed" "$LOG/pytest.log" | tail -40
 }
 quicktests() {  # the kernels and the graphed stream only (QUICK_TESTS: other test ids), for a short call
-  timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" ${QUICK_TESTS:-tests/test_kernel_attention.py \
-    tests/test_kernel_attention_ws.py tests/test_kernel_regulate.py tests/test_launch.py tests/test_model_streaming.py \
-    tests/test_api.py} >"$OUT/pytest_quick.log" 2>&1
-  grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/pytest_quick.log" | tail -20
+  local ids=() f
+  for f in ${QUICK_TESTS:-tests/test_kernel_attention.py tests/test_kernel_attention_ws.py tests/test_kernel_regulate.py \
+      tests/test_launch.py tests/test_model_streaming.py tests/test_api.py}; do
+    [ -e "${f%%::*}" ] && ids+=("$f")
+  done
+  timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" "${ids[@]}" >"$LOG/pytest_quick.log" 2>&1
+  grep -E "^(FAILED|ERROR)|passed|failed" "$LOG/pytest_quick.log" | tail -20
 }
 stream() {
   python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" \
     --policies "${STREAM_POLICIES:-regvggt,full,regvggt-eager}" \
     --max-seconds "${STREAM_SECONDS:-full=60,regvggt-eager=15}" \
-    --report "${STREAM_REPORT:-100}" --csv "$OUT/stream.csv" 2>&1 | tee "$OUT/bench_stream.txt" | tail -30
-  python benchmarks/plot_stream.py "$OUT/stream.csv" --png "$OUT/stream.png"
+    --report "${STREAM_REPORT:-100}" --csv "$LOG/stream.csv" 2>&1 | quiet | tee "$LOG/bench_stream.txt" | tail -30
+  python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
+}
+pack() {  # after every step
+  if [ -n "$PACK" ]; then tar czf "$PACK/suite.tar.gz" -C "$LOG" .; fi
+}
+
+# The short table: the headline rows of every step that ran, in the schema of benchmarks/results/<card>.csv.
+summary() {
+  python - "$LOG" <<'PY'
+import csv, datetime, re, sys
+from pathlib import Path
+
+log = Path(sys.argv[1])
+try:
+    import torch, triton
+    card = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
+    versions = dict(torch=torch.__version__, triton=triton.__version__)
+except Exception as exc:  # the table still lists what the logs hold
+    card, versions = f"unknown ({type(exc).__name__})", dict(torch="", triton="")
+day = datetime.date.today().isoformat()
+FIELDS = ["card", "benchmark", "case", "impl", "metric", "value", "unit", "date", "torch", "triton", "note"]
+rows, shown = [], []
+
+def add(benchmark, case, impl, metric, value, unit, note="", show=False):
+    if value in ("", None, "nan"):
+        return
+    row = dict(card=card, benchmark=benchmark, case=case, impl=impl, metric=metric, value=value, unit=unit,
+               date=day, note=note, **versions)
+    rows.append(row)
+    if show:
+        shown.append(row)
+
+def read(name):
+    path = log / name
+    return list(csv.DictReader(path.open())) if path.exists() else []
+
+for r in read("attention.csv"):  # every row: ours, the baselines, the regulated layer, sweep rows
+    head = r["impl"] in ("regvggt", "cudnn-sdpa", "regvggt+regulate")
+    add("attention", r["shape"], r["impl"], "gpu_us", r.get("graph_median_us", ""), "us", show=head)
+    add("attention", r["shape"], r["impl"], "e2e_us", r["median_us"], "us", show=head)
+for r in read("regulate.csv"):
+    head = r["impl"] in ("triton_fused", "triton_saliency", "eager_reference")
+    case = "1041x2082" if r["impl"] in ("cudnn_attention_lse", "regvggt_attention_lse") else "266q-1041k-H16-top10"
+    add("regulate", case, r["impl"], "gpu_us", r.get("graph_median_us", ""), "us", show=head)
+    add("regulate", case, r["impl"], "e2e_us", r["median_us"], "us", show=head)
+stream = read("stream.csv")
+for policy in dict.fromkeys(r["policy"] for r in stream):
+    ran = [r for r in stream if r["policy"] == policy and r.get("latency_ms")]
+    marks = {int(r["frame"]) for r in ran if int(r["frame"]) in (10, 100, 1000, 10000)}
+    if ran:
+        marks.add(int(ran[-1]["frame"]))
+    for r in ran:
+        if int(r["frame"]) in marks:
+            case = f"frame={r['frame']}"
+            add("stream", case, policy, "latency_ms", r["latency_ms"], "ms", show=True)
+            add("stream", case, policy, "peak_mib", r["max_allocated_mib"], "MiB", show=True)
+            add("stream", case, policy, "kv_mib", r["kv_mib"], "MiB")
+            add("stream", case, policy, "other_mib", r["other_mib"], "MiB", "leak check: allocated beyond the KV memory")
+    for r in stream:
+        if r["policy"] == policy and not r.get("latency_ms") and r.get("status"):
+            metric = "oom_frame" if r["status"] == "out_of_memory" else "stopped_frame"
+            add("stream", "end", policy, metric, r["frame"], "frame", r["status"], show=True)
+prec = log / "precision.txt"
+if prec.exists():
+    for line in prec.read_text().splitlines():
+        m = re.match(r"(FullCache|RegVGGT)\s+(\w+)\s+([\d.e+-]+)\s+([\d.e+-]+)$", line.strip())
+        if m:
+            add("precision", m[2], m[1] + "()", "rel_err_first_frame", m[3], "")
+            add("precision", m[2], m[1] + "()", "rel_err_last_frame", m[4], "", show=m[2] == "pose_enc")
+fp = log / "profile_stream.txt"
+if fp.exists():
+    m = re.search(r"eager ([\d.]+) ms(?:, CUDA graphs ([\d.]+) ms)?", fp.read_text())
+    if m:
+        add("frame_profile", "frame wall time", "RegVGGT() eager", "latency_ms", m[1], "ms", show=True)
+        add("frame_profile", "frame wall time", "RegVGGT() CUDA graphs", "latency_ms", m[2], "ms", show=True)
+for name in ("pytest.log", "pytest_quick.log"):
+    path = log / name
+    if path.exists():
+        last = [l for l in path.read_text().splitlines() if re.search(r"\d+ (passed|failed)", l)]
+        if last:
+            shown.append(dict(benchmark="tests", case=name, impl="pytest", metric="", value=last[-1].strip("= "), unit=""))
+
+with (log / "summary.csv").open("w", newline="") as fh:
+    writer = csv.DictWriter(fh, fieldnames=FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+print(f"{card} | torch {versions['torch']} | triton {versions['triton']} | {day}")
+if not shown:
+    print("(no results in", log, ")")
+for r in shown:
+    print(f"  {r['benchmark']:<13} {r['case']:<20} {r['impl']:<24} {r['metric']:<20} {r['value']} {r['unit']}")
+print(f"{len(rows)} rows in {log / 'summary.csv'}")
+PY
 }
 
 step build
-python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$OUT/build.log" 2>&1 \
-  || { tail -40 "$OUT/build.log"; exit 1; }
+python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$LOG/build.log" 2>&1 \
+  || { tail -40 "$LOG/build.log"; exit 1; }
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
-  | tee "$OUT/info.txt"
-pack() {  # after every step: a call cut short by its time limit still returns what ran
-  if [ -n "$PACK" ]; then tar czf "$PACK/suite.tar.gz" -C "$OUT" .; fi
-}
+  2>&1 | quiet | tee "$LOG/info.txt"
 for s in ${STEPS:-bench profile frame_profile precision tests stream}; do
   step "$s"
   "$s"
   pack
 done
-step done
-[ -n "$PACK" ] && echo "packed $(ls "$OUT" | wc -l) files into $PACK/suite.tar.gz"
+step summary
+summary | tee "$LOG/summary.txt"
+pack
+if [ -n "$PACK" ]; then
+  cp "$LOG/summary.txt" "$LOG/summary.csv" "$PACK/" 2>/dev/null
+  echo "packed $(ls "$LOG" | wc -l) files into $PACK/suite.tar.gz"
+else
+  echo "logs and raw outputs: $LOG"
+fi

@@ -19,19 +19,30 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 import warnings
 from collections import defaultdict
-from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench_stream import TINY, bench_device  # noqa: E402
+import regvggt
+from regvggt.model import StreamVGGTConfig
 
-import regvggt  # noqa: E402
+
+def pick_device(tiny: bool):
+    """-> (device, (height, width)), or None (after saying why) when the full-size model has no GPU."""
+    if not torch.cuda.is_available() and not tiny:
+        print("profile_stream: the full-size model needs a CUDA GPU (--tiny checks the script on the CPU). "
+              "Nothing to do.")
+        return None
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu"), ((56, 70) if tiny else (392, 518))
+
+
+def build_model(tiny: bool, device: torch.device):
+    """The full-size model (random weights), or with ``tiny`` the small test config at 24 layers."""
+    with torch.device(device):
+        return regvggt.StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
 
 
 def stage_modules(model) -> dict[str, list[torch.nn.Module]]:
@@ -108,13 +119,12 @@ def main(argv=None) -> int:
     ap.add_argument("--timed", type=int, default=20, help="frames timed end to end, eager and with CUDA graphs")
     ap.add_argument("--tiny", action="store_true", help="tiny model on small frames (checks the script anywhere)")
     args = ap.parse_args(argv)
-    found = bench_device("profile_stream", args.tiny)
+    found = pick_device(args.tiny)
     if found is None:
         return 0
     device, (height, width) = found
     cuda = device.type == "cuda"
-    with torch.device(device):
-        model = regvggt.StreamVGGT.from_config(TINY if args.tiny else None)
+    model = build_model(args.tiny, device)
     dtype = torch.bfloat16 if cuda else torch.float32
     policy = regvggt.RegVGGT(regulated_layers=range(10, 17))
     session = model.stream(policy=policy, device=device, dtype=dtype, cuda_graphs=False)  # stage hooks need eager

@@ -19,8 +19,26 @@ if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")  # before triton is imported
 
 import regvggt
-from regvggt import reference
-from regvggt.backends import select_backend
+
+
+def reference_attention(q, k, v, mem_k, mem_v):
+    """softmax(q [mem_k ; k]^T / sqrt(d)) [mem_v ; v] in float32; q, k, v (B, S, H, D), memory (B, H, L, D)."""
+    qh, kh, vh = (t.transpose(1, 2).float() for t in (q, k, v))
+    if mem_k is not None:
+        kh, vh = torch.cat([mem_k.float(), kh], dim=2), torch.cat([mem_v.float(), vh], dim=2)
+    probs = torch.softmax(qh @ kh.transpose(-1, -2) / q.shape[-1] ** 0.5, dim=-1)
+    return (probs @ vh).transpose(1, 2)
+
+
+def pick_backend(device: torch.device, dtype: torch.dtype):
+    """"triton" when the Triton kernels run on these tensors, else None (the best available backend)."""
+    x = torch.zeros(1, 16, 1, 64, device=device, dtype=dtype)
+    try:
+        regvggt.flash_attn_with_saliency(x, x, x, backend="triton")
+        return "triton"
+    except RuntimeError as exc:
+        print(f"(Triton kernels unavailable: {exc})")
+        return None
 
 
 def main() -> int:
@@ -38,12 +56,8 @@ def main() -> int:
     n, h, d = 5 + gh * gw, args.heads, 64
     topk = max(1, int(args.retention * n))
     idx = regvggt.grid_query_index(gh, gw, stride=2, offset=5, device=device)
-    try:
-        backend = select_backend(device, dtype, "triton").name
-    except RuntimeError as exc:
-        print(f"(Triton kernels unavailable: {exc})")
-        backend = select_backend(device, dtype).name
-    print(f"device {device}, {dtype}, backend {backend}: {args.frames} frames of N={n} tokens, "
+    backend = pick_backend(device, dtype)
+    print(f"device {device}, {dtype}, backend {backend or 'auto'}: {args.frames} frames of N={n} tokens, "
           f"{h} heads, keep top-{topk} per head per frame from {idx.numel()} sampled queries")
 
     arena = regvggt.KVArena(1, h, d, dtype=dtype, device=device)
@@ -59,10 +73,10 @@ def main() -> int:
         if cuda:
             torch.cuda.synchronize()
         seconds.append(time.perf_counter() - start)
-        want, _ = reference.attention_reference(q, k, v, mem_k, mem_v)
-        err = (out.float() - want.float()).abs().max().item()
+        want = reference_attention(q, k, v, mem_k, mem_v)
+        err = (out.float() - want).abs().max().item()
         worst = max(worst, err)
-        full = 2 * (t + 1) * n * h * d * arena._k.element_size() / 2**20
+        full = 2 * (t + 1) * n * h * d * k.element_size() / 2**20
         if t < 3 or (t + 1) % max(1, args.frames // 8) == 0:
             print(f"{t + 1:>6} {len(arena):>12} {arena.used_bytes / 2**20:>10.2f} {full:>15.2f} {err:>10.2e} "
                   f"{seconds[-1] * 1e3:>8.2f}")

@@ -1,8 +1,7 @@
 """The benchmark scripts run end to end on a tiny model (the full sizes need a GPU)."""
 
 import csv
-import importlib
-import sys
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -13,11 +12,11 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _script(name):
-    sys.path.insert(0, str(BENCH))
-    try:
-        return importlib.import_module(name)
-    finally:
-        sys.path.remove(str(BENCH))
+    """Load ``benchmarks/<name>.py`` as a module (benchmarks/ is no package; the scripts import ``regvggt``)."""
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_stream_benchmark_writes_rows_with_the_leak_check_and_a_plot(tmp_path, capsys):
