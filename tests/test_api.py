@@ -55,7 +55,7 @@ def test_float64_runs_on_the_reference(device):
 def test_softmax_scale_and_causal(device):
     q, k, v, kc, vc = qkv(1, 9, 7, 2, 64, torch.float32, device, cache_len=3)
     for name in backends_to_test(device, torch.float32):
-        res = regvggt.flash_attn_with_saliency(q, k, v, kc, vc, softmax_scale=0.3, causal=True, return_lse=True,
+        res = regvggt.flash_attn_with_saliency(q, k, v, k_cache=kc, v_cache=vc, softmax_scale=0.3, causal=True, return_lse=True,
                                                backend=name)
         want_out, want_lse = reference.attention_reference(q, k, v, kc, vc, softmax_scale=0.3, causal=True)
         torch.testing.assert_close(res.out, want_out, **OUT_TOL[torch.float32])
@@ -67,7 +67,7 @@ def test_non_contiguous_inputs(device):
     q, k, v = qkv_packed.unbind(2)
     cache = torch.randn(1, 2, 20, 32, device=device)[:, :, 3:15]  # a strided arena-like view
     for name in backends_to_test(device, torch.float32):
-        out = regvggt.flash_attn_with_saliency(q, k, v, cache, cache, backend=name)
+        out = regvggt.flash_attn_with_saliency(q, k, v, k_cache=cache, v_cache=cache, backend=name)
         want, _ = reference.attention_reference(q, k, v, cache, cache)
         torch.testing.assert_close(out, want, **OUT_TOL[torch.float32])
 

@@ -99,3 +99,27 @@ def test_clear_keeps_storage():
     arena.clear()
     assert len(arena) == 0 and arena.capacity == cap and arena.used_bytes == 0
     assert "len=0" in repr(arena)
+
+
+@pytest.mark.parametrize("head_specific", [True, False])
+def test_gqa_regulation_ranks_each_kv_heads_summed_saliency(head_specific):
+    """4 query heads over 2 K/V heads: each K/V head keeps the top-k of its group's summed saliency."""
+    from regvggt.ops import reference
+
+    q = torch.randn(2, 9, 4, 16)
+    k, v = torch.randn(2, 9, 2, 16), torch.randn(2, 9, 2, 16)
+    anchor_k, anchor_v = torch.randn(2, 9, 2, 16), torch.randn(2, 9, 2, 16)
+    idx = torch.tensor([0, 2, 4, 6, 8])
+    for backend in ("reference", "cuda"):
+        arena = regvggt.KVArena(2, 2, 16)
+        arena.append(anchor_k, anchor_v)
+        out = regvggt.regulated_attention(q, k, v, arena, saliency_queries=idx, topk=3, head_specific=head_specific,
+                                          backend=backend)
+        want_out, lse = reference.attention_reference(q, k, v, anchor_k.transpose(1, 2), anchor_v.transpose(1, 2))
+        torch.testing.assert_close(out, want_out)
+        sal = reference.saliency_reference(q, k, lse, idx)
+        assert sal.shape == (2, 2, 9)
+        chosen = reference.select_reference(sal, 3, head_specific)
+        gathered = k.transpose(1, 2).gather(2, chosen[..., None].expand(-1, -1, -1, 16))
+        torch.testing.assert_close(arena.k[:, :, 9:], gathered)
+        assert len(arena) == 12

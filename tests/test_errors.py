@@ -25,7 +25,7 @@ def test_not_a_tensor():
 def test_shape_mismatch_between_q_and_k():
     q, _, _ = _qkv(h=2)
     _, k, v = _qkv(h=4)
-    with pytest.raises(ValueError, match=r"k must be \(batch=1, seqlen_k, nheads=2, headdim=16\).*got \(1, 6, 4, 16\)"):
+    with pytest.raises(ValueError, match=r"k must be \(batch=1, seqlen_k, nheads_k, headdim=16\) with nheads_k dividing nheads=2.*got \(1, 6, 4, 16\)"):
         regvggt.flash_attn_with_saliency(q, k, v)
 
 
@@ -72,9 +72,9 @@ def test_cache_errors():
     kc = torch.randn(1, 2, 4, 16)
     with pytest.raises(ValueError, match="v_cache is None"):
         regvggt.flash_attn_with_saliency(q, k, v, k_cache=kc)
-    with pytest.raises(ValueError, match=r"k_cache must be \(batch=1, nheads=2, length, headdim=16\).*got shape \(1, 3, 4, 16\)"):
+    with pytest.raises(ValueError, match=r"k_cache must be \(batch=1, nheads_k=2, length, headdim=16\) in cache_layout='bhld'.*got shape \(1, 3, 4, 16\)"):
         regvggt.flash_attn_with_saliency(q, k, v, k_cache=torch.randn(1, 3, 4, 16), v_cache=kc)
-    with pytest.raises(TypeError, match="v_cache has dtype torch.float16 but q has torch.float32"):
+    with pytest.raises(TypeError, match="v_cache has dtype torch.float16 but k has torch.float32"):
         regvggt.flash_attn_with_saliency(q, k, v, k_cache=kc, v_cache=kc.half())
     with pytest.raises(ValueError, match="k_cache and v_cache must have one shape"):
         regvggt.flash_attn_with_saliency(q, k, v, k_cache=kc, v_cache=torch.randn(1, 2, 5, 16))
@@ -90,8 +90,10 @@ def test_query_index_errors():
         regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=torch.tensor([0.0, 1.0]))
     with pytest.raises(ValueError, match="non-empty 1-D"):
         regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=torch.zeros(2, 2, dtype=torch.long))
-    with pytest.raises(ValueError, match="causal=False"):
+    with pytest.raises(ValueError, match="saliency_queries needs plain attention.*got causal"):
         regvggt.flash_attn_with_saliency(q, k, v, causal=True, saliency_queries=[0])
+    with pytest.raises(ValueError, match="got window, softcap"):
+        regvggt.flash_attn_with_saliency(q, k, v, window_size=(2, 2), softcap=5.0, saliency_queries=[0])
 
 
 def test_dropout_rejected():
@@ -104,7 +106,7 @@ def _arena_and_lse(h=2, d=16, dtype=torch.float32):
     q, k, v = _qkv(h=h, d=d, dtype=dtype)
     arena = regvggt.KVArena(1, h, d, dtype=dtype)
     arena.append(k, v)
-    lse = regvggt.flash_attn_with_saliency(q, k, v, arena.k, arena.v, return_lse=True).lse
+    lse = regvggt.flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v, return_lse=True).lse
     return arena, q, k, v, lse
 
 

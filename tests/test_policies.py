@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import regvggt
+from regvggt.model import StreamVGGTConfig
 from regvggt.memory import (
     Evict3R,
     FrameInfo,
@@ -311,7 +312,7 @@ def test_budget_argument(bad):
 
 def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():
     """The paper's layers 10..16 do not exist in a 4-layer model: every layer keeps frame 1 only."""
-    cfg = regvggt.model.StreamVGGTConfig.tiny(trunk_depth=1)
+    cfg = StreamVGGTConfig.tiny(trunk_depth=1)
     model = regvggt.StreamVGGT.from_config(cfg).eval()
     with pytest.warns(UserWarning, match="default regulated layers"):
         session = model.stream(policy=regvggt.RegVGGT(retention=0.2))

@@ -14,7 +14,7 @@ from typing import Optional
 import torch
 
 from ..ops import checks
-from ..ops.dispatch import select_backend
+from ..ops.dispatch import call_features, select_backend
 from ..ops.reference import default_scale
 from ..ops.regulate import regulate_into
 
@@ -23,7 +23,7 @@ class KVArena:
     """Growable K/V memory of one attention layer, laid out (B, H, capacity, D).
 
     Args:
-        batch, nheads, headdim: sizes of the K/V rows it holds.
+        batch, nheads, headdim: sizes of the K/V rows it holds (nheads: K/V heads, nheads_k under GQA).
         dtype, device: of the storage (must equal those of the appended K/V).
         capacity: rows to preallocate (grows on demand).
     """
@@ -173,14 +173,15 @@ class KVArena:
 
         Args:
             q: (B, Sq, H, D) queries of the current frame.
-            k, v: (B, Sk, H, D) keys/values of the current frame.
+            k, v: (B, Sk, Hk, D) keys/values of the current frame; Hk (the arena's heads) divides H.
             lse: (B, H, Sq) float32 log-sum-exp of q over [memory ; current frame].
             saliency_queries: rows of q summed into the saliency (default: all rows).
             topk: tokens kept per head, 1 <= topk <= Sk.
-            head_specific: each head keeps its own tokens (False: head-averaged saliency).
+            head_specific: each K/V head keeps its own tokens (False: head-averaged saliency).
+                With GQA a K/V head ranks the saliency summed over its query heads.
 
         Returns:
-            (B, H, topk) int64 token indices, ascending, now at rows [len-topk, len).
+            (B, Hk, topk) int64 token indices, ascending, now at rows [len-topk, len).
         """
         checks.check_qkv(q, k, v)
         self.check_fits(k, v)
@@ -190,7 +191,8 @@ class KVArena:
             saliency_queries = torch.arange(q.shape[1], device=q.device)
         index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
         scale = default_scale(q.shape[-1], softmax_scale)
-        impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
+        impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
+                              features=call_features(False, q.shape[2] != k.shape[2])).name
         return self._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
 
     def _regulate(self, impl: str, q, k, v, lse, index, topk: int, scale: float, head_specific) -> torch.Tensor:

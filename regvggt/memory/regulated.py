@@ -8,7 +8,7 @@ import torch
 
 from ..ops import checks
 from ..ops.attention import attend
-from ..ops.dispatch import select_backend
+from ..ops.dispatch import call_features, select_backend
 from ..ops.reference import default_scale
 from .arena import KVArena
 
@@ -33,19 +33,20 @@ def regulated_attention(
     once for both kernels.
 
     Args:
-        q, k, v: (B, S, H, D) current frame, already normed and rotated.
+        q: (B, S, H, D), k, v: (B, S, Hk, D) current frame, already normed and rotated; Hk divides H.
         arena: this layer's memory; grows by S (first frame) or ``topk`` tokens.
         saliency_queries: rows of q that score the keys (default: all rows),
             e.g. ``grid_query_index(h, w)``.
     Returns:
-        out (B, S, H, D).
+        out (B, S, H, D); the arena (Hk heads) grows by ``topk`` rows per K/V head.
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
     checks.check_qkv(q, k, v)
     arena.check_fits(k, v)
     scale = default_scale(q.shape[-1], softmax_scale)
-    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
+    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
+                          features=call_features(False, q.shape[2] != k.shape[2])).name
     if len(arena) == 0:
         out, _ = attend(impl, q, k, v, None, None, scale, False)
         arena._append(k, v)

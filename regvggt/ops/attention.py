@@ -1,13 +1,14 @@
 """``flash_attn_with_saliency``: attention over ``[memory ; current frame]`` with LSE and saliency.
 
-A drop-in for ``flash_attn_func(q, k, v)`` that can also attend to a KV memory
-(``k_cache``/``v_cache``, e.g. ``arena.k``/``arena.v``) without concatenating
-it, and return the per-query log-sum-exp and the per-key saliency of sampled
-queries -- the two things RegVGGT's regulation needs.
+A drop-in for flash-attn's ``flash_attn_func`` (same positional arguments and
+meaning) that can also attend to a KV memory (``k_cache``/``v_cache``, e.g.
+``arena.k``/``arena.v``) without concatenating it, and return the per-query
+log-sum-exp and the per-key saliency of sampled queries -- the two things
+RegVGGT's regulation needs.
 
 Layers: ``attend`` (checked inputs, a chosen backend) -> the ``regvggt::attention_lse``
-custom op (seen by torch.compile and fake tensors) or, in plain eager calls, the
-backend's implementation directly.
+custom op (autograd, torch.compile and fake tensors see it) or, in plain eager
+inference, the backend's implementation directly.
 """
 
 from __future__ import annotations
@@ -17,26 +18,26 @@ from typing import NamedTuple, Optional
 import torch
 
 from . import checks
-from .dispatch import calls_backend_directly, select_backend
-from .reference import attention_reference, default_scale, stats_dtype
+from .dispatch import call_features, calls_backend_directly, select_backend
+from .reference import attention_backward_reference, attention_reference, default_scale, stats_dtype
 from .saliency import saliency_of
 
 
 class AttentionResult(NamedTuple):
-    """out (B,Sq,H,D) in q.dtype; lse (B,H,Sq) float32; saliency (B,H,Sk) float32 (or None)."""
+    """out (B,Sq,H,D) in q.dtype; lse (B,H,Sq) float32; saliency (B,Hk,Sk) float32 (or None)."""
 
     out: torch.Tensor
     lse: Optional[torch.Tensor]
     saliency: Optional[torch.Tensor]
 
 
-def _triton_attention(q, k, v, k_cache, v_cache, softmax_scale, causal):
+def _triton_attention(q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap, alibi_slopes):
     from ..kernels.attention import attention_with_lse
 
     return attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=softmax_scale, causal=causal)
 
 
-# backend -> q, k, v, k_cache, v_cache, softmax_scale, causal -> (out, lse)
+# backend -> (q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap, alibi_slopes) -> (out, lse)
 IMPLEMENTATIONS = {"triton": _triton_attention, "cuda": attention_reference, "reference": attention_reference}
 
 
@@ -49,78 +50,127 @@ def attention_lse(
     v_cache: Optional[torch.Tensor],
     softmax_scale: float,
     causal: bool,
+    window_left: int,
+    window_right: int,
+    softcap: float,
+    alibi_slopes: Optional[torch.Tensor],
     backend: str,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Checked-input attention op: -> out (B,Sq,H,D), lse (B,H,Sq). Visible to torch.compile."""
-    return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal)
+    """Checked-input attention op: -> out (B,Sq,H,D), lse (B,H,Sq). Visible to autograd and torch.compile."""
+    out, lse = IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal,
+                                        (window_left, window_right), softcap, alibi_slopes)
+    return out, lse
 
 
 @attention_lse.register_fake
-def _(q, k, v, k_cache, v_cache, softmax_scale, causal, backend):
+def _(q, k, v, k_cache, v_cache, softmax_scale, causal, window_left, window_right, softcap, alibi_slopes, backend):
     b, sq, h, _ = q.shape
     return torch.empty_like(q), q.new_empty((b, h, sq), dtype=stats_dtype(q.dtype))
 
 
-def attend(backend: str, q, k, v, k_cache, v_cache, softmax_scale: float, causal: bool):
-    """Checked inputs, a chosen backend -> (out, lse); the memory is None or (B,H,L,D), L may be 0."""
+def _setup_context(ctx, inputs, output):
+    q, k, v, k_cache, v_cache, scale, causal, left, right, softcap, alibi, _ = inputs
+    ctx.save_for_backward(q, k, v, k_cache, v_cache, alibi)
+    ctx.options = (scale, causal, (left, right), softcap)
+
+
+def _backward(ctx, grad_out, grad_lse):
+    q, k, v, k_cache, v_cache, alibi = ctx.saved_tensors
+    scale, causal, window, softcap = ctx.options
+    grads = attention_backward_reference(grad_out, grad_lse, q, k, v, k_cache, v_cache, scale, causal, window,
+                                         softcap, alibi)
+    return (*grads, None, None, None, None, None, None, None)
+
+
+attention_lse.register_autograd(_backward, setup_context=_setup_context)
+
+
+def attend(backend: str, q, k, v, k_cache, v_cache, softmax_scale: float, causal: bool = False,
+           window_size=(-1, -1), softcap: float = 0.0, alibi_slopes=None):
+    """Checked inputs, a chosen backend -> (out, lse); the memory is None or (B,Hk,L,D), L may be 0."""
     if calls_backend_directly(q, k, v, k_cache, v_cache):
-        return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal)
-    return attention_lse(q, k, v, k_cache, v_cache, softmax_scale, causal, backend)
+        return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap,
+                                        alibi_slopes)
+    return attention_lse(q, k, v, k_cache, v_cache, softmax_scale, causal, window_size[0], window_size[1],
+                         softcap, alibi_slopes, backend)
 
 
 def flash_attn_with_saliency(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
-    k_cache: Optional[torch.Tensor] = None,
-    v_cache: Optional[torch.Tensor] = None,
+    dropout_p: float = 0.0,
     softmax_scale: Optional[float] = None,
     causal: bool = False,
+    window_size: tuple[int, int] = (-1, -1),
+    softcap: float = 0.0,
+    alibi_slopes: Optional[torch.Tensor] = None,
+    deterministic: bool = False,
+    return_attn_probs: bool = False,
+    *,
+    k_cache: Optional[torch.Tensor] = None,
+    v_cache: Optional[torch.Tensor] = None,
+    cache_layout: str = "bhld",
     saliency_queries=None,
     return_lse: bool = False,
-    *,
-    dropout_p: float = 0.0,
     backend: Optional[str] = None,
 ):
-    """Attention of ``q`` over ``[k_cache ; k]``, optionally with LSE and saliency.
+    """Attention of ``q`` over ``[k_cache ; k]``: ``flash_attn_func``'s arguments, then ours keyword-only.
 
     Args:
         q: (batch, seqlen_q, nheads, headdim), float16 / bfloat16 / float32
-            (float64 on the reference backend); the Triton kernels take headdim
-            16, 32, 64 or 128, the reference any.
-        k, v: (batch, seqlen_k, nheads, headdim), the current frame's keys/values.
-        k_cache, v_cache: (batch, nheads, length, headdim) memory, or None;
-            any strides (``arena.k`` views are fine), length may be 0.
+            (float64 on the reference backend).
+        k, v: (batch, seqlen_k, nheads_k, headdim), the current frame's keys/values;
+            nheads_k divides nheads (GQA / MQA: query head h reads K/V head h // (nheads // nheads_k)).
+        dropout_p: must be 0 (no dropout).
         softmax_scale: defaults to 1/sqrt(headdim).
-        causal: bottom-right aligned mask over the whole context (as flash-attn).
-        saliency_queries: rows of ``q`` (1-D ints) whose normalized attention to
-            the current keys is summed into the saliency, or None.
+        causal: mask bottom-right aligned over the whole context ``[k_cache ; k]`` (as flash-attn
+            aligns it over its cache): query i sees key j iff j <= i + Lk - Sq.
+        window_size: (left, right); query i sees keys j with i + Lk - Sq - left <= j <= i + Lk - Sq + right,
+            -1 unlimited.
+        softcap: > 0 caps the scaled scores s as ``softcap * tanh(s / softcap)``.
+        alibi_slopes: float32 (nheads,) or (batch, nheads); adds ``-slope * |i + Lk - Sq - j|`` to the scores.
+        deterministic: accepted; every backward here is deterministic.
+        return_attn_probs: return ``(out, lse, None)`` as flash-attn does without dropout
+            (the third field holds the saliency when ``saliency_queries`` is given).
+        k_cache, v_cache: the memory, or None; length may be 0; read through strides, never copied.
+            Layout by ``cache_layout``: ``"bhld"`` (default, the arena's: (batch, nheads_k, length,
+            headdim)) or ``"blhd"`` (flash-attn's kv-cache: (batch, length, nheads_k, headdim)).
+        saliency_queries: rows of ``q`` (1-D ints) whose normalized attention to the current keys
+            is summed into the saliency, or None. Needs plain attention (no mask, softcap or ALiBi).
         return_lse: also return the log-sum-exp over the whole context.
-        dropout_p: accepted for drop-in compatibility; must be 0.
         backend: "reference" | "triton" | "cuda"; default ``$REGVGGT_BACKEND`` or the best available.
 
     Returns:
-        ``out`` (batch, seqlen_q, nheads, headdim) when neither LSE nor saliency
-        is asked for, else ``AttentionResult(out, lse, saliency)`` with
-        lse (batch, nheads, seqlen_q) float32, natural log, and saliency
-        (batch, nheads, seqlen_k) float32; unrequested fields are None.
-        (float64 inputs give float64 lse and saliency.) Saliency is not differentiable.
+        ``out`` (batch, seqlen_q, nheads, headdim) when neither LSE nor saliency is asked for,
+        else ``AttentionResult(out, lse, saliency)`` with lse (batch, nheads, seqlen_q) float32,
+        natural log, and saliency (batch, nheads_k, seqlen_k) float32 (summed over each K/V
+        head's query heads); unrequested fields are None. float64 inputs give float64 lse and
+        saliency. ``out`` and ``lse`` are differentiable with respect to q, k, v, k_cache and
+        v_cache; saliency is not.
     """
     checks.check_qkv(q, k, v)
-    has_cache = checks.check_cache(k_cache, v_cache, q)
+    k_cache, v_cache = checks.check_cache(k_cache, v_cache, k, cache_layout)
     if dropout_p != 0.0:
-        raise ValueError(f"dropout_p must be 0.0 (inference only), got {dropout_p}")
+        raise ValueError(f"dropout_p must be 0.0 (no dropout), got {dropout_p}")
+    window_size = checks.check_window(window_size)
+    alibi_slopes = checks.check_alibi(alibi_slopes, q)
+    softcap = float(softcap)
+    if softcap < 0.0:
+        raise ValueError(f"softcap must be >= 0 (0 disables it), got {softcap}")
     scale = default_scale(q.shape[-1], softmax_scale)
+    features = call_features(bool(causal), k.shape[2] != q.shape[2], window_size, softcap, alibi_slopes is not None)
     index = None
     if saliency_queries is not None:
-        if causal:
-            raise ValueError("saliency_queries needs causal=False: saliency is defined over the unmasked frame")
+        if set(features) - {"gqa"}:
+            raise ValueError(
+                f"saliency_queries needs plain attention (no causal, window_size, softcap or alibi_slopes), "
+                f"got {', '.join(f for f in features if f != 'gqa')}: saliency is defined over the unmasked frame"
+            )
         index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
-    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1]).name
-    if not has_cache:
-        k_cache = v_cache = None
-    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, bool(causal))
-    if index is None and not return_lse:
+    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1], features=features).name
+    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, bool(causal), window_size, softcap, alibi_slopes)
+    if index is None and not return_lse and not return_attn_probs:
         return out
-    sal = None if index is None else saliency_of(impl, q, k, lse, index, scale)
-    return AttentionResult(out, lse if return_lse else None, sal)
+    sal = None if index is None else saliency_of(impl, q, k, lse.detach(), index, scale)
+    return AttentionResult(out, lse if return_lse or return_attn_probs else None, sal)

@@ -37,7 +37,7 @@ def check_same(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor) -> 
 
 
 def check_qkv(q, k, v) -> None:
-    """q (B,Sq,H,D), k/v (B,Sk,H,D): one dtype, one device, matching B/H/D."""
+    """q (B,Sq,H,D), k/v (B,Sk,Hk,D) with Hk dividing H (GQA / MQA): one dtype, one device, matching B/D."""
     for name, t in (("q", q), ("k", k), ("v", v)):
         check_tensor(name, t)
         if t.dim() != 4:
@@ -51,36 +51,76 @@ def check_qkv(q, k, v) -> None:
     if k.shape != v.shape:
         raise ValueError(f"k and v must have one shape, got k {tuple(k.shape)} and v {tuple(v.shape)}")
     b, _, h, d = q.shape
-    if (k.shape[0], k.shape[2], k.shape[3]) != (b, h, d):
+    hk = k.shape[2]
+    if k.shape[0] != b or k.shape[3] != d or hk < 1 or h % hk:
         raise ValueError(
-            f"k must be (batch={b}, seqlen_k, nheads={h}, headdim={d}) to match q {tuple(q.shape)}, "
-            f"got {tuple(k.shape)}"
+            f"k must be (batch={b}, seqlen_k, nheads_k, headdim={d}) with nheads_k dividing nheads={h} "
+            f"to match q {tuple(q.shape)}, got {tuple(k.shape)}"
         )
     if k.shape[1] < 1:
         raise ValueError(f"k must hold at least one key, got {describe(k)}")
 
 
-def check_cache(k_cache, v_cache, q: torch.Tensor) -> bool:
-    """k_cache/v_cache (B,H,L,D) or both None; returns whether a cache is given."""
+CACHE_LAYOUTS = ("bhld", "blhd")
+
+
+def check_cache(k_cache, v_cache, k: torch.Tensor, layout: str = "bhld"):
+    """k_cache/v_cache in ``layout`` or both None -> (B,Hk,L,D) views (no copy), or (None, None).
+
+    ``"bhld"``: (batch, nheads_k, length, headdim), the arena's layout (default);
+    ``"blhd"``: flash-attn's (batch, length, nheads_k, headdim).
+    """
+    if layout not in CACHE_LAYOUTS:
+        raise ValueError(f"cache_layout must be 'bhld' or 'blhd', got {layout!r}")
     if k_cache is None and v_cache is None:
-        return False
+        return None, None
     if (k_cache is None) != (v_cache is None):
         missing = "v_cache" if v_cache is None else "k_cache"
         raise ValueError(f"k_cache and v_cache go together; {missing} is None")
-    b, _, h, d = q.shape
+    b, _, hk, d = k.shape
+    want = (b, "length", hk, d) if layout == "blhd" else (b, hk, "length", d)
+    names = ("batch", "length", "nheads_k", "headdim") if layout == "blhd" else ("batch", "nheads_k", "length", "headdim")
     for name, t in (("k_cache", k_cache), ("v_cache", v_cache)):
         check_tensor(name, t)
-        if t.dim() != 4 or (t.shape[0], t.shape[1], t.shape[3]) != (b, h, d):
+        if t.dim() != 4 or any(w != "length" and n != w for n, w in zip(t.shape, want)):
+            spec = ", ".join(n if w == "length" else f"{n}={w}" for n, w in zip(names, want))
             raise ValueError(
-                f"{name} must be (batch={b}, nheads={h}, length, headdim={d}) to match q "
-                f"{tuple(q.shape)}, got {describe(t)}"
+                f"{name} must be ({spec}) in cache_layout={layout!r} to match k {tuple(k.shape)}, got {describe(t)}"
             )
-        check_same(name, t, "q", q)
+        check_same(name, t, "k", k)
     if k_cache.shape != v_cache.shape:
         raise ValueError(
             f"k_cache and v_cache must have one shape, got {tuple(k_cache.shape)} and {tuple(v_cache.shape)}"
         )
-    return True
+    if layout == "blhd":
+        return k_cache.transpose(1, 2), v_cache.transpose(1, 2)
+    return k_cache, v_cache
+
+
+def check_window(window_size) -> tuple[int, int]:
+    """(left, right) ints; -1 (any negative) is unlimited."""
+    try:
+        left, right = window_size
+    except (TypeError, ValueError):
+        raise TypeError(f"window_size must be a pair of ints (left, right), got {window_size!r}") from None
+    if any(isinstance(x, bool) or not isinstance(x, int) for x in (left, right)):
+        raise TypeError(f"window_size must be a pair of ints (left, right), got {window_size!r}")
+    return max(left, -1), max(right, -1)
+
+
+def check_alibi(alibi_slopes, q: torch.Tensor):
+    """None, or float32 slopes (nheads,) or (batch, nheads) on q's device."""
+    if alibi_slopes is None:
+        return None
+    check_tensor("alibi_slopes", alibi_slopes)
+    b, _, h, _ = q.shape
+    if tuple(alibi_slopes.shape) not in ((h,), (b, h)):
+        raise ValueError(f"alibi_slopes must be (nheads={h},) or (batch={b}, nheads={h}), got {describe(alibi_slopes)}")
+    if alibi_slopes.dtype != torch.float32:
+        raise TypeError(f"alibi_slopes must be float32, got dtype {alibi_slopes.dtype}")
+    if alibi_slopes.device != q.device:
+        raise ValueError(f"alibi_slopes is on {alibi_slopes.device} but q is on {q.device}")
+    return alibi_slopes
 
 
 # Index tensors already checked, with the tensor version and the largest row seen:

@@ -9,7 +9,7 @@
 ``select_backend`` takes the backend named by the call, else ``$REGVGGT_BACKEND``
 (read once, ``settings.py``), else the first of ``AUTO_ORDER`` that supports the
 input. Each backend states ``not_supported_reasons`` for an input (device, dtype,
-head dim); a backend that cannot run, or an input no backend supports, raises with
+head dim, the attention features it uses); a backend that cannot run, or an input no backend supports, raises with
 every backend's reasons. The answer depends only on those few values, so it is
 computed once per combination.
 """
@@ -26,6 +26,9 @@ from . import gather_append
 AUTO_ORDER = ("triton", "cuda", "reference")
 TRITON_HEADDIMS = (16, 32, 64, 128)
 TRITON_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+# what an attention call may ask for beyond plain attention over [memory ; frame] (``call_features``)
+FEATURES = ("causal", "gqa", "window", "softcap", "alibi")
+TRITON_FEATURES = ("causal",)
 
 
 class Backend:
@@ -33,7 +36,8 @@ class Backend:
 
     name = "base"
 
-    def not_supported_reasons(self, device: torch.device, dtype: torch.dtype, headdim: int | None = None) -> list[str]:
+    def not_supported_reasons(self, device: torch.device, dtype: torch.dtype, headdim: int | None = None,
+                              features: tuple[str, ...] = ()) -> list[str]:
         return []
 
 
@@ -55,7 +59,7 @@ def _triton_import_error() -> str | None:
 class TritonBackend(Backend):
     name = "triton"
 
-    def not_supported_reasons(self, device, dtype, headdim=None):
+    def not_supported_reasons(self, device, dtype, headdim=None, features=()):
         reasons = []
         err = _triton_import_error()
         if err:
@@ -72,13 +76,16 @@ class TritonBackend(Backend):
             reasons.append(f"dtype {dtype} unsupported (float16, bfloat16, float32)")
         if headdim is not None and headdim not in TRITON_HEADDIMS:
             reasons.append(f"head dim {headdim} unsupported ({', '.join(map(str, TRITON_HEADDIMS))})")
+        missing = [f for f in features if f not in TRITON_FEATURES]
+        if missing:
+            reasons.append(f"{', '.join(missing)} not supported by the kernels")
         return reasons
 
 
 class CudaExtensionBackend(Backend):
     name = "cuda"
 
-    def not_supported_reasons(self, device, dtype, headdim=None):
+    def not_supported_reasons(self, device, dtype, headdim=None, features=()):
         reason = gather_append.unavailable_reason(cuda=device.type == "cuda")
         if reason:
             return [reason]
@@ -103,40 +110,48 @@ def calls_backend_directly(*tensors) -> bool:
     return all(t is None or (type(t) is torch.Tensor and not t.requires_grad) for t in tensors)
 
 
+def call_features(causal: bool, gqa: bool, window_size=(-1, -1), softcap: float = 0.0, alibi: bool = False):
+    """The ``FEATURES`` an attention call uses, as the tuple ``select_backend`` takes."""
+    used = (causal, gqa, window_size != (-1, -1), softcap > 0.0, alibi)
+    return tuple(f for f, on in zip(FEATURES, used) if on)
+
+
 def select_backend(device: torch.device, dtype: torch.dtype, name: str | None = None, *,
-                   headdim: int | None = None) -> Backend:
+                   headdim: int | None = None, features: tuple[str, ...] = ()) -> Backend:
     """The backend named (argument, else ``$REGVGGT_BACKEND``), else the best that supports the input."""
     name = name or settings.backend
     if torch.compiler.is_compiling():  # traced once per graph; Dynamo would skip the cache anyway
-        return _select_backend.__wrapped__(device, dtype, name, headdim)
-    return _select_backend(device, dtype, name, headdim)
+        return _select_backend.__wrapped__(device, dtype, name, headdim, features)
+    return _select_backend(device, dtype, name, headdim, features)
 
 
-def _describe(device, dtype, headdim) -> str:
-    return f"device {device}, dtype {dtype}" + ("" if headdim is None else f", head dim {headdim}")
+def _describe(device, dtype, headdim, features) -> str:
+    return (f"device {device}, dtype {dtype}" + ("" if headdim is None else f", head dim {headdim}")
+            + (f", {', '.join(features)}" if features else ""))
 
 
 @functools.lru_cache(maxsize=256)
-def _select_backend(device: torch.device, dtype: torch.dtype, name: str | None, headdim: int | None) -> Backend:
+def _select_backend(device: torch.device, dtype: torch.dtype, name: str | None, headdim: int | None,
+                    features: tuple[str, ...]) -> Backend:
     if name in (None, "auto"):
         reasons = {}
         for candidate in AUTO_ORDER:
             if candidate == "triton" and device.type != "cuda":
                 reasons[candidate] = ["CPU tensors go to triton only when it is named"]
                 continue
-            reasons[candidate] = BACKENDS[candidate].not_supported_reasons(device, dtype, headdim)
+            reasons[candidate] = BACKENDS[candidate].not_supported_reasons(device, dtype, headdim, features)
             if not reasons[candidate]:
                 return BACKENDS[candidate]
         listing = "; ".join(f"{n}: {', '.join(r)}" for n, r in reasons.items())
-        raise RuntimeError(f"no regvggt backend supports {_describe(device, dtype, headdim)} ({listing})")
+        raise RuntimeError(f"no regvggt backend supports {_describe(device, dtype, headdim, features)} ({listing})")
     if name not in BACKENDS:
         raise ValueError(
             f"backend must be one of {', '.join(BACKENDS)} (or unset), got {name!r} "
             f"(from the argument or ${settings.BACKEND_ENV})"
         )
-    reasons = BACKENDS[name].not_supported_reasons(device, dtype, headdim)
+    reasons = BACKENDS[name].not_supported_reasons(device, dtype, headdim, features)
     if reasons:
         raise RuntimeError(
-            f"regvggt backend {name!r} is unavailable for {_describe(device, dtype, headdim)}: " + "; ".join(reasons)
+            f"regvggt backend {name!r} is unavailable for {_describe(device, dtype, headdim, features)}: " + "; ".join(reasons)
         )
     return BACKENDS[name]

@@ -1,12 +1,14 @@
 """Pure-PyTorch reference of every kernel: the definition of correct.
 
-Runs on any device and in float64. Layouts follow flash-attn:
+Runs on any device, any head dim, and in float64. Layouts follow flash-attn
+(``Hk`` K/V heads divide the ``H`` query heads: GQA / MQA):
 
-* ``q, k, v``            ``(B, S, H, D)``
-* ``k_cache, v_cache``   ``(B, H, L, D)``   (memory / arena prefix)
+* ``q``                  ``(B, Sq, H, D)``
+* ``k, v``               ``(B, Sk, Hk, D)``
+* ``k_cache, v_cache``   ``(B, Hk, L, D)``  (memory / arena prefix)
 * ``lse``                ``(B, H, Sq)``     float32, natural log
-* ``saliency``           ``(B, H, Sk)``     float32 (float64 for float64 inputs)
-* ``index``              ``(B, H, topk)``   int64, ascending
+* ``saliency``           ``(B, Hk, Sk)``    float32 (float64 for float64 inputs)
+* ``index``              ``(B, Hk, topk)``  int64, ascending
 
 Arithmetic is float32 (float64 for float64 inputs); outputs come back in the
 input dtype, LSE and saliency in float32 unless the inputs are float64.
@@ -28,6 +30,56 @@ def default_scale(headdim: int, softmax_scale: float | None) -> float:
     return 1.0 / math.sqrt(headdim) if softmax_scale is None else float(softmax_scale)
 
 
+def _group(t: torch.Tensor, nheads: int) -> torch.Tensor:
+    """(B, Hk, ...) K/V heads -> (B, H, ...): query head h reads K/V head h // (H // Hk) (GQA / MQA)."""
+    return t if t.shape[1] == nheads else t.repeat_interleave(nheads // t.shape[1], dim=1)
+
+
+def visible_keys(seqlen_q: int, seqlen_k: int, causal: bool, window_size=(-1, -1), device=None):
+    """(Sq, Lk) bool: which of the ``Lk`` context keys query ``i`` sees, or None when it sees all.
+
+    Bottom-right aligned over the whole context, as flash-attn: with
+    ``shift = Lk - Sq`` query i sees key j iff ``i + shift - left <= j <= i + shift + right``;
+    a negative bound is unlimited, and ``causal`` sets ``right = 0``.
+    """
+    left, right = window_size
+    if causal:
+        right = 0
+    if left < 0 and right < 0:
+        return None
+    qi = torch.arange(seqlen_q, device=device)[:, None] + (seqlen_k - seqlen_q)
+    kj = torch.arange(seqlen_k, device=device)[None, :]
+    visible = torch.ones(seqlen_q, seqlen_k, dtype=torch.bool, device=device)
+    if right >= 0:
+        visible &= kj <= qi + right
+    if left >= 0:
+        visible &= kj >= qi - left
+    return visible
+
+
+def scores_reference(q, keys, softmax_scale, causal=False, window_size=(-1, -1), softcap=0.0, alibi_slopes=None):
+    """Attention logits of every query over the whole context, in the arithmetic dtype.
+
+    q (B,Sq,H,D), keys (B,H,Lk,D) already grouped to H heads -> (B,H,Sq,Lk):
+    ``s = q.k * scale``, then ``softcap * tanh(s / softcap)`` when softcap > 0,
+    plus ALiBi's ``-slope * |i + Lk - Sq - j|`` (slopes (H,) or (B,H)), and
+    ``-inf`` where the mask hides the key.
+    """
+    acc = stats_dtype(q.dtype)
+    scores = (q.transpose(1, 2).to(acc) @ keys.to(acc).transpose(-1, -2)) * softmax_scale
+    if softcap > 0.0:
+        scores = softcap * torch.tanh(scores / softcap)
+    sq, lk = scores.shape[-2:]
+    if alibi_slopes is not None:
+        slopes = alibi_slopes.to(acc).reshape(-1 if alibi_slopes.dim() == 2 else 1, scores.shape[1], 1, 1)
+        dist = (torch.arange(sq, device=q.device)[:, None] + (lk - sq) - torch.arange(lk, device=q.device)[None, :])
+        scores = scores - slopes * dist.abs().to(acc)
+    visible = visible_keys(sq, lk, causal, window_size, q.device)
+    if visible is not None:
+        scores = scores.masked_fill(~visible, float("-inf"))
+    return scores
+
+
 def attention_reference(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -36,32 +88,54 @@ def attention_reference(
     v_cache: torch.Tensor | None = None,
     softmax_scale: float | None = None,
     causal: bool = False,
+    window_size: tuple[int, int] = (-1, -1),
+    softcap: float = 0.0,
+    alibi_slopes: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Attention of ``q`` over ``[k_cache ; k]``.
+    """Attention of ``q`` over ``[k_cache ; k]``, flash-attn's ``flash_attn_func`` semantics.
 
-    q (B,Sq,H,D), k/v (B,Sk,H,D), k_cache/v_cache (B,H,L,D) or None
-    -> out (B,Sq,H,D) in q.dtype, lse (B,H,Sq).
-    ``causal`` is bottom-right aligned over the whole context (as flash-attn):
-    query i sees key j iff j <= i + (L + Sk - Sq).
+    q (B,Sq,H,D), k/v (B,Sk,Hk,D), k_cache/v_cache (B,Hk,L,D) or None, Hk dividing H
+    -> out (B,Sq,H,D) in q.dtype, lse (B,H,Sq) (natural log; -inf for a query that sees no key).
+    Masks (``causal``, ``window_size``) are bottom-right aligned over the whole context
+    (``visible_keys``); ``softcap`` and ``alibi_slopes`` as in ``scores_reference``.
     """
     acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
-    qh = q.transpose(1, 2).to(acc)  # (B,H,Sq,D)
-    kh = k.transpose(1, 2).to(acc)
-    vh = v.transpose(1, 2).to(acc)
+    h = q.shape[2]
+    kh, vh = k.transpose(1, 2).to(acc), v.transpose(1, 2).to(acc)  # (B,Hk,Sk,D)
     if k_cache is not None:
         kh = torch.cat([k_cache.to(acc), kh], dim=2)
         vh = torch.cat([v_cache.to(acc), vh], dim=2)
-    scores = (qh @ kh.transpose(-1, -2)) * scale  # (B,H,Sq,Lk)
-    if causal:
-        sq, lk = scores.shape[-2:]
-        qi = torch.arange(sq, device=q.device)[:, None]
-        kj = torch.arange(lk, device=q.device)[None, :]
-        scores = scores.masked_fill(kj > qi + (lk - sq), float("-inf"))
-    lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq); -inf for a fully masked row
+    scores = scores_reference(q, _group(kh, h), scale, causal, window_size, softcap, alibi_slopes)
+    lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq)
     probs = torch.exp(scores - lse[..., None]).nan_to_num(0.0)
-    out = (probs @ vh).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
-    return out, lse.to(acc)
+    out = (probs @ _group(vh, h)).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
+    return out, lse
+
+
+def attention_backward_reference(grad_out, grad_lse, q, k, v, k_cache, v_cache, softmax_scale, causal=False,
+                                 window_size=(-1, -1), softcap=0.0, alibi_slopes=None):
+    """Gradients of ``attention_reference``'s (out, lse) -> (dq, dk, dv, dk_cache, dv_cache).
+
+    Recomputes the forward in the arithmetic dtype under autograd; ``grad_lse`` may be
+    None. Cache gradients are None without a cache. Each gradient has its input's dtype.
+    """
+    acc = stats_dtype(q.dtype)
+    has_cache = k_cache is not None
+    inputs = [t.detach().to(acc).requires_grad_() for t in ((q, k, v, k_cache, v_cache) if has_cache else (q, k, v))]
+    with torch.enable_grad():
+        out, lse = attention_reference(*inputs[:3], *(inputs[3:] if has_cache else (None, None)), softmax_scale,
+                                       causal, window_size, softcap, alibi_slopes)
+        out = out.to(acc)  # the output rounding is not differentiated
+        outputs, grads = [out], [grad_out.to(acc)]
+        if grad_lse is not None:
+            # rows that see no key have lse = -inf and no gradient
+            outputs.append(torch.where(torch.isfinite(lse), lse, torch.zeros_like(lse)))
+            grads.append(grad_lse.to(acc))
+        result = torch.autograd.grad(outputs, inputs, grads, allow_unused=True)
+    originals = (q, k, v, k_cache, v_cache)
+    result = [torch.zeros_like(x) if g is None else g.to(x.dtype) for g, x in zip(result, originals)]
+    return (*result, *((None, None) if not has_cache else ()))
 
 
 def saliency_reference(
@@ -73,16 +147,19 @@ def saliency_reference(
 ) -> torch.Tensor:
     """Column sums of the normalized attention of the sampled queries.
 
-    q (B,Sq,H,D), k (B,Sk,H,D), lse (B,H,Sq) over the *whole* context,
-    query_index (Nq,) rows of q -> saliency (B,H,Sk):
-    ``S_j = sum_i exp(q_i . k_j * scale - lse_i)`` for i in query_index.
+    q (B,Sq,H,D), k (B,Sk,Hk,D), lse (B,H,Sq) over the *whole* context,
+    query_index (Nq,) rows of q -> saliency (B,Hk,Sk):
+    ``S_j = sum_i exp(q_i . k_j * scale - lse_i)`` for i in query_index, summed
+    over the query heads that share K/V head (GQA: ``H // Hk`` of them).
     """
     acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
+    b, _, h, _ = q.shape
+    hk = k.shape[2]
     qs = q[:, query_index].transpose(1, 2).to(acc)  # (B,H,Nq,D)
-    kh = k.transpose(1, 2).to(acc)  # (B,H,Sk,D)
+    kh = _group(k.transpose(1, 2).to(acc), h)  # (B,H,Sk,D)
     scores = (qs @ kh.transpose(-1, -2)) * scale - lse[:, :, query_index, None].to(acc)
-    return torch.exp(scores).sum(dim=2)
+    return torch.exp(scores).sum(dim=2).reshape(b, hk, h // hk, -1).sum(dim=2)
 
 
 def topk_reference(saliency: torch.Tensor, topk: int) -> torch.Tensor:
@@ -95,7 +172,7 @@ def topk_reference(saliency: torch.Tensor, topk: int) -> torch.Tensor:
 
 
 def select_reference(saliency: torch.Tensor, topk: int, head_specific: bool = True) -> torch.Tensor:
-    """The rows each head keeps: saliency (B,H,Sk) -> (B,H,topk) ascending.
+    """The rows each K/V head keeps: saliency (B,Hk,Sk) -> (B,Hk,topk) ascending.
 
     ``head_specific=False`` ranks the head-averaged saliency, so every head keeps
     the same rows (the paper's ablation).
@@ -115,7 +192,7 @@ def gather_append_reference(
 ) -> None:
     """Write the chosen rows of the current frame into the arena, in place.
 
-    k/v (B,Sk,H,D), index (B,H,n) -> arena_k/arena_v (B,H,C,D) rows
+    k/v (B,Sk,Hk,D), index (B,Hk,n) -> arena_k/arena_v (B,Hk,C,D) rows
     [start, start+n) receive ``k[b, index[b,h,i], h]``.
     """
     n = index.shape[-1]
@@ -137,7 +214,7 @@ def regulate_reference(
     softmax_scale: float | None = None,
     head_specific: bool = True,
 ) -> torch.Tensor:
-    """Saliency -> top-k -> gather into the arena at ``start``; returns (B,H,topk).
+    """Saliency -> top-k -> gather into the arena at ``start``; returns (B,Hk,topk).
 
     With ``head_specific=False`` the saliency is averaged over heads and every
     head keeps the same indices (the paper's ablation).
