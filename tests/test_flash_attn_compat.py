@@ -212,3 +212,20 @@ def test_opcheck_with_autograd():
     checks = ("test_schema", "test_autograd_registration", "test_faketensor")  # the AOT-dispatch checks take ~20 s
     torch.library.opcheck(op, (q, k, v, kc, vc, 0.3, True, 2, -1, 4.0, slopes, "reference"), test_utils=checks)
     torch.library.opcheck(op, (q, k, v, None, None, 0.3, False, -1, -1, 0.0, None, "reference"), test_utils=checks)
+
+
+def test_backward_through_the_triton_backend():
+    """The public call's autograd on the Triton backend runs the backward kernel."""
+    if regvggt.ops.dispatch.BACKENDS["triton"].not_supported_reasons(DEVICE, torch.float32, 16, ("causal",)):
+        pytest.skip("triton backend unavailable")
+    q, k, v = _inputs(1, 9, 6, 2, 2, 16, torch.float32, requires_grad=True)
+    kc, vc = (torch.randn(1, 2, 5, 16, device=DEVICE, requires_grad=True) for _ in range(2))
+    res = regvggt.flash_attn_with_saliency(q, k, v, causal=True, k_cache=kc, v_cache=vc, return_lse=True,
+                                           backend="triton")
+    g = torch.randn_like(res.out)
+    got = torch.autograd.grad((res.out * g).sum() + res.lse.sum(), (q, k, v, kc, vc))
+    ref = regvggt.flash_attn_with_saliency(q, k, v, causal=True, k_cache=kc, v_cache=vc, return_lse=True,
+                                           backend="reference")
+    want = torch.autograd.grad((ref.out * g).sum() + ref.lse.sum(), (q, k, v, kc, vc))
+    for x, y in zip(got, want):
+        torch.testing.assert_close(x, y, atol=2e-4, rtol=2e-4)

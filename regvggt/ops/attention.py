@@ -68,17 +68,33 @@ def _(q, k, v, k_cache, v_cache, softmax_scale, causal, window_left, window_righ
     return torch.empty_like(q), q.new_empty((b, h, sq), dtype=stats_dtype(q.dtype))
 
 
+def _triton_backward(grad_out, grad_lse, q, k, v, k_cache, v_cache, out, lse, softmax_scale, causal, window_size,
+                     softcap, alibi_slopes):
+    from ..kernels.attention_bwd import attention_backward
+
+    return attention_backward(grad_out, grad_lse, q, k, v, k_cache, v_cache, out, lse, softmax_scale=softmax_scale,
+                              causal=causal, window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
+
+
+def _reference_backward(grad_out, grad_lse, q, k, v, k_cache, v_cache, out, lse, *options):
+    return attention_backward_reference(grad_out, grad_lse, q, k, v, k_cache, v_cache, *options)
+
+
+# backend -> (grad_out, grad_lse, q, k, v, k_cache, v_cache, out, lse, softmax_scale, causal, window_size, softcap,
+#             alibi_slopes) -> (dq, dk, dv, dk_cache, dv_cache)
+BACKWARD = {"triton": _triton_backward, "cuda": _reference_backward, "reference": _reference_backward}
+
+
 def _setup_context(ctx, inputs, output):
-    q, k, v, k_cache, v_cache, scale, causal, left, right, softcap, alibi, _ = inputs
-    ctx.save_for_backward(q, k, v, k_cache, v_cache, alibi)
+    q, k, v, k_cache, v_cache, scale, causal, left, right, softcap, alibi, backend = inputs
+    ctx.save_for_backward(q, k, v, k_cache, v_cache, *output, alibi)
     ctx.options = (scale, causal, (left, right), softcap)
+    ctx.backend = backend
 
 
 def _backward(ctx, grad_out, grad_lse):
-    q, k, v, k_cache, v_cache, alibi = ctx.saved_tensors
-    scale, causal, window, softcap = ctx.options
-    grads = attention_backward_reference(grad_out, grad_lse, q, k, v, k_cache, v_cache, scale, causal, window,
-                                         softcap, alibi)
+    q, k, v, k_cache, v_cache, out, lse, alibi = ctx.saved_tensors
+    grads = BACKWARD[ctx.backend](grad_out, grad_lse, q, k, v, k_cache, v_cache, out, lse, *ctx.options, alibi)
     return (*grads, None, None, None, None, None, None, None)
 
 
