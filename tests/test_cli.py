@@ -10,17 +10,17 @@ import pytest
 import torch
 
 import regvggt
-from regvggt import cli
-from regvggt import io as rio
-from regvggt import metrics
+from regvggt.app import inputs, writers
+from regvggt.app.cli import bench
+from regvggt.app.cli.main import main
+from regvggt.app.cli.outputs import MEMORY_COLUMNS
+from regvggt.app.metrics import trajectory
+from regvggt.app.ply import read_ply, write_ply
+from regvggt.model import StreamVGGTConfig
 
 Image = pytest.importorskip("PIL.Image")
 
-TINY = {
-    "img_size": 56, "embed_dim": 64, "depth": 4, "num_heads": 4, "dino_depth": 2, "trunk_depth": 4,
-    "camera_heads": 4, "features": 16, "out_channels": [16, 32, 64, 64], "intermediate_layer_idx": [0, 1, 2, 3],
-    "patch_size": 14, "num_register_tokens": 4,
-}
+TINY = StreamVGGTConfig.tiny().to_dict()  # width 64, 4 global layers, 56-pixel frames
 N_TINY = 1 + 4 + (42 // 14) * (56 // 14)  # 70x56 frames -> 56x42 -> 3x4 patches + 5 special tokens = 17
 
 
@@ -46,7 +46,7 @@ def _images(folder, n=3, size=(70, 56), seed=0, names=None):
 
 
 def _run(capsys, *argv):
-    code = cli.main([str(a) for a in argv])
+    code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     assert "Traceback" not in err
     return code, out, err
@@ -75,10 +75,10 @@ def test_reconstruct_writes_every_output(tmp_path, capsys, ckpt):
     # Same frames through the model directly: the files must hold its predictions.
     model = regvggt.StreamVGGT.from_pretrained(ckpt[0], config=TINY)
     session = model.stream(policy=regvggt.FullCache(), device="cpu", dtype=torch.float32, outputs_to_cpu=True)
-    pre = rio.Preprocessor(target=56)
-    preds = [session.step(pre(rio.load_image(p))) for p in rio.discover(inp).paths]
+    pre = inputs.Preprocessor(target=56)
+    preds = [session.step(pre(inputs.load_image(p))) for p in inputs.discover(inp).paths]
 
-    traj = metrics.read_tum(out / "poses_tum.txt")
+    traj = trajectory.read_tum(out / "poses_tum.txt")
     assert traj.timestamps.tolist() == [0.0, 1.0, 2.0]
     for i, p in enumerate(preds):
         # camera-to-world = inverse of the predicted world-to-camera extrinsic
@@ -87,7 +87,7 @@ def test_reconstruct_writes_every_output(tmp_path, capsys, ckpt):
         np.testing.assert_allclose(c2w[:3, :3] @ e[:, :3], np.eye(3), atol=1e-5)
         np.testing.assert_allclose(c2w[:3, :3] @ e[:, 3] + c2w[:3, 3], 0, atol=1e-4)
 
-    k = rio.read_intrinsics(str(out / "intrinsics.txt"))
+    k = writers.read_intrinsics(str(out / "intrinsics.txt"))
     assert k.shape == (3, 8)
     np.testing.assert_array_equal(k[:, 0], [0, 1, 2])
     np.testing.assert_array_equal(k[:, 2:4], [[56, 42]] * 3)
@@ -102,14 +102,14 @@ def test_reconstruct_writes_every_output(tmp_path, capsys, ckpt):
         png = np.asarray(Image.open(out / "depth" / f"{i:06d}.png"))
         assert png.shape == (42, 56, 3) and png.dtype == np.uint8
 
-    ply = rio.read_ply(str(out / "points.ply"))
+    ply = read_ply(str(out / "points.ply"))
     # 50th-percentile confidence filter: about half of each frame's 42*56 points
     assert 3 * 42 * 56 * 0.4 < len(ply["points"]) <= 3 * 42 * 56 * 0.6
     assert np.isfinite(ply["points"]).all() and ply["colors"].dtype == np.uint8
 
-    rows = rio.read_csv(str(out / "memory.csv"))
+    rows = writers.read_csv(str(out / "memory.csv"))
     assert [r["frame"] for r in rows] == ["0", "1", "2"]
-    assert set(cli.MEMORY_COLUMNS) <= set(rows[0])
+    assert set(MEMORY_COLUMNS) <= set(rows[0])
     assert all(float(r["latency_ms"]) > 0 and int(r["kv_bytes"]) > 0 for r in rows)
     # a full cache holds every token of every frame in each of the 4 global layers
     assert [int(r["tokens_total"]) for r in rows] == [4 * N_TINY * t for t in (1, 2, 3)]
@@ -140,7 +140,7 @@ def test_reconstruct_policies(tmp_path, capsys, ckpt, policy):
     code, _, err = _reconstruct(capsys, ckpt, inp, out, "--policy", policy, "--retention", "0.6",
                                 "--points-per-frame", "50")
     assert code == 0, err
-    rows = rio.read_csv(str(out / "memory.csv"))
+    rows = writers.read_csv(str(out / "memory.csv"))
     tokens = [int(r["tokens_max"]) for r in rows]
     run = _run_json(out)
     if policy == "full":
@@ -153,7 +153,7 @@ def test_reconstruct_policies(tmp_path, capsys, ckpt, policy):
         assert all(int(r["tokens_total"]) <= 4 * budget for r in rows)
         if policy != "evict3r":
             assert max(tokens) <= budget
-    assert len(rio.read_ply(str(out / "points.ply"))["points"]) <= 150
+    assert len(read_ply(str(out / "points.ply"))["points"]) <= 150
 
 
 def test_reconstruct_regulated_memory_growth(tmp_path, capsys, ckpt):
@@ -162,7 +162,7 @@ def test_reconstruct_regulated_memory_growth(tmp_path, capsys, ckpt):
     out = tmp_path / "out"
     code, _, err = _reconstruct(capsys, ckpt, inp, out, "--retention", "0.2")
     assert code == 0, err
-    tokens = [int(r["tokens_total"]) for r in rio.read_csv(str(out / "memory.csv"))]
+    tokens = [int(r["tokens_total"]) for r in writers.read_csv(str(out / "memory.csv"))]
     assert tokens == [4 * N_TINY, 4 * N_TINY + 3, 4 * N_TINY + 6]
 
 
@@ -173,9 +173,9 @@ def test_reconstruct_stride_max_frames_glob_and_timestamps(tmp_path, capsys, ckp
     code, _, err = _reconstruct(capsys, ckpt, str(tmp_path / "imgs" / "*.png"), out, "--stride", "2",
                                 "--max-frames", "2")
     assert code == 0, err
-    traj = metrics.read_tum(out / "poses_tum.txt")
+    traj = trajectory.read_tum(out / "poses_tum.txt")
     np.testing.assert_allclose(traj.timestamps, [1305031102.1, 1305031102.3], atol=1e-6)
-    rows = rio.read_csv(str(out / "memory.csv"))
+    rows = writers.read_csv(str(out / "memory.csv"))
     assert [r["source_index"] for r in rows] == ["0", "2"]
     assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png", "000001.npy", "000001.png"]
 
@@ -187,7 +187,7 @@ def test_reconstruct_video(tmp_path, capsys, ckpt):
     out = tmp_path / "out"
     code, _, err = _reconstruct(capsys, ckpt, tmp_path / "clip.gif", out, "--no-depth-png")
     assert code == 0, err
-    assert len(metrics.read_tum(out / "poses_tum.txt")) == 4
+    assert len(trajectory.read_tum(out / "poses_tum.txt")) == 4
     assert not any(n.endswith(".png") for n in os.listdir(out / "depth"))
 
 
@@ -213,7 +213,7 @@ def test_corrupt_image_skip(tmp_path, capsys, ckpt):
     assert "warning: skipping unreadable image" in err and "frame_1.png" in err
     run = _run_json(out)
     assert run["frames_done"] == 2 and run["frames_skipped"][0].endswith("frame_1.png")
-    assert metrics.read_tum(out / "poses_tum.txt").timestamps.tolist() == [0.0, 2.0]
+    assert trajectory.read_tum(out / "poses_tum.txt").timestamps.tolist() == [0.0, 2.0]
 
 
 def test_corrupt_image_stop(tmp_path, capsys, ckpt):
@@ -226,8 +226,8 @@ def test_corrupt_image_stop(tmp_path, capsys, ckpt):
     run = _run_json(out)
     assert run["status"] == "failed" and run["frames_done"] == 1 and "frame_1.png" in run["error"]
     # what was written before the bad frame is valid
-    assert len(metrics.read_tum(out / "poses_tum.txt")) == 1
-    rio.read_ply(str(out / "points.ply"))
+    assert len(trajectory.read_tum(out / "poses_tum.txt")) == 1
+    read_ply(str(out / "points.ply"))
 
 
 def test_mixed_image_sizes(tmp_path, capsys, ckpt):
@@ -315,11 +315,11 @@ def test_ctrl_c_mid_run(tmp_path, capsys, ckpt, monkeypatch):
     assert run["status"] == "interrupted" and run["frames_done"] == 2
     assert run["last_frame"]["frame"] == 1 and run["last_frame"]["name"].endswith("frame_1.png")
     # every file is valid and holds exactly the finished frames
-    assert len(metrics.read_tum(out / "poses_tum.txt")) == 2
-    assert rio.read_intrinsics(str(out / "intrinsics.txt")).shape == (2, 8)
-    assert len(rio.read_csv(str(out / "memory.csv"))) == 2
+    assert len(trajectory.read_tum(out / "poses_tum.txt")) == 2
+    assert writers.read_intrinsics(str(out / "intrinsics.txt")).shape == (2, 8)
+    assert len(writers.read_csv(str(out / "memory.csv"))) == 2
     assert sorted(n for n in os.listdir(out / "depth") if n.endswith(".npy")) == ["000000.npy", "000001.npy"]
-    ply = rio.read_ply(str(out / "points.ply"))
+    ply = read_ply(str(out / "points.ply"))
     assert len(ply["points"]) > 0
     with open(out / "points.ply", "rb") as f:  # the header's count matches the payload exactly
         data = f.read()
@@ -357,10 +357,10 @@ def test_eval_trajectory(tmp_path, capsys):
     t = np.arange(n, dtype=float)
     poses[:, :3, 3] = np.stack([np.cos(t / 3), np.sin(t / 4), 0.1 * t], 1)
     for i in range(n):
-        poses[i, :3, :3] = metrics.quat_to_rotmat([0, np.sin(0.05 * i), 0, np.cos(0.05 * i)])
-    metrics.write_tum(tmp_path / "gt.txt", metrics.Trajectory(t, poses))
-    est = metrics.apply_sim3(poses, 2.0, np.eye(3), np.array([1.0, 2.0, 3.0]))
-    metrics.write_tum(tmp_path / "est.txt", metrics.Trajectory(t + 0.001, est))
+        poses[i, :3, :3] = trajectory.quat_to_rotmat([0, np.sin(0.05 * i), 0, np.cos(0.05 * i)])
+    trajectory.write_tum(tmp_path / "gt.txt", trajectory.Trajectory(t, poses))
+    est = trajectory.apply_sim3(poses, 2.0, np.eye(3), np.array([1.0, 2.0, 3.0]))
+    trajectory.write_tum(tmp_path / "est.txt", trajectory.Trajectory(t + 0.001, est))
     code, out, _ = _run(capsys, "eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--json")
     assert code == 0
     r = json.loads(out)
@@ -396,8 +396,8 @@ def test_eval_depth(tmp_path, capsys):
 def test_eval_points(tmp_path, capsys):
     g = np.stack(np.meshgrid(np.arange(15.0), np.arange(15.0)), -1).reshape(-1, 2)
     plane = np.concatenate([g, np.zeros((len(g), 1))], 1)
-    rio.write_ply(str(tmp_path / "gt.ply"), plane)
-    rio.write_ply(str(tmp_path / "pred.ply"), plane + [0, 0, 0.25], colors=np.zeros((len(g), 3), np.uint8))
+    write_ply(str(tmp_path / "gt.ply"), plane)
+    write_ply(str(tmp_path / "pred.ply"), plane + [0, 0, 0.25], colors=np.zeros((len(g), 3), np.uint8))
     code, out, _ = _run(capsys, "eval", "points", tmp_path / "pred.ply", tmp_path / "gt.ply", "--json")
     assert code == 0
     r = json.loads(out)
@@ -435,7 +435,7 @@ def test_demo(tmp_path, capsys):
     assert "RANDOM weights" in err and "not a reconstruction" in err
     assert "FullCache" in out and "RegVGGT" in out and "smaller" in out
     assert "(as expected)" in out
-    rows = rio.read_csv(str(tmp_path / "demo" / "demo_memory.csv"))
+    rows = writers.read_csv(str(tmp_path / "demo" / "demo_memory.csv"))
     assert len(rows) == 3
     assert [int(r["FullCache_tokens"]) for r in rows] == [4 * N_TINY * t for t in (1, 2, 3)]
     assert int(rows[-1]["RegVGGT_tokens"]) < int(rows[-1]["FullCache_tokens"])
@@ -445,7 +445,7 @@ def test_demo(tmp_path, capsys):
 
 
 def test_synthetic_scene_moves():
-    from regvggt.demo import SyntheticScene
+    from regvggt.app.demo import SyntheticScene
 
     s = SyntheticScene(56, 42, frames=10)
     a, b = s.frame(0), s.frame(1)
@@ -467,7 +467,7 @@ def test_bench_runs_scripts(tmp_path, capsys, monkeypatch):
             "import sys, pathlib\n"
             f"pathlib.Path(r'{tmp_path}', '{name}.args').write_text(' '.join(sys.argv[1:]))\n"
         )
-    monkeypatch.setattr(cli, "_bench_dir", lambda: str(tmp_path))
+    monkeypatch.setattr(bench, "benchmarks_dir", lambda: str(tmp_path))
     code, _, err = _run(capsys, "bench", "--cpu", "--csv-dir", tmp_path / "csv", "--", "--no-sweep")
     assert code == 0, err
     args = (tmp_path / "bench_regulate.py.args").read_text()
@@ -475,6 +475,15 @@ def test_bench_runs_scripts(tmp_path, capsys, monkeypatch):
     assert (tmp_path / "bench_attention.py.args").exists()
     code, _, err = _run(capsys, "bench", "--cpu", "--only", "stream")
     assert code == 0 and "bench_stream.py is not in" in err
+
+
+def test_bench_without_benchmarks_folder(tmp_path, capsys, monkeypatch):
+    # An installed package has no benchmarks/ next to it: bench says where it looked and what to do.
+    monkeypatch.setattr(bench, "benchmarks_dir", lambda: None)
+    code, _, err = _run(capsys, "bench", "--cpu")
+    assert code == 2 and "benchmarks/ not found" in err and "source checkout" in err and "--dir" in err
+    code, _, err = _run(capsys, "bench", "--cpu", "--dir", tmp_path / "nope")
+    assert code == 2 and "no such folder" in err
 
 
 def test_info(capsys):

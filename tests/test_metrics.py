@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from regvggt import metrics as M
+from regvggt.app.metrics import depth as D
+from regvggt.app.metrics import points as P
+from regvggt.app.metrics import trajectory as T
 
 
 def _rot(axis, angle):
@@ -21,7 +23,7 @@ def _trajectory(n=20, seed=0):
     for i in range(n):
         poses[i, :3, :3] = _rot([0.2, 1.0, 0.1], 0.05 * i) @ _rot([1, 0, 0], 0.02 * i)
         poses[i, :3, 3] = [math.cos(0.3 * i), 0.1 * i, math.sin(0.2 * i)] + 0.01 * rng.normal(size=3)
-    return M.Trajectory(np.arange(n, dtype=float), poses)
+    return T.Trajectory(np.arange(n, dtype=float), poses)
 
 
 def test_quaternion_roundtrip():
@@ -33,9 +35,9 @@ def test_quaternion_roundtrip():
     q[0] = [0, 0, 0, 1]
     q[1] = [1, 0, 0, 0]
     q[2] = [0, math.sqrt(0.5), math.sqrt(0.5), 0]
-    r = M.quat_to_rotmat(q)
+    r = T.quat_to_rotmat(q)
     np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.tile(np.eye(3), (50, 1, 1)), atol=1e-12)
-    q2 = M.rotmat_to_quat(r)
+    q2 = T.rotmat_to_quat(r)
     # q and -q are the same rotation; compare up to sign
     sign = np.sign(np.sum(q * q2, axis=1, keepdims=True))
     np.testing.assert_allclose(q2 * sign, q, atol=1e-12)
@@ -43,8 +45,8 @@ def test_quaternion_roundtrip():
 
 def test_tum_roundtrip(tmp_path):
     traj = _trajectory()
-    M.write_tum(tmp_path / "t.txt", traj)
-    back = M.read_tum(tmp_path / "t.txt")
+    T.write_tum(tmp_path / "t.txt", traj)
+    back = T.read_tum(tmp_path / "t.txt")
     np.testing.assert_allclose(back.timestamps, traj.timestamps)
     np.testing.assert_allclose(back.poses, traj.poses, atol=1e-8)
 
@@ -53,10 +55,10 @@ def test_read_tum_errors(tmp_path):
     p = tmp_path / "bad.txt"
     p.write_text("# header\n0 1 2 3 0 0 0\n")
     with pytest.raises(ValueError, match="bad.txt:2"):
-        M.read_tum(p)
+        T.read_tum(p)
     p.write_text("# only a comment\n")
     with pytest.raises(ValueError, match="no poses"):
-        M.read_tum(p)
+        T.read_tum(p)
 
 
 def test_umeyama_recovers_sim3():
@@ -64,7 +66,7 @@ def test_umeyama_recovers_sim3():
     src = rng.normal(size=(30, 3))
     r = _rot([1, 2, 3], 0.7)
     dst = 2.5 * src @ r.T + np.array([1.0, -2.0, 0.5])
-    s, r2, t2 = M.umeyama(src, dst)
+    s, r2, t2 = T.umeyama(src, dst)
     assert s == pytest.approx(2.5)
     np.testing.assert_allclose(r2, r, atol=1e-12)
     np.testing.assert_allclose(t2, [1.0, -2.0, 0.5], atol=1e-12)
@@ -74,8 +76,8 @@ def test_known_sim3_gives_zero_ate_and_rpe():
     gt = _trajectory()
     s, r, t = 0.37, _rot([0.3, -1, 0.5], 1.1), np.array([3.0, 1.0, -2.0])
     # est = gt seen in another world frame at another scale
-    est = M.Trajectory(gt.timestamps.copy(), M.apply_sim3(gt.poses, 1 / s, r.T, -(r.T @ t) / s))
-    out = M.trajectory_metrics(est, gt)
+    est = T.Trajectory(gt.timestamps.copy(), T.apply_sim3(gt.poses, 1 / s, r.T, -(r.T @ t) / s))
+    out = T.trajectory_metrics(est, gt)
     assert out["ate"] == pytest.approx(0, abs=1e-9)
     assert out["rpe_trans"] == pytest.approx(0, abs=1e-9)
     assert out["rpe_rot"] == pytest.approx(0, abs=1e-5)
@@ -93,7 +95,7 @@ def test_ate_hand_computed_with_scale():
     gt = np.tile(np.eye(4), (4, 1, 1))
     est = gt.copy()
     gt[:, :3, 3], est[:, :3, 3] = pos_gt, pos_est
-    out = M.trajectory_metrics(M.Trajectory(np.arange(4.0), est), M.Trajectory(np.arange(4.0), gt))
+    out = T.trajectory_metrics(T.Trajectory(np.arange(4.0), est), T.Trajectory(np.arange(4.0), gt))
     s = a * a / (a * a + d * d)
     assert out["scale"] == pytest.approx(s)
     assert out["ate"] == pytest.approx(math.sqrt((s - 1) ** 2 * a * a + s * s * d * d))
@@ -106,7 +108,7 @@ def test_rpe_rotation_hand_computed():
     est = gt.poses.copy()
     theta = math.radians(3.0)
     est[5, :3, :3] = est[5, :3, :3] @ _rot([0, 0, 1], theta)
-    out = M.trajectory_metrics(M.Trajectory(gt.timestamps, est), gt)
+    out = T.trajectory_metrics(T.Trajectory(gt.timestamps, est), gt)
     assert out["ate"] == pytest.approx(0, abs=1e-9)
     assert out["rpe_rot"] == pytest.approx(3.0 * math.sqrt(2 / 10), rel=1e-6)
 
@@ -120,7 +122,7 @@ def test_rpe_translation_hand_computed():
     est = gt.copy()
     est[3, 1, 3] += e
     ts = np.arange(n, dtype=float)
-    out = M.trajectory_metrics(M.Trajectory(ts, est), M.Trajectory(ts, gt), align="none")
+    out = T.trajectory_metrics(T.Trajectory(ts, est), T.Trajectory(ts, gt), align="none")
     assert out["rpe_trans"] == pytest.approx(e * math.sqrt(2 / (n - 1)))
     assert out["ate"] == pytest.approx(e / math.sqrt(n))
 
@@ -131,26 +133,26 @@ def test_association_by_timestamp():
     keep = np.arange(0, 10, 2)
     ts = np.concatenate([gt.timestamps[keep] + 0.001, [100.0]])
     poses = np.concatenate([gt.poses[keep], gt.poses[:1]])
-    ie, ig = M.associate(ts, gt.timestamps, max_diff=0.01)
+    ie, ig = T.associate(ts, gt.timestamps, max_diff=0.01)
     np.testing.assert_array_equal(ie, np.arange(5))
     np.testing.assert_array_equal(ig, keep)
-    out = M.trajectory_metrics(M.Trajectory(ts, poses), gt)
+    out = T.trajectory_metrics(T.Trajectory(ts, poses), gt)
     assert out["pairs"] == 5 and out["ate"] == pytest.approx(0, abs=1e-9)
     with pytest.raises(ValueError, match="matched"):
-        M.trajectory_metrics(M.Trajectory(ts + 50, poses), gt)
+        T.trajectory_metrics(T.Trajectory(ts + 50, poses), gt)
 
 
 def test_depth_known_scale():
     rng = np.random.default_rng(3)
     gt = rng.uniform(0.5, 10, size=(4, 12, 16))
     gt[:, 0, :] = 0  # invalid rows must be ignored
-    out = M.depth_metrics(list(gt * 0.2), list(gt))
+    out = D.depth_metrics(list(gt * 0.2), list(gt))
     assert out["abs_rel"] == pytest.approx(0, abs=1e-12)
     assert out["delta_1.25"] == 1.0
     assert out["scale"] == pytest.approx(5.0)
     assert out["pixels"] == 4 * 11 * 16
     # scale & shift fit an affine prediction exactly
-    out = M.depth_metrics(list(gt * 0.5 + 3), list(gt))
+    out = D.depth_metrics(list(gt * 0.5 + 3), list(gt))
     assert out["abs_rel_ss"] == pytest.approx(0, abs=1e-9)
     assert out["delta_1.25_ss"] == 1.0
 
@@ -160,15 +162,15 @@ def test_depth_hand_computed_and_resize():
     # ambiguous, so use 3 exact : 1 off -> scale 1, AbsRel = 0.5/4.
     gt = np.ones((1, 2, 2))
     pred = np.array([[[1.0, 1.0], [1.0, 1.5]]])
-    out = M.depth_metrics(pred, gt)
+    out = D.depth_metrics(pred, gt)
     assert out["scale"] == pytest.approx(1.0)
     assert out["abs_rel"] == pytest.approx(0.125)
     assert out["delta_1.25"] == pytest.approx(0.75)
     # a prediction at half resolution is resized to the GT's
-    out = M.depth_metrics([np.full((3, 4), 2.0)], [np.full((6, 8), 4.0)])
+    out = D.depth_metrics([np.full((3, 4), 2.0)], [np.full((6, 8), 4.0)])
     assert out["abs_rel"] == pytest.approx(0, abs=1e-12)
     with pytest.raises(ValueError, match="no valid"):
-        M.depth_metrics([np.ones((2, 2))], [np.zeros((2, 2))])
+        D.depth_metrics([np.ones((2, 2))], [np.zeros((2, 2))])
 
 
 def _sphere(n, seed=0):
@@ -179,7 +181,7 @@ def _sphere(n, seed=0):
 
 def test_points_identical_and_shifted():
     p = _sphere(2000)
-    out = M.point_cloud_metrics(p, p.copy())
+    out = P.point_cloud_metrics(p, p.copy())
     assert out["acc"] == pytest.approx(0, abs=1e-12)
     assert out["comp"] == pytest.approx(0, abs=1e-12)
     assert out["nc"] == pytest.approx(1.0)
@@ -187,7 +189,7 @@ def test_points_identical_and_shifted():
     # a plane shifted along its normal: every nearest neighbour is the point below
     g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
     plane = np.concatenate([g, np.zeros((len(g), 1))], 1)
-    out = M.point_cloud_metrics(plane + [0, 0, 0.3], plane)
+    out = P.point_cloud_metrics(plane + [0, 0, 0.3], plane)
     assert out["acc"] == pytest.approx(0.3)
     assert out["comp"] == pytest.approx(0.3)
     assert out["acc_med"] == pytest.approx(0.3)
@@ -196,17 +198,17 @@ def test_points_identical_and_shifted():
 
 def test_estimated_normals_of_sphere_are_radial():
     p = _sphere(3000)
-    n = M.estimate_normals(p, k=20)
+    n = P.estimate_normals(p, k=20)
     assert np.median(np.abs(np.sum(n * p, axis=1))) > 0.99
 
 
 def test_nearest_neighbors_torch_fallback_matches(monkeypatch):
     rng = np.random.default_rng(4)
     a, b = rng.normal(size=(500, 3)), rng.normal(size=(300, 3))
-    d1, i1 = M.nearest_neighbors(a, b)
-    monkeypatch.setattr(M, "_have_scipy", lambda: False)
-    d2, i2 = M.nearest_neighbors(a, b, chunk=64)
+    d1, i1 = P.nearest_neighbors(a, b)
+    monkeypatch.setattr(P, "_have_scipy", lambda: False)
+    d2, i2 = P.nearest_neighbors(a, b, chunk=64)
     np.testing.assert_allclose(d1, d2, atol=1e-9)
     np.testing.assert_array_equal(i1, i2)
-    d3, i3 = M.nearest_neighbors(a, b, k=4, chunk=64)
+    d3, i3 = P.nearest_neighbors(a, b, k=4, chunk=64)
     assert d3.shape == (500, 4) and np.all(np.diff(d3, axis=1) >= 0)

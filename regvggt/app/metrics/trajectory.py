@@ -1,19 +1,9 @@
-"""Evaluation metrics of streaming 3D reconstruction, as the papers report them.
+"""Camera trajectories: TUM files, timestamp association, Sim(3) alignment, ATE and RPE.
 
-Everything here needs only numpy (and torch for the brute-force nearest
-neighbour fallback); ``scipy`` is used when installed to speed up nearest
-neighbour queries.
-
-* Trajectory (camera pose) — ``ate``, ``rpe``: ATE RMSE and RPE (translation,
-  rotation in degrees) between consecutive frames after one Sim(3) Umeyama
-  alignment of the estimated camera centres to the ground truth, as in the
-  CUT3R / TTT3R protocol (evo ``ape``/``rpe`` with ``align=True,
-  correct_scale=True, delta=1 frame``).
-* Video depth — ``depth_metrics``: Abs Rel and δ<1.25 after one scale per
-  sequence (median ratio) or one scale and shift per sequence (least squares).
-* Point clouds — ``point_cloud_metrics``: Accuracy, Completion and Normal
-  Consistency (mean and median), as in the DUSt3R / Spann3R / CUT3R 7-Scenes
-  and NRGBD evaluation.
+ATE RMSE and RPE (translation, rotation in degrees) between consecutive
+frames after one Sim(3) Umeyama alignment of the estimated camera centres to
+the ground truth, as in the CUT3R / TTT3R protocol (evo ``ape``/``rpe`` with
+``align=True, correct_scale=True, delta=1 frame``). Only numpy is needed.
 
 Poses are camera-to-world ``(N, 4, 4)`` float64 arrays unless said otherwise.
 """
@@ -27,9 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "TUM_COLUMNS",
     "Trajectory",
     "read_tum",
     "write_tum",
+    "format_tum_line",
     "quat_to_rotmat",
     "rotmat_to_quat",
     "poses_from_tum",
@@ -39,12 +31,9 @@ __all__ = [
     "ate",
     "rpe",
     "trajectory_metrics",
-    "align_depth",
-    "depth_metrics",
-    "nearest_neighbors",
-    "estimate_normals",
-    "point_cloud_metrics",
 ]
+
+TUM_COLUMNS = "timestamp tx ty tz qx qy qz qw"  # one pose per line; quaternion in XYZW order
 
 
 # --------------------------------------------------------------------------- #
@@ -154,7 +143,7 @@ def poses_from_tum(rows: np.ndarray) -> Trajectory:
 
 
 def read_tum(path: str | os.PathLike) -> Trajectory:
-    """Read a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per line).
+    """Read a TUM trajectory file (:data:`TUM_COLUMNS` per line).
 
     Lines starting with ``#`` and blank lines are skipped; commas are accepted
     as separators too. Raises ``ValueError`` naming the file and line on a
@@ -168,10 +157,7 @@ def read_tum(path: str | os.PathLike) -> Trajectory:
                 continue
             parts = line.replace(",", " ").split()
             if len(parts) != 8:
-                raise ValueError(
-                    f"{path}:{lineno}: expected 8 values 'timestamp tx ty tz qx qy qz qw', "
-                    f"got {len(parts)}"
-                )
+                raise ValueError(f"{path}:{lineno}: expected 8 values '{TUM_COLUMNS}', got {len(parts)}")
             try:
                 rows.append([float(p) for p in parts])
             except ValueError:
@@ -181,16 +167,25 @@ def read_tum(path: str | os.PathLike) -> Trajectory:
     return poses_from_tum(np.array(rows))
 
 
+def format_tum_line(timestamp: float, c2w: np.ndarray) -> str:
+    """One line of a TUM file, ``timestamp tx ty tz qx qy qz qw``, for a camera-to-world ``(4, 4)`` pose.
+
+    The only place the format is written: :func:`write_tum` and the
+    streaming ``TumWriter`` of ``regvggt reconstruct`` both use it.
+    """
+    q = rotmat_to_quat(c2w[:3, :3])
+    t = c2w[:3, 3]
+    return (
+        f"{timestamp:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} "
+        f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+    )
+
+
 def write_tum(path: str | os.PathLike, traj: Trajectory) -> None:
     """Write a :class:`Trajectory` as a TUM file."""
-    q = rotmat_to_quat(traj.poses[:, :3, :3])
-    t = traj.positions
     with open(path, "w", encoding="utf-8") as f:
         for i in range(len(traj)):
-            f.write(
-                f"{traj.timestamps[i]:.6f} {t[i, 0]:.9f} {t[i, 1]:.9f} {t[i, 2]:.9f} "
-                f"{q[i, 0]:.9f} {q[i, 1]:.9f} {q[i, 2]:.9f} {q[i, 3]:.9f}\n"
-            )
+            f.write(format_tum_line(traj.timestamps[i], traj.poses[i]))
 
 
 def associate(
@@ -389,246 +384,4 @@ def trajectory_metrics(
         "scale": float(s),
         "pairs": int(len(ie)),
         "gt_length": gt_len,
-    }
-
-
-# --------------------------------------------------------------------------- #
-# Depth metrics
-# --------------------------------------------------------------------------- #
-
-def align_depth(pred: np.ndarray, gt: np.ndarray, mode: str) -> tuple[float, float]:
-    """One scale (and shift) mapping predicted to ground-truth depth over a whole sequence.
-
-    Args:
-        pred, gt: ``(P,)`` valid pixels of every frame of the sequence, concatenated.
-        mode: ``"median"``: ``s = median(gt) / median(pred)``, shift 0;
-            ``"scale_shift"``: least squares ``min |s·pred + b - gt|²``;
-            ``"none"``: ``(1, 0)``.
-    Returns:
-        ``(scale, shift)``.
-    """
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    if mode == "none":
-        return 1.0, 0.0
-    if mode == "median":
-        med = np.median(pred)
-        if med == 0:
-            raise ValueError("median of the predicted depth is 0; cannot fit a scale")
-        return float(np.median(gt) / med), 0.0
-    if mode == "scale_shift":
-        a = np.stack([pred, np.ones_like(pred)], axis=1)
-        (s, b), *_ = np.linalg.lstsq(a, gt, rcond=None)
-        return float(s), float(b)
-    raise ValueError(f"mode must be 'median', 'scale_shift' or 'none', got {mode!r}")
-
-
-def _resize_to(pred: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Bilinear resize of one depth map ``(h, w)`` to ``shape`` (the GT's)."""
-    if pred.shape == tuple(shape):
-        return pred
-    import torch
-
-    t = torch.from_numpy(np.ascontiguousarray(pred, dtype=np.float32))[None, None]
-    t = torch.nn.functional.interpolate(t, size=tuple(shape), mode="bilinear", align_corners=False)
-    return t[0, 0].numpy().astype(np.float64)
-
-
-def depth_metrics(
-    preds,
-    gts,
-    max_depth: float | None = None,
-    min_depth: float = 1e-5,
-) -> dict:
-    """Video-depth Abs Rel and δ<1.25 of a sequence, with per-sequence alignment.
-
-    One scale (median ratio) and, separately, one scale & shift (least
-    squares) are fitted over all valid pixels of all frames together, then
-    ``AbsRel = mean(|d - g| / g)`` and ``δ<1.25 = mean(max(d/g, g/d) < 1.25)``
-    are computed over the same pixels. A pixel is valid where
-    ``min_depth < gt`` (and ``gt < max_depth`` when given) and both are
-    finite; predictions are resized to the GT's size (bilinear) when they
-    differ and clipped to ``[min_depth, max_depth]`` after alignment.
-
-    Args:
-        preds: sequence of ``(h, w)`` predicted depth maps (or a ``(T, h, w)`` array).
-        gts: sequence of ``(H, W)`` ground-truth depth maps, same length.
-    Returns:
-        dict with ``abs_rel``, ``delta_1.25`` (median scale), ``abs_rel_ss``,
-        ``delta_1.25_ss`` (scale & shift), ``scale``, ``scale_ss``, ``shift_ss``,
-        ``frames``, ``pixels``.
-    """
-    if len(preds) != len(gts):
-        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
-    if len(preds) == 0:
-        raise ValueError("no depth maps to evaluate")
-    pv, gv = [], []
-    for i, (p, g) in enumerate(zip(preds, gts)):
-        p = np.asarray(p, dtype=np.float64).squeeze()
-        g = np.asarray(g, dtype=np.float64).squeeze()
-        if p.ndim != 2 or g.ndim != 2:
-            raise ValueError(f"frame {i}: depth maps must be 2-D, got {p.shape} and {g.shape}")
-        p = _resize_to(p, g.shape)
-        valid = np.isfinite(g) & np.isfinite(p) & (g > min_depth)
-        if max_depth is not None:
-            valid &= g < max_depth
-        pv.append(p[valid])
-        gv.append(g[valid])
-    pred = np.concatenate(pv)
-    gt = np.concatenate(gv)
-    if pred.size == 0:
-        raise ValueError("no valid ground-truth pixels (need GT > 0)")
-    hi = np.inf if max_depth is None else max_depth
-
-    def scores(d: np.ndarray) -> tuple[float, float]:
-        d = np.clip(d, min_depth, hi)
-        abs_rel = float(np.mean(np.abs(d - gt) / gt))
-        delta = float(np.mean(np.maximum(d / gt, gt / d) < 1.25))
-        return abs_rel, delta
-
-    s, _ = align_depth(pred, gt, "median")
-    s2, b2 = align_depth(pred, gt, "scale_shift")
-    abs_rel, d1 = scores(s * pred)
-    abs_rel_ss, d1_ss = scores(s2 * pred + b2)
-    return {
-        "abs_rel": abs_rel,
-        "delta_1.25": d1,
-        "abs_rel_ss": abs_rel_ss,
-        "delta_1.25_ss": d1_ss,
-        "scale": s,
-        "scale_ss": s2,
-        "shift_ss": b2,
-        "frames": len(preds),
-        "pixels": int(pred.size),
-    }
-
-
-# --------------------------------------------------------------------------- #
-# Point-cloud metrics
-# --------------------------------------------------------------------------- #
-
-def _have_scipy() -> bool:
-    try:
-        import scipy.spatial  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def nearest_neighbors(
-    query: np.ndarray, ref: np.ndarray, k: int = 1, chunk: int = 4096
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest points of ``ref`` to each point of ``query``.
-
-    Uses ``scipy.spatial.cKDTree`` when installed; otherwise an exact,
-    chunked ``torch.cdist`` (O(N·M), fine up to ~10⁵ points a side).
-
-    Args:
-        query: ``(N, 3)``; ref: ``(M, 3)``.
-    Returns:
-        ``(dist, idx)``: ``(N,)`` each for ``k == 1``, else ``(N, k)``.
-    """
-    query = np.ascontiguousarray(query, dtype=np.float64)
-    ref = np.ascontiguousarray(ref, dtype=np.float64)
-    if len(ref) == 0 or len(query) == 0:
-        raise ValueError(f"nearest_neighbors: empty point set ({len(query)} query, {len(ref)} reference)")
-    k = min(k, len(ref))
-    if _have_scipy():
-        from scipy.spatial import cKDTree
-
-        dist, idx = cKDTree(ref).query(query, k=k)
-        return np.asarray(dist), np.asarray(idx, dtype=np.int64)
-    import torch
-
-    r = torch.from_numpy(ref)
-    ds, ix = [], []
-    for start in range(0, len(query), chunk):
-        q = torch.from_numpy(query[start : start + chunk])
-        # the matmul form of cdist loses ~1e-9 to cancellation; exact differences keep identical points at 0
-        d = torch.cdist(q, r, compute_mode="donot_use_mm_for_euclid_dist")
-        v, i = d.topk(k, dim=1, largest=False)
-        ds.append(v.numpy())
-        ix.append(i.numpy())
-    dist, idx = np.concatenate(ds), np.concatenate(ix).astype(np.int64)
-    if k == 1:
-        return dist[:, 0], idx[:, 0]
-    return dist, idx
-
-
-def estimate_normals(points: np.ndarray, k: int = 30) -> np.ndarray:
-    """Unit normals ``(N, 3)`` of ``points (N, 3)`` from PCA of each point's ``k`` nearest neighbours.
-
-    The normal is the eigenvector of the smallest eigenvalue of the
-    neighbourhood covariance (Open3D's ``estimate_normals`` with a k-NN
-    search, whose default is k = 30). Orientation is arbitrary, which is
-    fine for the normal-consistency metric (it uses ``|n_a · n_b|``).
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if len(points) < 3:
-        raise ValueError(f"estimate_normals: need at least 3 points, got {len(points)}")
-    k = max(3, min(k, len(points)))
-    _, idx = nearest_neighbors(points, points, k=k)
-    normals = np.empty_like(points)
-    for start in range(0, len(points), 65536):
-        nb = points[idx[start : start + 65536]]  # (n, k, 3)
-        nb = nb - nb.mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", nb, nb)
-        _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
-        normals[start : start + 65536] = vecs[:, :, 0]
-    return normals
-
-
-def point_cloud_metrics(
-    pred: np.ndarray,
-    gt: np.ndarray,
-    pred_normals: np.ndarray | None = None,
-    gt_normals: np.ndarray | None = None,
-    k_normals: int = 30,
-) -> dict:
-    """Accuracy, Completion and Normal Consistency of a reconstructed point cloud.
-
-    * Accuracy: distance from each predicted point to its nearest GT point.
-    * Completion: distance from each GT point to its nearest predicted point.
-    * Normal consistency: ``|n_pred · n_gt|`` over both of those matchings;
-      NC is the average of the two directions (as in DUSt3R / Spann3R / CUT3R).
-
-    Both clouds must already be in the same frame and scale. Normals are
-    estimated by k-NN PCA where not given.
-
-    Args:
-        pred: ``(N, 3)``; gt: ``(M, 3)``; normals ``(N, 3)`` / ``(M, 3)`` or None.
-    Returns:
-        dict with ``acc``, ``acc_med``, ``comp``, ``comp_med``, ``nc``,
-        ``nc_med`` (and the per-direction ``nc_acc``, ``nc_comp``), ``n_pred``, ``n_gt``.
-    """
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    for name, p in (("pred", pred), ("gt", gt)):
-        if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
-            raise ValueError(f"point_cloud_metrics: {name} must be a non-empty (N, 3) array, got {p.shape}")
-    if pred_normals is None:
-        pred_normals = estimate_normals(pred, k_normals)
-    if gt_normals is None:
-        gt_normals = estimate_normals(gt, k_normals)
-
-    def unit(n):
-        n = np.asarray(n, dtype=np.float64)
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-    pred_normals, gt_normals = unit(pred_normals), unit(gt_normals)
-    d_acc, i_acc = nearest_neighbors(pred, gt)
-    d_comp, i_comp = nearest_neighbors(gt, pred)
-    nc_acc = np.abs(np.sum(pred_normals * gt_normals[i_acc], axis=1))
-    nc_comp = np.abs(np.sum(gt_normals * pred_normals[i_comp], axis=1))
-    return {
-        "acc": float(d_acc.mean()),
-        "acc_med": float(np.median(d_acc)),
-        "comp": float(d_comp.mean()),
-        "comp_med": float(np.median(d_comp)),
-        "nc": float((nc_acc.mean() + nc_comp.mean()) / 2),
-        "nc_med": float((np.median(nc_acc) + np.median(nc_comp)) / 2),
-        "nc_acc": float(nc_acc.mean()),
-        "nc_comp": float(nc_comp.mean()),
-        "n_pred": int(len(pred)),
-        "n_gt": int(len(gt)),
     }

@@ -20,23 +20,31 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import io as rio
-from .io import InputError, info, warn
+from ..memory import FullCache, regvggt_budget
+from ..model import StreamVGGT, StreamVGGTConfig
+from .errors import InputError, info, require_pil, warn
+from .inputs import preprocessed_size
+from .plots import plot_memory
+from .runtime import (
+    dtype_name,
+    load_config_arg,
+    make_regvggt,
+    model_config,
+    resolve_device,
+    resolve_dtype,
+    tokens_per_frame,
+)
+from .writers import CsvWriter
 
-# A reduced model for CPU: same 24 global layers (so the regulated layer range
-# 10-16 exists) but a small width, a 2-block DINO and small DPT heads.
-SMALL_CONFIG = {
-    "img_size": 252, "patch_size": 14, "embed_dim": 64, "depth": 24, "num_heads": 4, "dino_depth": 2,
-    "trunk_depth": 4, "camera_heads": 4, "features": 16, "out_channels": [16, 32, 64, 64],
-    "intermediate_layer_idx": [4, 11, 17, 23], "num_register_tokens": 4,
-}
+# A reduced model for the CPU: the official 24 global layers (so the regulated
+# layers 10..16 exist) at width 64, with a 2-block DINO and small DPT heads.
+SMALL_CONFIG = StreamVGGTConfig.tiny(img_size=252, depth=24).to_dict()
 
 RANDOM_WEIGHTS_NOTE = (
     "NOTE: the model has RANDOM weights. This demo measures KV memory and latency only; "
     "its outputs are not a reconstruction. For real results run "
     "'regvggt reconstruct INPUT --checkpoint lch01/StreamVGGT --out DIR'."
 )
-
 
 # --------------------------------------------------------------------------- #
 # Synthetic sequence
@@ -126,57 +134,137 @@ class SyntheticScene:
 # The demo command
 # --------------------------------------------------------------------------- #
 
-def _load_config(value):
-    from .cli import _load_config_arg
+def _series() -> dict:
+    return {"frame": [], "tokens": [], "kv_mib": [], "latency_ms": []}
 
-    return _load_config_arg(value)
+
+def _timed_step(session, img, device) -> float:
+    """One frame through ``session``; its latency in ms (the GPU synchronised before and after)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        session.step(img)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return (time.perf_counter() - t0) * 1e3
+
+
+class _Race:
+    """The sessions streaming side by side, their per-frame series, and the ones that ran out of memory."""
+
+    def __init__(self, model, policies: dict, device, dtype):
+        self.device = device
+        self.sessions = {name: model.stream(policy=p, device=device, dtype=dtype, outputs_to_cpu=False)
+                         for name, p in policies.items()}
+        self.series = {name: _series() for name in policies}
+        self.stopped: dict[str, str] = {}
+        self.last_rep: dict = {}
+
+    def step(self, t: int, img) -> tuple[dict, list[str]]:
+        """Frame ``t`` through every session still running: its CSV row and table cells."""
+        row, cells = {"frame": t}, []
+        for name, sess in self.sessions.items():
+            if name in self.stopped:
+                cells.append(f"{self.stopped[name]:>36}")
+                continue
+            try:
+                ms = _timed_step(sess, img, self.device)
+            except torch.cuda.OutOfMemoryError:
+                self.stopped[name] = f"out of memory at frame {t}"
+                self.sessions[name] = None
+                torch.cuda.empty_cache()
+                warn(f"{name}: out of GPU memory at frame {t}; continuing with the other policy")
+                cells.append(f"{self.stopped[name]:>36}")
+                continue
+            rep = sess.memory()
+            self.last_rep[name] = rep
+            tokens = int(sum(rep.tokens_per_layer))
+            s = self.series[name]
+            s["frame"].append(t)
+            s["tokens"].append(tokens)
+            s["kv_mib"].append(rep.bytes / 2**20)
+            s["latency_ms"].append(ms)
+            row.update({f"{name}_tokens": tokens, f"{name}_kv_bytes": rep.bytes, f"{name}_latency_ms": f"{ms:.3f}"})
+            cells.append(f"{tokens:>17d} {rep.bytes / 2**20:>9.2f} {ms:>8.1f}")
+        return row, cells
+
+    @property
+    def all_stopped(self) -> bool:
+        return len(self.stopped) == len(self.sessions)
+
+
+def _build_model(args, device):
+    """The randomly initialised model: ``--config``, else the official size or :data:`SMALL_CONFIG`."""
+    size = args.size if args.size != "auto" else ("full" if device.type == "cuda" else "small")
+    cfg = load_config_arg(getattr(args, "config", None))
+    if cfg is None:
+        cfg = {} if size == "full" else dict(SMALL_CONFIG)
+    torch.manual_seed(args.seed)
+    # Build the weights straight on the GPU: initialising 1B parameters on the CPU is slow.
+    with torch.device(device) if device.type == "cuda" else contextlib.nullcontext():
+        model = StreamVGGT.from_config(cfg)
+    official = size == "full" and not getattr(args, "config", None)
+    return model, official
+
+
+def _summary(race: _Race, n_tok: int, retention: float) -> str | None:
+    """The closing lines: memory ratio, later-frame latency, RegVGGT's memory against its formula."""
+    full, reg = race.series["FullCache"], race.series["RegVGGT"]
+    if not reg["frame"]:
+        return None
+    last = reg["frame"][-1]
+    lines = [f"after {last + 1} frames:"]
+    if full["frame"] and full["frame"][-1] == last:
+        ratio = full["kv_mib"][-1] / max(reg["kv_mib"][-1], 1e-12)
+        lines.append(f"  KV memory  FullCache {full['kv_mib'][-1]:.2f} MiB   RegVGGT {reg['kv_mib'][-1]:.2f} MiB"
+                     f"   ({ratio:.1f}x smaller)")
+    half = len(reg["latency_ms"]) // 2
+    for name, s in race.series.items():
+        if len(s["latency_ms"]) > 1:
+            tail = s["latency_ms"][max(1, half):]
+            lines.append(f"  {name:<9}  median latency of the later frames {np.median(tail):.1f} ms")
+    if "RegVGGT" in race.last_rep:
+        # The paper's memory formula for regulated layers, against what the session reports.
+        expect = regvggt_budget(n_tok, last + 1, retention)
+        got = max(race.last_rep["RegVGGT"].tokens_per_layer)
+        mark = "as expected" if got == expect else "UNEXPECTED"
+        lines.append(f"  RegVGGT    largest layer memory {got} tokens per head; N + (t-1)*floor(γN) = {expect} "
+                     f"({mark})")
+    for name, why in race.stopped.items():
+        lines.append(f"  {name}: {why}")
+    return "\n".join(lines)
 
 
 def run(args) -> int:
     """Run the demo for parsed ``regvggt demo`` arguments; returns the exit code."""
-    import regvggt
-    from .cli import model_config, regulated_layers_for, resolve_device, resolve_dtype, tokens_per_frame
-
     print(RANDOM_WEIGHTS_NOTE, file=sys.stderr, flush=True)
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
-    size = args.size if args.size != "auto" else ("full" if device.type == "cuda" else "small")
-    cfg = _load_config(getattr(args, "config", None))
-    if cfg is None:
-        cfg = {} if size == "full" else dict(SMALL_CONFIG)
     frames = args.frames if args.frames is not None else (200 if device.type == "cuda" else 30)
     if frames < 1:
         raise InputError(f"--frames must be >= 1, got {frames}")
     if not 0 < args.retention <= 1:
         raise InputError(f"--retention must be in (0, 1], got {args.retention}")
 
-    torch.manual_seed(args.seed)
-    # Build the weights straight on the GPU: initialising 1B parameters on the CPU is slow.
-    with torch.device(device) if device.type == "cuda" else contextlib.nullcontext():
-        model = regvggt.StreamVGGT.from_config(cfg)
-    mcfg = model_config(model) or cfg
-    width = args.width or int(mcfg.get("img_size", 518))
-    w, h = rio.preprocessed_size(640, 480, target=width, patch=int(mcfg.get("patch_size", 14)))
+    model, official = _build_model(args, device)
+    mcfg = model_config(model)
+    width = args.width or int(mcfg["img_size"])
+    w, h = preprocessed_size(640, 480, target=width, patch=int(mcfg["patch_size"]))
     n_tok = tokens_per_frame(mcfg, w, h)
     scene = SyntheticScene(w, h, frames, seed=args.seed, device=device)
     n_params = sum(p.numel() for p in model.parameters())
-    info(f"model: {'official StreamVGGT size' if size == 'full' and not getattr(args, 'config', None) else 'reduced'}"
-         f" ({n_params / 1e6:.1f}M parameters, random weights) on {device} ({str(dtype).replace('torch.', '')})")
+    info(f"model: {'official StreamVGGT size' if official else 'reduced'}"
+         f" ({n_params / 1e6:.1f}M parameters, random weights) on {device} ({dtype_name(dtype)})")
     info(f"sequence: {frames} synthetic frames of {w}x{h} ({n_tok} tokens per frame)")
 
-    layers = regulated_layers_for(int(mcfg.get("depth", 24)))
-    reg_kwargs = {} if layers is None else {"regulated_layers": layers}
-    policies = {"FullCache": regvggt.FullCache(), "RegVGGT": regvggt.RegVGGT(retention=args.retention, **reg_kwargs)}
-    sessions = {name: model.stream(policy=p, device=device, dtype=dtype, outputs_to_cpu=False)
-                for name, p in policies.items()}
-    series = {name: {"frame": [], "tokens": [], "kv_mib": [], "latency_ms": []} for name in policies}
-    stopped: dict[str, str] = {}
-    last_rep: dict = {}
+    policies = {"FullCache": FullCache(), "RegVGGT": make_regvggt(args.retention, int(mcfg["depth"]))}
+    race = _Race(model, policies, device, dtype)
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "demo_memory.csv")
     png_path = os.path.join(args.out, "demo_memory.png")
     cols = ["frame"] + [f"{n}_{c}" for n in policies for c in ("tokens", "kv_bytes", "latency_ms")]
-    writer = rio.CsvWriter(csv_path, cols)
+    writer = CsvWriter(csv_path, cols)
     every = max(1, frames // 10)
     header = f"{'frame':>6} | " + " | ".join(f"{n + ' tokens':>17} {'KV MiB':>9} {'ms':>8}" for n in policies)
     print(header)
@@ -184,7 +272,7 @@ def run(args) -> int:
     save_dir = getattr(args, "save_frames", None)
     if save_dir:
         os.makedirs(save_dir, exist_ok=True)
-        Image = rio.require_pil()
+        Image = require_pil()
     interrupted = False
     try:
         for t in range(frames):
@@ -192,42 +280,11 @@ def run(args) -> int:
             if save_dir:
                 arr = (img.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
                 Image.fromarray(arr).save(os.path.join(save_dir, f"{t:06d}.png"))
-            row = {"frame": t}
-            cells = []
-            for name, sess in sessions.items():
-                if name in stopped:
-                    cells.append(f"{stopped[name]:>36}")
-                    continue
-                try:
-                    if device.type == "cuda":
-                        torch.cuda.synchronize(device)
-                    t0 = time.perf_counter()
-                    with torch.no_grad():
-                        sess.step(img)
-                    if device.type == "cuda":
-                        torch.cuda.synchronize(device)
-                    ms = (time.perf_counter() - t0) * 1e3
-                except torch.cuda.OutOfMemoryError:
-                    stopped[name] = f"out of memory at frame {t}"
-                    sessions[name] = None
-                    torch.cuda.empty_cache()
-                    warn(f"{name}: out of GPU memory at frame {t}; continuing with the other policy")
-                    cells.append(f"{stopped[name]:>36}")
-                    continue
-                rep = sess.memory()
-                last_rep[name] = rep
-                tokens = int(sum(rep.tokens_per_layer))
-                s = series[name]
-                s["frame"].append(t)
-                s["tokens"].append(tokens)
-                s["kv_mib"].append(rep.bytes / 2**20)
-                s["latency_ms"].append(ms)
-                row.update({f"{name}_tokens": tokens, f"{name}_kv_bytes": rep.bytes, f"{name}_latency_ms": f"{ms:.3f}"})
-                cells.append(f"{tokens:>17d} {rep.bytes / 2**20:>9.2f} {ms:>8.1f}")
+            row, cells = race.step(t, img)
             writer.write(row)
             if t < 2 or (t + 1) % every == 0 or t == frames - 1:
                 print(f"{t:>6} | " + " | ".join(cells), flush=True)
-            if len(stopped) == len(sessions):
+            if race.all_stopped:
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -236,34 +293,12 @@ def run(args) -> int:
         writer.close()
 
     print()
-    full, reg = series["FullCache"], series["RegVGGT"]
-    if reg["frame"]:
-        last = reg["frame"][-1]
-        lines = [f"after {last + 1} frames:"]
-        if full["frame"] and full["frame"][-1] == last:
-            ratio = full["kv_mib"][-1] / max(reg["kv_mib"][-1], 1e-12)
-            lines.append(f"  KV memory  FullCache {full['kv_mib'][-1]:.2f} MiB   RegVGGT {reg['kv_mib'][-1]:.2f} MiB"
-                         f"   ({ratio:.1f}x smaller)")
-        half = len(reg["latency_ms"]) // 2
-        for name, s in series.items():
-            if len(s["latency_ms"]) > 1:
-                tail = s["latency_ms"][max(1, half):]
-                lines.append(f"  {name:<9}  median latency of the later frames {np.median(tail):.1f} ms")
-        if "RegVGGT" in last_rep:
-            # The paper's memory formula for regulated layers, against what the session reports.
-            from .policies import regvggt_budget
-
-            expect = regvggt_budget(n_tok, last + 1, args.retention)
-            got = max(last_rep["RegVGGT"].tokens_per_layer)
-            mark = "as expected" if got == expect else "UNEXPECTED"
-            lines.append(f"  RegVGGT    largest layer memory {got} tokens per head; N + (t-1)*floor(γN) = {expect} "
-                         f"({mark})")
-        for name, why in stopped.items():
-            lines.append(f"  {name}: {why}")
-        print("\n".join(lines))
+    summary = _summary(race, n_tok, args.retention)
+    if summary:
+        print(summary)
     try:
-        rio.plot_memory(series, png_path,
-                        f"regvggt demo: FullCache vs RegVGGT (γ={args.retention}), random weights, {w}x{h}, {device}")
+        plot_memory(race.series, png_path,
+                    f"regvggt demo: FullCache vs RegVGGT (γ={args.retention}), random weights, {w}x{h}, {device}")
         info(f"wrote {csv_path} and {png_path}")
     except InputError as e:
         warn(f"{png_path} not written: {e}")

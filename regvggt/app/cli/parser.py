@@ -1,0 +1,125 @@
+"""The argparse parser of ``regvggt``: every command, its options and its handler (``func``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from .bench import BENCHES, cmd_bench
+from .demo import cmd_demo
+from .evaluate import cmd_eval_depth, cmd_eval_points, cmd_eval_trajectory
+from .info import cmd_info
+from .model import POLICIES
+from .reconstruct import cmd_reconstruct
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regvggt",
+        description="Streaming 3D reconstruction with regulated KV memory (RegVGGT on StreamVGGT).",
+        epilog="Run 'regvggt COMMAND -h' for a command's options. Docs: docs/cli.md",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for add in (_add_demo, _add_reconstruct, _add_eval, _add_bench, _add_info):
+        add(sub)
+    return p
+
+
+def _add_demo(sub) -> None:
+    d = sub.add_parser("demo", help="stream a synthetic sequence through FullCache and RegVGGT with random "
+                                    "weights and compare memory and latency (no checkpoint, no download)")
+    d.add_argument("--frames", type=int, default=None,
+                   help="frames to stream (default: 200 on GPU, 30 on CPU)")
+    d.add_argument("--out", default="regvggt_demo", help="folder for demo_memory.csv/png (default: %(default)s)")
+    d.add_argument("--device", default="auto", help="auto (default), cpu, cuda, cuda:N")
+    d.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
+    d.add_argument("--retention", type=float, default=0.01, help="RegVGGT retention ratio γ (default: %(default)s)")
+    d.add_argument("--size", choices=("auto", "full", "small"), default="auto",
+                   help="model size: full = official StreamVGGT (1.2B params, 518x392 frames), small = a reduced "
+                        "model on small frames; auto = full on GPU, small on CPU")
+    d.add_argument("--width", type=int, default=None, help="frame width (default: 518 full, 252 small)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--config", default=None, metavar="JSON", help="model sizes (JSON file or object); overrides --size")
+    d.add_argument("--save-frames", default=None, metavar="DIR",
+                   help="also write the synthetic frames as PNGs (an input for 'regvggt reconstruct')")
+    d.set_defaults(func=cmd_demo)
+
+
+def _add_reconstruct(sub) -> None:
+    r = sub.add_parser("reconstruct", help="cameras, depth and a point cloud from an image folder, glob or video")
+    r.add_argument("input", metavar="INPUT", help="image folder (natural sort), video file, single image, or glob "
+                                                  "(quote it: 'frames/*.jpg')")
+    r.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
+                   help="local .pth/.pt/.safetensors, or a hub id such as lch01/StreamVGGT")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder (must not exist unless --overwrite)")
+    r.add_argument("--policy", choices=POLICIES, default="regvggt",
+                   help="KV memory policy (default: %(default)s); xstream/infinite/evict3r get RegVGGT's token "
+                        "budget for this sequence length")
+    r.add_argument("--retention", type=float, default=0.01, help="retention ratio γ (default: %(default)s)")
+    r.add_argument("--stride", type=int, default=1, help="use every N-th input frame (default: 1)")
+    r.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    r.add_argument("--device", default="auto", help="auto (default: GPU if any), cpu, cuda, cuda:N")
+    r.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
+    r.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run in --out")
+    r.add_argument("--on-bad-image", choices=("skip", "stop"), default="skip",
+                   help="an unreadable image: skip it with a warning (default) or stop naming it")
+    r.add_argument("--conf-percentile", type=float, default=50.0,
+                   help="per frame, keep points above this confidence percentile (default: %(default)s)")
+    r.add_argument("--points-per-frame", type=int, default=20000,
+                   help="random subset of confident points per frame (default: %(default)s)")
+    r.add_argument("--max-points", type=int, default=5_000_000, help="cap on points.ply (default: %(default)s)")
+    r.add_argument("--no-depth-png", action="store_true", help="write depth .npy only, no colorized .png")
+    r.add_argument("--no-cuda-graphs", action="store_true",
+                   help="run every frame eagerly (default on a GPU: replay each frame's fixed-shape work as CUDA graphs)")
+    r.add_argument("--image-size", type=int, default=None,
+                   help="preprocessed width (default: the model's img_size, 518 for the official model)")
+    r.add_argument("--query-stride", type=int, default=None, help="RegVGGT saliency query stride (ablation)")
+    r.add_argument("--config", default=None, metavar="JSON",
+                   help="model sizes (JSON file or object) for a checkpoint that is not the official size")
+    r.set_defaults(func=cmd_reconstruct)
+
+
+def _add_eval(sub) -> None:
+    e = sub.add_parser("eval", help="trajectory, video-depth and point-cloud metrics")
+    esub = e.add_subparsers(dest="what", metavar="WHAT")
+    t = esub.add_parser("trajectory", help="ATE and RPE of TUM trajectories with Sim(3) alignment")
+    t.add_argument("est", metavar="EST", help="estimated TUM file (e.g. poses_tum.txt)")
+    t.add_argument("gt", metavar="GT", help="ground-truth TUM file")
+    t.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3", help="default: %(default)s")
+    t.add_argument("--match", choices=("timestamp", "order"), default="timestamp",
+                   help="pair poses by nearest timestamp (default) or by row order")
+    t.add_argument("--max-diff", type=float, default=0.01, help="timestamp tolerance in seconds (default: 0.01)")
+    t.add_argument("--delta", type=int, default=1, help="RPE frame distance (default: 1)")
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+    t.set_defaults(func=cmd_eval_trajectory)
+    dp = esub.add_parser("depth", help="video depth Abs Rel and δ<1.25 with per-sequence scale (and shift)")
+    dp.add_argument("pred", metavar="PRED", help="folder of .npy depth maps (e.g. OUT/depth) or a (T,H,W) .npy")
+    dp.add_argument("gt", metavar="GT", help="folder of .npy (or 16-bit .png with --png-scale) or a (T,H,W) .npy")
+    dp.add_argument("--max-depth", type=float, default=None, help="ignore GT at or beyond this depth")
+    dp.add_argument("--png-scale", type=float, default=None, help="GT PNG units per metre (TUM: 5000)")
+    dp.add_argument("--json", action="store_true", help="print one JSON object")
+    dp.set_defaults(func=cmd_eval_depth)
+    pt = esub.add_parser("points", help="Accuracy, Completion, Normal Consistency of two PLY point clouds")
+    pt.add_argument("pred", metavar="PRED.ply")
+    pt.add_argument("gt", metavar="GT.ply")
+    pt.add_argument("--k", type=int, default=30, help="neighbours for normal estimation (default: 30)")
+    pt.add_argument("--max-points", type=int, default=None, help="random subset of each cloud, for speed")
+    pt.add_argument("--json", action="store_true", help="print one JSON object")
+    pt.set_defaults(func=cmd_eval_points)
+
+
+def _add_bench(sub) -> None:
+    b = sub.add_parser("bench", help="kernel microbenchmarks (needs a GPU)")
+    b.add_argument("--only", choices=tuple(BENCHES), default=None,
+                   help="one benchmark; 'stream' (whole model over many frames) runs only when named")
+    b.add_argument("--csv-dir", default=None, help="write each benchmark's CSV here")
+    b.add_argument("--cpu", action="store_true", help="run even without a GPU")
+    b.add_argument("--dir", default=None, metavar="DIR",
+                   help="folder holding the bench_*.py scripts (default: benchmarks/ of the source checkout, "
+                        "or of the current folder)")
+    b.add_argument("extra", nargs=argparse.REMAINDER, help="after --: arguments passed to the scripts")
+    b.set_defaults(func=cmd_bench)
+
+
+def _add_info(sub) -> None:
+    i = sub.add_parser("info", help="versions, backends, GPU")
+    i.set_defaults(func=cmd_info)

@@ -1,0 +1,207 @@
+"""``regvggt reconstruct``: cameras, depth and a point cloud of an image folder, glob or video, streamed to disk.
+
+The run in steps: check the arguments and the input, load the model,
+prepare the output folder, then stream the frames (:class:`Reconstruction`):
+the first readable frame opens the session with its policy, every frame is
+predicted and written to all files at once, and the end (completed,
+interrupted or failed) is recorded in ``run.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import torch
+
+from ..errors import InputError, info, require_pil, warn
+from ..inputs import Preprocessor, RawFrame, discover, iter_frames
+from ..ply import select_points
+from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
+from .model import load_model, make_policy
+from .outputs import RunOutputs, check_out_dir, new_run_record, now, prepare_out_dir
+from .progress import DeferSigint, Progress
+
+
+def _check_args(args) -> None:
+    if args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if not 0 < args.retention <= 1:
+        raise InputError(f"--retention must be in (0, 1], got {args.retention}")
+
+
+def cmd_reconstruct(args) -> int:
+    # Everything that can be wrong with the input is checked before the (slow) model load.
+    _check_args(args)
+    require_pil()
+    src = discover(args.input)
+    planned = src.planned_frames(args.stride, args.max_frames)
+    check_out_dir(args.out, args.overwrite)
+    config = load_config_arg(args.config)
+    device = resolve_device(args.device)
+    dtype = resolve_dtype(args.dtype, device)
+    info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
+
+    model = load_model(args.checkpoint, config)
+    prepare_out_dir(args.out, args.overwrite)
+    cfg = model_config(model)
+    width = args.image_size or int(cfg["img_size"])
+    run = new_run_record(args, src, planned, dtype, width, cfg, device)
+    rec = Reconstruction(args, model, cfg, device, dtype, planned, RunOutputs(args.out, run, not args.no_depth_png))
+    code = rec.stream(iter_frames(src, args.stride, args.max_frames), Preprocessor(width, int(cfg["patch_size"])))
+    return rec.report(code)
+
+
+class Reconstruction:
+    """One ``reconstruct`` run: the session, the per-frame loop, and the bookkeeping around it."""
+
+    def __init__(self, args, model, cfg: dict, device, dtype, planned: int | None, outputs: RunOutputs):
+        self.args, self.model, self.cfg = args, model, cfg
+        self.device, self.dtype, self.planned = device, dtype, planned
+        self.out, self.run = outputs, outputs.run
+        self.session, self.progress = None, None
+        self.series = {"frame": [], "tokens": [], "kv_mib": [], "latency_ms": []}
+        self.rng = np.random.default_rng(0)  # the random subset of points per frame
+        self.points_full_warned = False
+        self.t_start = time.perf_counter()
+
+    # ------------------------------------------------------------------ the loop
+
+    def stream(self, frames, pre: Preprocessor) -> int:
+        """Predict and write every frame; returns 0, or 130 on Ctrl-C. ``run.json`` records how it ended."""
+        run, code = self.run, 0
+        try:
+            for raw in frames:
+                if not self._readable(raw):
+                    continue
+                img = pre(raw.image, raw.name)  # (3, H, W) float32 in [0, 1]
+                if self.session is None:
+                    self._open_session(raw, img)
+                self._process(raw, img)
+            if run["frames_done"] == 0:
+                raise InputError(f"no frame of {self.args.input} could be read")
+            run["status"] = "completed"
+        except KeyboardInterrupt:
+            run["status"] = "interrupted"
+            code = 130
+        except InputError as e:
+            run["status"], run["error"] = "failed", str(e)
+            raise
+        except torch.cuda.OutOfMemoryError as e:
+            run["status"], run["error"] = "failed", f"out of memory: {' '.join(str(e).split())[:300]}"
+            raise InputError(
+                f"out of GPU memory after {run['frames_done']} frames (policy {self.args.policy}); "
+                "try --policy regvggt, a lower --retention, or --max-frames"
+            ) from None
+        except BaseException as e:
+            run["status"], run["error"] = "failed", f"{type(e).__name__}: {e}"
+            raise
+        finally:
+            self._finish()
+        return code
+
+    def _readable(self, raw: RawFrame) -> bool:
+        """False for an undecodable image that ``--on-bad-image skip`` skips; ``stop`` raises."""
+        if raw.image is not None:
+            return True
+        if self.args.on_bad_image == "stop":
+            raise InputError(f"cannot read image {raw.name}: {raw.error} (pass --on-bad-image skip to skip such files)")
+        warn(f"skipping unreadable image {raw.name}: {raw.error}")
+        self.run["frames_skipped"].append(raw.name)
+        return False
+
+    def _open_session(self, raw: RawFrame, img: torch.Tensor) -> None:
+        """The first frame fixes the token count, hence the policy's budget: open the session now."""
+        args = self.args
+        h, w = img.shape[-2:]
+        n_tok = tokens_per_frame(self.cfg, w, h)
+        policy, budget = make_policy(args.policy, args.retention, n_tok, self.planned, args.query_stride,
+                                     depth=int(self.cfg["depth"]))
+        self.run["settings"].update(image_size=[w, h], tokens_per_frame=n_tok, budget=budget, policy_repr=repr(policy))
+        info(f"frames {raw.image.shape[1]}x{raw.image.shape[0]} -> {w}x{h} ({n_tok} tokens); "
+             f"policy {policy!r} on {self.device} ({dtype_name(self.dtype)})")
+        self.session = self.model.stream(policy=policy, device=self.device, dtype=self.dtype, outputs_to_cpu=True,
+                                         cuda_graphs=False if args.no_cuda_graphs else None)
+        self.progress = Progress(self.planned, "reconstruct")
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+
+    def _process(self, raw: RawFrame, img: torch.Tensor) -> None:
+        """Predict one frame, then write it to every file (all together, see :class:`DeferSigint`)."""
+        pred, latency = self._predict(img)
+        rep = self.session.memory()
+        k = self.run["frames_done"]
+        rgb = (img.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+        points = select_points(pred["world_points"], pred["world_points_conf"], rgb, self._points_to_take(),
+                               self.args.conf_percentile, self.rng)
+        row = self._memory_row(k, raw, latency, rep)
+        with DeferSigint():
+            self.out.write_frame(k, raw, (img.shape[-1], img.shape[-2]), pred, points, row)
+        tokens = sum(rep.tokens_per_layer)
+        self.series["frame"].append(k)
+        self.series["tokens"].append(tokens)
+        self.series["kv_mib"].append(rep.bytes / 2**20)
+        self.series["latency_ms"].append(latency)
+        self.progress.update(f"KV {rep.bytes / 2**20:.1f} MiB, {latency:.0f} ms")
+
+    def _predict(self, img: torch.Tensor) -> tuple[dict, float]:
+        """The frame's predictions (first batch item, float32 numpy) and the step's latency in ms."""
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            pred = self.session.step(img.to(self.device))
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        latency = (time.perf_counter() - t0) * 1e3
+        keys = ("extrinsic", "intrinsic", "depth", "world_points", "world_points_conf")
+        out = {name: pred[name][0].detach().float().cpu().numpy() for name in keys}
+        out["depth"] = out["depth"].reshape(out["depth"].shape[0], out["depth"].shape[1])
+        return out, latency
+
+    def _points_to_take(self) -> int:
+        """``--points-per-frame``, less once ``points.ply`` nears ``--max-points`` (said once)."""
+        take = max(0, min(self.args.points_per_frame, self.args.max_points - self.out.ply.count))
+        if take == 0 and not self.points_full_warned:
+            warn(f"points.ply reached --max-points {self.args.max_points}; later frames add no points")
+            self.points_full_warned = True
+        return take
+
+    def _memory_row(self, k: int, raw: RawFrame, latency: float, rep) -> dict:
+        tokens = list(rep.tokens_per_layer)
+        row = {"frame": k, "source_index": raw.index, "name": os.path.basename(raw.name),
+               "timestamp": f"{raw.timestamp:.6f}", "latency_ms": f"{latency:.3f}",
+               "tokens_total": sum(tokens), "tokens_max": max(tokens) if tokens else 0, "kv_bytes": rep.bytes,
+               "kv_used_bytes": rep.used_bytes}
+        if self.device.type == "cuda":
+            row["gpu_allocated_bytes"] = torch.cuda.memory_allocated(self.device)
+            row["gpu_peak_bytes"] = torch.cuda.max_memory_allocated(self.device)
+        return row
+
+    # ------------------------------------------------------------------ the end
+
+    def _finish(self) -> None:
+        """Close every file and write the final ``run.json``, however the loop ended."""
+        if self.progress is not None:
+            self.progress.close()
+        self.out.close(self.series, self.args.policy)
+        self.run["finished"] = now()
+        self.run["elapsed_s"] = round(time.perf_counter() - self.t_start, 3)
+        self.out.save_run()
+
+    def report(self, code: int) -> int:
+        """The closing message; returns the exit code."""
+        run, out = self.run, self.args.out
+        done = run["frames_done"]
+        if code == 130:
+            info(f"interrupted after {done} frames; the files in {out} are complete up to frame {done - 1} "
+                 "(see run.json)")
+            return code
+        fps = done / max(run["elapsed_s"], 1e-9)
+        info(f"done: {done} frames in {run['elapsed_s']:.1f} s ({fps:.2f} frames/s), "
+             f"{self.out.ply.count} points; KV memory at the end {self.series['kv_mib'][-1]:.1f} MiB; "
+             f"outputs in {out}")
+        if run["frames_skipped"]:
+            warn(f"{len(run['frames_skipped'])} unreadable image(s) were skipped (listed in run.json)")
+        return 0

@@ -1,0 +1,100 @@
+"""Versions, devices and which kernel backends run here (and why the others do not).
+
+:func:`report` is what ``python -m regvggt.info`` and ``regvggt info``
+print; :func:`versions` and :func:`device_info` go into ``run.json``.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+
+import torch
+
+from .. import __version__, settings
+from ..ops import gather_append
+from ..ops.dispatch import AUTO_ORDER, BACKENDS, select_backend
+
+
+def _version(module: str) -> str:
+    try:
+        return __import__(module).__version__
+    except Exception as exc:
+        return f"not installed ({type(exc).__name__})"
+
+
+def versions() -> dict:
+    """Versions of regvggt, torch, CUDA, numpy, python and, where installed, Pillow and Triton."""
+    import numpy
+
+    out = {"regvggt": __version__, "torch": torch.__version__, "cuda": torch.version.cuda,
+           "numpy": numpy.__version__, "python": platform.python_version()}
+    for mod, name in (("PIL", "pillow"), ("triton", "triton")):
+        try:
+            out[name] = __import__(mod).__version__
+        except Exception:
+            pass
+    return out
+
+
+def device_info(device: torch.device) -> dict:
+    """The device a run uses: name, memory or threads, and the backend bfloat16 ops get there."""
+    d = {"device": str(device)}
+    if device.type == "cuda":
+        p = torch.cuda.get_device_properties(device)
+        d.update(name=p.name, total_memory_bytes=p.total_memory, capability=f"{p.major}.{p.minor}")
+    else:
+        d.update(name=platform.processor() or platform.machine(), threads=torch.get_num_threads())
+    try:
+        d["backend"] = select_backend(device, torch.bfloat16).name
+    except (RuntimeError, ValueError):
+        pass
+    return d
+
+
+def _extension_line() -> str:
+    if not gather_append.available():
+        return f"extension regvggt._C: not built ({gather_append.unavailable_reason()})"
+    return "extension regvggt._C: built, CUDA ops " + ("yes" if gather_append.cuda_available() else "no")
+
+
+def _backend_lines(device: torch.device) -> list[str]:
+    lines = [f"backends for {device.type} tensors (bfloat16):"]
+    for name in AUTO_ORDER:
+        reasons = BACKENDS[name].not_supported_reasons(device, torch.bfloat16)
+        lines.append(f"  {name:<10} " + ("available" if not reasons else "unavailable: " + "; ".join(reasons)))
+    try:
+        chosen = select_backend(device, torch.bfloat16).name
+    except (RuntimeError, ValueError) as exc:
+        chosen = f"none ({exc})"
+    lines.append(f"  -> selected: {chosen}")
+    return lines
+
+
+def report() -> str:
+    """The whole report, one fact per line."""
+    lines = [
+        f"regvggt {__version__}",
+        f"python {platform.python_version()} ({sys.executable})",
+        f"torch {torch.__version__} (CUDA {torch.version.cuda or 'none'})",
+        f"triton {_version('triton')}",
+        _extension_line(),
+    ]
+    devices = [torch.device("cpu")]
+    if torch.cuda.is_available():
+        for i in range(torch.cuda.device_count()):
+            p = torch.cuda.get_device_properties(i)
+            lines.append(f"cuda:{i} {p.name}, {p.total_memory / 2**30:.1f} GiB, sm_{p.major}{p.minor}, "
+                         f"{p.multi_processor_count} SMs")
+        devices.append(torch.device("cuda", 0))
+    else:
+        lines.append("GPU: none visible (torch.cuda.is_available() is False)")
+    lines.append(settings.describe())
+    for device in devices:
+        lines += _backend_lines(device)
+    return "\n".join(lines)
+
+
+def main() -> int:
+    print(report())
+    return 0

@@ -1,0 +1,237 @@
+"""``INPUT`` of ``regvggt reconstruct``: discovery, decoding and preprocessing of the frames.
+
+:func:`discover` resolves an image folder, a video file, one image or a
+glob into a :class:`Source`; :func:`iter_frames` decodes it one frame at a
+time; :class:`Preprocessor` turns a frame into the model's input the way the
+official ``load_and_preprocess_images(mode="crop")`` does. Pillow is
+imported lazily (:func:`~regvggt.app.errors.require_pil`), video decoders in
+:mod:`regvggt.app.video`.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from .errors import InputError, MissingExtra, one_line, require_pil, warn
+from .video import VIDEO_EXTS, iter_video, probe_video
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+
+
+def natural_key(s: str) -> list:
+    """Sort key that orders ``frame2`` before ``frame10``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", s)]
+
+
+def _is_glob(s: str) -> bool:
+    return any(c in s for c in "*?[")
+
+
+@dataclass
+class RawFrame:
+    """One decoded (or undecodable) input frame.
+
+    Attributes:
+        index: position in the source before ``stride`` (frame number of a video).
+        name: file name, or ``"<video>#index"``.
+        timestamp: TUM timestamp: the file stem when every stem is a number
+            (TUM / ETH3D style names), else ``index``.
+        image: ``(H, W, 3)`` uint8 RGB, or None when decoding failed.
+        error: why decoding failed, or None.
+    """
+
+    index: int
+    name: str
+    timestamp: float
+    image: np.ndarray | None = None
+    error: str | None = None
+
+
+@dataclass
+class Source:
+    """What ``INPUT`` resolved to: a list of image files or one video file."""
+
+    kind: str  # "images" | "video"
+    spec: str
+    paths: list = field(default_factory=list)
+    length: int | None = None  # frames in the source (None: unknown video length)
+    fps: float | None = None
+
+    def describe(self) -> str:
+        if self.kind == "images":
+            return f"{len(self.paths)} images from {self.spec}"
+        n = "unknown number of" if self.length is None else str(self.length)
+        return f"video {self.spec} ({n} frames)"
+
+    def planned_frames(self, stride: int = 1, max_frames: int | None = None) -> int | None:
+        """How many frames :func:`iter_frames` will yield (None when unknown)."""
+        if self.length is None:
+            return max_frames
+        n = (self.length + stride - 1) // stride
+        return n if max_frames is None else min(n, max_frames)
+
+
+def discover(spec: str) -> Source:
+    """Resolve ``INPUT``: an image folder (natural sort), a video file, one image, or a glob.
+
+    Raises :class:`InputError` for a missing path, an empty folder or glob, or
+    an unknown file type; a video is probed (one frame decoded) here.
+    """
+    spec = os.fspath(spec)
+    if os.path.isdir(spec):
+        names = [n for n in os.listdir(spec) if n.lower().endswith(IMAGE_EXTS) and not n.startswith(".")]
+        if not names:
+            raise InputError(f"no images in folder {spec} (looked for {', '.join(IMAGE_EXTS)})")
+        paths = [os.path.join(spec, n) for n in sorted(names, key=natural_key)]
+        return Source("images", spec, paths, len(paths))
+    if os.path.isfile(spec):
+        low = spec.lower()
+        if low.endswith(VIDEO_EXTS):
+            length, fps = probe_video(spec)
+            return Source("video", spec, [spec], length, fps)
+        if low.endswith(IMAGE_EXTS):
+            return Source("images", spec, [spec], 1)
+        raise InputError(
+            f"{spec} is neither an image ({', '.join(IMAGE_EXTS)}) nor a video ({', '.join(VIDEO_EXTS)})"
+        )
+    if _is_glob(spec):
+        paths = [p for p in _glob.glob(spec) if os.path.isfile(p) and p.lower().endswith(IMAGE_EXTS)]
+        if not paths:
+            raise InputError(f"no image files match {spec!r}")
+        paths.sort(key=natural_key)
+        return Source("images", spec, paths, len(paths))
+    raise InputError(f"input not found: {spec}")
+
+
+def _stem_timestamps(paths: list) -> list | None:
+    out = []
+    for p in paths:
+        stem = os.path.splitext(os.path.basename(p))[0]
+        try:
+            out.append(float(stem))
+        except ValueError:
+            return None
+    return out
+
+
+def iter_frames(src: Source, stride: int = 1, max_frames: int | None = None) -> Iterator[RawFrame]:
+    """Decode the frames of ``src`` one at a time, every ``stride``-th, at most ``max_frames``.
+
+    An undecodable image is yielded with ``image=None`` and ``error`` set (the
+    caller decides to skip or stop). A video that cannot be opened raises
+    :class:`InputError`; one that breaks mid-stream ends with a warning.
+    """
+    if stride < 1:
+        raise InputError(f"--stride must be >= 1, got {stride}")
+    if src.kind == "images":
+        yield from _iter_images(src.paths, stride, max_frames)
+        return
+    n = 0
+    for i, img in iter_video(src.spec):
+        if i % stride:
+            continue
+        if max_frames is not None and n >= max_frames:
+            return
+        n += 1
+        yield RawFrame(i, f"{src.spec}#{i}", float(i), img)
+
+
+def _iter_images(all_paths: list, stride: int, max_frames: int | None) -> Iterator[RawFrame]:
+    paths = all_paths[::stride]
+    idx = list(range(0, len(all_paths), stride))
+    if max_frames is not None:
+        paths, idx = paths[:max_frames], idx[:max_frames]
+    stamps = _stem_timestamps(all_paths)
+    for i, p in zip(idx, paths):
+        ts = float(stamps[i]) if stamps is not None else float(i)
+        try:
+            yield RawFrame(i, p, ts, load_image(p))
+        except MissingExtra:
+            raise
+        except Exception as e:  # Pillow raises many types for broken files
+            yield RawFrame(i, p, ts, None, f"{type(e).__name__}: {one_line(e)}")
+
+
+def load_image(path: str) -> np.ndarray:
+    """Read an image file as ``(H, W, 3)`` uint8 RGB.
+
+    Transparent images are composited on white and everything else converted
+    to RGB, as the official ``load_and_preprocess_images`` does.
+    """
+    Image = require_pil()
+    with Image.open(path) as im:
+        im.load()  # force the full decode here, so a truncated file fails now
+        if im.mode in ("RGBA", "LA") or (im.mode == "P" and "transparency" in im.info):
+            im = im.convert("RGBA")
+            bg = Image.new("RGBA", im.size, (255, 255, 255, 255))
+            im = Image.alpha_composite(bg, im)
+        elif im.mode in ("I;16", "I;16B", "I", "F"):
+            # 16-bit / float grayscale: scale to 8 bit instead of clipping
+            a = np.asarray(im, dtype=np.float64)
+            hi = a.max() if a.size and a.max() > 0 else 1.0
+            im = Image.fromarray((a / hi * 255).astype(np.uint8))
+        return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
+
+
+# --------------------------------------------------------------------------- #
+# Preprocessing
+# --------------------------------------------------------------------------- #
+
+def preprocessed_size(width: int, height: int, target: int = 518, patch: int = 14) -> tuple[int, int]:
+    """Size ``(W, H)`` the official ``load_and_preprocess_images(mode="crop")`` produces.
+
+    Width becomes ``target``; height keeps the aspect ratio, rounded to a
+    multiple of ``patch``, and is centre-cropped to ``target`` when taller
+    (640x480 -> 518x392).
+    """
+    h = round(height * (target / width) / patch) * patch
+    return target, max(patch, min(h, target))
+
+
+class Preprocessor:
+    """Turns decoded frames into model input ``(3, H, W)`` float32 in [0, 1].
+
+    The first frame fixes the output size (official "crop" rule, see
+    :func:`preprocessed_size`); a later frame with a different size is
+    resized straight to that size so every frame has the same token grid,
+    and that is reported once.
+    """
+
+    def __init__(self, target: int = 518, patch: int = 14):
+        self.target, self.patch = target, patch
+        self.first_size: tuple[int, int] | None = None  # (W, H) of the first input
+        self.size: tuple[int, int] | None = None  # (W, H) after preprocessing
+        self.mixed_warned = False
+
+    def __call__(self, image: np.ndarray, name: str = "") -> torch.Tensor:
+        """``image (H, W, 3) uint8`` -> ``(3, H', W')`` float32."""
+        Image = require_pil()
+        h0, w0 = image.shape[:2]
+        im = Image.fromarray(image)
+        if self.size is None:
+            self.first_size = (w0, h0)
+            self.size = preprocessed_size(w0, h0, self.target, self.patch)
+        if (w0, h0) == self.first_size:
+            w, full_h = self.target, round(h0 * (self.target / w0) / self.patch) * self.patch
+            im = im.resize((w, max(full_h, self.patch)), Image.Resampling.BICUBIC)
+            if full_h > self.size[1]:  # portrait: centre crop as the official code
+                top = (full_h - self.size[1]) // 2
+                im = im.crop((0, top, w, top + self.size[1]))
+        else:
+            if not self.mixed_warned:
+                warn(
+                    f"images have different sizes ({name or 'a frame'} is {w0}x{h0}, the first was "
+                    f"{self.first_size[0]}x{self.first_size[1]}); resizing every such frame to "
+                    f"{self.size[0]}x{self.size[1]}"
+                )
+                self.mixed_warned = True
+            im = im.resize(self.size, Image.Resampling.BICUBIC)
+        arr = np.asarray(im, dtype=np.float32) / 255.0
+        return torch.from_numpy(arr).permute(2, 0, 1).contiguous()

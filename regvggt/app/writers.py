@@ -1,0 +1,202 @@
+"""The per-frame files of ``regvggt reconstruct`` (and the readers the tests and ``eval`` use).
+
+Writers flush after every frame so that whatever was written before a crash
+or Ctrl-C is a valid file:
+
+* :class:`TumWriter`         ``poses_tum.txt``   ``timestamp tx ty tz qx qy qz qw`` (camera-to-world)
+* :class:`IntrinsicsWriter`  ``intrinsics.txt``  ``frame timestamp width height fx fy cx cy``
+* :func:`save_depth`         ``depth/NNNNNN.npy`` (float32) + ``depth/NNNNNN.png`` (turbo colormap)
+* :class:`CsvWriter`         ``memory.csv``
+* :func:`write_json_atomic`  ``run.json``
+
+The point cloud is written by :mod:`regvggt.app.ply`, the plot by :mod:`regvggt.app.plots`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+
+from .errors import InputError, require_pil
+from .inputs import natural_key
+from .metrics.trajectory import TUM_COLUMNS, format_tum_line
+
+
+def w2c_to_c2w(extrinsic: np.ndarray) -> np.ndarray:
+    """``(3, 4)`` world-to-camera ``[R | t]`` -> ``(4, 4)`` camera-to-world."""
+    e = np.asarray(extrinsic, dtype=np.float64)
+    r, t = e[:3, :3], e[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ t
+    return out
+
+
+class TumWriter:
+    """``poses_tum.txt``: one camera-to-world pose per line (:func:`format_tum_line`), flushed per frame."""
+
+    HEADER = f"# {TUM_COLUMNS}  (camera-to-world, OpenCV camera axes)\n"
+
+    def __init__(self, path: str):
+        self.f = open(path, "w", encoding="utf-8")
+        self.f.write(self.HEADER)
+        self.f.flush()
+
+    def write(self, timestamp: float, c2w: np.ndarray) -> None:
+        self.f.write(format_tum_line(timestamp, c2w))
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class IntrinsicsWriter:
+    """``intrinsics.txt``: pinhole intrinsics of every frame, in pixels of the model input."""
+
+    HEADER = "# frame timestamp width height fx fy cx cy  (pixels of the preprocessed image)\n"
+
+    def __init__(self, path: str):
+        self.f = open(path, "w", encoding="utf-8")
+        self.f.write(self.HEADER)
+        self.f.flush()
+
+    def write(self, frame: int, timestamp: float, width: int, height: int, k: np.ndarray) -> None:
+        self.f.write(
+            f"{frame} {timestamp:.6f} {width} {height} "
+            f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f}\n"
+        )
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def read_intrinsics(path: str) -> np.ndarray:
+    """``intrinsics.txt`` -> ``(N, 8)`` array ``frame timestamp width height fx fy cx cy``."""
+    return np.loadtxt(path, comments="#", ndmin=2)
+
+
+# --------------------------------------------------------------------------- #
+# Depth maps
+# --------------------------------------------------------------------------- #
+
+def turbo(x: np.ndarray) -> np.ndarray:
+    """Turbo colormap of ``x (...)`` in [0, 1] -> ``(..., 3)`` uint8 (Mikhailov's polynomial fit)."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    r = 0.13572138 + x * (4.61539260 + x * (-42.66032258 + x * (132.13108234 + x * (-152.94239396 + x * 59.28637943))))
+    g = 0.09140261 + x * (2.19418839 + x * (4.84296658 + x * (-14.18503333 + x * (4.27729857 + x * 2.82956604))))
+    b = 0.10667330 + x * (12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973))))
+    return (np.clip(np.stack([r, g, b], -1), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def colorize_depth(depth: np.ndarray) -> np.ndarray:
+    """``(H, W)`` depth -> ``(H, W, 3)`` uint8, near = red, far = blue (2-98 percentile range)."""
+    d = np.asarray(depth, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    if not ok.any():
+        return np.zeros(d.shape + (3,), np.uint8)
+    lo, hi = np.percentile(d[ok], [2, 98])
+    x = 1.0 - (d - lo) / max(hi - lo, 1e-12)
+    rgb = turbo(x)
+    rgb[~ok] = 0
+    return rgb
+
+
+def save_depth(folder: str, frame: int, depth: np.ndarray, png: bool = True) -> str:
+    """Write ``folder/NNNNNN.npy`` (float32 ``(H, W)``) and the colorized ``NNNNNN.png``."""
+    path = os.path.join(folder, f"{frame:06d}.npy")
+    np.save(path, np.asarray(depth, dtype=np.float32))
+    if png:
+        Image = require_pil()
+        Image.fromarray(colorize_depth(depth)).save(os.path.join(folder, f"{frame:06d}.png"))
+    return path
+
+
+def load_depth_stack(path: str, png_scale: float | None = None) -> list:
+    """Depth maps from a folder of ``.npy`` (or 16-bit ``.png`` with ``png_scale``) files or one ``.npy`` stack.
+
+    Returns a list of ``(H, W)`` float arrays, in natural file order.
+    Raises :class:`InputError` when nothing is found.
+    """
+    if os.path.isdir(path):
+        names = sorted((n for n in os.listdir(path) if n.lower().endswith(".npy")), key=natural_key)
+        if names:
+            return [np.load(os.path.join(path, n)).astype(np.float64).squeeze() for n in names]
+        pngs = sorted((n for n in os.listdir(path) if n.lower().endswith(".png")), key=natural_key)
+        if pngs and png_scale:
+            Image = require_pil()
+            return [np.asarray(Image.open(os.path.join(path, n)), dtype=np.float64) / png_scale for n in pngs]
+        if pngs:
+            raise InputError(
+                f"{path} holds .png files but no .npy; for 16-bit depth PNGs pass --png-scale "
+                "(e.g. 5000 for TUM, 1000 for millimetres)"
+            )
+        raise InputError(f"no .npy depth files in {path}")
+    if os.path.isfile(path) and path.lower().endswith((".npy", ".npz")):
+        a = np.load(path)
+        if isinstance(a, np.lib.npyio.NpzFile):
+            a = a[a.files[0]]
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim == 4 and a.shape[-1] == 1:
+            a = a[..., 0]
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3:
+            raise InputError(f"{path}: expected a (T, H, W) depth stack, got shape {a.shape}")
+        return list(a)
+    if not os.path.exists(path):
+        raise InputError(f"not found: {path}")
+    raise InputError(f"{path}: expected a folder of .npy files or a .npy stack")
+
+
+# --------------------------------------------------------------------------- #
+# CSV and JSON
+# --------------------------------------------------------------------------- #
+
+class CsvWriter:
+    """A CSV file with a fixed header, flushed after every row."""
+
+    def __init__(self, path: str, columns: list):
+        self.columns = list(columns)
+        self.f = open(path, "w", newline="", encoding="utf-8")
+        self.w = csv.DictWriter(self.f, fieldnames=self.columns)
+        self.w.writeheader()
+        self.f.flush()
+
+    def write(self, row: dict) -> None:
+        self.w.writerow({k: row.get(k, "") for k in self.columns})
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def read_csv(path: str) -> list:
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def write_json_atomic(path: str, obj: dict) -> None:
+    """Write JSON via a temp file and ``os.replace`` so a reader never sees half a file."""
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=2, default=_json_default)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
