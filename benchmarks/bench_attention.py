@@ -18,7 +18,7 @@ gather into an arena) on its LSE.
     python benchmarks/bench_attention.py [--csv PATH] [--shapes NAME ...] [--sweep]
 
 ``--sweep`` also times our kernel under alternative tile / warp / stage / split settings
-(rows named ``regvggt[...]``) to retune the defaults in kernels/attention.py.
+(rows named ``regvggt[...]``) to retune the defaults in kernels/tuning.py.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ import math
 import os
 import sys
 from pathlib import Path
-from unittest import mock
 
 import torch
 
@@ -52,24 +51,11 @@ SWEEP_CONFIGS = [
 # The warp-specialized kernel's alternatives to its defaults per head dim (no memory, non-causal shapes):
 # (block_m, block_n, producer warps, stages).
 WS_CONFIGS = {64: [(128, 64, 4, 2), (256, 64, 4, 2)], 128: [(128, 64, 4, 2), (256, 64, 4, 2)]}  # <= 2 stages
-# The regulated layer again with REGVGGT_PDL=<signal> (where kernel 1 lets kernel 2 launch).
-PDL_LAYERS = {f"regvggt+regulate (PDL {signal})": signal for signal in ("early", "late")}
 SWEEP_SPLITS = [1, (1, 4), (1, 8), (1, 16), 2, (2, 6), 4, 8]
 
 CSV_COLUMNS = ["card", "torch", "triton", "shape", "impl", "median_us", "p20_us", "p80_us", "tflops", "gbps",
                "graph_median_us"]
 GRID_H, GRID_W, SPECIAL, TOPK = 28, 37, 5, 10  # the 518x392 frame: 5 special tokens + 28 x 37 patches
-
-
-def _import_kernel(name: str = "attention"):
-    """kernels/<name>.py, installed (regvggt.kernels) or from a source checkout."""
-    import importlib
-
-    try:
-        return importlib.import_module(f"regvggt.kernels.{name}")
-    except ImportError:  # source checkout
-        sys.path.insert(0, str(ROOT))
-        return importlib.import_module(f"kernels.{name}")
 
 
 def _bench(fn, graph=True):
@@ -141,8 +127,9 @@ def _agrees(tag, fn, out, lse, tol=1.6e-2):
 
 def _regulated_layer(q, k, v, kc, vc, scale):
     """Kernel 1 over [memory ; frame], then kernel 2 on its LSE into a separate arena (rows fixed per call)."""
-    kattn, kreg = _import_kernel(), _import_kernel("regulate")
-    from regvggt import grid_query_index  # importable once _import_kernel has found the checkout
+    from regvggt import grid_query_index
+    from regvggt.kernels import attention as kattn
+    from regvggt.kernels import regulate as kreg
 
     B, _, H, D = q.shape
     idx = grid_query_index(GRID_H, GRID_W, stride=2, offset=SPECIAL, device=q.device)
@@ -160,7 +147,9 @@ def _regulated_layer(q, k, v, kc, vc, scale):
 def run(args):
     import triton
 
-    kattn, kws = _import_kernel(), _import_kernel("attention_ws")
+    from regvggt.kernels import attention as kattn
+    from regvggt.kernels import attention_ws as kws
+
     card = torch.cuda.get_device_name()
     meta = dict(card=card, torch=torch.__version__, triton=triton.__version__)
     print(f"{card} | torch {torch.__version__} | triton {triton.__version__} | "
@@ -198,7 +187,6 @@ def run(args):
                                                                         num_splits=1)
         if L and Sk == SPECIAL + GRID_H * GRID_W:
             impls["regvggt+regulate"] = _regulated_layer(q, k, v, kc, vc, scale)
-            impls.update(dict.fromkeys(PDL_LAYERS, impls["regvggt+regulate"]))
 
         # Correctness of ours against the first SDPA that runs.
         out, lse = ours()
@@ -217,8 +205,7 @@ def run(args):
 
         results = {}
         for impl, fn in impls.items():
-            with mock.patch.dict(os.environ, {"REGVGGT_PDL": PDL_LAYERS[impl]} if impl in PDL_LAYERS else {}):
-                results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
+            results[impl] = _bench(fn, graph=impl != "flex")  # a compiled callable is not ours to capture
         if "regvggt-ws" in impls and Sq >= 4096:  # its alternative tiles too, while it is experimental
             for bm, bn, nw, ns in WS_CONFIGS[D]:
                 fn = lambda bm=bm, bn=bn, nw=nw, ns=ns: kws.attention_ws(
@@ -252,15 +239,14 @@ def run(args):
             rows.append(dict(meta, shape=name, impl=impl, median_us=f"{med:.2f}", p20_us=f"{p20:.2f}",
                              p80_us=f"{p80:.2f}", tflops=f"{tflops:.1f}", gbps=f"{gbps:.0f}",
                              graph_median_us=f"{graph:.2f}"))
-        layers = ("regvggt+regulate", *PDL_LAYERS)
-        for impl in ("regvggt", "regvggt-ws", "regvggt-uniform", *layers):
+        for impl in ("regvggt", "regvggt-ws", "regvggt-uniform", "regvggt+regulate"):
             if results.get(impl) and base:
                 summary.append((name, impl, results[impl], base))
-        for impl in layers:
-            if results.get(impl) and results.get("regvggt"):
-                layer, alone = results[impl][3], results["regvggt"][3]
-                print(f"  {impl}: kernel 2 adds {layer - alone:.1f} us = {(layer - alone) / alone:.2f} of"
-                      f" kernel 1's {alone:.1f} us (CUDA graph)")
+        impl = "regvggt+regulate"
+        if results.get(impl) and results.get("regvggt"):
+            layer, alone = results[impl][3], results["regvggt"][3]
+            print(f"  {impl}: kernel 2 adds {layer - alone:.1f} us = {(layer - alone) / alone:.2f} of"
+                  f" kernel 1's {alone:.1f} us (CUDA graph)")
         del q, k, v, kc, vc, qh, kh, vh
         torch.cuda.empty_cache()
 

@@ -33,25 +33,18 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-try:
-    import regvggt  # noqa: F401
-except ImportError:  # run from a source checkout without an install
-    sys.path.insert(0, str(ROOT))
-
 B, H, D, PH, PW, SPECIAL, L, TOPK = 1, 16, 64, 28, 37, 5, 1041, 10
 TILES = [  # (block_n, block_m, num_warps, num_stages); the kernel's default for D = 64 is skipped
-    (32, 128, 4, 3), (32, 64, 8, 4), (32, 64, 4, 3),  # the default until H200 run 8, and its 4-warp variant
+    (32, 128, 4, 3), (32, 64, 8, 4), (32, 64, 4, 3),  # D = 128's 64-query tiles, and their 4-warp variant
     (32, 128, 4, 2), (32, 128, 4, 4), (32, 128, 8, 3), (16, 128, 4, 3), (64, 128, 4, 3),
     (32, 256, 4, 2), (32, 256, 8, 3), (16, 256, 8, 3),  # 2 tile steps
 ]
 SWEEP = (
     [dict(block_n=bn, block_m=bm, num_warps=w, num_stages=st) for bn, bm, w, st in TILES]
-    + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row (as in H100 run 5)
-    + [dict(pdl=True)]  # launched dependent on the kernel before it (REGVGGT_PDL's launch, forced)
+    + [dict(max_picks=0)]  # the default tiles, picks ranked through the index row
 )
 TAIL_PICKS = (1, 20)  # timed with the fastest config
-SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks", pdl="pdl")
+SHORT = dict(block_n="bn", block_m="bm", num_warps="w", num_stages="s", max_picks="picks")
 
 
 def _config_name(cfg: dict) -> str:
@@ -92,16 +85,11 @@ def main() -> int:
     import triton
     from triton.testing import do_bench, do_bench_cudagraph
 
-    from regvggt import _ext, grid_query_index
-    from regvggt.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
-
-    try:
-        from regvggt.kernels import attention as ka
-        from regvggt.kernels import regulate as kr
-    except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
-        sys.path.insert(0, str(ROOT))
-        from kernels import attention as ka
-        from kernels import regulate as kr
+    from regvggt import grid_query_index
+    from regvggt.kernels import attention as ka
+    from regvggt.kernels import regulate as kr
+    from regvggt.ops import gather_append as native
+    from regvggt.ops.reference import gather_append_reference, regulate_reference, saliency_reference, topk_reference
 
     dev = torch.device("cuda")
     torch.manual_seed(0)
@@ -191,7 +179,7 @@ def main() -> int:
                 print(f"{name}: indices differ from the default config's; not timed")
                 continue
             rows.append((name, bench(fused(cfg))))
-            if "pdl" not in cfg and rows[-1][1][3] < best[0]:
+            if rows[-1][1][3] < best[0]:
                 best = (rows[-1][1][3], cfg)
         best_cfg = best[1]
         print(f"fastest sweep config (graph): {_config_name(best_cfg) or 'the default'} ({best[0]:.2f} us)")
@@ -211,10 +199,11 @@ def main() -> int:
                 lambda nq=nq: kr.saliency(q, k, lse, idx[:nq], softmax_scale=scale, _config=saliency_cfg))))
     rows.append(("eager_reference", bench(lambda: regulate_reference(q, k, v, lse, idx, TOPK, arena_k, arena_v,
                                                                      start, scale))))
-    if _ext.cuda_available():
-        rows.append(("cpp_gather_append", bench(lambda: _ext.gather_append(k, v, chosen, arena_k, arena_v, start))))
+    if native.cuda_available():
+        rows.append(("cpp_gather_append", bench(lambda: native.gather_append_native(k, v, chosen, arena_k, arena_v,
+                                                                                    start))))
     else:
-        print(f"cpp_gather_append: skipped ({_ext.unavailable_reason(cuda=True)})")
+        print(f"cpp_gather_append: skipped ({native.unavailable_reason(cuda=True)})")
     rows.append((attention_name, bench(attention)))
     # kernel 1 on the same frame: kernel 2's budget is 15% of its time
     rows.append(("regvggt_attention_lse", bench(lambda: ka.attention_with_lse(q, k, v, mem_k, mem_v,

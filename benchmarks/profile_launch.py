@@ -1,7 +1,7 @@
 """Where a kernel call's host time goes: wall time per call, a cProfile of the
 launch path, and GPU-only times from CUDA-graph replays (ours beside cuDNN).
 Rows ``*-triton-launch`` take Triton's own launch path
-(``REGVGGT_TRITON_FAST_LAUNCH=0``) instead of our cached compiled-kernel launch.
+(``regvggt.kernels._launch.set_fast_launch(False)``) instead of our cached compiled-kernel launch.
 
     python benchmarks/profile_launch.py
 """
@@ -11,19 +11,16 @@ from __future__ import annotations
 import contextlib
 import cProfile
 import io
-import os
 import pstats
-import sys
 import time
-from pathlib import Path
 
 import torch
 import triton.testing
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import regvggt  # noqa: E402
-from regvggt.kernels.attention import attention_with_lse  # noqa: E402
-from regvggt.kernels.regulate import regulate  # noqa: E402
+import regvggt
+from regvggt.kernels import _launch
+from regvggt.kernels.attention import attention_with_lse
+from regvggt.kernels.regulate import regulate
 
 
 def wall_us(fn, n=300):
@@ -51,16 +48,12 @@ def profile(fn, label, n=300):
 
 @contextlib.contextmanager
 def triton_launch_path(enabled: bool):
-    """Our cached compiled-kernel launch (default) or Triton's own ``kernel[grid](...)`` path."""
-    old = os.environ.get("REGVGGT_TRITON_FAST_LAUNCH")
-    os.environ["REGVGGT_TRITON_FAST_LAUNCH"] = "0" if enabled else "1"
+    """Triton's own ``kernel[grid](...)`` path (``enabled``) or our cached compiled-kernel launch."""
+    previous = _launch.set_fast_launch(not enabled)
     try:
         yield
     finally:
-        if old is None:
-            os.environ.pop("REGVGGT_TRITON_FAST_LAUNCH")
-        else:
-            os.environ["REGVGGT_TRITON_FAST_LAUNCH"] = old
+        _launch.set_fast_launch(previous)
 
 
 def time_all(fn):

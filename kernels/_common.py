@@ -1,8 +1,9 @@
-"""Shared by the Triton kernels: interpreter detection and compatibility, input layout,
-the ticket counters of the kernels whose last program per group finishes the work.
+"""Shared by the Triton kernels: constants, interpreter detection and compatibility,
+device queries, input layout, and the pieces of the kernels whose last program per
+group finishes the work (atomic tickets, the merge of split partials).
 
-CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``). The Triton 3.6
-interpreter turns a computed scalar into a loop bound with
+CPU runs go through the Triton interpreter (``TRITON_INTERPRET=1``), read once here at
+import. The Triton 3.6 interpreter turns a computed scalar into a loop bound with
 ``int(array)``, but its scalars are 1-element 1-D arrays, which NumPy >= 2.4
 refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
 ``.item()`` restores it; a no-op where NumPy still accepts the conversion.
@@ -10,19 +11,29 @@ refuses to convert (triton-lang/triton#9171). Routing ``__index__`` through
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
 import torch
+import triton
+import triton.language as tl
 
-try:  # grid dependency control (programmatic dependent launch), Triton >= 3.3
-    from triton.language.extra.cuda import gdc_launch_dependents, gdc_wait
-except ImportError:
-    gdc_launch_dependents = gdc_wait = None
+LOG2E = 1.4426950408889634  # log2(e): the kernels' softmax runs in base 2
+LN2 = 0.6931471805599453  # ln(2): base-2 LSE -> natural log
+# The same constants inside @triton.jit code (which reads only constexpr globals).
+LOG2E_C = tl.constexpr(LOG2E)
+LN2_C = tl.constexpr(LN2)
+
+INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
 def interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+    """Whether Triton runs kernels in its interpreter (``TRITON_INTERPRET=1`` at import)."""
+    return INTERPRET
+
+
+# --------------------------------------------------------------------------- host helpers
 
 
 def cdiv(a: int, b: int) -> int:
@@ -45,37 +56,24 @@ def capability(device: torch.device) -> tuple[int, int]:
     return _capability(device.index if device.index is not None else torch.cuda.current_device())
 
 
-def dependent_launch_supported(device: torch.device) -> bool:
-    """Programmatic dependent launch needs sm_90+ (``griddepcontrol``) and a real launch."""
-    if device.type != "cuda" or interpreting() or gdc_wait is None:
-        return False
-    return capability(device)[0] >= 9
+@functools.lru_cache(maxsize=None)
+def _sm_count(device_index: int) -> int:
+    return torch.cuda.get_device_properties(device_index).multi_processor_count
 
 
-PDL_OFF, PDL_EARLY, PDL_LATE = 0, 1, 2
-# REGVGGT_PDL -> where kernel 1 signals ``griddepcontrol.launch_dependents``
-_PDL_SIGNALS = {"0": PDL_OFF, "1": PDL_EARLY, "early": PDL_EARLY, "late": PDL_LATE}
+def num_sms(device: torch.device) -> int:
+    """SMs of a CUDA device; off the GPU an H100 SXM's 132, which only shapes the
+    split choice of the CPU tests."""
+    if device.type != "cuda":
+        return 132
+    return _sm_count(device.index if device.index is not None else torch.cuda.current_device())
 
 
-def dependent_launch_signal(device: torch.device) -> int:
-    """``REGVGGT_PDL``: 0 (unset, ``0``) no dependent launch; ``1``/``early``: kernel 1
-    lets kernel 2 launch at its start; ``late``: after its KV loop, before its epilogue
-    (kernel 2's programs are then placed on a nearly idle card, not beside kernel 1's).
-    Either way kernel 2 waits for kernel 1's completion with ``gdc_wait`` before its first load."""
-    value = os.environ.get("REGVGGT_PDL", "0")
-    if value not in _PDL_SIGNALS:
-        raise ValueError(f"REGVGGT_PDL must be one of {sorted(_PDL_SIGNALS)}, got {value!r}")
-    signal = _PDL_SIGNALS[value]
-    return signal if signal and dependent_launch_supported(device) else PDL_OFF
-
-
-def dependent_launch(device: torch.device) -> bool:
-    """Whether kernel 2 launches dependent on the kernel before it: its programs may
-    start while that kernel finishes, and wait for it with ``gdc_wait``
-    (``griddepcontrol.wait``). Opt-in (``dependent_launch_signal``): on an H100 the early
-    signal made the regulated layer slower (47.9 vs 45.4 us GPU time at 1041 x 2082) and
-    the late one gained nothing (45.4 us; benchmarks/RESULTS.md runs 6 and 7)."""
-    return dependent_launch_signal(device) != PDL_OFF
+def on_device(device: torch.device):
+    """Triton launches on the current CUDA device, not the tensors': switch only when they differ."""
+    if device.type != "cuda" or device.index == torch.cuda.current_device():
+        return contextlib.nullcontext()
+    return torch.cuda.device(device)
 
 
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
@@ -103,6 +101,79 @@ def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
     return buf
 
 
+def memory_args(k_cache, v_cache, k, v):
+    """-> (k_cache, v_cache, has_cache, L, the six (B, H, L) strides of both) for a kernel 1 launch.
+    Without a memory the current K/V stand in: never dereferenced, any pointer of the dtype will do."""
+    if k_cache is None or k_cache.shape[2] == 0:
+        return k, v, False, 0, (0,) * 6
+    return k_cache, v_cache, True, k_cache.shape[2], (*k_cache.stride()[:3], *v_cache.stride()[:3])
+
+
+def new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device):
+    """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
+    return (torch.empty((splits, batch_heads, rows, head_dim), dtype=torch.float32, device=device),
+            torch.empty((splits, batch_heads, rows), dtype=torch.float32, device=device))
+
+
+# --------------------------------------------------------------------------- jit helpers
+
+
+@triton.jit
+def dot_acc(a, b, acc, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
+    """acc + a @ b in fp32. ``UPCAST`` (interpreter + bf16 only): the interpreter's dot
+    multiplies bf16 storage bits, so widen first; the products are exact either way."""
+    if UPCAST:
+        return tl.dot(a.to(tl.float32), b.to(tl.float32), acc, input_precision="ieee")
+    return tl.dot(a, b, acc, input_precision=PRECISION)
+
+
+@triton.jit
+def last_to_finish(ticket_ptr, group_size):
+    """True in the program that completes its group; it re-zeroes the ticket for the next launch.
+    The caller's partial stores precede the acq_rel ticket, the winner's loads follow it."""
+    tl.debug_barrier()  # every thread's stores are issued before the release
+    last = tl.atomic_add(ticket_ptr, 1, sem="acq_rel", scope="gpu") == group_size - 1
+    if last:
+        tl.store(ticket_ptr, 0)
+    return last
+
+
+@triton.jit
+def merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, r_valid,
+                   HEAD_DIM: tl.constexpr):
+    """Combine ``n_splits`` normalized fp32 partials of the rows ``offs_r`` by their base-2 LSE.
+
+    Row r of split s is OP[row0 + s * split_rows + r, :] (D floats), LP[...] its LSE;
+    row0 and split_rows are int64
+    -> (out fp32 (R, D), lse natural log (R,)):
+    ``out = sum_s 2^(lse_s - lse) * out_s`` with ``lse = log2 sum_s 2^lse_s``.
+    Partials come from other SMs: read from L2 (.cg), never a stale L1.
+    """
+    offs_d = tl.arange(0, HEAD_DIM)
+    m = tl.full(offs_r.shape, float("-inf"), dtype=tl.float32)
+    l = tl.zeros(offs_r.shape, dtype=tl.float32)
+    acc = tl.zeros([offs_r.shape[0], HEAD_DIM], dtype=tl.float32)
+    for s in range(n_splits):
+        rows = row0 + s * split_rows + offs_r
+        lse_s = tl.load(LP + rows, mask=r_valid, other=float("-inf"), cache_modifier=".cg")
+        o_s = tl.load(OP + rows[:, None] * HEAD_DIM + offs_d[None, :], mask=r_valid[:, None], other=0.0,
+                      cache_modifier=".cg")
+        m_new = tl.maximum(m, lse_s)
+        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
+        alpha = tl.math.exp2(m - m_ref)
+        w = tl.math.exp2(lse_s - m_ref)
+        l = l * alpha + w
+        acc = acc * alpha[:, None] + w[:, None] * o_s
+        m = m_new
+    l_ref = tl.where(l == 0.0, 1.0, l)
+    out = acc * (1.0 / l_ref)[:, None]
+    lse = tl.where(l == 0.0, float("-inf"), (m + tl.math.log2(l_ref)) * LN2_C)
+    return out, lse
+
+
+# --------------------------------------------------------------------------- interpreter
+
+
 def patch_interpreter_index() -> None:
     import numpy as np
 
@@ -125,5 +196,5 @@ def patch_interpreter_index() -> None:
     interpreter._patch_lang_tensor = patched
 
 
-if interpreting():
+if INTERPRET:
     patch_interpreter_index()

@@ -9,19 +9,17 @@ Triton's own (argument dtypes, 16-byte alignment of pointers, integers equal
 to 1 / divisible by 16 / 32- vs 64-bit, every constexpr and launch option),
 and later launches call it directly.
 
-The interpreter, launch hooks (profilers set them) and
-``REGVGGT_TRITON_FAST_LAUNCH=0`` always take Triton's own path.
+The interpreter, launch hooks (profilers set them) and ``set_fast_launch(False)``
+always take Triton's own path.
 """
 
 from __future__ import annotations
-
-import os
 
 import torch
 from triton import knobs
 from triton.runtime import driver
 
-from ._common import interpreting
+from ._common import INTERPRET
 
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 
@@ -36,22 +34,25 @@ def _hooked() -> bool:
     return any(h is not None and getattr(h, "calls", True) for h in hooks)
 
 
+_fast_launch = True
+
+
+def set_fast_launch(enabled: bool) -> bool:
+    """Launch through the cached compiled kernels (True, the default) or always through
+    Triton's ``kernel[grid](...)`` (False, e.g. to profile Triton's own launch path).
+    Returns the previous setting."""
+    global _fast_launch
+    previous, _fast_launch = _fast_launch, bool(enabled)
+    return previous
+
+
 def fast_launch_enabled() -> bool:
-    return os.environ.get("REGVGGT_TRITON_FAST_LAUNCH", "1") != "0" and not interpreting()
-
-
-def _options(num_warps: int, num_stages: int, launch_pdl: bool) -> dict:
-    """Triton's launch options; ``launch_pdl`` (programmatic dependent launch, see
-    ``_common.dependent_launch``) only when set, so Tritons without it still launch."""
-    options = dict(num_warps=num_warps, num_stages=num_stages)
-    if launch_pdl:
-        options["launch_pdl"] = True
-    return options
+    return _fast_launch and not INTERPRET
 
 
 class KernelLauncher:
-    """``launcher(grid, args, constexprs, num_warps=, num_stages=, launch_pdl=False)``
-    == ``kernel[grid](*args, *constexprs, num_warps=, ...)``.
+    """``launcher(grid, args, constexprs, num_warps=, num_stages=)``
+    == ``kernel[grid](*args, *constexprs, num_warps=, num_stages=)``.
 
     ``args`` are the runtime parameters, the first ``num_tensors`` of them
     tensors, and ``constexprs`` the compile-time ones, together in the
@@ -75,15 +76,14 @@ class KernelLauncher:
             not ints or (min(ints) >= _I32_MIN and max(ints) <= _I32_MAX),  # 32- vs 64-bit
         )
 
-    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int,
-                 launch_pdl: bool = False):
+    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int):
         if not fast_launch_enabled() or _hooked():
-            return self.kernel[grid](*args, *constexprs, **_options(num_warps, num_stages, launch_pdl))
+            return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
         device = torch.cuda.current_device()
-        key = (device, constexprs, num_warps, num_stages, launch_pdl, self.variant_key(args))
+        key = (device, constexprs, num_warps, num_stages, self.variant_key(args))
         compiled = self._compiled.get(key)
         if compiled is None:
-            compiled = self.kernel[grid](*args, *constexprs, **_options(num_warps, num_stages, launch_pdl))
+            compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
             self._compiled[key] = compiled
             return compiled
         g1 = grid[1] if len(grid) > 1 else 1

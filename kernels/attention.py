@@ -2,6 +2,11 @@
 
 Layers, top to bottom:
 
+* ``attention_with_lse``  the public entry point: one query per head goes to the
+  single-query kernel (``attention_decode.py``), long D = 128 grids without a memory to
+  the warp-specialized variant (``attention_ws.py``), the rest to the general launch.
+* ``attention_plan`` / ``_launch_attention`` pick tiles and splits (``tuning.py``)
+  and launch the general kernel.
 * ``_attn_fwd_kernel``   FlashAttention-2 style forward: one program owns a
   ``BLOCK_M`` tile of queries of one (batch, head) and a range of KV tiles (all
   of them, or one *split*); it walks the cache tiles, then the current-frame
@@ -9,12 +14,7 @@ Layers, top to bottom:
   ``out`` and the natural-log LSE; a split writes a normalized fp32 partial
   output and a base-2 partial LSE, and the last split of a query tile to
   finish (an atomic ticket elects it) combines the partials by their LSE
-  (``_merge_partials``): no merge launch.
-* ``_attn_decode_kernel`` one query per head (the camera trunk's cached
-  attention): elementwise scores over split KV ranges, merged as above.
-* ``_launch_attention`` / ``_launch_decode`` pick blocks / splits and launch them.
-* ``attention_with_lse``  the public entry point; long D = 128 grids without a memory
-  go to the warp-specialized variant (``attention_ws.py``).
+  (``_common.merge_partials``): no merge launch.
 
 The KV context is ``[k_cache ; k]`` of length ``Lk = L + Sk``; it is never
 concatenated. Causal masking is bottom-right aligned over that whole context
@@ -23,38 +23,34 @@ concatenated. Causal masking is bottom-right aligned over that whole context
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import math
-import os
 from typing import NamedTuple
 
 import torch
 import triton
 import triton.language as tl
 
-from ._common import interpreting as _interpreting
-from ._common import cdiv as _cdiv
-from ._common import unit_last_stride as _unit_last_stride
-from ._common import PDL_EARLY, PDL_LATE, dependent_launch_signal, gdc_launch_dependents, zeroed_tickets
+from . import attention_ws, tuning
+from ._common import (
+    LN2_C,
+    LOG2E,
+    cdiv,
+    dot_acc,
+    interpreting,
+    last_to_finish,
+    memory_args,
+    merge_partials,
+    new_partials,
+    num_sms,
+    on_device,
+    unit_last_stride,
+    zeroed_tickets,
+)
 from ._launch import KernelLauncher
+from .attention_decode import launch_decode
+from .tuning import choose_splits, decode_splits  # noqa: F401  (public here too)
 
-LOG2E = 1.4426950408889634
-_GDC_EARLY, _GDC_LATE = tl.constexpr(PDL_EARLY), tl.constexpr(PDL_LATE)  # in-kernel names of the signal
-
-
-
-
-# --------------------------------------------------------------------------- kernels
-
-
-@triton.jit
-def _dot(a, b, acc, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
-    """acc + a @ b in fp32. ``UPCAST`` (interpreter + bf16 only): the interpreter's dot
-    multiplies bf16 storage bits, so widen first; the products are exact either way."""
-    if UPCAST:
-        return tl.dot(a.to(tl.float32), b.to(tl.float32), acc, input_precision="ieee")
-    return tl.dot(a, b, acc, input_precision=PRECISION)
+# --------------------------------------------------------------------------- kernel
 
 
 @triton.jit
@@ -79,7 +75,7 @@ def _attn_tiles(
             k = tl.load(k_ptrs + start_n * stride_kn, mask=in_bounds[:, None], other=0.0)
         else:
             k = tl.load(k_ptrs + start_n * stride_kn)
-        qk = _dot(q, tl.trans(k), None, PRECISION, UPCAST)
+        qk = dot_acc(q, tl.trans(k), None, PRECISION, UPCAST)
         if MASK:
             visible = in_bounds[None, :]
             if CAUSAL:
@@ -102,7 +98,7 @@ def _attn_tiles(
             v = tl.load(v_ptrs + start_n * stride_vn, mask=in_bounds[:, None], other=0.0)
         else:
             v = tl.load(v_ptrs + start_n * stride_vn)
-        acc = _dot(p.to(v.dtype), v, acc, PRECISION, UPCAST)
+        acc = dot_acc(p.to(v.dtype), v, acc, PRECISION, UPCAST)
         m_i = m_new
     return acc, m_i, l_i
 
@@ -140,50 +136,6 @@ def _attn_source(
     return acc, m_i, l_i
 
 
-@triton.jit
-def _merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, r_valid,
-                    HEAD_DIM: tl.constexpr):
-    """Combine ``n_splits`` normalized fp32 partials of the rows ``offs_r`` by their base-2 LSE.
-
-    Row r of split s is OP[row0 + s * split_rows + r, :] (D floats), LP[...] its LSE;
-    row0 and split_rows are int64
-    -> (out fp32 (R, D), lse natural log (R,)):
-    ``out = sum_s 2^(lse_s - lse) * out_s`` with ``lse = log2 sum_s 2^lse_s``.
-    Partials come from other SMs: read from L2 (.cg), never a stale L1.
-    """
-    offs_d = tl.arange(0, HEAD_DIM)
-    m = tl.full(offs_r.shape, float("-inf"), dtype=tl.float32)
-    l = tl.zeros(offs_r.shape, dtype=tl.float32)
-    acc = tl.zeros([offs_r.shape[0], HEAD_DIM], dtype=tl.float32)
-    for s in range(n_splits):
-        rows = row0 + s * split_rows + offs_r
-        lse_s = tl.load(LP + rows, mask=r_valid, other=float("-inf"), cache_modifier=".cg")
-        o_s = tl.load(OP + rows[:, None] * HEAD_DIM + offs_d[None, :], mask=r_valid[:, None], other=0.0,
-                      cache_modifier=".cg")
-        m_new = tl.maximum(m, lse_s)
-        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
-        alpha = tl.math.exp2(m - m_ref)
-        w = tl.math.exp2(lse_s - m_ref)
-        l = l * alpha + w
-        acc = acc * alpha[:, None] + w[:, None] * o_s
-        m = m_new
-    l_ref = tl.where(l == 0.0, 1.0, l)
-    out = acc * (1.0 / l_ref)[:, None]
-    lse = tl.where(l == 0.0, float("-inf"), (m + tl.math.log2(l_ref)) * 0.6931471805599453)
-    return out, lse
-
-
-@triton.jit
-def _last_to_finish(ticket_ptr, group_size):
-    """True in the program that completes its group; it re-zeroes the ticket for the next launch.
-    The caller's partial stores precede the acq_rel ticket, the winner's loads follow it."""
-    tl.debug_barrier()  # every thread's stores are issued before the release
-    last = tl.atomic_add(ticket_ptr, 1, sem="acq_rel", scope="gpu") == group_size - 1
-    if last:
-        tl.store(ticket_ptr, 0)
-    return last
-
-
 @triton.jit(do_not_specialize=["BH", "Sq", "Sk", "L", "splits_main", "tiles_main", "splits_tail", "tiles_tail",
                                "merge_lo"])  # BH: a tensor even at B*H = 1 (the int64 offsets call .to on it)
 def _attn_fwd_kernel(
@@ -199,7 +151,7 @@ def _attn_fwd_kernel(
     splits_main, tiles_main, splits_tail, tiles_tail, merge_lo,
     HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     HAS_CACHE: tl.constexpr, CAUSAL: tl.constexpr, SPLIT: tl.constexpr,
-    PRECISION: tl.constexpr, UPCAST: tl.constexpr, GDC: tl.constexpr,
+    PRECISION: tl.constexpr, UPCAST: tl.constexpr,
 ):
     """One (query tile, KV split) work item of one (batch, head).
 
@@ -218,10 +170,6 @@ def _attn_fwd_kernel(
       last (partial) query tile into pieces of ``tiles_tail`` KV tiles. Every long item
       is dispatched before the short ones (longest first balances the SMs).
     """
-    # GDC (``_common.dependent_launch_signal``): where a dependent-launched successor
-    # (kernel 2) may start launching: at the start, or after the KV loop.
-    if GDC == _GDC_EARLY:
-        gdc_launch_dependents()
     pid = tl.program_id(0)
     m_tiles = tl.cdiv(Sq, BLOCK_M)
     if SPLIT:
@@ -283,8 +231,6 @@ def _attn_fwd_kernel(
         s_lo, s_hi, Sk, L, start_m, offs_m, offs_n, causal_shift, qk_scale,
         CAUSAL, PRECISION, UPCAST, BLOCK_M, BLOCK_N,
     )
-    if GDC == _GDC_LATE:
-        gdc_launch_dependents()
 
     # Rows that saw no key (causal, or an empty split) have l_i == 0 and m_i == -inf:
     # they get out = 0 and lse = -inf.
@@ -302,214 +248,16 @@ def _attn_fwd_kernel(
         part = row0 + (t_lo // t_len) * split_rows + offs_r
         tl.store(OP + part[:, None] * HEAD_DIM + offs_d[None, :], out, mask=m_valid[:, None])
         tl.store(LP + part, lse2, mask=m_valid)
-        if _last_to_finish(TICKETS + pid_bh * m_tiles + m_tile, n_splits):
-            out, lse = _merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, m_valid, HEAD_DIM)
+        if last_to_finish(TICKETS + pid_bh * m_tiles + m_tile, n_splits):
+            out, lse = merge_partials(OP, LP, row0, split_rows, n_splits, offs_r, m_valid, HEAD_DIM)
             tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=m_valid[:, None])
             tl.store(l_ptrs, lse, mask=m_valid)
     else:
         tl.store(o_ptrs, out.to(O.dtype.element_ty), mask=m_valid[:, None])
-        tl.store(l_ptrs, lse2 * 0.6931471805599453, mask=m_valid)
+        tl.store(l_ptrs, lse2 * LN2_C, mask=m_valid)
 
 
-@triton.jit(do_not_specialize=["BH", "L", "tiles_per_split"])  # L, tiles: move every frame (no recompiles); BH as above
-def _attn_decode_kernel(
-    Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
-    stride_qb, stride_qh,
-    stride_kb, stride_ks, stride_kh,
-    stride_vb, stride_vs, stride_vh,
-    stride_kcb, stride_kch, stride_kcs,
-    stride_vcb, stride_vch, stride_vcs,
-    stride_ob, stride_oh,
-    stride_lb, stride_lh,
-    H, BH, Sk, L, qk_scale, tiles_per_split,
-    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr,
-):
-    """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
-
-    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1), through OP (splits,B*H,D) normalized fp32
-    partials and LP (splits,B*H) base-2 LSE, merged by the last split of the head to
-    finish (ticket TICKETS[b*h]). Always this way, even with one split: the stream's
-    growing memory then never switches variants (a mid-stream compile, ~0.4 s).
-    A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
-    so scores and the weighted sum are elementwise products reduced over D and keys.
-    """
-    pid_bh = tl.program_id(0)
-    split = tl.program_id(1)
-    off_b = (pid_bh // H).to(tl.int64)
-    off_h = (pid_bh % H).to(tl.int64)
-    offs_d = tl.arange(0, HEAD_DIM)
-    offs_n = tl.arange(0, BLOCK_N)
-    q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d).to(tl.float32) * qk_scale
-
-    m_i = tl.full([], float("-inf"), tl.float32)
-    l_i = tl.zeros([], tl.float32)
-    acc = tl.zeros([HEAD_DIM], tl.float32)
-    cache_tiles = tl.cdiv(L, BLOCK_N) if HAS_CACHE else 0
-    lo = split * tiles_per_split
-    hi = tl.minimum(lo + tiles_per_split, cache_tiles + tl.cdiv(Sk, BLOCK_N))
-    for t in range(lo, hi):
-        if t < cache_tiles:
-            rows = t * BLOCK_N + offs_n
-            valid = rows < L
-            k_ptrs = KC + off_b * stride_kcb + off_h * stride_kch + rows[:, None] * stride_kcs
-            v_ptrs = VC + off_b * stride_vcb + off_h * stride_vch + rows[:, None] * stride_vcs
-        else:
-            rows = (t - cache_tiles) * BLOCK_N + offs_n
-            valid = rows < Sk
-            k_ptrs = K + off_b * stride_kb + off_h * stride_kh + rows[:, None] * stride_ks
-            v_ptrs = V + off_b * stride_vb + off_h * stride_vh + rows[:, None] * stride_vs
-        k = tl.load(k_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
-        s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
-        m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
-        p = tl.math.exp2(s - m_new)
-        alpha = tl.math.exp2(m_i - m_new)
-        v = tl.load(v_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
-        l_i = l_i * alpha + tl.sum(p, axis=0)
-        acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
-        m_i = m_new
-
-    row = split.to(tl.int64) * BH + pid_bh
-    tl.store(OP + row * HEAD_DIM + offs_d, acc / l_i)
-    tl.store(LP + row, m_i + tl.math.log2(l_i))
-    if _last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
-        offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
-        first = offs_r < 1
-        out, lse = _merge_partials(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), offs_r, first,
-                                   HEAD_DIM)
-        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
-                 out.to(O.dtype.element_ty), mask=first[:, None])
-        tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
-
-
-# --------------------------------------------------------------------------- heuristics
-
-# (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim for 16-bit inputs on Hopper.
-# D <= 64: one warpgroup per 128-row tile, < 256 registers and 64 KiB of shared
-# memory, so two CTAs share an SM and one's softmax overlaps the other's wgmma.
-# D = 128: two warpgroups share the (128, 128) fp32 accumulator; 64-key tiles with a
-# 3-deep pipeline measured 4% faster than 128-key tiles at B=4 8192^2 (H100 run 5).
-_CONFIGS_16BIT = {
-    16: (128, 64, 4, 3),
-    32: (128, 64, 4, 3),
-    64: (128, 64, 4, 3),
-    128: (128, 64, 8, 3),
-}
-# Short grids (a StreamVGGT frame: 1041 queries x 16 heads): 128-row tiles give 144
-# programs, about one wave, so 64-row tiles (twice the programs, several CTAs per SM)
-# plus KV splits of the last tile fill the card better, at any context length
-# (H100 run 5, GPU time: 17.9 vs 22.2 us at 1041^2, 32.4 vs 40.3 us at 1041 x 2082;
-# H200 run 1: 166 vs 235 us at 1041 x 12072).
-_CONFIG_SHORT_GRID = (64, 64, 4, 3)
-
-
-def _short_grid(programs: int, device: torch.device) -> bool:
-    return programs < 2 * _num_sms(device)
-
-
-# fp32 inputs run the dots in IEEE fp32 (no tensor cores): small tiles.
-# The FMA dot keeps a K-long slice of both operands per thread, so D = 128 needs
-# narrow tiles to stay clear of spills (checked with ptxas for sm_90).
-_CONFIGS_FP32 = {
-    16: (64, 32, 4, 2),
-    32: (64, 32, 4, 2),
-    64: (64, 32, 8, 2),
-    128: (32, 16, 8, 2),
-}
-# The interpreter runs one numpy op per tile; small tiles make the CPU tests
-# cover multi-tile loops, partial tiles and splits on short sequences.
-_CONFIG_INTERPRET = (16, 16, 4, 1)
-
-# single-query (decode) kernel: key tile per head dim, and enough splits to fill the card
-_DECODE_BLOCK_N = {16: 64, 32: 64, 64: 64, 128: 32}
-_DECODE_PROGRAMS_PER_SM = 4
-_DECODE_MIN_TILES_PER_SPLIT = 4
-_SPLIT_CANDIDATES = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
-_MIN_TILES_PER_SPLIT = 2
-# Cost model (H100-class): fp32-accumulated tile throughput per SM by input width,
-# per-item fixed cost (Q load, pipeline fill, epilogue) in tiles, bandwidth for the
-# fp32 partials (written once, read once), and the fixed cost of a merge (tuned when it
-# was a launch of its own; now the last split's ticket and reads, still on its critical path).
-_TILE_FLOPS_PER_S_PER_SM = {16: 3.0e12, 32: 0.35e12}
-_ITEM_OVERHEAD_TILES = 2
-_PARTIAL_BYTES_PER_S = 2.5e12
-_MERGE_FIXED_S = 4e-6
-
-
-
-
-@functools.lru_cache(maxsize=None)
-def _sm_count(device_index: int) -> int:
-    return torch.cuda.get_device_properties(device_index).multi_processor_count
-
-
-def _num_sms(device: torch.device) -> int:
-    if device.type != "cuda":
-        return 132  # H100 SXM: only shapes the split choice of the CPU tests
-    return _sm_count(device.index if device.index is not None else torch.cuda.current_device())
-
-
-def _lpt_finish(n_long: int, w_long: int, n_short: int, w_short: int, num_sms: int) -> int:
-    """Finish time (in tiles) of ``n_long`` items of ``w_long`` dispatched before
-    ``n_short`` items of ``w_short <= w_long`` onto ``num_sms`` SMs, each SM taking
-    the next item when it has the least work (greedy, longest first)."""
-    if n_long == 0:
-        return _cdiv(n_short, num_sms) * w_short
-    waves = _cdiv(n_long, num_sms)
-    full = n_long - (waves - 1) * num_sms           # SMs that got `waves` long items
-    finish = waves * w_long
-    fits = (num_sms - full) * (w_long // w_short)   # short items hidden under `finish`
-    if n_short <= fits:
-        return finish
-    return finish + _cdiv(n_short - fits, num_sms) * w_short
-
-
-def _even_split(kv_tiles: int, splits: int) -> tuple[int, int]:
-    """(splits, tiles per split) with no empty split."""
-    per = _cdiv(kv_tiles, splits)
-    return _cdiv(kv_tiles, per), per
-
-
-@functools.lru_cache(maxsize=4096)
-def choose_splits(
-    m_tiles: int, batch_heads: int, kv_tiles: int, seqlen_q: int, *,
-    num_sms: int, block_m: int, block_n: int, head_dim: int, elem_bits: int = 16,
-) -> tuple[int, int]:
-    """KV splits ``(main, tail)`` for the full query tiles and for the last one.
-
-    Short-query / long-memory shapes leave the (query tile x head) grid at one or two
-    partial waves. Splitting the KV range fills the SMs at the price of fp32 partials
-    and a merge. The last query tile is usually mostly padding (1041 = 8*128 + 17), so
-    splitting only it fills the spare SMs with short items at a tiny merge cost.
-    Minimizes a greedy-scheduling time model plus merge traffic; (1, 1) when the grid
-    already spans several waves.
-    """
-    if m_tiles * batch_heads >= 4 * num_sms or kv_tiles < 2 * _MIN_TILES_PER_SPLIT:
-        return 1, 1
-    t_tile = 4.0 * block_m * block_n * head_dim / _TILE_FLOPS_PER_S_PER_SM[16 if elem_bits <= 16 else 32]
-    tail_rows = seqlen_q - (m_tiles - 1) * block_m
-    row_bytes = 2.0 * 4.0 * (head_dim + 1)  # fp32 partial row + lse, written and read
-    best, best_t = (1, 1), math.inf
-    for want_main in _SPLIT_CANDIDATES:
-        s_main, per_main = _even_split(kv_tiles, want_main)
-        if s_main != want_main or (s_main > 1 and per_main < _MIN_TILES_PER_SPLIT):
-            continue
-        for want_tail in _SPLIT_CANDIDATES:
-            s_tail, per_tail = _even_split(kv_tiles, want_tail)
-            if s_tail != want_tail or s_tail < s_main or (s_tail > 1 and per_tail < _MIN_TILES_PER_SPLIT):
-                continue
-            t = t_tile * _lpt_finish(
-                (m_tiles - 1) * batch_heads * s_main, per_main + _ITEM_OVERHEAD_TILES,
-                batch_heads * s_tail, per_tail + _ITEM_OVERHEAD_TILES, num_sms,
-            )
-            if s_tail > 1:
-                partial_rows = batch_heads * ((seqlen_q - tail_rows) * s_main * (s_main > 1) + tail_rows * s_tail)
-                t += _MERGE_FIXED_S + partial_rows * row_bytes / _PARTIAL_BYTES_PER_S
-            if t < best_t * 0.98:  # fewer splits unless clearly faster
-                best, best_t = (s_main, s_tail), t
-    return best
-
-
-# --------------------------------------------------------------------------- launcher
+# --------------------------------------------------------------------------- launch
 
 
 class AttentionPlan(NamedTuple):
@@ -534,97 +282,27 @@ def attention_plan(
 ) -> AttentionPlan:
     """The launch :func:`attention_with_lse` makes for these sizes (overrides as there)."""
     device = torch.device(device)
-    if _interpreting() or device.type != "cuda":
-        bm, bn, nw, ns = _CONFIG_INTERPRET
-    elif dtype == torch.float32:
-        bm, bn, nw, ns = _CONFIGS_FP32[headdim]
-    else:
-        bm, bn, nw, ns = _CONFIGS_16BIT[headdim]
-        if headdim <= 64 and _short_grid(_cdiv(seqlen_q, bm) * batch * nheads, device):
-            bm, bn, nw, ns = _CONFIG_SHORT_GRID
+    bm, bn, nw, ns = tuning.attention_tiles(batch, seqlen_q, nheads, headdim, dtype, device)
     bm, bn = block_m or bm, block_n or bn
     nw, ns = num_warps or nw, num_stages or ns
 
-    m_tiles = _cdiv(seqlen_q, bm)
-    kv_tiles = _cdiv(cache_len, bn) + _cdiv(seqlen_k, bn)
+    m_tiles = cdiv(seqlen_q, bm)
+    kv_tiles = cdiv(cache_len, bn) + cdiv(seqlen_k, bn)
     if num_splits is None:
-        s_main, s_tail = choose_splits(
-            m_tiles, batch * nheads, kv_tiles, seqlen_q, num_sms=_num_sms(device),
+        s_main, s_tail = tuning.choose_splits(
+            m_tiles, batch * nheads, kv_tiles, seqlen_q, num_sms=num_sms(device),
             block_m=bm, block_n=bn, head_dim=headdim, elem_bits=torch.finfo(dtype).bits,
         )
     elif isinstance(num_splits, int):
         s_main = s_tail = num_splits
     else:
         s_main, s_tail = num_splits
-    s_main, per_main = _even_split(kv_tiles, max(1, min(int(s_main), kv_tiles)))
-    s_tail, per_tail = _even_split(kv_tiles, max(1, min(int(s_tail), kv_tiles)))
+    s_main, per_main = tuning.even_split(kv_tiles, max(1, min(int(s_main), kv_tiles)))
+    s_tail, per_tail = tuning.even_split(kv_tiles, max(1, min(int(s_tail), kv_tiles)))
     return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
 
 
 _launch_fwd = KernelLauncher(_attn_fwd_kernel, num_tensors=10)
-_launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
-
-
-def _on_device(device: torch.device):
-    """Triton launches on the current CUDA device, not the tensors': switch only when they differ."""
-    if device.type != "cuda" or device.index == torch.cuda.current_device():
-        return contextlib.nullcontext()
-    return torch.cuda.device(device)
-
-
-def _memory_args(k_cache, v_cache, k, v):
-    """-> (k_cache, v_cache, has_cache, L, the six (B, H, L) strides of both) for a kernel launch.
-    Without a memory the current K/V stand in: never dereferenced, any pointer of the dtype will do."""
-    if k_cache is None or k_cache.shape[2] == 0:
-        return k, v, False, 0, (0,) * 6
-    return k_cache, v_cache, True, k_cache.shape[2], (*k_cache.stride()[:3], *v_cache.stride()[:3])
-
-
-def _new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device):
-    """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
-    return (torch.empty((splits, batch_heads, rows, head_dim), dtype=torch.float32, device=device),
-            torch.empty((splits, batch_heads, rows), dtype=torch.float32, device=device))
-
-
-def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
-    """(splits, tiles per split) for the single-query kernel: ~4 programs per SM, >= 4 tiles each."""
-    want = _cdiv(_DECODE_PROGRAMS_PER_SM * _num_sms(device), batch_heads)
-    want = max(1, min(want, kv_tiles // _DECODE_MIN_TILES_PER_SPLIT))
-    return _even_split(kv_tiles, want)
-
-
-def _launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
-    """q (B,1,H,D): one query per head (causal masking is then a no-op) -> out, lse."""
-    B, _, H, D = q.shape
-    Sk, BH = k.shape[1], B * H
-    k_cache, v_cache, has_cache, L, cache_strides = _memory_args(k_cache, v_cache, k, v)
-    bn = 16 if _interpreting() else _DECODE_BLOCK_N[D]
-    kv_tiles = _cdiv(L, bn) + _cdiv(Sk, bn)
-    if num_splits is None:
-        splits, per = decode_splits(BH, kv_tiles, q.device)
-    else:
-        n = num_splits if isinstance(num_splits, int) else max(num_splits)
-        splits, per = _even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
-    out = torch.empty_like(q)
-    lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
-    o_part, l_part = _new_partials(splits, BH, 1, D, q.device)
-    with _on_device(q.device):
-        _launch_decode_kernel(
-            (BH, splits),
-            (
-                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, zeroed_tickets(q.device, BH),
-                q.stride(0), q.stride(2),
-                *k.stride()[:3],
-                *v.stride()[:3],
-                *cache_strides,
-                out.stride(0), out.stride(2),
-                *lse.stride()[:2],
-                H, BH, Sk, L, qk_scale, per,
-            ),
-            (D, bn, has_cache),  # HEAD_DIM, BLOCK_N, HAS_CACHE
-            num_warps=4, num_stages=2,
-        )
-    return out, lse
 
 
 def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
@@ -633,26 +311,25 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     BH = B * H
-    k_cache, v_cache, has_cache, L, cache_strides = _memory_args(k_cache, v_cache, k, v)
+    k_cache, v_cache, has_cache, L, cache_strides = memory_args(k_cache, v_cache, k, v)
 
     bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = attention_plan(
         B, Sq, H, D, Sk, L, q.dtype, q.device, **overrides)
-    m_tiles = _cdiv(Sq, bm)
+    m_tiles = cdiv(Sq, bm)
     split = s_main > 1 or s_tail > 1
     merge_lo = 0 if s_main > 1 else (m_tiles - 1) * bm if split else Sq  # rows >= merge_lo are merged
 
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if split:
-        o_part, l_part = _new_partials(max(s_main, s_tail), BH, Sq - merge_lo, D, q.device)
+        o_part, l_part = new_partials(max(s_main, s_tail), BH, Sq - merge_lo, D, q.device)
         tickets = zeroed_tickets(q.device, BH * m_tiles)
         grid = (BH * ((m_tiles - 1) * s_main + s_tail),)
     else:
         o_part, l_part, tickets = out, lse, lse  # not written
         grid = (m_tiles * BH,)
 
-    interp = _interpreting()
-    with _on_device(q.device):
+    with on_device(q.device):
         _launch_fwd(
             grid,
             (
@@ -666,10 +343,10 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, **overrides):
                 H, BH, Sq, Sk, L, qk_scale,
                 s_main, per_main, s_tail, per_tail, merge_lo,
             ),
-            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST, GDC
+            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST
                 D, bm, bn, has_cache, bool(causal), split,
                 "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
-                interp and q.dtype == torch.bfloat16, dependent_launch_signal(q.device),
+                interpreting() and q.dtype == torch.bfloat16,
             ),
             num_warps=nw, num_stages=ns,
         )
@@ -706,9 +383,9 @@ def attention_with_lse(
     work. ``block_m``/``block_n``/``num_warps``/``num_stages`` override the per-head-dim
     defaults (for tuning).
     """
-    q, k, v = _unit_last_stride(q), _unit_last_stride(k), _unit_last_stride(v)
+    q, k, v = unit_last_stride(q), unit_last_stride(k), unit_last_stride(v)
     if k_cache is not None:
-        k_cache, v_cache = _unit_last_stride(k_cache), _unit_last_stride(v_cache)
+        k_cache, v_cache = unit_last_stride(k_cache), unit_last_stride(v_cache)
     B, Sq, H, D = q.shape
     if q.numel() == 0:
         return (torch.zeros((B, Sq, H, D), dtype=q.dtype, device=q.device),
@@ -718,14 +395,14 @@ def attention_with_lse(
         q, scale = -q, -scale
     default_tiles = block_m is None and block_n is None and num_warps is None and num_stages is None
     if Sq == 1 and default_tiles:
-        return _launch_decode(q, k, v, k_cache, v_cache, scale * LOG2E, num_splits=num_splits)
-    if default_tiles and num_splits is None and D == 128:
-        from . import attention_ws  # it builds on this module: imported on first use
-
-        if attention_ws.preferred(q, k, v, k_cache, causal):  # long D = 128 grids, no memory
-            return attention_ws.attention_ws(q, k, v, softmax_scale=scale)
+        return launch_decode(q, k, v, k_cache, v_cache, scale * LOG2E, num_splits=num_splits)
+    if default_tiles and num_splits is None and attention_ws.preferred(q, k, v, k_cache, causal):
+        return attention_ws.attention_ws(q, k, v, softmax_scale=scale)
     return _launch_attention(
         q, k, v, k_cache, v_cache, scale * LOG2E, causal,
         num_splits=num_splits, block_m=block_m, block_n=block_n,
         num_warps=num_warps, num_stages=num_stages,
     )
+
+
+__all__ = ["AttentionPlan", "attention_plan", "attention_with_lse", "choose_splits", "decode_splits"]

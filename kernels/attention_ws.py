@@ -1,14 +1,15 @@
 """Kernel 1, Hopper warp-specialized variant: attention with LSE for long queries, no memory.
 
 Same result as ``attention.attention_with_lse(q, k, v)`` (non-causal, no cache), for
-the shapes where the grid of query tiles spans many waves (B=4 x 8192^2 and up).
+the shapes where the grid of query tiles spans many waves (B=4 x 8192^2 and up);
+``attention_with_lse`` routes long D = 128 grids without a memory here (:func:`preferred`).
 The KV loop is a ``tl.range(..., warp_specialize=True)`` over TMA tensor
 descriptors. Triton documents that flag for Blackwell; 3.6's compile for sm_90a
-(checked offline) splits this loop into a producer warpgroup issuing the K/V tile
-copies and two consumer warpgroups of 64 query rows each, with registers moved to
-the consumers (``setmaxnreg``). The consumers are scheduled independently, so one's
-softmax can overlap the other's wgmma, which the uniform kernel of ``attention.py``
-cannot do at D = 128 (its two warpgroups issue in lockstep).
+splits this loop into a producer warpgroup issuing the K/V tile copies and two
+consumer warpgroups of 64 query rows each, with registers moved to the consumers
+(``setmaxnreg``). The consumers are scheduled independently, so one's softmax can
+overlap the other's wgmma, which the uniform kernel of ``attention.py`` cannot do at
+D = 128 (its two warpgroups issue in lockstep).
 
 The descriptors view q/k/v (B, S, H, D) as 2-D (B*S, H*D) row tables, so a tile
 is BLOCK rows of one head: no reshape (Triton's warp specialization rejects one).
@@ -16,76 +17,52 @@ A tile may run past its batch's last row into the next batch: keys there are
 masked to -inf (unless S divides into whole tiles), query rows there are computed
 and never stored.
 
-On an H100 (Triton 3.6) its first launch with TMA descriptors built on the host
-never returned (run 6, B=4 8192^2 D=128; run 7 at B=1 1024^2 D=64 too). Triton's
-Hopper warp specialization does not support splitting the data between consumers over
-host-built descriptors (a maintainer's note in triton-lang/triton#7658), though it
-compiles without complaint. Descriptors built in the kernel (``descriptors="device"``,
-the default; 128 bytes of global scratch each, allocated at launch) run, and match
-kernel 1 exactly at B=4 8192^2 D=128, where (128, 128) tiles take 3850 us against
-kernel 1's 4385 and cuDNN's 3479 (H100 run 7). ``attention.attention_with_lse``
-routes long D = 128 grids without a memory here (:func:`preferred`). Host-built
-descriptors stay refused on a GPU unless ``REGVGGT_EXPERIMENTAL_WS=1``
-(benchmarks/probe_ws.py probes both kinds stage by stage).
+The descriptors are built in the kernel (``tl.make_tensor_descriptor``; 128 bytes of
+global scratch each, allocated at launch): Triton's Hopper warp specialization does
+not support splitting the data between consumers over host-built descriptors (a
+maintainer's note in triton-lang/triton#7658); it compiles them without complaint,
+but such a launch never returns.
 """
 
 from __future__ import annotations
 
 import contextlib
 import inspect
-import os
 
 import torch
 import triton
 import triton.language as tl
 
-from ._common import capability, cdiv, interpreting
-from .attention import LOG2E, _dot, _num_sms, _on_device
+from . import tuning
+from ._common import LN2_C, LOG2E, capability, cdiv, dot_acc, interpreting, num_sms, on_device
+from .tuning import long_grid  # the routing predicate, public here too
 
-try:  # host-side TMA descriptors, Triton >= 3.4
-    from triton.tools.tensor_descriptor import TensorDescriptor
-except ImportError:
-    TensorDescriptor = None
 try:  # the launch-time allocator of in-kernel descriptors' scratch, Triton >= 3.3
     from triton.runtime import _allocation
 except ImportError:
     _allocation = None
-# tl.range(warp_specialize=) arrived after the package's oldest Triton (3.2)
+# In-kernel TMA descriptors and tl.range(warp_specialize=) arrived after the package's oldest Triton (3.2)
+_HAS_DEVICE_DESCRIPTORS = hasattr(tl, "make_tensor_descriptor")
 _HAS_WARP_SPECIALIZE = "warp_specialize" in inspect.signature(tl.range.__init__).parameters
-
-# (BLOCK_M, BLOCK_N, num_warps, num_stages) per head dim, bf16/fp16 on sm_90: num_warps is
-# the producer's; the two consumer warpgroups come on top (12 warps in all). D = 128:
-# (128, 128) tiles, 2 stages (176 KiB) were the fastest at B=4 8192^2 (H100 run 7:
-# 3850 us against 4602 with (128, 64) x 2). More than 2 stages is refused on a GPU: at D = 64
-# (128, 128) x 3 stages returned wrong values (NaN at B=4 8192^2; H100 run 7, Triton 3.6).
-_CONFIGS = {64: (128, 128, 4, 2), 128: (128, 128, 4, 2)}
-_MAX_STAGES = 2
-_CONFIG_INTERPRET = (16, 16, 4, 1)
-GPU_OPT_IN = "REGVGGT_EXPERIMENTAL_WS"  # "1": allow GPU launches with host-built descriptors (they hung)
-# attention_with_lse takes this kernel for D = 128 grids of >= this many waves of query
-# tiles over >= this many keys: where it was timed ahead of kernel 1 (B=4 8192^2).
-_ROUTE_MIN_WAVES = 4
-_ROUTE_MIN_KEYS = 4096
 
 
 @triton.jit
 def _attn_ws_kernel(
-    q_desc, k_desc, v_desc, O, LSE,
+    Q, K, V, O, LSE,
     stride_qs, stride_ks, stride_vs, stride_os, stride_lb, stride_lh,
     B, H, Sq, Sk, qk_scale,
     HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     EVEN_N: tl.constexpr,  # Sk % BLOCK_N == 0: no tile reaches past the batch's keys
     UPCAST: tl.constexpr,  # interpreter + bf16: the interpreter's dot multiplies raw bf16 bits
-    DEVICE_DESC: tl.constexpr,  # q/k/v_desc are the tensors: build the descriptors here
 ):
-    """grid (cdiv(Sq, BLOCK_M), B*H). q_desc (B*Sq, H*D) blocks (BLOCK_M, D), k/v_desc
-    (B*Sk, H*D) blocks (BLOCK_N, D), host-built, or with ``DEVICE_DESC`` the q/k/v tensors
-    whose row strides are stride_qs/ks/vs; O (B,Sq,H,D) with head stride D, LSE (B,H,Sq)
-    fp32. qk_scale = softmax_scale * log2(e) > 0."""
-    if DEVICE_DESC:  # in global scratch, written by this kernel (what Hopper's data partitioning expects)
-        q_desc = tl.make_tensor_descriptor(q_desc, [B * Sq, H * HEAD_DIM], [stride_qs, 1], [BLOCK_M, HEAD_DIM])
-        k_desc = tl.make_tensor_descriptor(k_desc, [B * Sk, H * HEAD_DIM], [stride_ks, 1], [BLOCK_N, HEAD_DIM])
-        v_desc = tl.make_tensor_descriptor(v_desc, [B * Sk, H * HEAD_DIM], [stride_vs, 1], [BLOCK_N, HEAD_DIM])
+    """grid (cdiv(Sq, BLOCK_M), B*H). Q (B,Sq,H,D), K/V (B,Sk,H,D) with packed heads, seen
+    as (B*S, H*D) row tables whose row strides are stride_qs/ks/vs; O (B,Sq,H,D) with head
+    stride D, LSE (B,H,Sq) fp32. qk_scale = softmax_scale * log2(e) > 0."""
+    # Descriptors in global scratch, written by this kernel (what Hopper's data partitioning expects):
+    # q blocks (BLOCK_M, D), k/v blocks (BLOCK_N, D).
+    q_desc = tl.make_tensor_descriptor(Q, [B * Sq, H * HEAD_DIM], [stride_qs, 1], [BLOCK_M, HEAD_DIM])
+    k_desc = tl.make_tensor_descriptor(K, [B * Sk, H * HEAD_DIM], [stride_ks, 1], [BLOCK_N, HEAD_DIM])
+    v_desc = tl.make_tensor_descriptor(V, [B * Sk, H * HEAD_DIM], [stride_vs, 1], [BLOCK_N, HEAD_DIM])
     pid_m = tl.program_id(0)
     pid_bh = tl.program_id(1)
     b = pid_bh // H
@@ -99,7 +76,7 @@ def _attn_ws_kernel(
     kv_row = b * Sk
     for start_n in tl.range(0, Sk, BLOCK_N, warp_specialize=True):
         k = k_desc.load([kv_row + start_n, col])
-        qk = _dot(q, tl.trans(k), None, "tf32", UPCAST)  # 16-bit inputs: the precision is ignored
+        qk = dot_acc(q, tl.trans(k), None, "tf32", UPCAST)  # 16-bit inputs: the precision is ignored
         if EVEN_N:  # scale > 0, so max(qk) * scale == max(qk * scale): one FMA per score
             m_new = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
             p = tl.math.exp2(qk * qk_scale - m_new[:, None])
@@ -111,7 +88,7 @@ def _attn_ws_kernel(
         l_i = l_i * alpha + tl.sum(p, 1)
         acc = acc * alpha[:, None]
         v = v_desc.load([kv_row + start_n, col])
-        acc = _dot(p.to(v.dtype), v, acc, "tf32", UPCAST)
+        acc = dot_acc(p.to(v.dtype), v, acc, "tf32", UPCAST)
         m_i = m_new
     acc = acc / l_i[:, None]
     offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -120,7 +97,7 @@ def _attn_ws_kernel(
     o_ptrs = O + rows[:, None] * stride_os + col + tl.arange(0, HEAD_DIM)[None, :]
     tl.store(o_ptrs, acc.to(O.dtype.element_ty), mask=valid[:, None])
     lse_ptrs = LSE + b.to(tl.int64) * stride_lb + h * stride_lh + offs_m
-    tl.store(lse_ptrs, (m_i + tl.math.log2(l_i)) * 0.6931471805599453, mask=valid)
+    tl.store(lse_ptrs, (m_i + tl.math.log2(l_i)) * LN2_C, mask=valid)
 
 
 def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
@@ -139,11 +116,11 @@ def _row_table(x: torch.Tensor) -> tuple[list[int], list[int]] | None:
 def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether :func:`attention_ws` can run these inputs: 16-bit, D in {64, 128}, no memory,
     non-causal, row-table layouts (16-byte aligned rows), and the interpreter or sm_90."""
-    if TensorDescriptor is None or not _HAS_WARP_SPECIALIZE or causal:
+    if not _HAS_DEVICE_DESCRIPTORS or not _HAS_WARP_SPECIALIZE or causal:
         return False
     if k_cache is not None and k_cache.shape[2] > 0:
         return False
-    if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in _CONFIGS:
+    if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in tuning.WS_CONFIGS:
         return False
     if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9):
         return False
@@ -157,17 +134,12 @@ def _runnable(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, k_cache=None, c
 
 def preferred(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, k_cache=None, causal: bool = False) -> bool:
     """Whether ``attention.attention_with_lse`` should take this kernel: a GPU launch it
-    supports at D = 128 over a :func:`long_grid`."""
-    if q.shape[-1] != 128 or q.device.type != "cuda" or interpreting() or not _runnable(q, k, v, k_cache, causal):
+    supports at D = 128 over a :func:`tuning.long_grid`."""
+    if (q.shape[-1] != tuning.WS_ROUTE_HEAD_DIM or q.device.type != "cuda" or interpreting()
+            or not _runnable(q, k, v, k_cache, causal)):
         return False
     B, Sq, H, _ = q.shape
-    return long_grid(B, Sq, H, k.shape[1], _num_sms(q.device))
-
-
-def long_grid(batch: int, seqlen_q: int, nheads: int, seqlen_k: int, num_sms: int) -> bool:
-    """At least ``_ROUTE_MIN_WAVES`` waves of D = 128 query tiles over ``_ROUTE_MIN_KEYS`` keys or more."""
-    return (cdiv(seqlen_q, _CONFIGS[128][0]) * batch * nheads >= _ROUTE_MIN_WAVES * num_sms
-            and seqlen_k >= _ROUTE_MIN_KEYS)
+    return long_grid(B, Sq, H, k.shape[1], num_sms(q.device))
 
 
 def _tma_ready(x: torch.Tensor) -> bool:
@@ -197,45 +169,38 @@ def _scratch_allocator():
 
 def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_scale: float,
                  block_m: int | None = None, block_n: int | None = None,
-                 num_warps: int | None = None, num_stages: int | None = None, descriptors: str = "device"):
+                 num_warps: int | None = None, num_stages: int | None = None):
     """q (B,Sq,H,D), k/v (B,Sk,H,D) -> out (B,Sq,H,D) in q.dtype, lse float32 (B,H,Sq), natural log.
 
     Non-causal attention of q over k/v, where :func:`supported` holds (checked here).
-    ``descriptors``: the TMA descriptors are built in the kernel (``"device"``) or on the
-    host (``"host"``: the variant that hung on an H100)."""
+    ``block_m``/``block_n``/``num_warps``/``num_stages`` override the per-head-dim
+    defaults of ``tuning.WS_CONFIGS`` (for tuning)."""
     if not _runnable(q, k, v):
         raise ValueError("attention_ws: needs 16-bit q/k/v (B,S,H,D) with packed heads, D in {64, 128}, "
                          "no memory, non-causal, on sm_90; use attention.attention_with_lse")
-    if descriptors not in ("device", "host"):
-        raise ValueError(f"descriptors must be 'device' or 'host', got {descriptors!r}")
-    if descriptors == "host" and not interpreting() and os.environ.get(GPU_OPT_IN) != "1":
-        raise ValueError(f"attention_ws: host-built descriptors hung on an H100; {GPU_OPT_IN}=1 launches them anyway")
     B, Sq, H, D = q.shape
     Sk = k.shape[1]
     scale = float(softmax_scale)
     if scale < 0.0:  # the kernel applies the scale after a row max: keep it positive
         q, scale = -q, -scale
-    bm, bn, nw, ns = _CONFIG_INTERPRET if interpreting() else _CONFIGS[D]
+    bm, bn, nw, ns = tuning.WS_CONFIG_INTERPRET if interpreting() else tuning.WS_CONFIGS[D]
     bm, bn, nw, ns = block_m or bm, block_n or bn, num_warps or nw, num_stages or ns
-    if ns > _MAX_STAGES and not interpreting():
-        raise ValueError(f"attention_ws: num_stages={ns} > {_MAX_STAGES} gave wrong results on an H100 (Triton 3.6)")
+    if ns > tuning.WS_MAX_STAGES and not interpreting():
+        raise ValueError(f"attention_ws: num_stages={ns} > {tuning.WS_MAX_STAGES} gives wrong results "
+                         "on sm_90 (Triton 3.6)")
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
-    tables = [(x, *_row_table(x), rows) for x, rows in ((q, bm), (k, bn), (v, bn))]
-    if descriptors == "host":
-        sources = [TensorDescriptor(x, shape, strides, [rows, D]) for x, shape, strides, rows in tables]
-    else:
-        sources = [x for x, *_ in tables]
-    with _on_device(q.device), _scratch_allocator():  # Triton launches (and allocates) on the current device
+    row_strides = [_row_table(x)[1][0] for x in (q, k, v)]
+    with on_device(q.device), _scratch_allocator():  # Triton launches (and allocates) on the current device
         _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
-            *sources, out, lse,
-            *(strides[0] for _, _, strides, _ in tables), out.stride(1), *lse.stride()[:2],
+            q, k, v, out, lse,
+            *row_strides, out.stride(1), *lse.stride()[:2],
             B, H, Sq, Sk, scale * LOG2E,
             HEAD_DIM=D, BLOCK_M=bm, BLOCK_N=bn, EVEN_N=Sk % bn == 0,
-            UPCAST=interpreting() and q.dtype == torch.bfloat16, DEVICE_DESC=descriptors == "device",
+            UPCAST=interpreting() and q.dtype == torch.bfloat16,
             num_warps=nw, num_stages=ns,
         )
     return out, lse
 
 
-__all__ = ["attention_ws", "supported", "preferred"]
+__all__ = ["attention_ws", "long_grid", "preferred", "supported"]

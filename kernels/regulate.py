@@ -2,7 +2,7 @@
 
 Layouts (flash-attn): q/k/v ``(B, S, H, D)``, lse float32 ``(B, H, Sq)``,
 saliency float32 ``(B, H, Sk)``, arena ``(B, H, C, D)``, chosen ``(B, H, topk)``.
-Reference: ``regvggt.reference.saliency_reference`` / ``topk_reference`` /
+Reference: ``regvggt.ops.reference.saliency_reference`` / ``topk_reference`` /
 ``gather_append_reference``.
 
 Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
@@ -32,10 +32,7 @@ Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
 Sk > 4096 (the register budget of the tail) keeps the same launch but selects
 by streaming the scratch row from L2 for every pick.
 
-With ``REGVGGT_PDL=1`` on sm_90+ the launch is a programmatic dependent one:
-its programs may be scheduled while the kernel before it (kernel 1, which
-signals early) drains, and wait for it with ``griddepcontrol.wait`` before
-their first load.
+Default tiles: ``tuning.default_tiles``.
 """
 
 from __future__ import annotations
@@ -44,13 +41,10 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import cdiv as _cdiv
-from ._common import next_power_of_2 as _next_power_of_2
-from ._common import dependent_launch, dependent_launch_supported, gdc_wait, interpreting
-from ._common import unit_last_stride, zeroed_tickets
+from ._common import LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
+from .tuning import SALIENCY_SETTINGS, default_tiles
 
-_LOG2E = 1.4426950408889634
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
 _GATHER_BLOCK = 32
 _MAX_PICKS = 64  # topk up to this keeps its picks in registers (a P x P rank)
@@ -109,7 +103,7 @@ def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base
 @triton.jit
 def _sampled_lse2(lse_base, sl_s, rows, mask_m):
     """LSE of the sampled query rows in base-2 units; padded rows get +inf, hence exp2(-inf) = 0."""
-    return tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * 1.4426950408889634
+    return tl.load(lse_base + rows * sl_s, mask=mask_m, other=float("inf")) * LOG2E_C
 
 
 @triton.jit
@@ -150,10 +144,7 @@ def _regulate_kernel(
     SINGLE_TAIL: tl.constexpr,
     PICK_BLOCK: tl.constexpr,  # > 0: topk <= PICK_BLOCK, picks held in registers (single tail only)
     GATHER_BLOCK: tl.constexpr,
-    GDC: tl.constexpr,  # launched dependent on the previous kernel (kernel 1): wait for it first
 ):
-    if GDC:  # every read below may be of that kernel's output, every write may alias its scratch
-        gdc_wait()
     pid_bh = tl.program_id(0)
     pid_n = tl.program_id(1)
     b = (pid_bh // H).to(tl.int64)
@@ -252,31 +243,9 @@ def _regulate_kernel(
 
 # ---------------------------------------------------------------- launcher
 
-SALIENCY_SETTINGS = ("block_n", "block_m", "num_warps", "num_stages")  # the _config keys of the saliency pass
-
-
-def default_tiles(dtype: torch.dtype, head_dim: int, *, interpreted: bool) -> tuple[int, int, int, int]:
-    """(block_n, block_m, num_warps, num_stages) of a launch that overrides none of them.
-
-    The interpreter takes small tiles. fp32 IEEE dots run on FMA units and need far more
-    registers than tensor-core dots: (16 x 32) tiles keep them spill-free up to D = 128 on
-    sm_90. 16-bit on sm_90: 32-key blocks (33 programs per head at Sk = 1041). Up to D = 64,
-    128-query tiles with 4 warps (3 dependent tile steps for 266 sampled queries instead of 5)
-    were the fastest of the H200 run-8 sweep: 11.5 us GPU time at the StreamVGGT layer against
-    12.9 us for run 5's 64-query tiles with 8 warps, which D = 128 keeps (its 3 stages of
-    128-query tiles would need 107 KiB of shared memory, more than sm_86/sm_89 give a block).
-    The stages are the Q tiles' pipeline depth (the LSE gather is prefetched by hand).
-    """
-    if interpreted:
-        return 16, 16, 4, 3
-    if dtype == torch.float32:
-        return 32, 16, 4, 3
-    return (32, 128, 4, 3) if head_dim <= 64 else (32, 64, 8, 4)
-
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
-            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS,
-            pdl=None):
+            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS):
     """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
     Sk = k.shape[1]
@@ -286,14 +255,13 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
     tiles = default_tiles(q.dtype, D, interpreted=interp)
     block_n, block_m, num_warps, num_stages = (given if given is not None else default for given, default in
                                                zip((block_n, block_m, num_warps, num_stages), tiles))
-    pdl = dependent_launch(q.device) if pdl is None else bool(pdl) and dependent_launch_supported(q.device)
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
-    tail = min(max(_next_power_of_2(Sk), 16), max_tail)
+    tail = min(max(next_power_of_2(Sk), 16), max_tail)
     dummy = sal if sal is not None else index
     if regulate:
         sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
     _launch_regulate(
-        (B * H, _cdiv(Sk, block_n)),
+        (B * H, cdiv(Sk, block_n)),
         (
             q, k, v if regulate else dummy, lse, query_index, sal,
             zeroed_tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
@@ -305,13 +273,13 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *lse.stride(),
             *(arena_k.stride()[:3] if regulate else (0, 0, 0)),
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
-            float(softmax_scale) * _LOG2E,
+            float(softmax_scale) * LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK, GDC
+        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
             D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
-            max(_next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK, pdl,
+            max(next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
         ),
-        num_warps=num_warps, num_stages=num_stages, launch_pdl=pdl,
+        num_warps=num_warps, num_stages=num_stages,
     )
 
 
@@ -357,7 +325,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks, pdl) is for benchmarks and tests.
+    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
     B, _, H, D = q.shape
@@ -381,4 +349,4 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     return index
 
 
-__all__ = ["saliency", "regulate"]
+__all__ = ["SALIENCY_SETTINGS", "default_tiles", "regulate", "saliency"]

@@ -9,10 +9,12 @@ the GPU with the production block sizes.
 import pytest
 import torch
 
-from helpers import import_kernel
-from regvggt.reference import attention_reference
+from regvggt.ops.reference import attention_reference
 
-kattn = import_kernel("attention")
+pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
+
+from regvggt.kernels import _common, attention_decode, tuning  # noqa: E402
+from regvggt.kernels import attention as kattn  # noqa: E402
 
 attention_with_lse = kattn.attention_with_lse
 
@@ -137,8 +139,8 @@ def test_single_query_decode(case, dtype):
 
 
 def test_decode_splits_fill_the_card_and_never_go_empty():
-    from kernels.attention import decode_splits
-
+    decode_splits = tuning.decode_splits
+    assert kattn.decode_splits is decode_splits  # still importable from attention
     cpu = torch.device("cpu")  # 132 SMs assumed off the GPU
     assert decode_splits(16, 2, cpu) == (1, 2)           # too little work to split
     splits, per = decode_splits(16, 1251, cpu)             # 40,000 entries in 32-key tiles
@@ -154,11 +156,11 @@ def test_decode_variant_stays_fixed_while_the_memory_grows(monkeypatch):
     def record(grid, args, constexprs, **options):
         variants.add((constexprs, tuple(sorted(options.items()))))
 
-    monkeypatch.setattr(kattn, "_launch_decode_kernel", record)
+    monkeypatch.setattr(attention_decode, "_launch_decode_kernel", record)
     q, k, v = (torch.randn(1, 1, 2, 32, device=DEVICE) for _ in range(3))
     for L in range(1, 2000, 37):
         kc = torch.randn(1, 2, L, 32, device=DEVICE)
-        kattn._launch_decode(q, k, v, kc, kc, 1.0)
+        attention_decode.launch_decode(q, k, v, kc, kc, 1.0)
     assert len(variants) == 1
 
 
@@ -225,7 +227,7 @@ def test_split_invariance():
         torch.testing.assert_close(out, base_out, atol=2e-6, rtol=2e-6)
         torch.testing.assert_close(lse, base_lse, atol=2e-6, rtol=2e-6)
     # the last split of every query tile merges and re-zeroes its ticket: none left over
-    assert int(kattn.zeroed_tickets(q.device, 1).count_nonzero()) == 0
+    assert int(_common.zeroed_tickets(q.device, 1).count_nonzero()) == 0
 
 
 @pytest.mark.parametrize("num_splits", [1, 3, (1, 4)])
@@ -244,7 +246,8 @@ def test_every_output_written(monkeypatch, num_splits):
 
 
 def test_split_heuristic():
-    choose = kattn.choose_splits
+    choose = tuning.choose_splits
+    assert kattn.choose_splits is choose  # still importable from attention
     kw = dict(num_sms=132, block_m=128, block_n=64, head_dim=64)
     # Many waves of work: never split.
     assert choose(64, 64, 128, 8192, **kw) == (1, 1)

@@ -1,25 +1,25 @@
 """Kernel 1's warp-specialized variant (no memory, non-causal) against the reference.
 
 On the CPU it runs in the Triton interpreter with 16 x 16 tiles; on an sm_90 GPU with
-the production tiles (TMA descriptors built in the kernel, warp specialization). The
-host-built descriptors hung on an H100 and are checked on the CPU only.
+the production tiles (TMA descriptors built in the kernel, warp specialization).
 """
-
-import os
 
 import pytest
 import torch
 
-from helpers import import_kernel
-from regvggt.reference import attention_reference
+from regvggt.ops.reference import attention_reference
 
-kws = import_kernel("attention_ws")
+pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
+
+from regvggt.kernels import attention as ka  # noqa: E402
+from regvggt.kernels import attention_ws as kws  # noqa: E402
+from regvggt.kernels import tuning  # noqa: E402
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 if DEVICE == "cuda" and torch.cuda.get_device_capability()[0] != 9:
     pytest.skip("the warp-specialized kernel is for sm_90", allow_module_level=True)
-if kws.TensorDescriptor is None or not kws._HAS_WARP_SPECIALIZE:
-    pytest.skip("this Triton has no host tensor descriptors or warp-specialized loops", allow_module_level=True)
+if not kws._HAS_DEVICE_DESCRIPTORS or not kws._HAS_WARP_SPECIALIZE:
+    pytest.skip("this Triton has no in-kernel tensor descriptors or warp-specialized loops", allow_module_level=True)
 
 OUT_TOL = {torch.float16: (2e-3, 2e-3), torch.bfloat16: (1.6e-2, 1.6e-2)}
 LSE_TOL = 1e-4
@@ -30,9 +30,9 @@ def _make(B, Sq, Sk, H, D, dtype, seed=0):
     return [torch.randn(B, S, H, D, generator=g).to(dtype).to(DEVICE) for S in (Sq, Sk, Sk)]
 
 
-def _check(q, k, v, scale, descriptors="device"):
+def _check(q, k, v, scale):
     assert kws.supported(q, k)
-    out, lse = kws.attention_ws(q, k, v, softmax_scale=scale, descriptors=descriptors)
+    out, lse = kws.attention_ws(q, k, v, softmax_scale=scale)
     ref_out, ref_lse = attention_reference(q.double(), k.double(), v.double(), softmax_scale=scale)
     assert out.shape == q.shape and out.dtype == q.dtype and lse.dtype == torch.float32
     assert lse.shape == (q.shape[0], q.shape[2], q.shape[1])
@@ -60,14 +60,6 @@ if DEVICE == "cuda":  # the production tiles (128 rows): several query and KV ti
 def test_matches_reference(shape, dtype):
     q, k, v = _make(*shape, dtype)
     _check(q, k, v, shape[-1] ** -0.5)
-
-
-@pytest.mark.skipif(DEVICE == "cuda" and os.environ.get(kws.GPU_OPT_IN) != "1",
-                    reason="host descriptors hung on an H100 (benchmarks/probe_ws.py probes them)")
-@pytest.mark.parametrize("shape", SHAPES[:3], ids=lambda s: "B{}-Sq{}-Sk{}-H{}-D{}".format(*s))
-def test_host_descriptors_match_reference(shape):
-    q, k, v = _make(*shape, torch.bfloat16, seed=1)
-    _check(q, k, v, shape[-1] ** -0.5, descriptors="host")
 
 
 def test_negative_scale_and_strided_rows():
@@ -110,11 +102,10 @@ def test_unsupported_inputs_are_refused():
     for args in (f32, d32, (heads_apart, k, v)):
         with pytest.raises(ValueError, match="attention_ws"):
             kws.attention_ws(*args, softmax_scale=0.125)
-    with pytest.raises(ValueError, match="descriptors"):
-        kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="global")
 
 
 def test_attention_with_lse_takes_it_on_long_d128_grids_only():
+    assert kws.long_grid is tuning.long_grid  # the routing predicate, importable from both
     assert kws.long_grid(4, 8192, 16, 8192, num_sms=132)  # 4096 query tiles: 31 waves
     assert kws.long_grid(1, 8192, 16, 4096, num_sms=132)
     assert not kws.long_grid(1, 1041, 16, 12072, num_sms=132)  # the StreamVGGT frame: split-KV kernel 1
@@ -126,7 +117,6 @@ def test_attention_with_lse_takes_it_on_long_d128_grids_only():
 
 @pytest.mark.skipif(DEVICE != "cuda", reason="routing happens for GPU launches")
 def test_attention_with_lse_routes_and_matches_reference():
-    ka = import_kernel("attention")
     q, k, v = _make(1, 8192, 4096, 16, 128, torch.bfloat16, seed=6)
     assert kws.preferred(q, k, v)
     out, lse = ka.attention_with_lse(q, k, v, softmax_scale=128**-0.5)
@@ -136,14 +126,6 @@ def test_attention_with_lse_routes_and_matches_reference():
     torch.testing.assert_close(lse, ref_lse, atol=LSE_TOL, rtol=LSE_TOL)
     torch.testing.assert_close(out, uniform_out, atol=1.6e-2, rtol=1.6e-2)
     torch.testing.assert_close(lse, uniform_lse, atol=LSE_TOL, rtol=LSE_TOL)
-
-
-@pytest.mark.skipif(DEVICE != "cuda", reason="the opt-in guards GPU launches only")
-def test_host_descriptors_need_the_opt_in(monkeypatch):
-    monkeypatch.delenv(kws.GPU_OPT_IN, raising=False)
-    q, k, v = _make(1, 64, 64, 2, 64, torch.bfloat16)
-    with pytest.raises(ValueError, match=kws.GPU_OPT_IN):
-        kws.attention_ws(q, k, v, softmax_scale=0.125, descriptors="host")
 
 
 @pytest.mark.skipif(DEVICE != "cuda", reason="the interpreter has no pipeline stages")

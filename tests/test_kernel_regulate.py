@@ -1,4 +1,4 @@
-"""Kernel 2 (saliency + top-k + gather into the arena) against regvggt.reference.
+"""Kernel 2 (saliency + top-k + gather into the arena) against regvggt.ops.reference.
 
 On a machine without CUDA the Triton kernel runs under TRITON_INTERPRET=1 on
 CPU tensors, with small blocks.
@@ -7,18 +7,19 @@ CPU tensors, with small blocks.
 import pytest
 import torch
 
-from helpers import import_kernel
-from regvggt.reference import (
+from regvggt.ops.reference import (
     attention_reference,
     gather_append_reference,
     saliency_reference,
     topk_reference,
 )
 
-kr = import_kernel("regulate")
+pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
+
+from regvggt.kernels import _common  # noqa: E402
+from regvggt.kernels import regulate as kr  # noqa: E402
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
-
 
 
 # saliency tolerance per input dtype: products are exact in fp32 for fp16/bf16,
@@ -246,7 +247,7 @@ def test_regulate_relaunch_reuses_tickets():
         S, topk = 5 + 4 * 7, 5
         q, k, v, lse = make_inputs(B, S, H, 16, torch.float32, topk=topk, seed=seed)
         check_regulate(q, k, v, lse, grid_index(4, 7), topk, 0, topk, 0.25)
-    assert int(kr.zeroed_tickets(torch.device(DEVICE), 1).count_nonzero()) == 0
+    assert int(_common.zeroed_tickets(torch.device(DEVICE), 1).count_nonzero()) == 0
 
 
 def test_regulate_zero_topk_writes_nothing():
@@ -282,34 +283,3 @@ def test_regulate_repeated_launches_are_deterministic():
         assert torch.equal(again, first)
     torch.cuda.synchronize()
     assert bitwise_equal(ak[:, :, 10:20], ak[:, :, :10]) and bitwise_equal(av[:, :, -10:], av[:, :, :10])
-
-
-@pytest.mark.skipif(DEVICE != "cuda", reason="dependent launches overlap only on a GPU (sm_90+)")
-@pytest.mark.parametrize("signal", ["early", "late"])
-def test_regulate_waits_for_the_attention_before_it(monkeypatch, signal):
-    """Kernel 2 is launched dependent on kernel 1 (sm_90+): it must read the LSE that this
-    kernel 1 writes, not what the buffer held. Two frames alternate with no sync between
-    the 2 x 20 launch pairs; every choice must equal that frame's own, taken with the
-    dependent launch off and a sync. Kernel 1 signals at its start or after its KV loop."""
-    monkeypatch.setenv("REGVGGT_PDL", signal)
-    ka = import_kernel("attention")
-    B, h, w, H, D, L = 1, 28, 37, 16, 64, 1041
-    S, scale = 5 + h * w, D**-0.5
-    idx = grid_index(h, w)
-    frames = [make_inputs(B, S, H, D, torch.bfloat16, L=0, topk=10, seed=s)[:3] for s in (21, 22)]
-    kc, vc = (torch.randn(B, H, L, D, device=DEVICE).to(torch.bfloat16) for _ in range(2))
-    ak, av = poisoned_arena(B, H, 10, D, torch.bfloat16), poisoned_arena(B, H, 10, D, torch.bfloat16)
-    expected = []
-    for q, k, v in frames:
-        _, lse = ka.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        torch.cuda.synchronize()
-        expected.append(kr.regulate(q, k, v, lse, idx, 10, ak, av, 0, softmax_scale=scale, _config=dict(pdl=False)))
-    got = []
-    for i in range(40):
-        q, k, v = frames[i % 2]
-        _, lse = ka.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        got.append(kr.regulate(q, k, v, lse, idx, 10, ak, av, 0, softmax_scale=scale))
-    torch.cuda.synchronize()
-    assert not torch.equal(expected[0], expected[1])
-    for i, chosen in enumerate(got):
-        assert torch.equal(chosen, expected[i % 2]), f"launch pair {i}"

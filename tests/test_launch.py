@@ -3,7 +3,9 @@
 import pytest
 import torch
 
-from kernels import _launch
+pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
+
+from regvggt.kernels import _launch  # noqa: E402
 
 
 class FakeCompiled:
@@ -33,9 +35,13 @@ class FakeKernel:
 
 @pytest.fixture
 def fast(monkeypatch):
-    monkeypatch.setattr(_launch, "fast_launch_enabled", lambda: True)
+    """The launch path of a GPU run (the interpreter always takes Triton's), fast launches on."""
+    monkeypatch.setattr(_launch, "INTERPRET", False)
+    previous = _launch.set_fast_launch(True)
     monkeypatch.setattr(_launch.torch.cuda, "current_device", lambda: 0)
     monkeypatch.setattr(_launch, "_current_stream", lambda device: 7)
+    yield
+    _launch.set_fast_launch(previous)
 
 
 def test_later_launches_call_the_compiled_kernel(fast):
@@ -77,60 +83,21 @@ def test_options_are_part_of_the_variant(fast):
     assert len(kernel.launches) == 2
 
 
-def test_dependent_launch_is_an_option_of_the_variant(fast):
+def test_disabled_launches_go_through_triton(fast):
     kernel = FakeKernel()
     launcher = _launch.KernelLauncher(kernel, num_tensors=1)
-    args = (torch.zeros(64), 32, 2.0)
-    launcher((1,), args, (64,), num_warps=4, num_stages=2)
-    launcher((1,), args, (64,), num_warps=4, num_stages=2, launch_pdl=True)
-    launcher((1,), args, (64,), num_warps=4, num_stages=2, launch_pdl=True)
-    assert [options for _, _, options in kernel.launches] == [
-        {"num_warps": 4, "num_stages": 2}, {"num_warps": 4, "num_stages": 2, "launch_pdl": True}]
-    assert len(kernel.compiled[1].runs) == 1
-
-
-def test_dependent_launch_needs_a_gpu_and_opt_in(monkeypatch):
-    from kernels import _common
-
-    monkeypatch.setenv("REGVGGT_PDL", "1")
-    assert not _common.dependent_launch(torch.device("cpu"))
-    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
-    monkeypatch.setattr(_common, "interpreting", lambda: False)
-    assert _common.dependent_launch(torch.device("cuda", 0))
-    monkeypatch.setattr(_common, "_capability", lambda index: (8, 0))
-    assert not _common.dependent_launch(torch.device("cuda", 0))
-    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
-    monkeypatch.setenv("REGVGGT_PDL", "0")
-    assert not _common.dependent_launch(torch.device("cuda", 0))
-    monkeypatch.setenv("REGVGGT_PDL", "1")
-    monkeypatch.setattr(_common, "gdc_wait", None)  # a Triton without grid dependency control
-    assert not _common.dependent_launch(torch.device("cuda", 0))
-
-
-def test_dependent_launch_signal_placement(monkeypatch):
-    from kernels import _common
-
-    monkeypatch.setattr(_common, "_capability", lambda index: (9, 0))
-    monkeypatch.setattr(_common, "interpreting", lambda: False)
-    gpu = torch.device("cuda", 0)
-    for value, signal in (("0", _common.PDL_OFF), ("1", _common.PDL_EARLY), ("early", _common.PDL_EARLY),
-                          ("late", _common.PDL_LATE)):
-        monkeypatch.setenv("REGVGGT_PDL", value)
-        assert _common.dependent_launch_signal(gpu) == signal
-        assert _common.dependent_launch(gpu) == (signal != _common.PDL_OFF)
-        assert _common.dependent_launch_signal(torch.device("cpu")) == _common.PDL_OFF
-    monkeypatch.setenv("REGVGGT_PDL", "yes")
-    with pytest.raises(ValueError, match="REGVGGT_PDL"):
-        _common.dependent_launch_signal(gpu)
-
-
-def test_disabled_launches_go_through_triton(monkeypatch):
-    kernel = FakeKernel()
-    launcher = _launch.KernelLauncher(kernel, num_tensors=1)
-    monkeypatch.setenv("REGVGGT_TRITON_FAST_LAUNCH", "0")
+    assert _launch.set_fast_launch(False) is True  # returns the previous setting
+    assert not _launch.fast_launch_enabled()
     for _ in range(2):
         launcher((1,), (torch.zeros(4), 32), (64,), num_warps=4, num_stages=2)
     assert len(kernel.launches) == 2
+    assert _launch.set_fast_launch(True) is False
+    assert _launch.fast_launch_enabled()
+
+
+def test_the_interpreter_takes_tritons_path(monkeypatch):
+    monkeypatch.setattr(_launch, "INTERPRET", True)
+    assert not _launch.fast_launch_enabled()
 
 
 def test_launch_hooks_take_tritons_path(fast):

@@ -1,0 +1,128 @@
+"""Kernel 1 for one query per (batch, head): the camera trunk's cached attention.
+
+Same result as ``attention.attention_with_lse`` for Sq = 1 (causal masking is then a
+no-op), which routes such calls here. Elementwise scores over split KV ranges of
+``[k_cache ; k]``; the last split of each head to finish merges the partials by their
+LSE (``_common.merge_partials``).
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from . import tuning
+from ._common import cdiv, last_to_finish, memory_args, merge_partials, new_partials, on_device, zeroed_tickets
+from ._launch import KernelLauncher
+
+
+@triton.jit(do_not_specialize=["BH", "L", "tiles_per_split"])  # L, tiles: move every frame (no recompiles); BH as above
+def _attn_decode_kernel(
+    Q, K, V, KC, VC, O, LSE, OP, LP, TICKETS,
+    stride_qb, stride_qh,
+    stride_kb, stride_ks, stride_kh,
+    stride_vb, stride_vs, stride_vh,
+    stride_kcb, stride_kch, stride_kcs,
+    stride_vcb, stride_vch, stride_vcs,
+    stride_ob, stride_oh,
+    stride_lb, stride_lh,
+    H, BH, Sk, L, qk_scale, tiles_per_split,
+    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr,
+):
+    """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
+
+    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1), through OP (splits,B*H,D) normalized fp32
+    partials and LP (splits,B*H) base-2 LSE, merged by the last split of the head to
+    finish (ticket TICKETS[b*h]). Always this way, even with one split: the stream's
+    growing memory then never switches variants (a mid-stream compile, ~0.4 s).
+    A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
+    so scores and the weighted sum are elementwise products reduced over D and keys.
+    """
+    pid_bh = tl.program_id(0)
+    split = tl.program_id(1)
+    off_b = (pid_bh // H).to(tl.int64)
+    off_h = (pid_bh % H).to(tl.int64)
+    offs_d = tl.arange(0, HEAD_DIM)
+    offs_n = tl.arange(0, BLOCK_N)
+    q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d).to(tl.float32) * qk_scale
+
+    m_i = tl.full([], float("-inf"), tl.float32)
+    l_i = tl.zeros([], tl.float32)
+    acc = tl.zeros([HEAD_DIM], tl.float32)
+    cache_tiles = tl.cdiv(L, BLOCK_N) if HAS_CACHE else 0
+    lo = split * tiles_per_split
+    hi = tl.minimum(lo + tiles_per_split, cache_tiles + tl.cdiv(Sk, BLOCK_N))
+    for t in range(lo, hi):
+        if t < cache_tiles:
+            rows = t * BLOCK_N + offs_n
+            valid = rows < L
+            k_ptrs = KC + off_b * stride_kcb + off_h * stride_kch + rows[:, None] * stride_kcs
+            v_ptrs = VC + off_b * stride_vcb + off_h * stride_vch + rows[:, None] * stride_vcs
+        else:
+            rows = (t - cache_tiles) * BLOCK_N + offs_n
+            valid = rows < Sk
+            k_ptrs = K + off_b * stride_kb + off_h * stride_kh + rows[:, None] * stride_ks
+            v_ptrs = V + off_b * stride_vb + off_h * stride_vh + rows[:, None] * stride_vs
+        k = tl.load(k_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+        s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
+        m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
+        p = tl.math.exp2(s - m_new)
+        alpha = tl.math.exp2(m_i - m_new)
+        v = tl.load(v_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+        l_i = l_i * alpha + tl.sum(p, axis=0)
+        acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
+        m_i = m_new
+
+    row = split.to(tl.int64) * BH + pid_bh
+    tl.store(OP + row * HEAD_DIM + offs_d, acc / l_i)
+    tl.store(LP + row, m_i + tl.math.log2(l_i))
+    if last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
+        offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
+        first = offs_r < 1
+        out, lse = merge_partials(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), offs_r, first,
+                                   HEAD_DIM)
+        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
+                 out.to(O.dtype.element_ty), mask=first[:, None])
+        tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
+
+
+_launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
+
+
+def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
+    """q (B,1,H,D), k/v (B,Sk,H,D), k_cache/v_cache (B,H,L,D) or None; qk_scale > 0
+    already includes log2(e). -> out (B,1,H,D) q.dtype, lse (B,H,1) fp32."""
+    B, _, H, D = q.shape
+    Sk, BH = k.shape[1], B * H
+    k_cache, v_cache, has_cache, L, cache_strides = memory_args(k_cache, v_cache, k, v)
+    bn = tuning.decode_block_n(D)
+    kv_tiles = cdiv(L, bn) + cdiv(Sk, bn)
+    if num_splits is None:
+        splits, per = tuning.decode_splits(BH, kv_tiles, q.device)
+    else:
+        n = num_splits if isinstance(num_splits, int) else max(num_splits)
+        splits, per = tuning.even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
+    out = torch.empty_like(q)
+    lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
+    o_part, l_part = new_partials(splits, BH, 1, D, q.device)
+    with on_device(q.device):
+        _launch_decode_kernel(
+            (BH, splits),
+            (
+                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, zeroed_tickets(q.device, BH),
+                q.stride(0), q.stride(2),
+                *k.stride()[:3],
+                *v.stride()[:3],
+                *cache_strides,
+                out.stride(0), out.stride(2),
+                *lse.stride()[:2],
+                H, BH, Sk, L, qk_scale, per,
+            ),
+            (D, bn, has_cache),  # HEAD_DIM, BLOCK_N, HAS_CACHE
+            num_warps=tuning.DECODE_WARPS, num_stages=tuning.DECODE_STAGES,
+        )
+    return out, lse
+
+
+__all__ = ["launch_decode"]
