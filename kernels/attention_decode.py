@@ -27,12 +27,13 @@ def _attn_decode_kernel(
     stride_vcb, stride_vch, stride_vcs,
     stride_ob, stride_oh,
     stride_lb, stride_lh,
-    H, BH, Sk, L, qk_scale, tiles_per_split,
-    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr,
+    H, BH, Sk, L, qk_scale, tiles_per_split, group,
+    HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr, D: tl.constexpr,
 ):
     """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
 
-    Q (B,1,H,D) -> O (B,1,H,D), LSE (B,H,1), through OP (splits,B*H,D) normalized fp32
+    Q (B,1,H,D), K/V (B,Sk,HK,D), KC/VC (B,HK,L,D) (head h reads K/V head h // group), D padded
+    to HEAD_DIM by masked loads -> O (B,1,H,D), LSE (B,H,1), through OP (splits,B*H,HEAD_DIM) normalized fp32
     partials and LP (splits,B*H) base-2 LSE, merged by the last split of the head to
     finish (ticket TICKETS[b*h]). Always this way, even with one split: the stream's
     growing memory then never switches variants (a mid-stream compile, ~0.4 s).
@@ -43,9 +44,11 @@ def _attn_decode_kernel(
     split = tl.program_id(1)
     off_b = (pid_bh // H).to(tl.int64)
     off_h = (pid_bh % H).to(tl.int64)
+    off_hk = off_h // group
     offs_d = tl.arange(0, HEAD_DIM)
+    d_valid = offs_d < D
     offs_n = tl.arange(0, BLOCK_N)
-    q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d).to(tl.float32) * qk_scale
+    q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d, mask=d_valid, other=0.0).to(tl.float32) * qk_scale
 
     m_i = tl.full([], float("-inf"), tl.float32)
     l_i = tl.zeros([], tl.float32)
@@ -57,19 +60,20 @@ def _attn_decode_kernel(
         if t < cache_tiles:
             rows = t * BLOCK_N + offs_n
             valid = rows < L
-            k_ptrs = KC + off_b * stride_kcb + off_h * stride_kch + rows[:, None] * stride_kcs
-            v_ptrs = VC + off_b * stride_vcb + off_h * stride_vch + rows[:, None] * stride_vcs
+            k_ptrs = KC + off_b * stride_kcb + off_hk * stride_kch + rows[:, None] * stride_kcs
+            v_ptrs = VC + off_b * stride_vcb + off_hk * stride_vch + rows[:, None] * stride_vcs
         else:
             rows = (t - cache_tiles) * BLOCK_N + offs_n
             valid = rows < Sk
-            k_ptrs = K + off_b * stride_kb + off_h * stride_kh + rows[:, None] * stride_ks
-            v_ptrs = V + off_b * stride_vb + off_h * stride_vh + rows[:, None] * stride_vs
-        k = tl.load(k_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+            k_ptrs = K + off_b * stride_kb + off_hk * stride_kh + rows[:, None] * stride_ks
+            v_ptrs = V + off_b * stride_vb + off_hk * stride_vh + rows[:, None] * stride_vs
+        kv_mask = valid[:, None] & d_valid[None, :]
+        k = tl.load(k_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
         m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
         p = tl.math.exp2(s - m_new)
         alpha = tl.math.exp2(m_i - m_new)
-        v = tl.load(v_ptrs + offs_d[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+        v = tl.load(v_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         l_i = l_i * alpha + tl.sum(p, axis=0)
         acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
         m_i = m_new
@@ -83,7 +87,7 @@ def _attn_decode_kernel(
         out, lse = merge_partials(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), offs_r, first,
                                    HEAD_DIM)
         tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
-                 out.to(O.dtype.element_ty), mask=first[:, None])
+                 out.to(O.dtype.element_ty), mask=first[:, None] & d_valid[None, :])
         tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
 
 
@@ -91,7 +95,7 @@ _launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
 
 
 def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
-    """q (B,1,H,D), k/v (B,Sk,H,D), k_cache/v_cache (B,H,L,D) or None; qk_scale > 0
+    """q (B,1,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
     already includes log2(e). -> out (B,1,H,D) q.dtype, lse (B,H,1) fp32."""
     B, _, H, D = q.shape
     Sk, BH = k.shape[1], B * H
@@ -105,7 +109,8 @@ def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
         splits, per = tuning.even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
     out = torch.empty_like(q)
     lse = torch.empty((B, H, 1), dtype=torch.float32, device=q.device)
-    o_part, l_part = new_partials(splits, BH, 1, D, q.device)
+    head_dim = tuning.padded_head_dim(D)
+    o_part, l_part = new_partials(splits, BH, 1, head_dim, q.device)
     with on_device(q.device):
         _launch_decode_kernel(
             (BH, splits),
@@ -117,9 +122,9 @@ def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
                 *cache_strides,
                 out.stride(0), out.stride(2),
                 *lse.stride()[:2],
-                H, BH, Sk, L, qk_scale, per,
+                H, BH, Sk, L, qk_scale, per, H // k.shape[2],
             ),
-            (D, bn, has_cache),  # HEAD_DIM, BLOCK_N, HAS_CACHE
+            (head_dim, bn, has_cache, D),  # HEAD_DIM, BLOCK_N, HAS_CACHE, D
             num_warps=tuning.DECODE_WARPS, num_stages=tuning.DECODE_STAGES,
         )
     return out, lse

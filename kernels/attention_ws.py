@@ -122,6 +122,8 @@ def supported(q: torch.Tensor, k: torch.Tensor, k_cache=None, causal: bool = Fal
         return False
     if q.dtype not in (torch.float16, torch.bfloat16) or q.shape[-1] not in tuning.WS_CONFIGS:
         return False
+    if k.shape[2] != q.shape[2]:  # one K/V head per query head
+        return False
     if not interpreting() and (q.device.type != "cuda" or capability(q.device)[0] != 9):
         return False
     return _tma_ready(q) and _tma_ready(k)

@@ -1,20 +1,22 @@
 """Kernel 2: LSE saliency -> per-head top-k -> gather into the KV arena, in one launch.
 
-Layouts (flash-attn): q/k/v ``(B, S, H, D)``, lse float32 ``(B, H, Sq)``,
-saliency float32 ``(B, H, Sk)``, arena ``(B, H, C, D)``, chosen ``(B, H, topk)``.
+Layouts (flash-attn): q ``(B, Sq, H, D)``, k/v ``(B, Sk, HK, D)`` with HK dividing H (GQA),
+lse float32 ``(B, H, Sq)``, saliency float32 ``(B, HK, Sk)`` (summed over each K/V head's
+query heads), arena ``(B, HK, C, D)``, chosen ``(B, HK, topk)``. Head dims are padded to
+a power of two inside the kernel (masked loads).
 Reference: ``regvggt.ops.reference.saliency_reference`` / ``topk_reference`` /
 ``gather_append_reference``.
 
-Design of the fused launch (grid ``(B*H, cdiv(Sk, BLOCK_N))``):
+Design of the fused launch (grid ``(B*HK, cdiv(Sk, BLOCK_N))``):
 
-1. Every program loads a ``(BLOCK_N, D)`` block of keys of one head and sweeps
-   all sampled queries in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
+1. Every program loads a ``(BLOCK_N, D)`` block of keys of one K/V head and sweeps
+   all sampled queries of each of its query heads in ``(BLOCK_M, D)`` tiles: ``tl.dot`` (fp32 accumulate,
    IEEE for fp32 inputs), ``exp2(s * scale * log2e - lse * log2e)``, summed over
    the tiles elementwise in registers and over the query rows once at the end.
    Each tile's query index is loaded once, one tile ahead, and its LSE is
    gathered one tile ahead too (dependent loads Triton does not pipeline).
    The ``(Nq, Sk)`` attention map never exists; the column sums go to a
-   ``(B, H, Sk)`` float32 scratch.
+   ``(B, HK, Sk)`` float32 scratch.
 2. An acq_rel atomic ticket per ``(b, h)`` elects the program that arrives last
    for its head; it alone sees the whole saliency row and runs the top-k and
    the gather, then re-zeroes its ticket so the cached ticket buffer is ready
@@ -43,7 +45,7 @@ import triton.language as tl
 
 from ._common import LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
-from .tuning import SALIENCY_SETTINGS, default_tiles
+from .tuning import SALIENCY_SETTINGS, default_tiles, padded_head_dim
 
 _MAX_TAIL_BLOCK = 4096  # keys the tail keeps in registers (int64 each)
 _GATHER_BLOCK = 32
@@ -65,39 +67,40 @@ def _unpack_index(key):
 
 @triton.jit
 def _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, src_rows, dst_rows, mask,
-                  D: tl.constexpr):
+                  D: tl.constexpr, HEAD_DIM: tl.constexpr):
     """arena_k/v[dst_rows[r], :] = k/v[src_rows[r], :] for the rows r in mask; rows are D contiguous elements.
     Both loads go out before either store (the stores may alias them, for all the compiler knows)."""
-    offs_d = tl.arange(0, D)[None, :]
+    offs_d = tl.arange(0, HEAD_DIM)[None, :]
     src = src_rows[:, None].to(tl.int64)
     dst = dst_rows[:, None].to(tl.int64)
-    kx = tl.load(k_base + src * sk_s + offs_d, mask=mask[:, None])
-    vx = tl.load(v_base + src * sv_s + offs_d, mask=mask[:, None])
-    tl.store(ak_base + dst * sak_c + offs_d, kx, mask=mask[:, None])
-    tl.store(av_base + dst * sav_c + offs_d, vx, mask=mask[:, None])
+    m = mask[:, None] & (offs_d < D)
+    kx = tl.load(k_base + src * sk_s + offs_d, mask=m)
+    vx = tl.load(v_base + src * sv_s + offs_d, mask=m)
+    tl.store(ak_base + dst * sak_c + offs_d, kx, mask=m)
+    tl.store(av_base + dst * sav_c + offs_d, vx, mask=m)
 
 
 @triton.jit
 def _store_picks(rows, valid, idx_row, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
-                 D: tl.constexpr):
+                 D: tl.constexpr, HEAD_DIM: tl.constexpr):
     """rows (P,) token indices in pick order, valid (P,) -> index row and arena rows in ascending token order.
 
     A pick's rank is the number of picks with a lower token index (pairwise, P x P), so
     the rows go straight from registers to their arena slots: no index round trip."""
     rank = tl.sum(((rows[None, :] < rows[:, None]) & valid[None, :]).to(tl.int32), axis=1)
     tl.store(idx_row + rank, rows.to(tl.int64), mask=valid)
-    _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + rank, valid, D)
+    _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + rank, valid, D, HEAD_DIM)
 
 
 @triton.jit
 def _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c,
-                       D: tl.constexpr, GATHER_BLOCK: tl.constexpr):
+                       D: tl.constexpr, HEAD_DIM: tl.constexpr, GATHER_BLOCK: tl.constexpr):
     """Copy the rows listed in idx_row[0:topk] (written by this program) to arena rows start + r."""
     for g0 in range(0, topk, GATHER_BLOCK):
         r = g0 + tl.arange(0, GATHER_BLOCK)
         m = r < topk
         rows = tl.load(idx_row + r, mask=m, other=0, cache_modifier=".cg")
-        _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + r, m, D)
+        _copy_kv_rows(k_base, sk_s, v_base, sv_s, ak_base, sak_c, av_base, sav_c, rows, start + r, m, D, HEAD_DIM)
 
 
 @triton.jit
@@ -108,12 +111,13 @@ def _sampled_lse2(lse_base, sl_s, rows, mask_m):
 
 @triton.jit
 def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
-                    D: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
+                    D: tl.constexpr, HEAD_DIM: tl.constexpr, IEEE: tl.constexpr, UPCAST: tl.constexpr):
     """Normalized attention p (BLOCK_M, BLOCK_N) of the sampled query rows (BLOCK_M,) of q in
     ``rows`` (``mask_m``: not padding) to the keys kt (BLOCK_N, D): exp2(q_i.k_j * qk_scale - lse2_i),
     lse2 (BLOCK_M,) from ``_sampled_lse2`` (padded rows give 0)."""
-    offs_d = tl.arange(0, D)
-    qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None], other=0.0)
+    offs_d = tl.arange(0, HEAD_DIM)
+    qt = tl.load(q_base + rows[:, None] * sq_s + offs_d[None, :], mask=mask_m[:, None] & (offs_d < D)[None, :],
+                 other=0.0)
     if UPCAST:
         s = tl.dot(qt.to(tl.float32), tl.trans(kt.to(tl.float32)), input_precision="ieee")
     elif IEEE:
@@ -126,7 +130,7 @@ def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
 @triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
 def _regulate_kernel(
     q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
-    Sk, Nq, H, topk, start,
+    Sk, Nq, HK, group, topk, start,
     sq_b, sq_s, sq_h,
     sk_b, sk_s, sk_h,
     sv_b, sv_s, sv_h,
@@ -135,6 +139,7 @@ def _regulate_kernel(
     sav_b, sav_h, sav_c,
     qk_scale,  # softmax_scale * log2(e)
     D: tl.constexpr,
+    HEAD_DIM: tl.constexpr,  # D padded to a power of two
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
     IEEE: tl.constexpr,
@@ -147,9 +152,9 @@ def _regulate_kernel(
 ):
     pid_bh = tl.program_id(0)
     pid_n = tl.program_id(1)
-    b = (pid_bh // H).to(tl.int64)
-    h = (pid_bh % H).to(tl.int64)
-    offs_d = tl.arange(0, D)
+    b = (pid_bh // HK).to(tl.int64)
+    h = (pid_bh % HK).to(tl.int64)  # the K/V head; its query heads are h * group + g
+    offs_d = tl.arange(0, HEAD_DIM)
 
     # ---- phase 1: saliency of BLOCK_N keys over all sampled queries ----
     # The query tiles are gathered through the index (index -> q rows and lse, two
@@ -157,25 +162,28 @@ def _regulate_kernel(
     # index load hides under this tile's dot, its lse load under the next tile's. The
     # first index load goes out before the key block's, so the two latencies overlap.
     offs_t = tl.arange(0, BLOCK_M)
-    mask_t = offs_t < Nq
-    rows = tl.load(qidx_ptr + offs_t, mask=mask_t, other=0)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     mask_n = offs_n < Sk
     k_base = k_ptr + b * sk_b + h * sk_h
-    kt = tl.load(k_base + offs_n[:, None] * sk_s + offs_d[None, :], mask=mask_n[:, None], other=0.0)
-    q_base = q_ptr + b * sq_b + h * sq_h
-    lse_base = lse_ptr + b * sl_b + h * sl_h
-    lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
-    # p is summed over the query tiles elementwise, in registers, and over the rows once
-    # at the end: a row reduction per tile would cross warps through shared memory.
+    kt = tl.load(k_base + offs_n[:, None] * sk_s + offs_d[None, :], mask=mask_n[:, None] & (offs_d < D)[None, :],
+                 other=0.0)
+    # p is summed over the query tiles (and query heads) elementwise, in registers, and over
+    # the rows once at the end: a row reduction per tile would cross warps through shared memory.
     acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
-    for m0 in range(0, Nq, BLOCK_M):
-        offs_next = m0 + BLOCK_M + offs_t
-        mask_next = offs_next < Nq
-        rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
-        acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, IEEE, UPCAST)
-        lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
-        rows, mask_t = rows_next, mask_next
+    for g in range(group):
+        hq = h * group + g
+        mask_t = offs_t < Nq
+        rows = tl.load(qidx_ptr + offs_t, mask=mask_t, other=0)
+        q_base = q_ptr + b * sq_b + hq * sq_h
+        lse_base = lse_ptr + b * sl_b + hq * sl_h
+        lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
+        for m0 in range(0, Nq, BLOCK_M):
+            offs_next = m0 + BLOCK_M + offs_t
+            mask_next = offs_next < Nq
+            rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
+            acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, HEAD_DIM, IEEE, UPCAST)
+            lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
+            rows, mask_t = rows_next, mask_next
     sal_row = sal_ptr + pid_bh.to(tl.int64) * Sk
     tl.store(sal_row + offs_n, tl.sum(acc, axis=0), mask=mask_n)
 
@@ -202,7 +210,7 @@ def _regulate_kernel(
                         keys = tl.where(keys == best, -2, keys)
                         picked = tl.where(slot == t, _unpack_index(best), picked)
                     _store_picks(picked, slot < topk, idx_row, start, k_base, sk_s, v_base, sv_s,
-                                 ak_base, sak_c, av_base, sav_c, D)
+                                 ak_base, sak_c, av_base, sav_c, D, HEAD_DIM)
                 else:
                     for t in range(topk):
                         best = tl.max(keys, axis=0)
@@ -212,7 +220,7 @@ def _regulate_kernel(
                     tl.store(idx_row + rank, offs.to(tl.int64), mask=sel)
                     tl.debug_barrier()
                     _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
-                                       ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+                                       ak_base, sak_c, av_base, sav_c, D, HEAD_DIM, GATHER_BLOCK)
             else:
                 # Sk beyond the register budget: stream the row from L2 for every pick
                 # and mark picks in the scratch with -1.0 (saliency is never negative).
@@ -237,7 +245,7 @@ def _regulate_kernel(
                     count += tl.sum(sel.to(tl.int32), axis=0)
                 tl.debug_barrier()
                 _gather_from_index(idx_row, topk, start, k_base, sk_s, v_base, sv_s,
-                                   ak_base, sak_c, av_base, sav_c, D, GATHER_BLOCK)
+                                   ak_base, sak_c, av_base, sav_c, D, HEAD_DIM, GATHER_BLOCK)
             tl.store(ticket_ptr + pid_bh, 0)  # ready for the next launch
 
 
@@ -246,27 +254,28 @@ def _regulate_kernel(
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
             block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS):
-    """Saliency into ``sal`` (B,H,Sk) when ``index`` is None; else the whole regulate into index/arena."""
+    """Saliency into ``sal`` (B,HK,Sk) when ``index`` is None; else the whole regulate into index/arena."""
     B, _, H, D = q.shape
-    Sk = k.shape[1]
+    Sk, HK = k.shape[1], k.shape[2]
+    head_dim = padded_head_dim(D)
     regulate = index is not None
     interp = q.device.type == "cpu" or interpreting()
     fp32 = q.dtype == torch.float32
-    tiles = default_tiles(q.dtype, D, interpreted=interp)
+    tiles = default_tiles(q.dtype, head_dim, interpreted=interp)
     block_n, block_m, num_warps, num_stages = (given if given is not None else default for given, default in
                                                zip((block_n, block_m, num_warps, num_stages), tiles))
     max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
     tail = min(max(next_power_of_2(Sk), 16), max_tail)
     dummy = sal if sal is not None else index
     if regulate:
-        sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
+        sal = torch.empty((B, HK, Sk), dtype=torch.float32, device=q.device)
     _launch_regulate(
-        (B * H, cdiv(Sk, block_n)),
+        (B * HK, cdiv(Sk, block_n)),
         (
             q, k, v if regulate else dummy, lse, query_index, sal,
-            zeroed_tickets(q.device, B * H) if regulate else dummy, index if regulate else dummy,
+            zeroed_tickets(q.device, B * HK) if regulate else dummy, index if regulate else dummy,
             arena_k if regulate else dummy, arena_v if regulate else dummy,
-            Sk, query_index.numel(), H, topk, start,
+            Sk, query_index.numel(), HK, H // HK, topk, start,
             *q.stride()[:3],
             *k.stride()[:3],
             *(v.stride()[:3] if regulate else (0, 0, 0)),
@@ -275,8 +284,8 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
             float(softmax_scale) * LOG2E,
         ),
-        (  # D, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
-            D, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
+        (  # D, HEAD_DIM, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
+            D, head_dim, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
             max(next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
         ),
         num_warps=num_warps, num_stages=num_stages,
@@ -287,10 +296,12 @@ _launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
 
 
 def _check_common(q, k, lse, query_index):
-    if q.dim() != 4 or k.dim() != 4 or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
-        raise ValueError(f"q (B,Sq,H,D) and k (B,Sk,H,D) must agree, got q {tuple(q.shape)}, k {tuple(k.shape)}")
-    if q.shape[-1] not in (16, 32, 64, 128):
-        raise ValueError(f"head dim must be 16, 32, 64 or 128, got q {tuple(q.shape)}")
+    if (q.dim() != 4 or k.dim() != 4 or q.shape[0] != k.shape[0] or q.shape[3] != k.shape[3]
+            or q.shape[2] % k.shape[2]):
+        raise ValueError(f"q (B,Sq,H,D) and k (B,Sk,HK,D), HK dividing H, must agree, got q {tuple(q.shape)}, "
+                         f"k {tuple(k.shape)}")
+    if q.shape[-1] % 8 or not 8 <= q.shape[-1] <= 256:
+        raise ValueError(f"head dim must be a multiple of 8 from 8 to 256, got q {tuple(q.shape)}")
     if q.dtype not in (torch.float16, torch.bfloat16, torch.float32) or k.dtype != q.dtype:
         raise TypeError(f"q and k must share a dtype in fp16/bf16/fp32, got q {q.dtype}, k {k.dtype}")
     B, Sq, H, _ = q.shape
@@ -303,15 +314,15 @@ def _check_common(q, k, lse, query_index):
 def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
     """Column sums of the normalized attention of the sampled queries.
 
-    q (B,Sq,H,D), k (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
-    -> saliency float32 (B,H,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index.
+    q (B,Sq,H,D), k (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
+    -> saliency float32 (B,HK,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index,
+    summed over the query heads h * H/HK ... of each K/V head h.
     ``_config`` (``SALIENCY_SETTINGS``) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
-    B, _, H, _ = q.shape
-    Sk = k.shape[1]
-    sal = torch.empty((B, H, Sk), dtype=torch.float32, device=q.device)
-    if B * H * Sk == 0:
+    B, Sk, HK, _ = k.shape
+    sal = torch.empty((B, HK, Sk), dtype=torch.float32, device=q.device)
+    if B * HK * Sk == 0:
         return sal
     _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
             0, 0, softmax_scale, **(_config or {}))
@@ -320,29 +331,28 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
 
 def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int, *,
              softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
-    """Saliency -> per-(b,h) top-k -> write k/v rows into arena_k/arena_v (B,H,C,D) at rows [start, start+topk).
+    """Saliency -> per-(b, K/V head) top-k -> write k/v rows into arena_k/arena_v (B,HK,C,D) at rows [start, start+topk).
 
-    q (B,Sq,H,D), k/v (B,Sk,H,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
-    arena_k/arena_v (B,H,C,D) in k's dtype with C >= start + topk
-    -> chosen indices (B,H,topk) int64, ascending. Ties break toward the lower token index.
+    q (B,Sq,H,D), k/v (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
+    arena_k/arena_v (B,HK,C,D) in k's dtype with C >= start + topk
+    -> chosen indices (B,HK,topk) int64, ascending (each K/V head ranks its query heads' summed saliency). Ties break toward the lower token index.
     ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks) is for benchmarks and tests.
     """
     _check_common(q, k, lse, query_index)
-    B, _, H, D = q.shape
-    Sk = k.shape[1]
+    B, Sk, HK, D = k.shape
     if v.shape != k.shape or v.dtype != k.dtype:
         raise ValueError(f"v must match k {k.dtype} {tuple(k.shape)}, got {v.dtype} {tuple(v.shape)}")
     if not 0 <= topk <= Sk:
         raise ValueError(f"topk must be in [0, Sk={Sk}], got {topk}")
     for name, a in (("arena_k", arena_k), ("arena_v", arena_v)):
-        if (a.dim() != 4 or a.shape[0] != B or a.shape[1] != H or a.shape[3] != D or a.dtype != k.dtype
+        if (a.dim() != 4 or a.shape[0] != B or a.shape[1] != HK or a.shape[3] != D or a.dtype != k.dtype
                 or a.stride(-1) != 1):
-            raise ValueError(f"{name} must be ({B},{H},C,{D}) {k.dtype} with unit last stride, "
+            raise ValueError(f"{name} must be ({B},{HK},C,{D}) {k.dtype} with unit last stride, "
                              f"got {a.dtype} {tuple(a.shape)} strides {a.stride()}")
         if start < 0 or start + topk > a.shape[2]:
             raise ValueError(f"rows [{start}, {start + topk}) do not fit {name} of capacity {a.shape[2]}")
-    index = torch.empty((B, H, topk), dtype=torch.int64, device=q.device)
-    if B * H * topk == 0:
+    index = torch.empty((B, HK, topk), dtype=torch.int64, device=q.device)
+    if B * HK * topk == 0:
         return index
     _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), None,
             index, arena_k, arena_v, topk, start, softmax_scale, **(_config or {}))

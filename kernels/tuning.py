@@ -21,11 +21,14 @@ from ._common import cdiv, interpreting, num_sms
 # memory, so two CTAs share an SM and one's softmax overlaps the other's wgmma.
 # D = 128: two warpgroups share the (128, 128) fp32 accumulator; 64-key tiles with a
 # 3-deep pipeline run about 4% faster than 128-key tiles at B=4 8192^2.
+# D = 256 (and head dims padded to it): a (64, 256) fp32 accumulator over 8 warps and
+# 32-key tiles keep registers and shared memory (~100 KiB in 2 stages) within one CTA.
 CONFIGS_16BIT = {
     16: (128, 64, 4, 3),
     32: (128, 64, 4, 3),
     64: (128, 64, 4, 3),
     128: (128, 64, 8, 3),
+    256: (64, 32, 8, 2),
 }
 # Short grids (a StreamVGGT frame: 1041 queries x 16 heads): 128-row tiles give 144
 # programs, about one wave, so 64-row tiles (twice the programs, several CTAs per SM)
@@ -49,10 +52,16 @@ CONFIGS_FP32 = {
     32: (64, 32, 4, 2),
     64: (64, 32, 8, 2),
     128: (32, 16, 8, 2),
+    256: (16, 16, 8, 2),
 }
 # The interpreter runs one numpy op per tile; small tiles make the CPU tests
 # cover multi-tile loops, partial tiles and splits on short sequences.
 CONFIG_INTERPRET = (16, 16, 4, 1)
+
+
+def padded_head_dim(headdim: int) -> int:
+    """The power of two >= 16 a head dim is padded to inside the kernels (masked loads, no host copies)."""
+    return max(16, 1 << (headdim - 1).bit_length())
 
 
 def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int,
@@ -151,7 +160,7 @@ def choose_splits(
 
 # Key tile per head dim of the single-query kernel (its scores and weighted sum are
 # elementwise products over a whole (BLOCK_N, D) tile): half the keys at D = 128.
-DECODE_BLOCK_N = {16: 64, 32: 64, 64: 64, 128: 32}
+DECODE_BLOCK_N = {16: 64, 32: 64, 64: 64, 128: 32, 256: 16}
 DECODE_BLOCK_N_INTERPRET = 16
 DECODE_WARPS, DECODE_STAGES = 4, 2
 # Enough splits to give every SM several programs (one query per head is little work
@@ -161,7 +170,7 @@ DECODE_MIN_TILES_PER_SPLIT = 4
 
 
 def decode_block_n(headdim: int) -> int:
-    return DECODE_BLOCK_N_INTERPRET if interpreting() else DECODE_BLOCK_N[headdim]
+    return DECODE_BLOCK_N_INTERPRET if interpreting() else DECODE_BLOCK_N[padded_head_dim(headdim)]
 
 
 def decode_splits(batch_heads: int, kv_tiles: int, device: torch.device) -> tuple[int, int]:
@@ -213,9 +222,12 @@ def default_tiles(dtype: torch.dtype, head_dim: int, *, interpreted: bool) -> tu
     8 warps). D = 128 keeps the 64-query tiles: 3 stages of 128-query tiles would need
     107 KiB of shared memory, more than sm_86/sm_89 give a block.
     The stages are the Q tiles' pipeline depth (the LSE gather is prefetched by hand).
+    ``head_dim`` is the padded one (``padded_head_dim``).
     """
     if interpreted:
         return 16, 16, 4, 3
     if dtype == torch.float32:
         return 32, 16, 4, 3
+    if head_dim > 128:  # D = 256: 2 stages of 32-query tiles stay within 100 KiB of shared memory
+        return 32, 32, 4, 2
     return (32, 128, 4, 3) if head_dim <= 64 else (32, 64, 8, 4)

@@ -1,10 +1,5 @@
-"""Shared test data, tolerances and the Triton kernel modules."""
+"""Shared test data and tolerances."""
 
-import importlib
-import sys
-from pathlib import Path
-
-import pytest
 import torch
 
 from regvggt.ops.dispatch import BACKENDS
@@ -58,15 +53,3 @@ def separated_qkv(b, sq, sk, h, d, dtype, device, salient=8, boost=3.0):
             weights = torch.linspace(1.0, 2.0, salient, device=device)[:, None]
             k[bi, rows, hi] += boost * weights * direction[bi, 0, hi] / direction[bi, 0, hi].norm()
     return q, k.to(dtype), v
-
-
-def import_kernel(name: str):
-    """kernels/<name>.py (installed as regvggt.kernels.<name>, or from the source checkout);
-    skips the calling test module without Triton. conftest has set TRITON_INTERPRET on a
-    CPU-only machine before this first import of triton."""
-    pytest.importorskip("triton")
-    try:
-        return importlib.import_module(f"regvggt.kernels.{name}")
-    except ImportError:  # source checkout: the Triton kernels live in the top-level kernels/
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        return importlib.import_module(f"kernels.{name}")

@@ -102,8 +102,8 @@ def test_select_backend_env(monkeypatch):
         use("triton")
         with pytest.raises(RuntimeError, match="float64"):
             select_backend(cpu, torch.float64)
-        with pytest.raises(RuntimeError, match="head dim 48"):
-            select_backend(cpu, torch.float32, headdim=48)
+        with pytest.raises(RuntimeError, match="head dim 264"):
+            select_backend(cpu, torch.float32, headdim=264)
         use(None)
         assert select_backend(cpu, torch.float64).name in ("cuda", "reference")
     finally:

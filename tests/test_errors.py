@@ -37,9 +37,9 @@ def test_k_v_shape_mismatch():
 
 
 def test_unsupported_headdim():
-    """The Triton kernels take head dims 16/32/64/128; a call naming that backend says why not."""
-    q, k, v = _qkv(d=48)
-    with pytest.raises(RuntimeError, match="backend 'triton' is unavailable.*head dim 48 unsupported"):
+    """The Triton kernels take head dims that are multiples of 8 up to 256; a call naming that backend says why not."""
+    q, k, v = _qkv(d=12)
+    with pytest.raises(RuntimeError, match="backend 'triton' is unavailable.*head dim 12 unsupported"):
         regvggt.flash_attn_with_saliency(q, k, v, backend="triton")
 
 

@@ -34,7 +34,8 @@ class AttentionResult(NamedTuple):
 def _triton_attention(q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap, alibi_slopes):
     from ..kernels.attention import attention_with_lse
 
-    return attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=softmax_scale, causal=causal)
+    return attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=softmax_scale, causal=causal,
+                              window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
 
 
 # backend -> (q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap, alibi_slopes) -> (out, lse)

@@ -24,11 +24,11 @@ from .. import settings
 from . import gather_append
 
 AUTO_ORDER = ("triton", "cuda", "reference")
-TRITON_HEADDIMS = (16, 32, 64, 128)
+TRITON_MAX_HEADDIM = 256  # every multiple of 8 up to it (padded to a power of two inside the kernels)
 TRITON_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
 # what an attention call may ask for beyond plain attention over [memory ; frame] (``call_features``)
 FEATURES = ("causal", "gqa", "window", "softcap", "alibi")
-TRITON_FEATURES = ("causal",)
+TRITON_FEATURES = FEATURES
 
 
 class Backend:
@@ -74,8 +74,8 @@ class TritonBackend(Backend):
             reasons.append("needs a GPU of compute capability >= 8.0")
         if dtype not in TRITON_DTYPES:
             reasons.append(f"dtype {dtype} unsupported (float16, bfloat16, float32)")
-        if headdim is not None and headdim not in TRITON_HEADDIMS:
-            reasons.append(f"head dim {headdim} unsupported ({', '.join(map(str, TRITON_HEADDIMS))})")
+        if headdim is not None and (headdim % 8 or not 8 <= headdim <= TRITON_MAX_HEADDIM):
+            reasons.append(f"head dim {headdim} unsupported (a multiple of 8 from 8 to {TRITON_MAX_HEADDIM})")
         missing = [f for f in features if f not in TRITON_FEATURES]
         if missing:
             reasons.append(f"{', '.join(missing)} not supported by the kernels")

@@ -110,7 +110,7 @@ def attention_reference(
     lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq)
     probs = torch.exp(scores - lse[..., None]).nan_to_num(0.0)
     out = (probs @ _group(vh, h)).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
-    return out, lse
+    return out, lse.to(acc)  # autocast may have run the products in 16 bits
 
 
 def attention_backward_reference(grad_out, grad_lse, q, k, v, k_cache, v_cache, softmax_scale, causal=False,
