@@ -1,6 +1,6 @@
 """Benchmark kernel 1 (attention with LSE over [memory ; current]) against SDPA and FlexAttention.
 
-Shapes follow DESIGN.md section 6 (bf16, H = 16): a StreamVGGT frame (Nq = 1041) over
+Shapes (bf16, H = 16): a StreamVGGT frame (Nq = 1041) over
 its own tokens, over the anchor frame (L_qa layers) and over a regulated memory at
 t = 1000 (L_qs layers), plus a long square attention at B = 4.
 
@@ -9,7 +9,8 @@ already concatenated (outside the timed region), in their (B, H, S, D) layout; o
 reads the two sources in place. Times are CUDA-event medians from
 ``triton.testing.do_bench`` (L2 flushed before each call; the host's launch cost shows
 where it exceeds the GPU work) and from CUDA-graph replays (``do_bench_cudagraph``:
-the GPU work alone). ``regvggt-ws`` is the warp-specialized variant (kernels/attention_ws.py)
+the GPU work alone). ``regvggt`` is the internal launcher ``attention_with_lse``,
+``regvggt-api`` the public ``flash_attn_with_saliency`` users call. ``regvggt-ws`` is the warp-specialized variant (kernels/attention_ws.py)
 where it applies (no memory); where ``regvggt`` itself routes to it (long D = 128 grids),
 ``regvggt-uniform`` is the uniform kernel 1. On the shapes with a memory, ``regvggt+regulate`` is one
 regulated layer: kernel 1, then kernel 2 (saliency of the 2x2-grid queries, top-10,
@@ -178,8 +179,12 @@ def run(args):
               + ("routed to the warp-specialized kernel" if routed else f"plan {tuple(plan)}"))
 
         ours = lambda: kattn.attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)
-        impls = {"regvggt": ours, **{n: f for n, f in _baselines(qh, kh, vh, scale).items()
-                                     if n in args.baselines}}
+        import regvggt
+
+        api = lambda: regvggt.flash_attn_with_saliency(q, k, v, softmax_scale=scale, k_cache=kc, v_cache=vc,  # noqa: E731
+                                                       return_lse=True)
+        impls = {"regvggt": ours, "regvggt-api": lambda: tuple(api()[:2]),
+                 **{n: f for n, f in _baselines(qh, kh, vh, scale).items() if n in args.baselines}}
         if kws.supported(q, k, kc):
             impls["regvggt-ws"] = lambda: kws.attention_ws(q, k, v, softmax_scale=scale)
         if routed:  # the uniform kernel 1 too

@@ -1,20 +1,29 @@
-"""Where a kernel call's host time goes: wall time per call, a cProfile of the
-launch path, and GPU-only times from CUDA-graph replays (ours beside cuDNN).
-Rows ``*-triton-launch`` take Triton's own launch path
-(``regvggt.kernels._launch.set_fast_launch(False)``) instead of our cached compiled-kernel launch.
+"""Host time of what users call, beside cuDNN and SDPA: the public API, the internal launchers,
+``arena.regulate`` and one ``regulated_attention`` step, at StreamVGGT shapes (bf16, B=1, H=16, D=64,
+1041 queries), plus cProfiles of the public call's launch path.
 
-    python benchmarks/profile_launch.py
+Columns (medians of 5 rounds):
+* ``host us``: wall time per call of 200 calls issued back to back without a sync (the host's
+  cost alone: the GPU queue absorbs them);
+* ``back-to-back us``: the same 200 calls with a sync at the end, per call (what a loop of calls
+  pays: the larger of host and GPU time);
+* ``gpu us``: CUDA-graph replay (``do_bench_cudagraph``), the GPU work alone.
+
+    python benchmarks/profile_launch.py [--csv out.csv]
 """
 
 from __future__ import annotations
 
-import contextlib
+import argparse
 import cProfile
+import csv
 import io
 import pstats
+import statistics
 import time
 
 import torch
+import torch.nn.functional as F
 import triton.testing
 
 import regvggt
@@ -22,19 +31,31 @@ from regvggt.kernels import _launch
 from regvggt.kernels.attention import attention_with_lse
 from regvggt.kernels.regulate import regulate
 
+CALLS, ROUNDS = 200, 5
 
-def wall_us(fn, n=300):
-    for _ in range(20):
+
+def per_call_us(fn, sync: bool) -> float:
+    times = []
+    for _ in range(ROUNDS):
+        torch.cuda.synchronize()
+        t = time.perf_counter()
+        for _ in range(CALLS):
+            fn()
+        if sync:
+            torch.cuda.synchronize()
+        times.append((time.perf_counter() - t) / CALLS * 1e6)
+        torch.cuda.synchronize()
+    return statistics.median(times)
+
+
+def measure(fn) -> tuple[float, float, float]:
+    for _ in range(30):
         fn()
-    torch.cuda.synchronize()
-    t = time.perf_counter()
-    for _ in range(n):
-        fn()
-    torch.cuda.synchronize()
-    return (time.perf_counter() - t) / n * 1e6
+    gpu = triton.testing.do_bench_cudagraph(fn, rep=50, return_mode="median") * 1e3
+    return per_call_us(fn, sync=False), per_call_us(fn, sync=True), gpu
 
 
-def profile(fn, label, n=300):
+def profile(fn, label, n=2000):
     pr = cProfile.Profile()
     pr.enable()
     for _ in range(n):
@@ -42,85 +63,81 @@ def profile(fn, label, n=300):
     pr.disable()
     torch.cuda.synchronize()
     s = io.StringIO()
-    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(12)
-    print(f"--- cProfile {label} ({n} calls)\n" + "\n".join(s.getvalue().splitlines()[:40]))
-
-
-@contextlib.contextmanager
-def triton_launch_path(enabled: bool):
-    """Triton's own ``kernel[grid](...)`` path (``enabled``) or our cached compiled-kernel launch."""
-    previous = _launch.set_fast_launch(not enabled)
-    try:
-        yield
-    finally:
-        _launch.set_fast_launch(previous)
-
-
-def time_all(fn):
-    """-> (host wall us/call, do_bench median us, CUDA-graph replay median us)."""
-    g = triton.testing.do_bench_cudagraph(fn, rep=50, return_mode="median") * 1e3
-    e = triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median") * 1e3
-    return wall_us(fn), e, g
+    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(16)
+    print(f"--- cProfile {label} ({n} calls)\n" + "\n".join(s.getvalue().splitlines()[:36]))
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--csv", help="write the rows here too")
+    args = parser.parse_args()
     if not torch.cuda.is_available():
         print("profile_launch: needs a CUDA GPU")
         return 0
-    dev, dt = "cuda", torch.bfloat16
-    n, h, d = 1041, 16, 64
+    dev, dt, n, h, d = "cuda", torch.bfloat16, 1041, 16, 64
     scale = d ** -0.5
     q, k, v = (torch.randn(1, n, h, d, device=dev, dtype=dt) for _ in range(3))
-    rows = []
-    for L in (0, 1041, 11031):
-        kc = torch.randn(1, h, L, d, device=dev, dtype=dt) if L else None
-        vc = torch.randn(1, h, L, d, device=dev, dtype=dt) if L else None
-        ours = lambda: attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)  # noqa: E731
-        api = lambda: regvggt.flash_attn_with_saliency(q, k, v, kc, vc, return_lse=True)  # noqa: E731
-        qt, kt, vt = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-        if L:
-            kt, vt = torch.cat([kc, kt], 2).contiguous(), torch.cat([vc, vt], 2).contiguous()
-        qt = qt.contiguous()
-        cudnn = lambda: torch.ops.aten._scaled_dot_product_cudnn_attention(qt, kt, vt, None, True, 0.0, False, False)  # noqa: E731
-        for name, fn in (("kernel", ours), ("api", api), ("cudnn", cudnn)):
-            rows.append((f"1041x{L + n}", name, *time_all(fn)))
-        for name, fn in (("kernel", ours), ("api", api)):
-            with triton_launch_path(True):
-                rows.append((f"1041x{L + n}", f"{name}-triton-launch", *time_all(fn)))
-    arena_k = torch.empty(1, h, 4096, d, device=dev, dtype=dt)
-    arena_v = torch.empty_like(arena_k)
+    kc, vc = (torch.randn(1, h, n, d, device=dev, dtype=dt) for _ in range(2))
     idx = regvggt.grid_query_index(28, 37, device=dev)
-    lse = attention_with_lse(q, k, v, softmax_scale=scale)[1]
-    reg = lambda: regulate(q, k, v, lse, idx, 10, arena_k, arena_v, 2082, softmax_scale=scale)  # noqa: E731
-    rows.append(("regulate", "kernel", *time_all(reg)))
-    with triton_launch_path(True):
-        rows.append(("regulate", "kernel-triton-launch", *time_all(reg)))
+    qt, kt, vt = (t.transpose(1, 2).contiguous() for t in (q, k, v))
+    kt2, vt2 = torch.cat([kc, kt], 2).contiguous(), torch.cat([vc, vt], 2).contiguous()
+    cudnn = torch.ops.aten._scaled_dot_product_cudnn_attention
+    lse = attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)[1]
+    arena_k = torch.empty(1, h, 1 << 16, d, device=dev, dtype=dt)
+    arena_v = torch.empty_like(arena_k)
     api_arena = regvggt.KVArena(1, h, d, dtype=dt, device=dev, capacity=1 << 16)
+    step_arena = regvggt.KVArena(1, h, d, dtype=dt, device=dev, capacity=1 << 16)
 
-    def api_regulate():  # the public call, arena bookkeeping included
+    def api_regulate():
         if len(api_arena) + 10 > api_arena.capacity:
-            api_arena.clear()  # stay inside the preallocated rows: no growth copies in the timing
+            api_arena.clear()  # inside the preallocated rows: no growth copies in the timing
         api_arena.regulate(q, k, v, lse, saliency_queries=idx, topk=10)
 
-    rows.append(("regulate", "api", *time_all(api_regulate)))
-    # the camera trunk's cached attention: one fp32 query per head over 4 entries per past frame
-    for L in (4000, 40000):
-        cq, ck, cv = (torch.randn(1, 1, 16, 128, device=dev) for _ in range(3))
-        ckc, cvc = (torch.randn(1, 16, L, 128, device=dev) for _ in range(2))
-        full_k, full_v = torch.cat([ckc, ck.transpose(1, 2)], 2), torch.cat([cvc, cv.transpose(1, 2)], 2)
-        api = lambda: regvggt.flash_attn_with_saliency(cq, ck, cv, ckc, cvc)  # noqa: E731
-        sdpa = lambda: torch.nn.functional.scaled_dot_product_attention(cq.transpose(1, 2), full_k, full_v)  # noqa: E731
-        for name, fn in (("api", api), ("sdpa", sdpa)):
-            rows.append((f"cam fp32 1x{L + 1}", name, *time_all(fn)))
-    a, b = (torch.randn(8192, 8192, device=dev, dtype=dt) for _ in range(2))
-    mm = triton.testing.do_bench(lambda: a @ b, warmup=25, rep=200, return_mode="median") * 1e-3
-    print(f"card bf16 matmul 8192^3: {2 * 8192**3 / mm / 1e12:.0f} TFLOP/s (the compute ceiling)")
-    print(f"{'shape':<18} {'impl':<22} {'host wall us/call':>18} {'do_bench us':>12} {'cuda-graph us':>14}")
+    def api_step():  # one regulated layer at frame 2: memory = the anchor frame
+        if len(step_arena) != n:
+            step_arena.clear()
+            step_arena.append(k, v)
+        regvggt.regulated_attention(q, k, v, step_arena, saliency_queries=idx, topk=10)
+        step_arena._length = n  # the next call sees the same memory
+
+    cases = [
+        ("1041x1041", "api flash_attn_with_saliency", lambda: regvggt.flash_attn_with_saliency(q, k, v)),
+        ("1041x1041", "kernel attention_with_lse", lambda: attention_with_lse(q, k, v, softmax_scale=scale)),
+        ("1041x1041", "cudnn sdpa (lse)", lambda: cudnn(qt, kt, vt, None, True, 0.0, False, False)),
+        ("1041x1041", "F.scaled_dot_product_attention", lambda: F.scaled_dot_product_attention(qt, kt, vt)),
+        ("1041x2082", "api memory + lse", lambda: regvggt.flash_attn_with_saliency(
+            q, k, v, k_cache=kc, v_cache=vc, return_lse=True)),
+        ("1041x2082", "api memory + lse + saliency", lambda: regvggt.flash_attn_with_saliency(
+            q, k, v, k_cache=kc, v_cache=vc, saliency_queries=idx, return_lse=True)),
+        ("1041x2082", "kernel attention_with_lse", lambda: attention_with_lse(q, k, v, kc, vc, softmax_scale=scale)),
+        ("1041x2082", "cudnn sdpa (lse)", lambda: cudnn(qt, kt2, vt2, None, True, 0.0, False, False)),
+        ("1041x2082", "F.scaled_dot_product_attention", lambda: F.scaled_dot_product_attention(qt, kt2, vt2)),
+        ("regulate", "api arena.regulate", api_regulate),
+        ("regulate", "kernel regulate", lambda: regulate(q, k, v, lse, idx, 10, arena_k, arena_v, 2082,
+                                                         softmax_scale=scale)),
+        ("layer 1041x2082", "api regulated_attention", api_step),
+    ]
+    rows = [(shape, impl, *measure(fn)) for shape, impl, fn in cases]
+    previous = _launch.set_fast_launch(False)
+    rows.append(("1041x2082", "kernel, Triton's launch path", *measure(cases[6][2])))
+    _launch.set_fast_launch(previous)
+    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, triton {triton.__version__}")
+    print(f"{'shape':<16} {'impl':<32} {'host us':>8} {'back-to-back us':>16} {'gpu us':>8}")
     for r in rows:
-        print(f"{r[0]:<18} {r[1]:<22} {r[2]:>18.1f} {r[3]:>12.1f} {r[4]:>14.1f}")
-    kc = torch.randn(1, h, 1041, d, device=dev, dtype=dt)
-    profile(lambda: attention_with_lse(q, k, v, kc, kc, softmax_scale=scale), "attention_with_lse 1041x2082")
-    profile(reg, "regulate")
+        print(f"{r[0]:<16} {r[1]:<32} {r[2]:>8.1f} {r[3]:>16.1f} {r[4]:>8.1f}")
+    by = {(r[0], r[1]): r for r in rows}
+    for shape, api in (("1041x1041", "api flash_attn_with_saliency"), ("1041x2082", "api memory + lse")):
+        ratio = by[(shape, "cudnn sdpa (lse)")][3] / by[(shape, api)][3]
+        print(f"throughput back to back, {shape}: {ratio:.2f}x cuDNN's")
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(["card", "case", "impl", "host_us", "back_to_back_us", "gpu_us"])
+            for r in rows:
+                w.writerow([torch.cuda.get_device_name(), *r[:2], *(f"{x:.2f}" for x in r[2:])])
+    profile(cases[5][2], "api memory + lse + saliency")
+    profile(cases[6][2], "kernel attention_with_lse 1041x2082")
+    profile(api_regulate, "api arena.regulate")
     return 0
 
 

@@ -82,6 +82,15 @@ def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
 
 
 _TICKETS: dict = {}
+_SCRATCH: dict = {}
+
+
+def _stream_key(device: torch.device) -> tuple:
+    """(device type, index, raw stream handle): a cheap per-stream key (no Stream object)."""
+    if device.type != "cuda":
+        return (device.type, device.index, 0)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return ("cuda", index, torch._C._cuda_getCurrentRawStream(index))
 
 
 def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
@@ -92,13 +101,30 @@ def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
     ordered on one stream (no memset launch per call); kernels share it because
     they never overlap on one stream, and separate streams get separate buffers.
     """
-    stream = torch.cuda.current_stream(device).stream_id if device.type == "cuda" else 0
-    key = (device.type, device.index, stream)
+    key = _stream_key(device)
     buf = _TICKETS.get(key)
     if buf is None or buf.numel() < n:
         buf = torch.zeros(max(n, 256), dtype=torch.int32, device=device)
         _TICKETS[key] = buf
     return buf
+
+
+def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+    """A reusable uninitialized buffer of ``shape``, cached per (device, stream, slot).
+
+    For data a launch writes and reads back itself (split partials, kernel 2's saliency
+    row): launches ordered on one stream never overlap, so they can share it, and a call
+    saves its allocation. ``slot`` keeps apart buffers one launch uses together.
+    """
+    key = (*_stream_key(device), slot)
+    numel = 1
+    for n in shape:
+        numel *= n
+    buf = _SCRATCH.get(key)
+    if buf is None or buf.dtype != dtype or buf.numel() < numel:
+        buf = torch.empty(max(numel, 1), dtype=dtype, device=device)
+        _SCRATCH[key] = buf
+    return buf[:numel].view(shape)
 
 
 def memory_args(k_cache, v_cache, k, v):
@@ -111,8 +137,8 @@ def memory_args(k_cache, v_cache, k, v):
 
 def new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device):
     """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
-    return (torch.empty((splits, batch_heads, rows, head_dim), dtype=torch.float32, device=device),
-            torch.empty((splits, batch_heads, rows), dtype=torch.float32, device=device))
+    return (scratch(device, "partial_out", (splits, batch_heads, rows, head_dim), torch.float32),
+            scratch(device, "partial_lse", (splits, batch_heads, rows), torch.float32))
 
 
 # --------------------------------------------------------------------------- jit helpers

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import torch
 from triton import knobs
-from triton.runtime import driver
 
 from ._common import INTERPRET
 
@@ -25,7 +24,7 @@ _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 
 
 def _current_stream(device: int) -> int:
-    return driver.active.get_current_stream(device)
+    return torch._C._cuda_getCurrentRawStream(device)
 
 
 def _hooked() -> bool:
@@ -76,11 +75,23 @@ class KernelLauncher:
             not ints or (min(ints) >= _I32_MIN and max(ints) <= _I32_MAX),  # 32- vs 64-bit
         )
 
-    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int):
+    def __call__(self, grid: tuple[int, ...], args: tuple, constexprs: tuple, *, num_warps: int, num_stages: int,
+                 signature=None):
+        """``signature`` (optional): a hashable value the caller guarantees to determine everything
+        Triton specializes on but pointer alignment (dtypes, scalar values' classes and divisibility,
+        constexprs, launch options); the variant is then looked up without scanning the scalars."""
         if not fast_launch_enabled() or _hooked():
             return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
         device = torch.cuda.current_device()
-        key = (device, constexprs, num_warps, num_stages, self.variant_key(args))
+        if signature is not None:
+            pointers = 0
+            for t in args[: self.num_tensors]:
+                pointers |= t.data_ptr()
+            key = (device, signature) if pointers & 15 == 0 else None  # every tensor 16-byte aligned
+        else:
+            key = None
+        if key is None:
+            key = (device, constexprs, num_warps, num_stages, self.variant_key(args))
         compiled = self._compiled.get(key)
         if compiled is None:
             compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)

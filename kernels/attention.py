@@ -345,58 +345,93 @@ def attention_plan(
 _launch_fwd = KernelLauncher(_attn_fwd_kernel, num_tensors=11)
 
 
-def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
-                      alibi_slopes=None, **overrides):
-    """q (B,Sq,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
-    already includes log2(e). -> out (B,Sq,H,D) q.dtype, lse (B,H,Sq) fp32."""
+class _Prepared(NamedTuple):
+    """Everything of a general launch that its signature fixes (``_launch_attention``)."""
+
+    grid: tuple
+    scalars: tuple
+    constexprs: tuple
+    num_warps: int
+    num_stages: int
+    split: bool
+    partial_shape: tuple  # (splits, B*H, rows, HEAD_DIM) when split
+    tickets: int
+
+
+_PREPARED: dict = {}  # launch signature -> _Prepared
+_MAX_PREPARED = 4096
+
+
+def _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes, overrides):
     B, Sq, H, D = q.shape
     Sk, HK = k.shape[1], k.shape[2]
     BH = B * H
-    k_cache, v_cache, has_cache, L, cache_strides = memory_args(k_cache, v_cache, k, v)
+    _, _, has_cache, L, cache_strides = memory_args(k_cache, v_cache, k, v)
     head_dim = tuning.padded_head_dim(D)
     left, right = window_size
     if causal:  # flash-attn: causal is the window (left, 0)
         right = 0
-
     bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = attention_plan(
-        B, Sq, H, head_dim, Sk, L, q.dtype, q.device, **overrides)
+        B, Sq, H, head_dim, Sk, L, q.dtype, q.device, **dict(overrides))
     m_tiles = cdiv(Sq, bm)
     split = s_main > 1 or s_tail > 1
     merge_lo = 0 if s_main > 1 else (m_tiles - 1) * bm if split else Sq  # rows >= merge_lo are merged
+    grid = (BH * ((m_tiles - 1) * s_main + s_tail),) if split else (m_tiles * BH,)
+    slope_stride = 0 if alibi_slopes is None or alibi_slopes.dim() == 1 else H
+    scalars = (
+        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *cache_strides,
+        Sq * H * D, H * D, D,  # out (B,Sq,H,D) contiguous
+        H * Sq, Sq, slope_stride,  # lse (B,H,Sq) contiguous
+        H, BH, Sq, Sk, L, qk_scale, H // HK, right, left, float(softcap) * LOG2E,
+        s_main, per_main, s_tail, per_tail, merge_lo,
+    )
+    constexprs = (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST, D, PAD_D, WINDOW_LEFT,
+                    # SOFTCAP, ALIBI
+        head_dim, bm, bn, has_cache, right >= 0, split,
+        "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
+        interpreting() and q.dtype == torch.bfloat16, D, D != head_dim, left >= 0, softcap > 0.0,
+        alibi_slopes is not None,
+    )
+    partial_shape = (max(s_main, s_tail), BH, Sq - merge_lo, head_dim)
+    return _Prepared(grid, scalars, constexprs, nw, ns, split, partial_shape, BH * m_tiles)
 
+
+def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
+                      alibi_slopes=None, **overrides):
+    """q (B,Sq,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
+    already includes log2(e). -> out (B,Sq,H,D) q.dtype, lse (B,H,Sq) fp32.
+
+    What the shapes, strides and options fix (tiles, splits, grid, scalar arguments, the compiled
+    variant) is computed once per signature: a repeated call allocates its outputs and launches."""
+    has_cache = k_cache is not None and k_cache.shape[2] > 0
+    signature = (
+        q.shape, q.stride(), k.shape, k.stride(), v.stride(), q.dtype, q.device,
+        (k_cache.shape, k_cache.stride(), v_cache.stride()) if has_cache else None,
+        qk_scale, bool(causal), window_size, softcap, None if alibi_slopes is None else alibi_slopes.shape,
+        tuple(overrides.items()),
+    )
+    prep = _PREPARED.get(signature)
+    if prep is None:
+        prep = _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes,
+                        tuple(overrides.items()))
+        if len(_PREPARED) >= _MAX_PREPARED:
+            _PREPARED.clear()
+        _PREPARED[signature] = prep
+    B, Sq, H, D = q.shape
+    if not has_cache:  # the current K/V stand in: never dereferenced
+        k_cache, v_cache = k, v
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
-    if split:
-        o_part, l_part = new_partials(max(s_main, s_tail), BH, Sq - merge_lo, head_dim, q.device)
-        tickets = zeroed_tickets(q.device, BH * m_tiles)
-        grid = (BH * ((m_tiles - 1) * s_main + s_tail),)
+    if prep.split:
+        o_part, l_part = new_partials(*prep.partial_shape, q.device)
+        tickets = zeroed_tickets(q.device, prep.tickets)
     else:
         o_part, l_part, tickets = out, lse, lse  # not written
-        grid = (m_tiles * BH,)
-    slopes, slope_stride = (lse, 0) if alibi_slopes is None else (alibi_slopes, H if alibi_slopes.dim() == 2 else 0)
-
+    slopes = lse if alibi_slopes is None else alibi_slopes
     with on_device(q.device):
         _launch_fwd(
-            grid,
-            (
-                q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets, slopes,
-                *q.stride()[:3],
-                *k.stride()[:3],
-                *v.stride()[:3],
-                *cache_strides,
-                *out.stride()[:3],
-                *lse.stride()[:2], slope_stride,
-                H, BH, Sq, Sk, L, qk_scale, H // HK, right, left, float(softcap) * LOG2E,
-                s_main, per_main, s_tail, per_tail, merge_lo,
-            ),
-            (  # HEAD_DIM, BLOCK_M, BLOCK_N, HAS_CACHE, CAUSAL, SPLIT, PRECISION, UPCAST, D, PAD_D, WINDOW_LEFT,
-               # SOFTCAP, ALIBI
-                head_dim, bm, bn, has_cache, right >= 0, split,
-                "ieee" if q.dtype == torch.float32 else "tf32",  # ignored for 16-bit inputs
-                interpreting() and q.dtype == torch.bfloat16, D, D != head_dim, left >= 0, softcap > 0.0,
-                alibi_slopes is not None,
-            ),
-            num_warps=nw, num_stages=ns,
+            prep.grid, (q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets, slopes, *prep.scalars),
+            prep.constexprs, num_warps=prep.num_warps, num_stages=prep.num_stages, signature=signature,
         )
     return out, lse
 

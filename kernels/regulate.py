@@ -39,11 +39,13 @@ Default tiles: ``tuning.default_tiles``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import triton
 import triton.language as tl
 
-from ._common import LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, unit_last_stride, zeroed_tickets
+from ._common import LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, scratch, unit_last_stride, zeroed_tickets
 from ._launch import KernelLauncher
 from .tuning import SALIENCY_SETTINGS, default_tiles, padded_head_dim
 
@@ -252,44 +254,79 @@ def _regulate_kernel(
 # ---------------------------------------------------------------- launcher
 
 
-def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale,
-            block_n=None, block_m=None, num_warps=None, num_stages=None, tail_block=None, max_picks=_MAX_PICKS):
-    """Saliency into ``sal`` (B,HK,Sk) when ``index`` is None; else the whole regulate into index/arena."""
+class _Prepared(NamedTuple):
+    """What a kernel 2 launch's signature fixes: grid, the scalars before and after ``start``, constexprs."""
+
+    grid: tuple
+    head: tuple
+    tail: tuple
+    constexprs: tuple
+    num_warps: int
+    num_stages: int
+    saliency_shape: tuple
+    tickets: int
+
+
+_PREPARED: dict = {}  # launch signature -> _Prepared (its inputs passed the checks)
+_MAX_PREPARED = 4096
+
+
+def _prepare(q, k, v, lse, query_index, arena_k, arena_v, topk, softmax_scale, regulate, config):
     B, _, H, D = q.shape
     Sk, HK = k.shape[1], k.shape[2]
     head_dim = padded_head_dim(D)
-    regulate = index is not None
     interp = q.device.type == "cpu" or interpreting()
-    fp32 = q.dtype == torch.float32
+    config = dict(config)
     tiles = default_tiles(q.dtype, head_dim, interpreted=interp)
-    block_n, block_m, num_warps, num_stages = (given if given is not None else default for given, default in
-                                               zip((block_n, block_m, num_warps, num_stages), tiles))
-    max_tail = _MAX_TAIL_BLOCK if tail_block is None else tail_block
-    tail = min(max(next_power_of_2(Sk), 16), max_tail)
-    dummy = sal if sal is not None else index
-    if regulate:
-        sal = torch.empty((B, HK, Sk), dtype=torch.float32, device=q.device)
-    _launch_regulate(
-        (B * HK, cdiv(Sk, block_n)),
-        (
-            q, k, v if regulate else dummy, lse, query_index, sal,
-            zeroed_tickets(q.device, B * HK) if regulate else dummy, index if regulate else dummy,
-            arena_k if regulate else dummy, arena_v if regulate else dummy,
-            Sk, query_index.numel(), HK, H // HK, topk, start,
-            *q.stride()[:3],
-            *k.stride()[:3],
-            *(v.stride()[:3] if regulate else (0, 0, 0)),
-            *lse.stride(),
-            *(arena_k.stride()[:3] if regulate else (0, 0, 0)),
-            *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
-            float(softmax_scale) * LOG2E,
-        ),
-        (  # D, HEAD_DIM, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
-            D, head_dim, block_m, block_n, fp32, interp and q.dtype == torch.bfloat16, regulate, tail, Sk <= tail,
-            max(next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
-        ),
-        num_warps=num_warps, num_stages=num_stages,
+    block_n, block_m, num_warps, num_stages = (config.get(name, default) if config.get(name) is not None else default
+                                               for name, default in zip(SALIENCY_SETTINGS, tiles))
+    tail_block = config.get("tail_block") or _MAX_TAIL_BLOCK
+    max_picks = config.get("max_picks", _MAX_PICKS)
+    tail = min(max(next_power_of_2(Sk), 16), tail_block)
+    head = (Sk, query_index.numel(), HK, H // HK, topk)
+    tail_scalars = (
+        *q.stride()[:3], *k.stride()[:3],
+        *(v.stride()[:3] if regulate else (0, 0, 0)),
+        *lse.stride(),
+        *(arena_k.stride()[:3] if regulate else (0, 0, 0)),
+        *(arena_v.stride()[:3] if regulate else (0, 0, 0)),
+        float(softmax_scale) * LOG2E,
     )
+    constexprs = (  # D, HEAD_DIM, BLOCK_M, BLOCK_N, IEEE, UPCAST, REGULATE, TAIL_BLOCK, SINGLE_TAIL, PICK_BLOCK, GATHER_BLOCK
+        D, head_dim, block_m, block_n, q.dtype == torch.float32, interp and q.dtype == torch.bfloat16, regulate,
+        tail, Sk <= tail, max(next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
+    )
+    return _Prepared((B * HK, cdiv(Sk, block_n)), head, tail_scalars, constexprs, num_warps, num_stages,
+                     (B, HK, Sk), B * HK)
+
+
+def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale, config=None,
+            check=None):
+    """Saliency into ``sal`` (B,HK,Sk) when ``index`` is None; else the whole regulate into index/arena.
+    The signature's checks (``check``) and launch settings are worked out on its first call only."""
+    regulate = index is not None
+    config = tuple(sorted((config or {}).items()))
+    signature = (
+        q.shape, q.stride(), k.shape, k.stride(), q.dtype, k.dtype, q.device, lse.shape, lse.stride(), lse.dtype,
+        query_index.shape, query_index.dtype, topk, float(softmax_scale), regulate, config,
+        (v.shape, v.stride(), v.dtype, arena_k.shape, arena_k.stride(), arena_k.dtype, arena_v.shape,
+         arena_v.stride(), arena_v.dtype) if regulate else None,
+    )
+    prep = _PREPARED.get(signature)
+    if prep is None:
+        if check is not None:
+            check()
+        prep = _prepare(q, k, v, lse, query_index, arena_k, arena_v, topk, softmax_scale, regulate, config)
+        if len(_PREPARED) >= _MAX_PREPARED:
+            _PREPARED.clear()
+        _PREPARED[signature] = prep
+    if regulate:
+        sal = scratch(q.device, "saliency", prep.saliency_shape, torch.float32)
+        tensors = (q, k, v, lse, query_index, sal, zeroed_tickets(q.device, prep.tickets), index, arena_k, arena_v)
+    else:
+        tensors = (q, k, sal, lse, query_index, sal, sal, sal, sal, sal)  # sal stands in for what is not read
+    _launch_regulate(prep.grid, (*tensors, *prep.head, start, *prep.tail), prep.constexprs,
+                     num_warps=prep.num_warps, num_stages=prep.num_stages, signature=signature)
 
 
 _launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
@@ -311,6 +348,20 @@ def _check_common(q, k, lse, query_index):
         raise ValueError(f"query_index must be int64 (Nq,), got {query_index.dtype} {tuple(query_index.shape)}")
 
 
+def _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v):
+    _check_common(q, k, lse, query_index)
+    B, Sk, HK, D = k.shape
+    if v.shape != k.shape or v.dtype != k.dtype:
+        raise ValueError(f"v must match k {k.dtype} {tuple(k.shape)}, got {v.dtype} {tuple(v.shape)}")
+    if not 0 <= topk <= Sk:
+        raise ValueError(f"topk must be in [0, Sk={Sk}], got {topk}")
+    for name, a in (("arena_k", arena_k), ("arena_v", arena_v)):
+        if (a.dim() != 4 or a.shape[0] != B or a.shape[1] != HK or a.shape[3] != D or a.dtype != k.dtype
+                or a.stride(-1) != 1):
+            raise ValueError(f"{name} must be ({B},{HK},C,{D}) {k.dtype} with unit last stride, "
+                             f"got {a.dtype} {tuple(a.shape)} strides {a.stride()}")
+
+
 def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
     """Column sums of the normalized attention of the sampled queries.
 
@@ -325,7 +376,7 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
     if B * HK * Sk == 0:
         return sal
     _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
-            0, 0, softmax_scale, **(_config or {}))
+            0, 0, softmax_scale, _config)
     return sal
 
 
@@ -335,27 +386,20 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
 
     q (B,Sq,H,D), k/v (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,HK,C,D) in k's dtype with C >= start + topk
-    -> chosen indices (B,HK,topk) int64, ascending (each K/V head ranks its query heads' summed saliency). Ties break toward the lower token index.
-    ``_config`` (block_n, block_m, num_warps, num_stages, tail_block, max_picks) is for benchmarks and tests.
+    -> chosen indices (B,HK,topk) int64, ascending (each K/V head ranks its query heads' summed saliency).
+    Ties break toward the lower token index. ``_config`` (block_n, block_m, num_warps, num_stages,
+    tail_block, max_picks) is for benchmarks and tests. The shape checks run on a signature's first call.
     """
-    _check_common(q, k, lse, query_index)
-    B, Sk, HK, D = k.shape
-    if v.shape != k.shape or v.dtype != k.dtype:
-        raise ValueError(f"v must match k {k.dtype} {tuple(k.shape)}, got {v.dtype} {tuple(v.shape)}")
-    if not 0 <= topk <= Sk:
-        raise ValueError(f"topk must be in [0, Sk={Sk}], got {topk}")
-    for name, a in (("arena_k", arena_k), ("arena_v", arena_v)):
-        if (a.dim() != 4 or a.shape[0] != B or a.shape[1] != HK or a.shape[3] != D or a.dtype != k.dtype
-                or a.stride(-1) != 1):
-            raise ValueError(f"{name} must be ({B},{HK},C,{D}) {k.dtype} with unit last stride, "
-                             f"got {a.dtype} {tuple(a.shape)} strides {a.stride()}")
-        if start < 0 or start + topk > a.shape[2]:
-            raise ValueError(f"rows [{start}, {start + topk}) do not fit {name} of capacity {a.shape[2]}")
+    B, Sk, HK = k.shape[0], k.shape[1], k.shape[2]
+    if start < 0 or start + topk > arena_k.shape[2] or start + topk > arena_v.shape[2]:
+        raise ValueError(f"rows [{start}, {start + topk}) do not fit the arena of capacity {arena_k.shape[2]}")
     index = torch.empty((B, HK, topk), dtype=torch.int64, device=q.device)
     if B * HK * topk == 0:
+        _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v)
         return index
-    _launch(unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), lse, query_index.contiguous(), None,
-            index, arena_k, arena_v, topk, start, softmax_scale, **(_config or {}))
+    q, k, v, query_index = unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), query_index.contiguous()
+    _launch(q, k, v, lse, query_index, None, index, arena_k, arena_v, topk, start, softmax_scale, _config,
+            check=lambda: _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v))
     return index
 
 

@@ -13,10 +13,16 @@ from typing import Optional
 
 import torch
 
+from .. import settings
 from ..ops import checks
 from ..ops.dispatch import call_features, select_backend
 from ..ops.reference import default_scale
 from ..ops.regulate import regulate_into
+
+
+# a checked regulate call -> (backend, scale)
+_CHECKED = checks.CheckedCalls()
+_ALL_ROWS: dict = {}
 
 
 class KVArena:
@@ -183,17 +189,38 @@ class KVArena:
         Returns:
             (B, Hk, topk) int64 token indices, ascending, now at rows [len-topk, len).
         """
+        try:
+            signature = (
+                self.batch, self.nheads, self.headdim, self.dtype, self.device, q.shape, q.dtype, q.device,
+                k.shape, k.dtype, k.device, v.shape, v.dtype, v.device, lse.shape, lse.dtype, lse.device,
+                type(topk), topk, softmax_scale, backend, settings.backend,
+            ) if not torch.compiler.is_compiling() else None
+        except AttributeError:
+            signature = None
+        impl, scale = _CHECKED.get(signature, lambda: self._check_regulate(q, k, v, lse, topk, softmax_scale, backend))
+        if saliency_queries is None:
+            saliency_queries = self._all_rows(q.shape[1], q.device)
+        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
+        return self._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+
+    def _check_regulate(self, q, k, v, lse, topk, softmax_scale, backend) -> tuple[str, float]:
+        """Every argument check of ``regulate`` -> (backend, scale)."""
         checks.check_qkv(q, k, v)
         self.check_fits(k, v)
         checks.check_lse(lse, q)
-        topk = checks.check_topk(topk, k.shape[1])
-        if saliency_queries is None:
-            saliency_queries = torch.arange(q.shape[1], device=q.device)
-        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
-        scale = default_scale(q.shape[-1], softmax_scale)
+        checks.check_topk(topk, k.shape[1])
         impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
                               features=call_features(False, q.shape[2] != k.shape[2])).name
-        return self._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+        return impl, default_scale(q.shape[-1], softmax_scale)
+
+    @staticmethod
+    def _all_rows(n: int, device) -> torch.Tensor:
+        """arange(n) on device, made once per (n, device): the default saliency queries."""
+        key = (n, device)
+        rows = _ALL_ROWS.get(key)
+        if rows is None:
+            rows = _ALL_ROWS[key] = torch.arange(n, device=device)
+        return rows
 
     def _regulate(self, impl: str, q, k, v, lse, index, topk: int, scale: float, head_specific) -> torch.Tensor:
         """``regulate`` on checked inputs with a chosen backend."""

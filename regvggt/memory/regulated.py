@@ -6,6 +6,7 @@ from typing import Optional
 
 import torch
 
+from .. import settings
 from ..ops import checks
 from ..ops.attention import attend
 from ..ops.dispatch import call_features, select_backend
@@ -30,7 +31,7 @@ def regulated_attention(
     anchor. Every later frame attends to the memory plus itself, and the
     ``topk`` keys per head with the largest saliency (from that attention's
     LSE) are appended to the arena. Inputs are checked and the backend chosen
-    once for both kernels.
+    once for both kernels (once per call signature).
 
     Args:
         q: (B, S, H, D), k, v: (B, S, Hk, D) current frame, already normed and rotated; Hk divides H.
@@ -42,19 +43,34 @@ def regulated_attention(
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
-    checks.check_qkv(q, k, v)
-    arena.check_fits(k, v)
-    scale = default_scale(q.shape[-1], softmax_scale)
-    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
-                          features=call_features(False, q.shape[2] != k.shape[2])).name
+    try:
+        signature = (
+            arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, q.shape, q.dtype, q.device,
+            k.shape, k.dtype, k.device, v.shape, v.dtype, v.device, softmax_scale, backend, settings.backend,
+        ) if not torch.compiler.is_compiling() else None
+    except AttributeError:
+        signature = None
+    impl, scale = _CHECKED.get(signature, lambda: _check_step(q, k, v, arena, softmax_scale, backend))
     if len(arena) == 0:
         out, _ = attend(impl, q, k, v, None, None, scale, False)
         arena._append(k, v)
         return out
-    topk = checks.check_topk(topk, k.shape[1])
+    checks.check_topk(topk, k.shape[1])
     if saliency_queries is None:
-        saliency_queries = torch.arange(q.shape[1], device=q.device)
+        saliency_queries = arena._all_rows(q.shape[1], q.device)
     index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
     out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False)
     arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
     return out
+
+
+# a checked step -> (backend, scale)
+_CHECKED = checks.CheckedCalls()
+
+
+def _check_step(q, k, v, arena, softmax_scale, backend) -> tuple[str, float]:
+    checks.check_qkv(q, k, v)
+    arena.check_fits(k, v)
+    impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
+                          features=call_features(False, q.shape[2] != k.shape[2])).name
+    return impl, default_scale(q.shape[-1], softmax_scale)

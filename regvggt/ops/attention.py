@@ -17,6 +17,7 @@ from typing import NamedTuple, Optional
 
 import torch
 
+from .. import settings
 from . import checks
 from .dispatch import call_features, calls_backend_directly, select_backend
 from .reference import attention_backward_reference, attention_reference, default_scale, stats_dtype
@@ -103,9 +104,10 @@ attention_lse.register_autograd(_backward, setup_context=_setup_context)
 
 
 def attend(backend: str, q, k, v, k_cache, v_cache, softmax_scale: float, causal: bool = False,
-           window_size=(-1, -1), softcap: float = 0.0, alibi_slopes=None):
-    """Checked inputs, a chosen backend -> (out, lse); the memory is None or (B,Hk,L,D), L may be 0."""
-    if calls_backend_directly(q, k, v, k_cache, v_cache):
+           window_size=(-1, -1), softcap: float = 0.0, alibi_slopes=None, direct=None):
+    """Checked inputs, a chosen backend -> (out, lse); the memory is None or (B,Hk,L,D), L may be 0.
+    ``direct``: ``calls_backend_directly`` of the inputs, when the caller knows it."""
+    if calls_backend_directly(q, k, v, k_cache, v_cache) if direct is None else direct:
         return IMPLEMENTATIONS[backend](q, k, v, k_cache, v_cache, softmax_scale, causal, window_size, softcap,
                                         alibi_slopes)
     return attention_lse(q, k, v, k_cache, v_cache, softmax_scale, causal, window_size[0], window_size[1],
@@ -166,28 +168,59 @@ def flash_attn_with_saliency(
         saliency. ``out`` and ``lse`` are differentiable with respect to q, k, v, k_cache and
         v_cache; saliency is not.
     """
+    want_saliency = saliency_queries is not None
+    direct = calls_backend_directly(q, k, v, k_cache, v_cache)  # also False under torch.compile
+    try:
+        signature = (
+            q.shape, q.dtype, q.device, k.shape, k.dtype, k.device, v.shape, v.dtype, v.device,
+            None if k_cache is None else (k_cache.shape, k_cache.dtype, k_cache.device),
+            None if v_cache is None else (v_cache.shape, v_cache.dtype, v_cache.device),
+            None if alibi_slopes is None else (alibi_slopes.shape, alibi_slopes.dtype, alibi_slopes.device),
+            cache_layout, dropout_p, softmax_scale, causal, window_size, softcap, want_saliency, backend,
+            settings.backend,
+        ) if direct or not torch.compiler.is_compiling() else None
+    except AttributeError:
+        signature = None
+    plan = _CHECKED.get(signature, lambda: _check_call(
+        q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache, cache_layout,
+        want_saliency, backend))
+    impl, scale, causal, window_size, softcap, cache_mode = plan
+    if cache_mode is None:
+        k_cache = v_cache = None
+    elif cache_mode == "blhd":
+        k_cache, v_cache = k_cache.transpose(1, 2), v_cache.transpose(1, 2)
+    index = checks.check_query_index(saliency_queries, q.shape[1], q.device) if want_saliency else None
+    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, causal, window_size, softcap, alibi_slopes,
+                      direct=direct)
+    if index is None and not return_lse and not return_attn_probs:
+        return out
+    sal = None if index is None else saliency_of(impl, q, k, lse.detach() if lse.requires_grad else lse, index, scale,
+                                                 direct=direct)
+    return AttentionResult(out, lse if return_lse or return_attn_probs else None, sal)
+
+
+# a checked call -> (backend, scale, causal, window, softcap, cache layout or None)
+_CHECKED = checks.CheckedCalls()
+
+
+def _check_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache,
+                cache_layout, want_saliency, backend):
+    """Every argument check of ``flash_attn_with_saliency`` -> its plan (see ``_CHECKED``)."""
     checks.check_qkv(q, k, v)
-    k_cache, v_cache = checks.check_cache(k_cache, v_cache, k, cache_layout)
+    k_cache, _ = checks.check_cache(k_cache, v_cache, k, cache_layout)
     if dropout_p != 0.0:
         raise ValueError(f"dropout_p must be 0.0 (no dropout), got {dropout_p}")
     window_size = checks.check_window(window_size)
-    alibi_slopes = checks.check_alibi(alibi_slopes, q)
+    checks.check_alibi(alibi_slopes, q)
     softcap = float(softcap)
     if softcap < 0.0:
         raise ValueError(f"softcap must be >= 0 (0 disables it), got {softcap}")
     scale = default_scale(q.shape[-1], softmax_scale)
     features = call_features(bool(causal), k.shape[2] != q.shape[2], window_size, softcap, alibi_slopes is not None)
-    index = None
-    if saliency_queries is not None:
-        if set(features) - {"gqa"}:
-            raise ValueError(
-                f"saliency_queries needs plain attention (no causal, window_size, softcap or alibi_slopes), "
-                f"got {', '.join(f for f in features if f != 'gqa')}: saliency is defined over the unmasked frame"
-            )
-        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
+    if want_saliency and set(features) - {"gqa"}:
+        raise ValueError(
+            f"saliency_queries needs plain attention (no causal, window_size, softcap or alibi_slopes), "
+            f"got {', '.join(f for f in features if f != 'gqa')}: saliency is defined over the unmasked frame"
+        )
     impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1], features=features).name
-    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, bool(causal), window_size, softcap, alibi_slopes)
-    if index is None and not return_lse and not return_attn_probs:
-        return out
-    sal = None if index is None else saliency_of(impl, q, k, lse.detach(), index, scale)
-    return AttentionResult(out, lse if return_lse or return_attn_probs else None, sal)
+    return impl, scale, bool(causal), window_size, softcap, None if k_cache is None else cache_layout

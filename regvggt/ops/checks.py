@@ -6,12 +6,43 @@ problems raise ``ValueError``, wrong types and dtypes ``TypeError``.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 
 import torch
-from torch.utils.weak import WeakIdKeyDictionary
 
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+class CheckedCalls:
+    """The outcome of a call's argument checks, per call signature.
+
+    A call whose signature (shapes, dtypes, devices, options: everything the checks read)
+    matches one that passed skips them: they cost more host time than a kernel launch.
+    Values (not shapes) that need checking, such as query indices, are checked per call.
+    Callers build the signature inline (a function call per tensor would cost more than
+    the lookup saves), inside ``try`` since bad input may not even have a ``.shape``.
+    """
+
+    def __init__(self, limit: int = 4096):
+        self._results: dict = {}
+        self._limit = limit
+
+    def get(self, signature, check):
+        """``check()`` -> the result to remember for ``signature``, or raises the argument's error.
+        ``signature`` None (bad input, or under torch.compile) always runs the checks."""
+        if signature is None:
+            return check()
+        try:
+            result = self._results.get(signature)
+        except TypeError:  # unhashable options: the checks say what is wrong
+            return check()
+        if result is None:
+            result = check()
+            if len(self._results) >= self._limit:
+                self._results.clear()
+            self._results[signature] = result
+        return result
 
 
 def describe(t: torch.Tensor) -> str:
@@ -123,14 +154,26 @@ def check_alibi(alibi_slopes, q: torch.Tensor):
     return alibi_slopes
 
 
-# Index tensors already checked, with the tensor version and the largest row seen:
-# the model passes the same index every layer, and re-checking a CUDA tensor
-# would cost a host sync each call.
-_checked_indices = WeakIdKeyDictionary()  # tensor -> (version, max row)
+# Index tensors already checked: id -> (weak reference, tensor version, largest row, the
+# int64 index on each device it was asked for, None where that is the index itself). The model passes one index to every layer,
+# and re-checking a CUDA tensor's values would cost a host sync each call.
+_checked_indices: dict = {}
+
+
+def _forget(ref, key, table=_checked_indices) -> None:
+    entry = table.get(key)
+    if entry is not None and entry[0] is ref:
+        del table[key]
 
 
 def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tensor:
     """Sampled query rows -> int64 (Nq,) on ``device``, every row in [0, seqlen_q)."""
+    compiling = torch.compiler.is_compiling()  # values are data: checked in eager mode only
+    entry = None if compiling else _checked_indices.get(id(index))
+    if entry is not None and entry[0]() is index and entry[1] == index._version and entry[2] < seqlen_q:
+        on_device = entry[3].get(device, entry)
+        if on_device is not entry:
+            return index if on_device is None else on_device
     if not isinstance(index, torch.Tensor) and hasattr(index, "__array__"):  # NumPy arrays
         index = torch.as_tensor(index)
     if not isinstance(index, torch.Tensor):
@@ -143,22 +186,28 @@ def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tenso
         raise TypeError(f"saliency_queries must hold integers, got dtype {index.dtype}")
     if index.dim() != 1 or index.numel() == 0:
         raise ValueError(f"saliency_queries must be a non-empty 1-D index, got {describe(index)}")
-    if torch.compiler.is_compiling():  # values are data: checked in eager mode only
+    if compiling:
         return index.to(device=device, dtype=torch.long)
     # inference tensors have no version counter: they are checked every call
     memo = not index.is_inference()
-    seen = _checked_indices.get(index) if memo else None
-    if seen is not None and seen[0] == index._version:
-        lo, hi = 0, seen[1]
+    entry = _checked_indices.get(id(index)) if memo else None
+    if entry is not None and entry[0]() is index and entry[1] == index._version:
+        lo, hi = 0, entry[2]
     else:
         lo, hi = int(index.min()), int(index.max())
-        if lo >= 0 and memo:
-            _checked_indices[index] = (index._version, hi)
+        entry = None
     if lo < 0 or hi >= seqlen_q:
         raise ValueError(
             f"saliency_queries must index rows of q in [0, {seqlen_q}), got values in [{lo}, {hi}]"
         )
-    return index.to(device=device, dtype=torch.long)
+    converted = index.to(device=device, dtype=torch.long)
+    if memo:
+        if entry is None:
+            key = id(index)
+            entry = (weakref.ref(index, lambda ref, key=key: _forget(ref, key)), index._version, hi, {})
+            _checked_indices[key] = entry
+        entry[3][device] = None if converted is index else converted  # never a strong reference to index
+    return converted
 
 
 def check_topk(topk, seqlen_k: int) -> int:

@@ -107,7 +107,10 @@ def calls_backend_directly(*tensors) -> bool:
     """
     if torch.compiler.is_compiling():
         return False
-    return all(t is None or (type(t) is torch.Tensor and not t.requires_grad) for t in tensors)
+    for t in tensors:  # a loop, not all(generator): this runs on every call
+        if t is not None and (type(t) is not torch.Tensor or t.requires_grad):
+            return False
+    return True
 
 
 def call_features(causal: bool, gqa: bool, window_size=(-1, -1), softcap: float = 0.0, alibi: bool = False):

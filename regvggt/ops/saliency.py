@@ -37,8 +37,9 @@ def _(q, k, lse, query_index, softmax_scale, backend):
     return q.new_empty((k.shape[0], k.shape[2], k.shape[1]), dtype=stats_dtype(q.dtype))
 
 
-def saliency_of(backend: str, q, k, lse, query_index, softmax_scale: float) -> torch.Tensor:
-    """Checked inputs, a chosen backend: q (B,Sq,H,D), k (B,Sk,H,D), lse (B,H,Sq), query_index (Nq,) -> (B,H,Sk)."""
-    if calls_backend_directly(q, k, lse):
+def saliency_of(backend: str, q, k, lse, query_index, softmax_scale: float, direct=None) -> torch.Tensor:
+    """Checked inputs, a chosen backend: q (B,Sq,H,D), k (B,Sk,Hk,D), lse (B,H,Sq), query_index (Nq,) -> (B,Hk,Sk).
+    ``direct``: ``calls_backend_directly`` of the inputs, when the caller knows it."""
+    if calls_backend_directly(q, k, lse) if direct is None else direct:
         return IMPLEMENTATIONS[backend](q, k, lse, query_index, softmax_scale)
     return saliency_op(q, k, lse, query_index, softmax_scale, backend)
