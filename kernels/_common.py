@@ -85,15 +85,16 @@ _TICKETS: dict = {}
 _SCRATCH: dict = {}
 
 
-def _stream_key(device: torch.device) -> tuple:
-    """(device type, index, raw stream handle): a cheap per-stream key (no Stream object)."""
+def stream_key(device: torch.device) -> tuple:
+    """(device type, index, raw stream handle): a cheap per-stream key (no Stream object).
+    The ``stream`` argument of the buffers below."""
     if device.type != "cuda":
         return (device.type, device.index, 0)
     index = device.index if device.index is not None else torch.cuda.current_device()
     return ("cuda", index, torch._C._cuda_getCurrentRawStream(index))
 
 
-def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
+def zeroed_tickets(device: torch.device, n: int, stream=None) -> torch.Tensor:
     """A zeroed int32 buffer of >= n atomic tickets, cached per (device, stream).
 
     A kernel that elects the last program of a group with an atomic ticket has
@@ -101,7 +102,7 @@ def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
     ordered on one stream (no memset launch per call); kernels share it because
     they never overlap on one stream, and separate streams get separate buffers.
     """
-    key = _stream_key(device)
+    key = stream or stream_key(device)
     buf = _TICKETS.get(key)
     if buf is None or buf.numel() < n:
         buf = torch.zeros(max(n, 256), dtype=torch.int32, device=device)
@@ -109,14 +110,21 @@ def zeroed_tickets(device: torch.device, n: int) -> torch.Tensor:
     return buf
 
 
-def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+_SCRATCH_VIEWS: dict = {}
+
+
+def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype, stream=None) -> torch.Tensor:
     """A reusable uninitialized buffer of ``shape``, cached per (device, stream, slot).
 
     For data a launch writes and reads back itself (split partials, kernel 2's saliency
     row): launches ordered on one stream never overlap, so they can share it, and a call
     saves its allocation. ``slot`` keeps apart buffers one launch uses together.
+    ``stream``: ``stream_key(device)`` when the caller has it.
     """
-    key = (*_stream_key(device), slot)
+    key = (stream or stream_key(device), slot)
+    view = _SCRATCH_VIEWS.get((key, shape, dtype))
+    if view is not None:
+        return view
     numel = 1
     for n in shape:
         numel *= n
@@ -124,7 +132,12 @@ def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype) -
     if buf is None or buf.dtype != dtype or buf.numel() < numel:
         buf = torch.empty(max(numel, 1), dtype=dtype, device=device)
         _SCRATCH[key] = buf
-    return buf[:numel].view(shape)
+        for stale in [v for v in _SCRATCH_VIEWS if v[0] == key]:  # views of the old buffer
+            del _SCRATCH_VIEWS[stale]
+    if len(_SCRATCH_VIEWS) >= 4096:
+        _SCRATCH_VIEWS.clear()
+    view = _SCRATCH_VIEWS[(key, shape, dtype)] = buf[:numel].view(shape)
+    return view
 
 
 def memory_args(k_cache, v_cache, k, v):
@@ -135,10 +148,11 @@ def memory_args(k_cache, v_cache, k, v):
     return k_cache, v_cache, True, k_cache.shape[2], (*k_cache.stride()[:3], *v_cache.stride()[:3])
 
 
-def new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device):
+def new_partials(splits: int, batch_heads: int, rows: int, head_dim: int, device, stream=None):
     """fp32 scratch for split programs: normalized outputs (splits,B*H,rows,D) and base-2 LSE (splits,B*H,rows)."""
-    return (scratch(device, "partial_out", (splits, batch_heads, rows, head_dim), torch.float32),
-            scratch(device, "partial_lse", (splits, batch_heads, rows), torch.float32))
+    stream = stream or stream_key(device)
+    return (scratch(device, "partial_out", (splits, batch_heads, rows, head_dim), torch.float32, stream),
+            scratch(device, "partial_lse", (splits, batch_heads, rows), torch.float32, stream))
 
 
 # --------------------------------------------------------------------------- jit helpers

@@ -21,6 +21,7 @@ from triton import knobs
 from ._common import INTERPRET
 
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+_MAX_VARIANTS = 4096  # cached launch keys per kernel (the compiled kernels themselves are Triton's)
 
 
 def _current_stream(device: int) -> int:
@@ -95,6 +96,8 @@ class KernelLauncher:
         compiled = self._compiled.get(key)
         if compiled is None:
             compiled = self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+            if len(self._compiled) >= _MAX_VARIANTS:
+                self._compiled.clear()
             self._compiled[key] = compiled
             return compiled
         g1 = grid[1] if len(grid) > 1 else 1

@@ -44,6 +44,7 @@ from ._common import (
     new_partials,
     num_sms,
     on_device,
+    stream_key,
     unit_last_stride,
     zeroed_tickets,
 )
@@ -356,6 +357,7 @@ class _Prepared(NamedTuple):
     split: bool
     partial_shape: tuple  # (splits, B*H, rows, HEAD_DIM) when split
     tickets: int
+    launch_key: tuple  # what the compiled variant depends on: the signature less the memory's length
 
 
 _PREPARED: dict = {}  # launch signature -> _Prepared
@@ -393,7 +395,10 @@ def _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, 
         alibi_slopes is not None,
     )
     partial_shape = (max(s_main, s_tail), BH, Sq - merge_lo, head_dim)
-    return _Prepared(grid, scalars, constexprs, nw, ns, split, partial_shape, BH * m_tiles)
+    # The memory's length and the split sizes are unspecialized scalars: a growing memory keeps its variant.
+    launch_key = (constexprs, nw, ns, q.shape, q.stride(), k.shape, k.stride(), v.stride(), cache_strides, q.dtype,
+                  window_size, None if alibi_slopes is None else alibi_slopes.shape)
+    return _Prepared(grid, scalars, constexprs, nw, ns, split, partial_shape, BH * m_tiles, launch_key)
 
 
 def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
@@ -423,15 +428,16 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if prep.split:
-        o_part, l_part = new_partials(*prep.partial_shape, q.device)
-        tickets = zeroed_tickets(q.device, prep.tickets)
+        stream = stream_key(q.device)
+        o_part, l_part = new_partials(*prep.partial_shape, q.device, stream)
+        tickets = zeroed_tickets(q.device, prep.tickets, stream)
     else:
         o_part, l_part, tickets = out, lse, lse  # not written
     slopes = lse if alibi_slopes is None else alibi_slopes
     with on_device(q.device):
         _launch_fwd(
             prep.grid, (q, k, v, k_cache, v_cache, out, lse, o_part, l_part, tickets, slopes, *prep.scalars),
-            prep.constexprs, num_warps=prep.num_warps, num_stages=prep.num_stages, signature=signature,
+            prep.constexprs, num_warps=prep.num_warps, num_stages=prep.num_stages, signature=prep.launch_key,
         )
     return out, lse
 

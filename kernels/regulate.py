@@ -45,7 +45,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, scratch, unit_last_stride, zeroed_tickets
+from ._common import (LOG2E, LOG2E_C, cdiv, interpreting, next_power_of_2, scratch, stream_key, unit_last_stride,
+                      zeroed_tickets)
 from ._launch import KernelLauncher
 from .tuning import SALIENCY_SETTINGS, default_tiles, padded_head_dim
 
@@ -321,8 +322,10 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             _PREPARED.clear()
         _PREPARED[signature] = prep
     if regulate:
-        sal = scratch(q.device, "saliency", prep.saliency_shape, torch.float32)
-        tensors = (q, k, v, lse, query_index, sal, zeroed_tickets(q.device, prep.tickets), index, arena_k, arena_v)
+        stream = stream_key(q.device)
+        sal = scratch(q.device, "saliency", prep.saliency_shape, torch.float32, stream)
+        tensors = (q, k, v, lse, query_index, sal, zeroed_tickets(q.device, prep.tickets, stream), index, arena_k,
+                   arena_v)
     else:
         tensors = (q, k, sal, lse, query_index, sal, sal, sal, sal, sal)  # sal stands in for what is not read
     _launch_regulate(prep.grid, (*tensors, *prep.head, start, *prep.tail), prep.constexprs,
