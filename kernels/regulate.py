@@ -393,7 +393,7 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     Ties break toward the lower token index. ``_config`` (block_n, block_m, num_warps, num_stages,
     tail_block, max_picks) is for benchmarks and tests. The shape checks run on a signature's first call.
     """
-    B, Sk, HK = k.shape[0], k.shape[1], k.shape[2]
+    B, HK = k.shape[0], k.shape[2]
     if start < 0 or start + topk > arena_k.shape[2] or start + topk > arena_v.shape[2]:
         raise ValueError(f"rows [{start}, {start + topk}) do not fit the arena of capacity {arena_k.shape[2]}")
     index = torch.empty((B, HK, topk), dtype=torch.int64, device=q.device)

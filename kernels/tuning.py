@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import torch
 
@@ -154,6 +155,51 @@ def choose_splits(
             if t < best_t * 0.98:  # fewer splits unless clearly faster
                 best, best_t = (s_main, s_tail), t
     return best
+
+
+# --------------------------------------------------------------------------- kernel 1 plan
+
+
+class AttentionPlan(NamedTuple):
+    """Launch parameters: tiles, warps, pipeline depth and the KV splits of the
+    full query tiles (``splits_main`` x ``tiles_main`` KV tiles) and of the last one."""
+
+    block_m: int
+    block_n: int
+    num_warps: int
+    num_stages: int
+    splits_main: int
+    tiles_main: int
+    splits_tail: int
+    tiles_tail: int
+
+
+@functools.lru_cache(maxsize=4096)
+def attention_plan(
+    batch: int, seqlen_q: int, nheads: int, headdim: int, seqlen_k: int, cache_len: int,
+    dtype: torch.dtype, device: torch.device, *,
+    num_splits=None, block_m=None, block_n=None, num_warps=None, num_stages=None,
+) -> AttentionPlan:
+    """The launch :func:`attention_with_lse` makes for these sizes (overrides as there)."""
+    device = torch.device(device)
+    bm, bn, nw, ns = attention_tiles(batch, seqlen_q, nheads, headdim, dtype, device)
+    bm, bn = block_m or bm, block_n or bn
+    nw, ns = num_warps or nw, num_stages or ns
+
+    m_tiles = cdiv(seqlen_q, bm)
+    kv_tiles = cdiv(cache_len, bn) + cdiv(seqlen_k, bn)
+    if num_splits is None:
+        s_main, s_tail = choose_splits(
+            m_tiles, batch * nheads, kv_tiles, seqlen_q, num_sms=num_sms(device),
+            block_m=bm, block_n=bn, head_dim=headdim, elem_bits=torch.finfo(dtype).bits,
+        )
+    elif isinstance(num_splits, int):
+        s_main = s_tail = num_splits
+    else:
+        s_main, s_tail = num_splits
+    s_main, per_main = even_split(kv_tiles, max(1, min(int(s_main), kv_tiles)))
+    s_tail, per_tail = even_split(kv_tiles, max(1, min(int(s_tail), kv_tiles)))
+    return AttentionPlan(bm, bn, nw, ns, s_main, per_main, s_tail, per_tail)
 
 
 # --------------------------------------------------------------------------- kernel 1, one query
