@@ -9,24 +9,29 @@ from __future__ import annotations
 
 import torch
 
+from . import saliency
 from .dispatch import calls_backend_directly
 from .gather_append import gather_append
-from .reference import regulate_reference, saliency_reference, select_reference
+from .reference import regulate_reference, select_reference
 
 
-def _native_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific):
-    index = select_reference(saliency_reference(q, k, lse, query_index, softmax_scale), topk, head_specific)
+def _composed(backend: str, q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific):
+    """The backend's saliency, the reference top-k, the native (or reference) gather."""
+    sal = saliency.IMPLEMENTATIONS[backend](q, k, lse, query_index, softmax_scale)
+    index = select_reference(sal, topk, head_specific)
     gather_append(k, v, index, arena_k, arena_v, start)
     return index
 
 
+def _native_regulate(*args):
+    return _composed("cuda", *args)
+
+
 def _triton_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, head_specific):
+    if not head_specific:  # shared rows: the fused kernel selects per head
+        return _composed("triton", q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale, False)
     from ..kernels import regulate
 
-    if not head_specific:  # shared rows: the fused kernel selects per head
-        index = select_reference(regulate.saliency(q, k, lse, query_index, softmax_scale=softmax_scale), topk, False)
-        gather_append(k, v, index, arena_k, arena_v, start)
-        return index
     return regulate.regulate(q, k, v, lse, query_index, topk, arena_k, arena_v, start, softmax_scale=softmax_scale)
 
 
