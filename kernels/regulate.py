@@ -371,15 +371,17 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
     q (B,Sq,H,D), k (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
     -> saliency float32 (B,HK,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index,
     summed over the query heads h * H/HK ... of each K/V head h.
-    ``_config`` (``SALIENCY_SETTINGS``) is for benchmarks and tests.
+    ``_config`` (``SALIENCY_SETTINGS``) is for benchmarks and tests. The shape checks run on a
+    signature's first call.
     """
-    _check_common(q, k, lse, query_index)
+    if k.dim() != 4 or k.numel() == 0:
+        _check_common(q, k, lse, query_index)
+        return torch.empty((*k.shape[:1], *k.shape[2:3], *k.shape[1:2]), dtype=torch.float32, device=q.device)
     B, Sk, HK, _ = k.shape
     sal = torch.empty((B, HK, Sk), dtype=torch.float32, device=q.device)
-    if B * HK * Sk == 0:
-        return sal
-    _launch(unit_last_stride(q), unit_last_stride(k), None, lse, query_index.contiguous(), sal, None, None, None,
-            0, 0, softmax_scale, _config)
+    q, k, query_index = unit_last_stride(q), unit_last_stride(k), query_index.contiguous()
+    _launch(q, k, None, lse, query_index, sal, None, None, None, 0, 0, softmax_scale, _config,
+            check=lambda: _check_common(q, k, lse, query_index))
     return sal
 
 
