@@ -110,15 +110,15 @@ class FrameInfo:
 
 
 class LayerMemory:
-    """One global layer's memory in one stream.
+    """One global layer's (or camera trunk block's) memory in one stream.
 
     ``arena`` holds the K/V rows (allocated on the first frame, with the
     K/V's batch, heads, head dim, dtype and device). ``rows`` holds per-row
     bookkeeping tensors ``(B, G, len)`` (G = heads, or 1 when shared by
-    heads) that a policy wants to keep aligned with the arena: ``frame``
-    (0-based frame of origin) and ``token`` (index within its frame) are kept
-    by the budget policies. ``shared`` is one dict common to every layer of
-    the stream.
+    heads) that a policy wants to keep aligned with the arena (running
+    scores, say). The origin of every row, ``(frame, token)`` of the stream,
+    is noted by ``record`` as rows are appended and read by ``origins``.
+    ``shared`` is one dict common to every layer of the stream.
     """
 
     def __init__(self, layer: int, shared: dict):
@@ -126,11 +126,13 @@ class LayerMemory:
         self.shared = shared
         self.arena: Optional[KVArena] = None
         self.rows: dict[str, torch.Tensor] = {}
+        self._records: list[tuple[int, Union[range, torch.Tensor]]] = []
+        self._origins: Optional[torch.Tensor] = None  # (B, G, len, 2) of the rows before the pending records
 
-    def arena_for(self, k: torch.Tensor) -> KVArena:
+    def arena_for(self, k: torch.Tensor, capacity: Optional[int] = None) -> KVArena:
         if self.arena is None:
             b, s, h, d = k.shape
-            self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=s)
+            self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=s if capacity is None else capacity)
         return self.arena
 
     def __len__(self) -> int:
@@ -141,8 +143,36 @@ class LayerMemory:
         for name, t in values.items():
             self.rows[name] = t if name not in self.rows else torch.cat((self.rows[name], t), dim=-1)
 
+    def record(self, frame_index: int, tokens: Union[range, torch.Tensor]) -> None:
+        """Note the origin of rows just appended: tokens ``tokens`` of frame ``frame_index``.
+
+        tokens: a ``range`` (the same tokens in every head) or (B, G, n) int
+        token indices (G = heads, or 1). Kept as given; ``origins`` builds the table.
+        """
+        self._records.append((frame_index, tokens))
+
+    def origins(self) -> torch.Tensor:
+        """(B, G, len, 2) int64: (frame, token) of the stream each row came from; G = 1 while every head
+        holds the same tokens, else the arena's heads."""
+        if self._records:
+            b = self.arena.batch
+            device = self.arena.device
+            parts = [] if self._origins is None else [self._origins]
+            for frame_index, tokens in self._records:
+                if isinstance(tokens, range):
+                    tokens = torch.tensor(tokens, dtype=torch.int64, device=device).expand(b, 1, -1)
+                tokens = tokens.to(torch.int64)
+                parts.append(torch.stack((torch.full_like(tokens, frame_index), tokens), dim=-1))
+            g = max(p.shape[1] for p in parts)
+            self._origins = torch.cat([p.expand(b, g, -1, 2) for p in parts], dim=2)
+            self._records = []
+        if self._origins is None:
+            return torch.zeros(0, 1, 0, 2, dtype=torch.int64)
+        return self._origins
+
     def keep(self, index: torch.Tensor) -> None:
         """Keep only rows ``index`` (B, G, n) ascending, G = 1 (same rows in every head) or heads."""
+        origins = self.origins()
         arena = self.arena
         b, h, _, d = arena.k.shape
         full = index.expand(b, h, -1)
@@ -153,6 +183,8 @@ class LayerMemory:
         arena.append(k.transpose(1, 2), v.transpose(1, 2))
         for name, t in self.rows.items():
             self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
+        rows = index if origins.shape[1] == index.shape[1] else full
+        self._origins = origins.expand(b, rows.shape[1], -1, 2).gather(2, rows[..., None].expand(-1, -1, -1, 2))
 
 
 def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> torch.Tensor:
@@ -186,6 +218,11 @@ class MemoryPolicy:
         shared: dict = {}
         return [LayerMemory(i, shared) for i in range(num_layers)]
 
+    def new_camera_memory(self, num_blocks: int) -> list[LayerMemory]:
+        """Fresh memories of the camera trunk's ``num_blocks`` blocks (their ``shared`` dict is their own)."""
+        shared: dict = {}
+        return [LayerMemory(i, shared) for i in range(num_blocks)]
+
     def needs_lse(self, mem: LayerMemory, frame: FrameInfo) -> bool:
         return False
 
@@ -204,6 +241,23 @@ class MemoryPolicy:
         self.update(mem, q, k, v, lse, frame)
         return out
 
+    def camera_attend(self, mem: LayerMemory, q, k, v, frame: FrameInfo, iteration: int) -> torch.Tensor:
+        """A camera trunk block: q/k/v (B, 1, H, D) of refinement ``iteration`` attend to [memory ; themselves],
+        then k/v enter the memory (the official stream keeps every iteration of every frame).
+
+        One query over 4 entries per past frame (40,000 at frame 10,000): the
+        kernel API's split-KV path spreads that over the whole GPU, where a
+        plain SDPA call would give each head one program.
+        """
+        arena = mem.arena_for(k, capacity=64)
+        out = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v)  # an empty arena: L = 0
+        arena.append(k, v)
+        mem.record(frame.index, range(iteration, iteration + 1))
+        return out
+
+    def end_frame(self, memory: list[LayerMemory], camera_memory: list[LayerMemory], frame: FrameInfo) -> None:
+        """Hook once a frame is done, every layer attended (default: nothing)."""
+
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({fields})"
@@ -214,6 +268,7 @@ class FullCache(MemoryPolicy):
 
     def update(self, mem, q, k, v, lse, frame):
         mem.arena.append(k, v)
+        mem.record(frame.index, range(k.shape[1]))
 
 
 # ----------------------------------------------------------------------------- RegVGGT
@@ -302,10 +357,12 @@ class RegVGGT(MemoryPolicy):
     def update(self, mem, q, k, v, lse, frame):
         if frame.index == 0 and self.anchor:
             mem.arena.append(k, v)
+            mem.record(0, range(k.shape[1]))
         elif lse is not None:
-            mem.arena.regulate(
+            chosen = mem.arena.regulate(
                 q, k, v, lse,
                 saliency_queries=_query_index(mem, frame, self.query_stride, q.device),
                 topk=self.topk(frame),
                 head_specific=self.head_specific,
             )
+            mem.record(frame.index, chosen)

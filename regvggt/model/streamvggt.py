@@ -131,22 +131,47 @@ class MemoryReport:
 
     tokens_per_layer: tokens per head in each global layer's memory.
     bytes_per_layer / used_bytes_per_layer: allocated / occupied K+V bytes per global layer.
-    camera_tokens: entries per camera trunk block; camera_bytes: allocated bytes of all trunk caches.
+    camera_tokens_per_layer: entries per head in each camera trunk block's cache;
+    camera_tokens: the largest of them; camera_bytes: allocated bytes of all trunk caches.
     bytes / used_bytes: totals over global layers and the camera cache.
     frames: frames streamed so far.
+    origins / camera_origins: per global layer / trunk block, (B, H, rows, 2) int64, the
+    (frame, token) of the stream each row came from (for a trunk block the token is the
+    refinement iteration); built when first read, so read them before the next ``step``.
     """
 
     tokens_per_layer: list[int] = field(default_factory=list)
     bytes_per_layer: list[int] = field(default_factory=list)
     used_bytes_per_layer: list[int] = field(default_factory=list)
+    camera_tokens_per_layer: list[int] = field(default_factory=list)
     camera_tokens: int = 0
     camera_bytes: int = 0
     camera_used_bytes: int = 0
     frames: int = 0
 
+    _layers: Any = field(default=None, repr=False, compare=False)
+    _origins: Any = field(default=None, repr=False, compare=False)
+
     @property
     def bytes(self) -> int:
         return sum(self.bytes_per_layer) + self.camera_bytes
+
+    def _read_origins(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        if self._origins is None:
+            layers, cams = self._layers or ((), ())
+            def expand(mem):
+                o = mem.origins()
+                return o.expand(o.shape[0], mem.arena.nheads, -1, 2) if mem.arena is not None else o
+            self._origins = ([expand(m) for m in layers], [expand(m) for m in cams])
+        return self._origins
+
+    @property
+    def origins(self) -> list[torch.Tensor]:
+        return self._read_origins()[0]
+
+    @property
+    def camera_origins(self) -> list[torch.Tensor]:
+        return self._read_origins()[1]
 
     @property
     def used_bytes(self) -> int:
@@ -194,7 +219,7 @@ class StreamSession:
         self.compute_dtype = model.aggregator.camera_token.dtype  # images enter in the parameters' dtype
         cfg = model.config
         self.memory_layers = policy.new_memory(cfg.depth)
-        self.camera_cache = model.camera_head.new_cache()
+        self.camera_memory = policy.new_camera_memory(len(model.camera_head.trunk))
         self.frames = 0
         self._shape: Optional[tuple[int, int, int]] = None
         self._keep = cfg.head_layers
@@ -241,7 +266,7 @@ class StreamSession:
 
     def _frame_steps(self, images: torch.Tensor, first_frame: bool) -> AttentionSteps:
         """One frame, images (B,3,H,W) -> predictions, as a generator of its attention requests:
-        ``("global", layer)`` for the aggregator's global blocks, ``("camera", block)`` for the camera trunk."""
+        ``("global", layer)`` for the aggregator's global blocks, ``("camera", block, iteration)`` for the camera trunk."""
         model, cfg = self.model, self.model.config
         height, width = images.shape[-2:]
         with self._autocast():
@@ -270,12 +295,11 @@ class StreamSession:
     def _attend(self, frame):
         """Answer a frame's attention requests: the memory policy's global attention, the camera cache's."""
         def attend(tag, q, k, v):
-            kind, index = tag
-            if kind == "global":
+            if tag[0] == "global":
                 with self._autocast():
-                    return self.policy.attend(self.memory_layers[index], q, k, v, frame)
+                    return self.policy.attend(self.memory_layers[tag[1]], q, k, v, frame)
             with self._full_precision():
-                return self.model.camera_head.cached_attend(self.camera_cache, index, q, k, v)
+                return self.policy.camera_attend(self.camera_memory[tag[1]], q, k, v, frame, tag[2])
 
         return attend
 
@@ -319,6 +343,7 @@ class StreamSession:
             pred = graphs.run([images], attend)  # graph-owned: copied below before the next frame reuses them
         else:
             pred = run_steps(self._frame_steps(images, first_frame=self.frames == 0), attend)
+        self.policy.end_frame(self.memory_layers, self.camera_memory, frame)
         self.frames += 1
         self._shape = (b, height, width)
         names = [n for n in pred if return_tokens or n != "last_tokens"]
@@ -329,23 +354,25 @@ class StreamSession:
     # -- accounting ----------------------------------------------------------------
 
     def memory(self) -> MemoryReport:
-        """Tokens and bytes the stream holds now (global-layer arenas and camera trunk cache)."""
+        """Tokens and bytes the stream holds now (global-layer arenas and camera trunk cache), and
+        where each row came from (``origins``, built when first read)."""
         rep = MemoryReport(frames=self.frames)
         for mem in self.memory_layers:
-            arena = mem.arena
-            rep.tokens_per_layer.append(0 if arena is None else len(arena))
-            rep.bytes_per_layer.append(0 if arena is None else arena.nbytes)
-            rep.used_bytes_per_layer.append(0 if arena is None else arena.used_bytes)
-        cams = [a for a in self.camera_cache if a is not None]
-        rep.camera_tokens = len(cams[0]) if cams else 0
+            rep.tokens_per_layer.append(len(mem))
+            rep.bytes_per_layer.append(0 if mem.arena is None else mem.arena.nbytes)
+            rep.used_bytes_per_layer.append(0 if mem.arena is None else mem.arena.used_bytes)
+        cams = [m.arena for m in self.camera_memory if m.arena is not None]
+        rep.camera_tokens_per_layer = [len(m) for m in self.camera_memory]
+        rep.camera_tokens = max(rep.camera_tokens_per_layer, default=0)
         rep.camera_bytes = sum(a.nbytes for a in cams)
         rep.camera_used_bytes = sum(a.used_bytes for a in cams)
+        rep._layers = (self.memory_layers, self.camera_memory)
         return rep
 
     def reset(self) -> None:
         """Forget every frame: a fresh stream with the same model and policy."""
         self.memory_layers = self.policy.new_memory(self.model.config.depth)
-        self.camera_cache = self.model.camera_head.new_cache()
+        self.camera_memory = self.policy.new_camera_memory(len(self.model.camera_head.trunk))
         self.frames = 0
         self._shape = None
         self._graphs, self._graph_tensors = None, []  # the next stream may take another resolution
