@@ -34,6 +34,10 @@ POLICIES = {
     "regvggt": ("RegVGGT()", regvggt.RegVGGT, {}),
     "full": ("FullCache()", regvggt.FullCache, {}),
     "regvggt-eager": ("RegVGGT() eager", regvggt.RegVGGT, {"cuda_graphs": False}),
+    "regvggt-compile": ("RegVGGT() compiled", regvggt.RegVGGT, {"compile": True}),
+    "regvggt-compile-eager": ("RegVGGT() compiled eager", regvggt.RegVGGT, {"compile": True, "cuda_graphs": False}),
+    "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
+                                   {"compile": True, "heads_dtype": torch.bfloat16}),
 }
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_used_mib",
@@ -89,7 +93,7 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
     gen = torch.Generator(device=device).manual_seed(0)
     rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
     for frame in range(1, args.frames + 1):
-        image = torch.rand(3, args.height, args.width, device=device, generator=gen)
+        image = torch.rand(args.batch, 3, args.height, args.width, device=device, generator=gen)
         try:
             with Timer(device) as t:
                 pred = session.step(image)
@@ -176,6 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-seconds", type=_seconds, default={}, metavar="S | POLICY=S,...",
                     help="stop a policy after this long: one number for all, or per policy, e.g. full=60 (0: no limit)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
+    ap.add_argument("--batch", type=int, default=1, help="independent streams per step, B (default 1)")
     args = ap.parse_args(argv)
 
     keys = [k.strip() for k in args.policies.split(",") if k.strip()]
@@ -189,13 +194,13 @@ def main(argv=None) -> int:
     if args.tiny:
         args.height, args.width = tiny_hw
     args.dtype_t = DTYPES[args.dtype] if device.type == "cuda" else torch.float32
-    marks = sorted({m for m in (10, 100, 1000, 10000) if m <= args.frames} | {args.frames})
+    marks = sorted({m for m in (1, 2, 10, 100, 1000, 10000) if m <= args.frames} | {args.frames})
 
     model = build_model(args.tiny, device)
     params = sum(p.numel() for p in model.parameters())
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     print(f"bench_stream: {gpu}, {params / 1e6:.0f}M parameters, {args.width}x{args.height}, "
-          f"{args.frames} frames, dtype {args.dtype_t}, torch {torch.__version__}")
+          f"{args.frames} frames, B={args.batch}, dtype {args.dtype_t}, torch {torch.__version__}")
 
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,9 @@ Streams the same random frames through the full-size model (random weights,
 518x392) twice: float32 without CUDA graphs (the accurate path), then bf16
 with stored bf16 matmul weights and CUDA graphs (the benchmarked path). Prints
 per output the relative error ||fast - fp32|| / ||fp32|| at the first and
-last frame, for ``FullCache()`` and ``RegVGGT()``.
+last frame, for ``FullCache()`` and ``RegVGGT()``; ``--variants`` adds RegVGGT() rows of the
+options (``compile``: torch.compile of the fixed-shape pieces; ``bf16-heads``: heads and camera cache
+in bf16 too).
 """
 
 from __future__ import annotations
@@ -34,6 +36,11 @@ def build_model(tiny: bool, device: torch.device):
         return regvggt.StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
 
 
+VARIANTS = {
+    "compile": dict(compile=True),
+    "bf16-heads": dict(heads_dtype=torch.bfloat16),
+    "compile+bf16-heads": dict(compile=True, heads_dtype=torch.bfloat16),
+}
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
@@ -50,6 +57,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--tiny", action="store_true", help="tiny model on the CPU (checks the script)")
+    ap.add_argument("--variants", default="", help="comma list of extra RegVGGT() variants: " + ", ".join(VARIANTS))
     args = ap.parse_args(argv)
     found = pick_device(args.tiny)
     if found is None:
@@ -65,9 +73,13 @@ def main(argv=None) -> int:
         torch.manual_seed(0)
         model = build_model(args.tiny, device)
         ref = stream(model, make(), frames, dtype=torch.float32, cuda_graphs=False)
-        fast = stream(model, make(), frames, dtype=torch.bfloat16)  # casts the matmul weights in place
-        for out in OUTPUTS:
-            print(f"{name:<12} {out:<18} {rel(fast[0][out], ref[0][out]):>16.2e} {rel(fast[-1][out], ref[-1][out]):>18.2e}")
+        variants = [("", {})] + [(v, VARIANTS[v]) for v in args.variants.split(",") if v and name == "RegVGGT"]
+        for variant, kw in variants:
+            fast = stream(model, make(), frames, dtype=torch.bfloat16, **kw)  # casts the matmul weights in place
+            label = f"{name}+{variant}" if variant else name
+            for out in OUTPUTS:
+                print(f"{label:<12} {out:<18} {rel(fast[0][out], ref[0][out]):>16.2e} "
+                      f"{rel(fast[-1][out], ref[-1][out]):>18.2e}")
         del model
         if cuda:
             torch.cuda.empty_cache()

@@ -12,7 +12,8 @@
 #   frame_profile    profile_stream: host vs GPU time per stage of a streamed frame, eager vs CUDA graphs
 #   precision        check_precision: the bf16 fast path against float32
 #   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
-#   stream           bench_stream over the full-size model (+ plot_stream's PNG)
+#   stream           bench_stream over the full-size model (+ plot_stream's PNG); STREAM_BATCH streams at once
+#   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
 # Knobs: SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
@@ -77,8 +78,15 @@ stream() {
   python benchmarks/bench_stream.py --frames "${STREAM_FRAMES:-1000}" \
     --policies "${STREAM_POLICIES:-regvggt,full,regvggt-eager}" \
     --max-seconds "${STREAM_SECONDS:-full=60,regvggt-eager=15}" \
-    --report "${STREAM_REPORT:-100}" --csv "$LOG/stream.csv" 2>&1 | quiet | tee "$LOG/bench_stream.txt" | tail -30
+    --report "${STREAM_REPORT:-100}" --batch "${STREAM_BATCH:-1}" --csv "$LOG/stream.csv" 2>&1 | quiet \
+    | tee -a "$LOG/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
+}
+official() {  # the official StreamVGGT (its src/ at $OFFICIAL_SRC, an ignored copy), for the stream's baseline
+  local src=${OFFICIAL_SRC:-benchmarks/out/official/src}
+  [ -d "$src" ] || { echo "no official source at $src (set OFFICIAL_SRC)"; return; }
+  python benchmarks/bench_official.py --src "$src" --frames "${OFFICIAL_FRAMES:-40}" --csv "$LOG/official.csv" 2>&1 \
+    | quiet | tee "$LOG/bench_official.txt"
 }
 pack() {  # after every step
   if [ -n "$PACK" ]; then tar czf "$PACK/suite.tar.gz" -C "$LOG" .; fi
@@ -140,6 +148,10 @@ for policy in dict.fromkeys(r["policy"] for r in stream):
         if r["policy"] == policy and not r.get("latency_ms") and r.get("status"):
             metric = "oom_frame" if r["status"] == "out_of_memory" else "stopped_frame"
             add("stream", "end", policy, metric, r["frame"], "frame", r["status"], show=True)
+for r in read("official.csv"):
+    if int(r["frame"]) in (2, 10, 40):
+        add("stream", f"frame={r['frame']}", "official StreamVGGT", "latency_ms", r["latency_ms"], "ms", show=True)
+        add("stream", f"frame={r['frame']}", "official StreamVGGT", "peak_mib", r["peak_mib"], "MiB")
 prec = log / "precision.txt"
 if prec.exists():
     for line in prec.read_text().splitlines():

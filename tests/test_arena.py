@@ -20,7 +20,7 @@ def test_append_grows_geometrically_and_keeps_order():
         chunks.append((k, v))
         resizes += arena.capacity != last_cap
         last_cap = arena.capacity
-        assert arena.capacity <= 1.5 * len(arena)  # allocated / used <= 1.5
+        assert arena.capacity <= len(arena) + max(len(arena) // 32, 4 * 9)  # room for 4 of the largest appends
     total = sum(c[0].shape[1] for c in chunks)
     assert len(arena) == total and resizes <= 6  # geometric: O(log n) resizes
     torch.testing.assert_close(arena.k, torch.cat([c[0] for c in chunks], 1).transpose(1, 2))
@@ -58,7 +58,7 @@ def test_oom_leaves_the_arena_intact(monkeypatch):
     def fail(capacity):
         raise torch.OutOfMemoryError(f"simulated: no room for {capacity} rows")
 
-    monkeypatch.setattr(arena, "_allocate", fail)
+    monkeypatch.setattr(arena, "_empty", fail)
     with pytest.raises(torch.OutOfMemoryError):
         arena.append(*_kv(3))
     assert len(arena) == 4 and arena.capacity == 4
@@ -70,24 +70,26 @@ def test_oom_leaves_the_arena_intact(monkeypatch):
 
 def test_single_row_appends_resize_logarithmically():
     arena, resizes = regvggt.KVArena(1, 1, 16, capacity=1), 0
-    for _ in range(1000):
+    for _ in range(4000):
         cap = arena.capacity
         arena.append(*_kv(1, h=1))
         resizes += arena.capacity != cap
-    assert len(arena) == 1000 and resizes <= 18 and arena.capacity <= 1.5 * len(arena)
+        # little unused room: 1/32 of the arena, or 4 appends while it is small
+        assert arena.capacity <= len(arena) + max(cap // 32, 4)
+    assert len(arena) == 4000 and resizes <= 150
 
 
 def test_oom_on_growth_falls_back_to_the_exact_size(monkeypatch):
     arena = regvggt.KVArena(1, 2, 16, capacity=8)
     arena.append(*_kv(8))
-    real = arena._allocate
+    real = arena._empty
 
     def tight(capacity):
         if capacity > 9:
             raise torch.OutOfMemoryError("simulated")
         return real(capacity)
 
-    monkeypatch.setattr(arena, "_allocate", tight)
+    monkeypatch.setattr(arena, "_empty", tight)
     arena.append(*_kv(1))
     assert arena.capacity == 9 and len(arena) == 9
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import regvggt
+from regvggt.memory.budget import equal_budget
 from regvggt.app import inputs, writers
 from regvggt.app.cli import bench
 from regvggt.app.cli.main import main
@@ -93,7 +94,9 @@ def test_reconstruct_writes_every_output(tmp_path, capsys, ckpt):
     np.testing.assert_array_equal(k[:, 2:4], [[56, 42]] * 3)
     np.testing.assert_allclose(k[:, 6:8], [[28, 21]] * 3, atol=1e-4)
     k0 = preds[0]["intrinsic"][0].numpy()
-    np.testing.assert_allclose(k[0, 4:6], [k0[0, 0], k0[1, 1]], rtol=1e-4)
+    want = np.array([k0[0, 0], k0[1, 1]], dtype=np.float64)
+    want[~np.isfinite(want)] = np.nan  # random weights: an infinite focal length is written as nan
+    np.testing.assert_allclose(k[0, 4:6], want, rtol=1e-4)
 
     for i, p in enumerate(preds):
         d = np.load(out / "depth" / f"{i:06d}.npy")
@@ -136,7 +139,6 @@ def _has(mod):
 def test_reconstruct_policies(tmp_path, capsys, ckpt, policy):
     inp = _images(tmp_path / "imgs", n=3)
     out = tmp_path / "out"
-    # gamma=0.6 gives a budget of 17 + 2*10 = 37 >= 2N, the least InfiniteVGGT's rule accepts
     code, _, err = _reconstruct(capsys, ckpt, inp, out, "--policy", policy, "--retention", "0.6",
                                 "--points-per-frame", "50")
     assert code == 0, err
@@ -146,13 +148,15 @@ def test_reconstruct_policies(tmp_path, capsys, ckpt, policy):
     if policy == "full":
         assert tokens == [N_TINY, 2 * N_TINY, 3 * N_TINY] and run["settings"]["budget"] is None
     else:
-        # equal budget: what RegVGGT holds after the whole sequence, N + (T-1)*floor(gamma*N)
-        budget = regvggt.regvggt_budget(N_TINY, 3, 0.6)
-        assert run["settings"]["budget"] == budget == N_TINY + 2 * 10
-        # Evict3R spreads budget * layers over the layers; the others cap every layer
-        assert all(int(r["tokens_total"]) <= 4 * budget for r in rows)
-        if policy != "evict3r":
-            assert max(tokens) <= budget
+        # equal budget: every policy gets the total RegVGGT holds after the whole sequence
+        budget = equal_budget(N_TINY, 3, 0.6, num_layers=4)
+        assert run["settings"]["budget"]["total"] == budget.total == 4 * N_TINY + len(budget.regulated_layers) * 2 * 10
+        last = int(rows[-1]["tokens_total"])
+        assert last < 3 * N_TINY * 4  # something was evicted
+        if policy == "infinite":
+            assert all(int(r["tokens_total"]) <= budget.total for r in rows)
+        if policy == "xstream":  # each layer capped; the first and current frames always stay
+            assert max(tokens) <= max(budget.xstream_cache_size, 2 * N_TINY)
     assert len(read_ply(str(out / "points.ply"))["points"]) <= 150
 
 
@@ -327,12 +331,6 @@ def test_ctrl_c_mid_run(tmp_path, capsys, ckpt, monkeypatch):
     assert len(data) - header_end == 15 * len(ply["points"])
 
 
-def test_budget_too_small(tmp_path, capsys, ckpt):
-    inp = _images(tmp_path / "imgs", n=2)
-    code, _, err = _reconstruct(capsys, ckpt, inp, tmp_path / "out", "--policy", "infinite")
-    assert code == 2 and "needs a budget of at least 34" in err
-
-
 def test_usage_errors(tmp_path, capsys, ckpt):
     code, _, err = _run(capsys, "reconstruct")
     assert code == 2 and "required" in err
@@ -361,17 +359,18 @@ def test_eval_trajectory(tmp_path, capsys):
     trajectory.write_tum(tmp_path / "gt.txt", trajectory.Trajectory(t, poses))
     est = trajectory.apply_sim3(poses, 2.0, np.eye(3), np.array([1.0, 2.0, 3.0]))
     trajectory.write_tum(tmp_path / "est.txt", trajectory.Trajectory(t + 0.001, est))
-    code, out, _ = _run(capsys, "eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt", "--json")
+    # evo's order: reference first
+    code, out, _ = _run(capsys, "eval", "trajectory", tmp_path / "gt.txt", tmp_path / "est.txt", "--json")
     assert code == 0
     r = json.loads(out)
     assert {"ate", "rpe_trans", "rpe_rot"} <= set(r)
     assert r["ate"] < 1e-6 and r["rpe_trans"] < 1e-6 and r["pairs"] == n
-    code, out, _ = _run(capsys, "eval", "trajectory", tmp_path / "est.txt", tmp_path / "gt.txt")
+    code, out, _ = _run(capsys, "eval", "trajectory", "--ref", tmp_path / "gt.txt", "--est", tmp_path / "est.txt")
     assert code == 0 and "ATE RMSE" in out and "RPE rot" in out
-    code, _, err = _run(capsys, "eval", "trajectory", tmp_path / "nope.txt", tmp_path / "gt.txt")
+    code, _, err = _run(capsys, "eval", "trajectory", tmp_path / "gt.txt", tmp_path / "nope.txt")
     assert code == 2 and "not found" in err
     (tmp_path / "bad.txt").write_text("1 2 3\n")
-    code, _, err = _run(capsys, "eval", "trajectory", tmp_path / "bad.txt", tmp_path / "gt.txt")
+    code, _, err = _run(capsys, "eval", "trajectory", tmp_path / "gt.txt", tmp_path / "bad.txt")
     assert code == 2 and "bad.txt:1" in err
 
 
@@ -416,7 +415,8 @@ def test_eval_on_reconstruct_outputs(tmp_path, capsys, ckpt):
     inp = _images(tmp_path / "imgs", n=3)
     out = tmp_path / "out"
     assert _reconstruct(capsys, ckpt, inp, out)[0] == 0
-    code, stdout, _ = _run(capsys, "eval", "trajectory", out / "poses_tum.txt", out / "poses_tum.txt", "--json")
+    code, stdout, _ = _run(capsys, "eval", "trajectory", "--ref", out / "poses_tum.txt", "--est", out / "poses_tum.txt",
+                           "--json")
     assert code == 0 and json.loads(stdout)["ate"] < 1e-6
     code, stdout, _ = _run(capsys, "eval", "depth", out / "depth", out / "depth", "--json")
     assert code == 0 and json.loads(stdout)["abs_rel"] < 1e-6

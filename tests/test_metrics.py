@@ -212,3 +212,11 @@ def test_nearest_neighbors_torch_fallback_matches(monkeypatch):
     np.testing.assert_array_equal(i1, i2)
     d3, i3 = P.nearest_neighbors(a, b, k=4, chunk=64)
     assert d3.shape == (500, 4) and np.all(np.diff(d3, axis=1) >= 0)
+
+
+def test_rpe_pairs_follow_evo():
+    assert [tuple(map(int, p)) for p in zip(*T.rpe_pairs(10, 3))] == [(0, 3), (3, 6), (6, 9)]
+    assert [tuple(map(int, p)) for p in zip(*T.rpe_pairs(10, 3, all_pairs=True))] == [
+        (i, i + 3) for i in range(7)]
+    assert [tuple(map(int, p)) for p in zip(*T.rpe_pairs(4, 1))] == [(0, 1), (1, 2), (2, 3)]
+    assert len(T.rpe_pairs(3, 3)[0]) == 0

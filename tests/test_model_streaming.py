@@ -5,7 +5,8 @@ import torch
 
 import regvggt
 from regvggt.model import StreamVGGT, StreamVGGTConfig
-from regvggt.memory import Evict3R, FullCache, InfiniteVGGT, RegVGGT, XStreamVGGT
+from regvggt.memory import Evict3R, FullCache, RegVGGT
+from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 
 # head dim 16 (global), 32 (camera): sizes the kernels support
 TINY = StreamVGGTConfig.tiny().to_dict()
@@ -113,17 +114,24 @@ def test_default_regvggt_on_full_depth(deep):
     assert session.memory().tokens_per_layer == [N] * 24
 
 
-@pytest.mark.parametrize("policy", [XStreamVGGT(2 * N + 10), InfiniteVGGT(2 * N + 10), Evict3R(N + 10)],
-                         ids=["xstream", "infinite", "evict3r"])
-def test_budget_policies_in_the_model(tiny, policy):
+@pytest.mark.parametrize("name", ["xstream", "infinite", "evict3r"])
+def test_budget_policies_in_the_model(tiny, name):
+    frames = images(5)
+    budget = equal_budget(N, len(frames), retention=0.2, num_layers=TINY["depth"], regulated_layers=[1, 2])
+    policy = policy_at_equal_budget(name, budget)
     session = tiny.stream(policy=policy)
-    for t, img in enumerate(images(5)):
+    for t, img in enumerate(frames):
         pred = session.step(img)
         rep = session.memory()
-        assert sum(rep.tokens_per_layer) <= policy.budget * TINY["depth"]
-        for mem in session.memory_layers:
-            assert int((mem.rows["frame"] == 0).sum(-1).min()) == N  # first frame kept whole
+        for origins in rep.origins:  # (B, H, rows, 2): the first frame is never evicted
+            assert int((origins[..., 0] == 0).sum(-1).min()) == N
         assert torch.isfinite(pred["depth"]).all()
+    rows = sum(rep.tokens_per_layer)
+    if name == "infinite":  # the total is InfiniteVGGT's own knob
+        assert rows <= budget.infinite_total_budget
+    elif name == "xstream":  # each layer capped (the first and current frames are always kept)
+        assert max(rep.tokens_per_layer) <= max(budget.xstream_cache_size, 2 * N)
+    assert rows < len(frames) * N * TINY["depth"]  # something was evicted
 
 
 def test_session_reset_and_independence(tiny):
@@ -166,7 +174,7 @@ def test_bfloat16_stored_weights_give_the_autocast_results(monkeypatch):
     stored = random_model(TINY).float()
     got = [p for p in _stream(stored, frames, dtype=torch.bfloat16)]
     # the same stream with float32 weights that autocast casts on every use
-    monkeypatch.setattr(StreamVGGT, "_store_matmul_weights", lambda self, dtype: None)
+    monkeypatch.setattr(StreamVGGT, "_store_matmul_weights", lambda self, dtype, heads=False: None)
     cast_per_use = random_model(TINY).float()
     want = [p for p in _stream(cast_per_use, frames, dtype=torch.bfloat16)]
     assert cast_per_use.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.float32
@@ -218,7 +226,7 @@ def test_cuda_graphs_need_a_cuda_device(tiny):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
-@pytest.mark.parametrize("policy", [RegVGGT(retention=0.2, regulated_layers=[1, 2]), FullCache(), Evict3R(budget=40)],
+@pytest.mark.parametrize("policy", [RegVGGT(retention=0.2, regulated_layers=[1, 2]), FullCache(), Evict3R(P=0.5, num_frames=5)],
                          ids=["regvggt", "full", "evict3r"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_cuda_graphs_give_the_eager_results(policy, dtype):

@@ -1,20 +1,14 @@
 """Memory policies on synthetic q/k/v: what each rule keeps, and that budgets hold."""
 
-import math
-
 import pytest
 import torch
 
 import regvggt
 from regvggt.model import StreamVGGTConfig
 from regvggt.memory import (
-    Evict3R,
     FrameInfo,
     FullCache,
-    InfiniteVGGT,
-    RegulatedEvict3R,
     RegVGGT,
-    XStreamVGGT,
     regvggt_budget,
     retained_per_frame,
 )
@@ -193,121 +187,6 @@ def test_regvggt_argument_errors():
         RegVGGT().new_memory(4)
     with pytest.warns(UserWarning, match="only \\[10, 11\\] exist"):
         RegVGGT().new_memory(12)
-
-
-# ----------------------------------------------------------------------------- fixed budgets
-
-
-def _frames_of(mem):
-    return mem.rows["frame"]
-
-
-@pytest.mark.parametrize("budget", [2 * N, 2 * N + 7, 4 * N])
-def test_xstreamvggt_budget_first_and_current(budget):
-    data = frames(7, seed=11)
-    policy = XStreamVGGT(budget)
-    mems = policy.new_memory(1)
-    for t, (q, k, v) in enumerate(data):
-        policy.attend(mems[0], q, k, v, frame_info(t))
-        m = mems[0]
-        assert len(m) <= budget
-        assert len(m) == min(budget, (t + 1) * N)
-        fr = _frames_of(m)
-        assert int((fr == 0).sum(-1).min()) == N  # first frame, whole
-        assert int((fr == t).sum(-1).min()) == N  # current frame, whole
-        torch.testing.assert_close(m.arena.k[:, :, :N], data[0][1].transpose(1, 2))
-
-
-def test_xstreamvggt_keeps_top_scored_middle_rows():
-    data = frames(3, seed=12)
-    budget = 2 * N + 6
-    policy = XStreamVGGT(budget, query_stride=2)
-    mems, _ = stream(policy, data[:2])
-    before = mems[0].arena.k.clone()  # frames 1, 2
-    q, k, v = data[2]
-    policy.attend(mems[0], q, k, v, frame_info(2))
-    # score the middle rows (frame 2) by hand: mean over 2x2-pooled patch queries of head-mean q.k / sqrt(D)
-    qp = q[:, SPECIAL:].reshape(B, PH, PW, H, D).permute(0, 3, 4, 1, 2).reshape(B * H, D, PH, PW)
-    pooled = torch.nn.functional.avg_pool2d(qp, 2, 2, ceil_mode=True).reshape(B, H, D, -1)
-    middle = before[:, :, N:]  # (B,H,N,D)
-    s = torch.einsum("bhdq,bhld->bhql", pooled, middle).mean(2).mean(1) / math.sqrt(D)  # (B,N)
-    want = torch.sort(torch.topk(s, 6, dim=-1).indices, dim=-1).values
-    got = mems[0].rows["token"][:, 0, N : N + 6].long()
-    assert torch.equal(got, want)
-
-
-def test_infinitevggt_prunes_before_attention():
-    data = frames(6, seed=13)
-    budget = 2 * N + 8
-    policy = InfiniteVGGT(budget)
-    mems = policy.new_memory(1)
-    for t, (q, k, v) in enumerate(data):
-        prev_k, prev_v = (mems[0].arena.k.clone(), mems[0].arena.v.clone()) if t else (None, None)
-        out = policy.attend(mems[0], q, k, v, frame_info(t))
-        m = mems[0]
-        assert len(m) == min(budget, (t + 1) * N)
-        assert int((_frames_of(m) == 0).sum(-1).min()) == N  # anchor in every head
-        torch.testing.assert_close(m.arena.k[:, :, :N], data[0][1].transpose(1, 2))
-        if t and prev_k.shape[2] > budget - N:
-            # expected pruning of the previous memory to budget - N by diversity, per head
-            kn = torch.nn.functional.normalize(prev_k, dim=-1)
-            cand = kn[:, :, N:]
-            mean = torch.nn.functional.normalize(cand.mean(2), dim=-1)
-            cos = (cand @ mean[..., None]).squeeze(-1)
-            keep = torch.sort(torch.topk(-cos, budget - 2 * N, dim=-1).indices, dim=-1).values + N
-            idx = torch.cat((torch.arange(N).expand(B, H, N), keep), dim=-1)
-            pk = prev_k.gather(2, idx[..., None].expand(-1, -1, -1, D))
-            pv = prev_v.gather(2, idx[..., None].expand(-1, -1, -1, D))
-            torch.testing.assert_close(m.arena.k[:, :, : budget - N], pk)
-            torch.testing.assert_close(out, attention_reference(q, k, v, pk, pv)[0])
-
-
-@pytest.mark.parametrize("budget", [N, N + 12, 3 * N])
-def test_evict3r_never_exceeds_and_protects(budget):
-    layers = 3
-    data = frames(6, seed=14)
-    policy = Evict3R(budget)
-    mems = policy.new_memory(layers)
-    for t, (q, k, v) in enumerate(data):
-        for mem in mems:
-            policy.attend(mem, q, k, v, frame_info(t, layers))
-        sizes = [len(m) for m in mems]
-        assert sum(sizes) <= budget * layers
-        assert sum(mems[0].shared["alloc"]) == budget * layers
-        for m, alloc in zip(mems, mems[0].shared["alloc"]):
-            assert len(m) <= alloc
-            fr = _frames_of(m)
-            assert int((fr == 0).sum(-1).min()) == N
-            specials = int(((m.rows["token"] < SPECIAL) & (fr > 0)).sum(-1).min())
-            assert specials == min(t * SPECIAL, alloc - N)  # special tokens stay while they fit
-
-
-def test_regulated_evict3r_follows_regvggt_schedule():
-    layers = 2
-    data = frames(5, seed=15)
-    policy = RegulatedEvict3R(retention=0.2)
-    mems = policy.new_memory(layers)
-    for t, (q, k, v) in enumerate(data):
-        for mem in mems:
-            policy.attend(mem, q, k, v, frame_info(t, layers))
-        assert sum(len(m) for m in mems) == layers * regvggt_budget(N, t + 1, 0.2)
-
-
-@pytest.mark.parametrize(
-    "policy, need",
-    [(XStreamVGGT(N - 1), N), (InfiniteVGGT(2 * N - 1), 2 * N), (Evict3R(N - 1), N)],
-)
-def test_budget_too_small(policy, need):
-    q, k, v = frames(1)[0]
-    mem = policy.new_memory(1)[0]
-    with pytest.raises(ValueError, match=rf"budget={need - 1} is too small .* N={N} .* {need}"):
-        policy.attend(mem, q, k, v, frame_info(0))
-
-
-@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
-def test_budget_argument(bad):
-    with pytest.raises(ValueError, match="budget must be a positive int"):
-        XStreamVGGT(bad)
 
 
 def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():

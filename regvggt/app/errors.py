@@ -3,11 +3,17 @@
 An :class:`InputError` is a problem with what the user asked for (a missing
 file, a bad option, a checkpoint that does not fit); the command prints it
 as one ``regvggt: error: ...`` line, without a traceback, and exits with 2.
+
+Every message line starts on a line of its own, also while a progress bar
+is drawn on stderr: the bar registers a guard (:func:`set_message_guard`)
+that ends or clears its line before a message and redraws it afterwards.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
+from typing import Callable, ContextManager, Optional
 
 
 class InputError(Exception):
@@ -38,9 +44,23 @@ def one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
 
 
+_guard: Optional[Callable[[], ContextManager]] = None
+
+
+def set_message_guard(guard: Optional[Callable[[], ContextManager]]) -> None:
+    """Install (or, with None, remove) the context manager every message line is printed inside."""
+    global _guard
+    _guard = guard
+
+
+def _print(line: str) -> None:
+    with (_guard() if _guard is not None else contextlib.nullcontext()):
+        print(line, file=sys.stderr, flush=True)
+
+
 def warn(msg: str) -> None:
-    print(f"regvggt: warning: {msg}", file=sys.stderr, flush=True)
+    _print(f"regvggt: warning: {msg}")
 
 
 def info(msg: str) -> None:
-    print(f"regvggt: {msg}", file=sys.stderr, flush=True)
+    _print(f"regvggt: {msg}")

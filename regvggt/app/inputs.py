@@ -1,10 +1,12 @@
 """``INPUT`` of ``regvggt reconstruct``: discovery, decoding and preprocessing of the frames.
 
-:func:`discover` resolves an image folder, a video file, one image or a
-glob into a :class:`Source`; :func:`iter_frames` decodes it one frame at a
-time; :class:`Preprocessor` turns a frame into the model's input the way the
-official ``load_and_preprocess_images(mode="crop")`` does. Pillow is
-imported lazily (:func:`~regvggt.app.errors.require_pil`), video decoders in
+:func:`discover` resolves an image folder, a video file, one image, a glob,
+a camera index or a stream URL into a :class:`Source`; :func:`iter_frames`
+decodes it one frame at a time, ahead of the caller in a background thread
+(files) or newest-frame-first (live sources); :class:`Preprocessor` turns a
+frame into the model's input the way the official
+``load_and_preprocess_images(mode="crop")`` does. Pillow is imported lazily
+(:func:`~regvggt.app.errors.require_pil`), video decoders in
 :mod:`regvggt.app.video`.
 """
 
@@ -19,8 +21,11 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from .errors import InputError, MissingExtra, one_line, require_pil, warn
-from .video import VIDEO_EXTS, iter_video, probe_video
+from .errors import InputError, MissingExtra, info, one_line, require_pil, warn
+from .video import (VIDEO_EXTS, FrameSampler, LiveReader, background, count_sampled, is_live_spec, iter_video,
+                    open_live, probe_video)
+
+PREFETCH = 4  # decoded frames waiting for the model, at most
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
@@ -39,10 +44,13 @@ class RawFrame:
     """One decoded (or undecodable) input frame.
 
     Attributes:
-        index: position in the source before ``stride`` (frame number of a video).
+        index: position in the source before ``stride`` / ``fps`` (frame number of a video,
+            capture count of a live source).
         name: file name, or ``"<video>#index"``.
         timestamp: TUM timestamp: the file stem when every stem is a number
-            (TUM / ETH3D style names), else ``index``.
+            (TUM / ETH3D style names); a video frame's presentation time in
+            seconds (when the decoder knows it); a live frame's capture time
+            (``time.time()``); else ``index``.
         image: ``(H, W, 3)`` uint8 RGB, or None when decoding failed.
         error: why decoding failed, or None.
     """
@@ -56,9 +64,9 @@ class RawFrame:
 
 @dataclass
 class Source:
-    """What ``INPUT`` resolved to: a list of image files or one video file."""
+    """What ``INPUT`` resolved to: a list of image files, one video file, or a live source."""
 
-    kind: str  # "images" | "video"
+    kind: str  # "images" | "video" | "live"
     spec: str
     paths: list = field(default_factory=list)
     length: int | None = None  # frames in the source (None: unknown video length)
@@ -67,22 +75,42 @@ class Source:
     def describe(self) -> str:
         if self.kind == "images":
             return f"{len(self.paths)} images from {self.spec}"
+        if self.kind == "live":
+            return f"live source {self.spec} (until Ctrl-C or --max-frames)"
         n = "unknown number of" if self.length is None else str(self.length)
-        return f"video {self.spec} ({n} frames)"
+        return f"video {self.spec} ({n} frames{f', {self.fps:g} fps' if self.fps else ''})"
 
-    def planned_frames(self, stride: int = 1, max_frames: int | None = None) -> int | None:
-        """How many frames :func:`iter_frames` will yield (None when unknown)."""
+    def planned_frames(self, stride: int = 1, max_frames: int | None = None, fps: float | None = None) -> int | None:
+        """How many frames :func:`iter_frames` will yield (None when unknown; for a video's ``fps``, an estimate).
+
+        Raises :class:`InputError` when ``fps`` is given for images without timestamps.
+        """
         if self.length is None:
             return max_frames
-        n = (self.length + stride - 1) // stride
+        if fps is not None:
+            if self.kind == "images":
+                stamps = _stem_timestamps(self.paths)
+                if stamps is None:
+                    raise InputError(f"--fps needs timestamps: {self.spec} holds images not named by their time "
+                                     "(TUM style, e.g. 1305031102.175304.png); use --stride instead")
+                n = count_sampled(stamps, fps)
+            elif self.fps:
+                n = count_sampled((i / self.fps for i in range(self.length)), fps)
+            else:
+                return max_frames
+        else:
+            n = (self.length + stride - 1) // stride
         return n if max_frames is None else min(n, max_frames)
 
 
 def discover(spec: str) -> Source:
-    """Resolve ``INPUT``: an image folder (natural sort), a video file, one image, or a glob.
+    """Resolve ``INPUT``: an image folder (natural sort), a video file, one image, a glob, or a live source.
 
-    Raises :class:`InputError` for a missing path, an empty folder or glob, or
-    an unknown file type; a video is probed (one frame decoded) here.
+    A live source is a camera index (``0``), a device (``/dev/video0``) or a
+    stream URL (``rtsp://``, ``http(s)://``, ...), when no file of that name
+    exists. Raises :class:`InputError` for a missing path, an empty folder or
+    glob, an unknown file type, or a source that does not open; a video or
+    live source is probed (one frame decoded) here.
     """
     spec = os.fspath(spec)
     if os.path.isdir(spec):
@@ -101,6 +129,9 @@ def discover(spec: str) -> Source:
         raise InputError(
             f"{spec} is neither an image ({', '.join(IMAGE_EXTS)}) nor a video ({', '.join(VIDEO_EXTS)})"
         )
+    if is_live_spec(spec):
+        open_live(spec).close()  # fails now, naming the source, if it cannot be opened
+        return Source("live", spec)
     if _is_glob(spec):
         paths = [p for p in _glob.glob(spec) if os.path.isfile(p) and p.lower().endswith(IMAGE_EXTS)]
         if not paths:
@@ -121,34 +152,62 @@ def _stem_timestamps(paths: list) -> list | None:
     return out
 
 
-def iter_frames(src: Source, stride: int = 1, max_frames: int | None = None) -> Iterator[RawFrame]:
-    """Decode the frames of ``src`` one at a time, every ``stride``-th, at most ``max_frames``.
+def iter_frames(src: Source, stride: int = 1, max_frames: int | None = None, fps: float | None = None,
+                prefetch: int = PREFETCH) -> Iterator[RawFrame]:
+    """Decode the frames of ``src`` one at a time: every ``stride``-th, or sampled at ``fps``; at most ``max_frames``.
 
-    An undecodable image is yielded with ``image=None`` and ``error`` set (the
-    caller decides to skip or stop). A video that cannot be opened raises
-    :class:`InputError`; one that breaks mid-stream ends with a warning.
+    Images and videos are decoded in a background thread, at most
+    ``prefetch`` frames ahead (``prefetch=0``: in the caller's thread). A
+    live source yields the newest frame each time it is asked and drops the
+    ones in between (said at the end). An undecodable image is yielded with
+    ``image=None`` and ``error`` set (the caller decides to skip or stop). A
+    video that cannot be opened raises :class:`InputError`; one that breaks
+    mid-stream ends with a warning.
     """
-    if stride < 1:
-        raise InputError(f"--stride must be >= 1, got {stride}")
-    if src.kind == "images":
-        yield from _iter_images(src.paths, stride, max_frames)
+    sampler = FrameSampler(stride, fps, src.fps)  # checks stride and fps
+    if src.kind == "live":
+        yield from _iter_live(src.spec, sampler, max_frames)
         return
+    if src.kind == "images":
+        if fps is not None:
+            src.planned_frames(fps=fps)  # raises for images without timestamps
+        frames = _iter_images(src.paths, sampler, max_frames)
+    else:
+        frames = _iter_video(src.spec, sampler, max_frames)
+    yield from (background(frames, prefetch, "regvggt-decode") if prefetch > 0 else frames)
+
+
+def _iter_video(spec: str, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
     n = 0
-    for i, img in iter_video(src.spec):
-        if i % stride:
-            continue
+    for i, t, img in iter_video(spec, sampler):
         if max_frames is not None and n >= max_frames:
             return
         n += 1
-        yield RawFrame(i, f"{src.spec}#{i}", float(i), img)
+        yield RawFrame(i, f"{spec}#{i}", float(t) if t is not None else float(i), img)
 
 
-def _iter_images(all_paths: list, stride: int, max_frames: int | None) -> Iterator[RawFrame]:
-    paths = all_paths[::stride]
-    idx = list(range(0, len(all_paths), stride))
-    if max_frames is not None:
-        paths, idx = paths[:max_frames], idx[:max_frames]
+def _iter_live(spec: str, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
+    reader = LiveReader(open_live(spec), sampler)
+    n = 0
+    try:
+        for i, t, img in reader:
+            if max_frames is not None and n >= max_frames:
+                return
+            n += 1
+            yield RawFrame(i, f"{spec}#{i}", t, img)
+    finally:
+        reader.close()
+        if reader.dropped:
+            info(f"live source {spec}: {reader.captured} frames captured, {reader.dropped} dropped while the "
+                 "model was busy")
+
+
+def _iter_images(all_paths: list, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
     stamps = _stem_timestamps(all_paths)
+    idx = [i for i in range(len(all_paths)) if sampler(i, stamps[i] if stamps is not None else None)]
+    if max_frames is not None:
+        idx = idx[:max_frames]
+    paths = [all_paths[i] for i in idx]
     for i, p in zip(idx, paths):
         ts = float(stamps[i]) if stamps is not None else float(i)
         try:

@@ -1,7 +1,8 @@
 """Point clouds as PLY: the streaming writer of ``points.ply``, a whole-file writer, and a reader.
 
 :func:`select_points` picks the confident, subsampled, coloured points of
-one frame that ``regvggt reconstruct`` appends.
+one frame that ``regvggt reconstruct`` appends (and, for the COLMAP export,
+the pixel each came from).
 """
 
 from __future__ import annotations
@@ -179,7 +180,8 @@ def select_points(
     max_points: int,
     conf_percentile: float = 50.0,
     rng: np.random.Generator | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    return_index: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Confident, subsampled, coloured points of one frame.
 
     Keeps finite points whose confidence is above the frame's
@@ -188,8 +190,9 @@ def select_points(
 
     Args:
         world_points: ``(H, W, 3)``; conf: ``(H, W)``; image: ``(H, W, 3)`` uint8.
+        return_index: also return each point's flat pixel index (``row * W + col``).
     Returns:
-        ``xyz (n, 3)`` float32, ``rgb (n, 3)`` uint8.
+        ``xyz (n, 3)`` float32, ``rgb (n, 3)`` uint8 (, ``pixels (n,)`` int64, ascending).
     """
     p = world_points.reshape(-1, 3)
     c = conf.reshape(-1)
@@ -201,4 +204,6 @@ def select_points(
     if len(idx) > max_points:
         rng = rng or np.random.default_rng(0)
         idx = np.sort(rng.choice(idx, size=max_points, replace=False))
+    if return_index:
+        return p[idx].astype(np.float32), rgb[idx], idx.astype(np.int64)
     return p[idx].astype(np.float32), rgb[idx]

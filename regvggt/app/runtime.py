@@ -8,6 +8,7 @@ import os
 import torch
 
 from ..memory import RegVGGT, regulated_layers_for
+from ..model.config import StreamVGGTConfig
 from .errors import InputError, info
 
 OFFICIAL_DEPTH = 24  # global layers of the released model; RegVGGT's default layers 10..16 are for it
@@ -67,7 +68,13 @@ def load_config_arg(value: str | None) -> dict | None:
         raise InputError(f"--config: not a JSON file or JSON object: {value!r} ({e})") from None
     if not isinstance(cfg, dict):
         raise InputError(f"--config must be a JSON object, got {type(cfg).__name__}")
-    return cfg["config"] if isinstance(cfg.get("config"), dict) else cfg
+    cfg = cfg["config"] if isinstance(cfg.get("config"), dict) else cfg
+    try:  # strict here: a misspelt size would silently stay at its default
+        StreamVGGTConfig.from_dict(cfg, strict=True)
+    except (TypeError, ValueError) as e:
+        where = value if os.path.isfile(value) else (value if len(value) <= 60 else value[:57] + "...")
+        raise InputError(f"--config {where}: {e}") from None
+    return cfg
 
 
 def model_config(model) -> dict:

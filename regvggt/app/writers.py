@@ -21,7 +21,7 @@ import os
 
 import numpy as np
 
-from .errors import InputError, require_pil
+from .errors import InputError, require_pil, warn
 from .inputs import natural_key
 from .metrics.trajectory import TUM_COLUMNS, format_tum_line
 
@@ -55,24 +55,50 @@ class TumWriter:
 
 
 class IntrinsicsWriter:
-    """``intrinsics.txt``: pinhole intrinsics of every frame, in pixels of the model input."""
+    """``intrinsics.txt``: pinhole intrinsics of every frame, in pixels of the model input.
+
+    A field of view under :attr:`MIN_FOV_DEG` (a focal length that is
+    infinite or huge: a degenerate camera prediction) is warned about once;
+    a value that is not finite is written as ``nan``, so that no reader
+    mistakes it for a measurement.
+    """
 
     HEADER = "# frame timestamp width height fx fy cx cy  (pixels of the preprocessed image)\n"
+    MIN_FOV_DEG = 1.0
 
     def __init__(self, path: str):
         self.f = open(path, "w", encoding="utf-8")
         self.f.write(self.HEADER)
         self.f.flush()
+        self.degenerate_warned = False
 
     def write(self, frame: int, timestamp: float, width: int, height: int, k: np.ndarray) -> None:
-        self.f.write(
-            f"{frame} {timestamp:.6f} {width} {height} "
-            f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f}\n"
-        )
+        vals = [float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])]
+        self._check_fov(frame, width, height, vals[0], vals[1])
+        nums = " ".join(f"{v:.6f}" if math.isfinite(v) else "nan" for v in vals)
+        self.f.write(f"{frame} {timestamp:.6f} {width} {height} {nums}\n")
         self.f.flush()
+
+    def _check_fov(self, frame: int, width: int, height: int, fx: float, fy: float) -> None:
+        if self.degenerate_warned:
+            return
+        fovs = [_fov_deg(size, f) for size, f in ((width, fx), (height, fy))]
+        if all(math.isfinite(a) and a >= self.MIN_FOV_DEG for a in fovs):
+            return
+        warn(f"frame {frame}: the predicted field of view is {fovs[0]:.3g} x {fovs[1]:.3g} degrees "
+             f"(fx = {fx:.4g}, fy = {fy:.4g} px for {width}x{height}): a degenerate camera prediction; "
+             "intrinsics.txt writes values that are not finite as nan (said once)")
+        self.degenerate_warned = True
 
     def close(self) -> None:
         self.f.close()
+
+
+def _fov_deg(size: int, focal: float) -> float:
+    """Full field of view in degrees of ``size`` pixels at focal length ``focal`` (0 for an infinite focal, nan for none)."""
+    if math.isnan(focal) or focal <= 0:
+        return float("nan")
+    return math.degrees(2 * math.atan(size / (2 * focal))) if math.isfinite(focal) else 0.0
 
 
 def read_intrinsics(path: str) -> np.ndarray:
@@ -163,7 +189,7 @@ class CsvWriter:
     def __init__(self, path: str, columns: list):
         self.columns = list(columns)
         self.f = open(path, "w", newline="", encoding="utf-8")
-        self.w = csv.DictWriter(self.f, fieldnames=self.columns)
+        self.w = csv.DictWriter(self.f, fieldnames=self.columns, lineterminator="\n")  # csv's default is \r\n
         self.w.writeheader()
         self.f.flush()
 

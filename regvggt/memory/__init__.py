@@ -13,6 +13,7 @@ from .policy import (
     regvggt_budget,
     retained_per_frame,
 )
+from .budget import EqualBudget, equal_budget, policy_at_equal_budget
 from .regulated import regulated_attention
 
 __all__ = [
@@ -32,4 +33,7 @@ __all__ = [
     "regulated_layers_for",
     "regvggt_budget",
     "retained_per_frame",
+    "EqualBudget",
+    "equal_budget",
+    "policy_at_equal_budget",
 ]

@@ -25,6 +25,9 @@ _CHECKED = checks.CheckedCalls()
 _ALL_ROWS: dict = {}
 
 
+GROWTH_DIVISOR = 32
+
+
 class KVArena:
     """Growable K/V memory of one attention layer, laid out (B, H, capacity, D).
 
@@ -53,23 +56,22 @@ class KVArena:
         # canonical form ("cuda" -> "cuda:0") so it compares equal to tensors' devices
         self.device = torch.empty(0, device=device).device
         self._length = 0
-        self._k, self._v = self._allocate(capacity)
+        self._k, self._v = self._empty(capacity), self._empty(capacity)
 
     # -- storage -----------------------------------------------------------------
 
-    def _allocate(self, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
-        shape = (self.batch, self.nheads, capacity, self.headdim)
-        return (
-            torch.empty(shape, dtype=self.dtype, device=self.device),
-            torch.empty(shape, dtype=self.dtype, device=self.device),
-        )
+    def _empty(self, capacity: int) -> torch.Tensor:
+        return torch.empty((self.batch, self.nheads, capacity, self.headdim), dtype=self.dtype, device=self.device)
 
     def _resize(self, capacity: int) -> None:
-        # Both buffers are allocated before anything changes: an OOM leaves the arena intact.
-        k, v = self._allocate(capacity)
-        k[:, :, : self._length] = self.k
-        v[:, :, : self._length] = self.v
-        self._k, self._v = k, v
+        # K moves before V is allocated, so a resize holds one extra buffer at a time, not two. An OOM
+        # leaves a valid arena: its capacity is the smaller buffer's.
+        for name in ("_k", "_v"):
+            old = getattr(self, name)
+            new = self._empty(capacity)
+            new[:, :, : self._length] = old[:, :, : self._length]
+            setattr(self, name, new)
+            del old
 
     def reserve(self, capacity: int) -> None:
         """Preallocate room for ``capacity`` rows in total (no-op if already there)."""
@@ -81,13 +83,18 @@ class KVArena:
         needed = self._length + extra
         if needed <= self.capacity:
             return
-        grown = max(needed, self.capacity + self.capacity // 2)
+        # Geometric growth by 1/32: amortized O(1) copies per row, and at most ~3% of a large arena unused,
+        # where doubling would leave up to half of it;
+        # while small, room for 4 more appends of this size. A first allocation is exact (an anchor-only
+        # layer never grows).
+        cap = self.capacity
+        grown = needed if cap == 0 else max(needed, cap + cap // GROWTH_DIVISOR, cap + 4 * extra)
         try:
             self._resize(grown)
         except torch.OutOfMemoryError:
             if grown == needed:
                 raise
-            self._resize(needed)  # geometric growth did not fit; the exact size may
+            self._resize(needed)  # the growth did not fit; the exact size may
 
     # -- views and accounting -------------------------------------------------------
 
@@ -106,7 +113,7 @@ class KVArena:
 
     @property
     def capacity(self) -> int:
-        return self._k.shape[2]
+        return min(self._k.shape[2], self._v.shape[2])
 
     @property
     def _row_bytes(self) -> int:

@@ -159,8 +159,8 @@ class LayerMemory:
             device = self.arena.device
             parts = [] if self._origins is None else [self._origins]
             for frame_index, tokens in self._records:
-                if isinstance(tokens, range):
-                    tokens = torch.tensor(tokens, dtype=torch.int64, device=device).expand(b, 1, -1)
+                if isinstance(tokens, range):  # arange runs on the device: no host-to-device copy, no sync
+                    tokens = torch.arange(tokens.start, tokens.stop, device=device).expand(b, 1, -1)
                 tokens = tokens.to(torch.int64)
                 parts.append(torch.stack((torch.full_like(tokens, frame_index), tokens), dim=-1))
             g = max(p.shape[1] for p in parts)
@@ -352,6 +352,14 @@ class RegVGGT(MemoryPolicy):
 
     def needs_lse(self, mem, frame):
         regulating = frame.index > 0 or not self.anchor
+        if frame.index == 1 and self.topk(frame) == 0 and "warned_topk_zero" not in mem.shared:
+            mem.shared["warned_topk_zero"] = True  # once per stream
+            warnings.warn(
+                f"RegVGGT: floor(retention * N) = floor({self.retention} * {frame.num_tokens}) = 0, so the memory "
+                f"keeps no token of any frame after the first; a retention of at least 1/N = "
+                f"{1 / frame.num_tokens:.4g} keeps one per frame",
+                stacklevel=2,
+            )
         return regulating and self.is_regulated(mem.layer) and self.topk(frame) > 0
 
     def update(self, mem, q, k, v, lse, frame):

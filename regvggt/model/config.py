@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -105,22 +106,43 @@ class StreamVGGTConfig:
         return cls(**{**sizes, **overrides})
 
     @classmethod
-    def from_dict(cls, cfg: Mapping[str, Any] | "StreamVGGTConfig" | None) -> "StreamVGGTConfig":
-        """Build from a dict such as a fixture's ``config``; unknown keys are ignored, missing keys default."""
+    def from_dict(cls, cfg: Mapping[str, Any] | "StreamVGGTConfig" | None, strict: bool = False) -> "StreamVGGTConfig":
+        """Build from a dict such as a fixture's ``config``; missing keys default.
+
+        Unknown keys are ignored, or with ``strict`` raise ``ValueError``
+        naming them and the closest known key (a typo would otherwise leave
+        that size at its default).
+        """
         if cfg is None:
             return cls()
         if isinstance(cfg, cls):
             return cfg
         if not isinstance(cfg, Mapping):
             raise TypeError(f"config must be a dict or StreamVGGTConfig, got {type(cfg).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
+        known = cls.field_names()
+        if strict:
+            unknown = [k for k in cfg if k not in known]
+            if unknown:
+                raise ValueError(f"unknown config key{'s' if len(unknown) > 1 else ''}: "
+                                 + "; ".join(_suggest(str(k), known) for k in unknown)
+                                 + f" (known keys: {', '.join(known)})")
         return cls(**{k: v for k, v in cfg.items() if k in known})
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """The config keys, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["out_channels"] = list(self.out_channels)
         d["intermediate_layer_idx"] = list(self.intermediate_layer_idx)
         return d
+
+
+def _suggest(key: str, known: tuple[str, ...]) -> str:
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+    return f"{key!r} (did you mean {close[0]!r}?)" if close else repr(key)
 
 
 __all__ = ["StreamVGGTConfig"]

@@ -37,13 +37,23 @@ def sincos_1d(dim: int, pos: torch.Tensor, omega_0: float = 100.0) -> torch.Tens
     return torch.cat((angles.sin(), angles.cos()), dim=1).float()
 
 
-def add_uv_embedding(x: torch.Tensor, image_w: int, image_h: int, ratio: float = 0.1) -> torch.Tensor:
-    """x (B, C, h, w) + ratio * sin-cos embedding of its uv grid (x half, then y half)."""
-    b, c, h, w = x.shape
-    grid = uv_grid(w, h, image_w / image_h, x.dtype, x.device).reshape(-1, 2)
-    emb = torch.cat((sincos_1d(c // 2, grid[:, 0]), sincos_1d(c // 2, grid[:, 1])), dim=-1)
-    emb = (emb.reshape(h, w, c) * ratio).permute(2, 0, 1)[None]
-    return x + emb.expand(b, -1, -1, -1)
+def uv_embedding(channels: int, h: int, w: int, image_w: int, image_h: int, dtype, device,
+                 ratio: float = 0.1) -> torch.Tensor:
+    """(1, channels, h, w): ratio * sin-cos embedding of the uv grid (x half, then y half).
+
+    It depends on sizes only, so each is computed once (in float64, as the checkpoint's code does,
+    ~1 ms at full resolution) and kept: a stream asks for the same five every frame.
+    """
+    key = (channels, h, w, image_w, image_h, ratio, dtype, str(device))
+    emb = _UV_EMBEDDINGS.get(key)
+    if emb is None:
+        grid = uv_grid(w, h, image_w / image_h, dtype, device).reshape(-1, 2)
+        emb = torch.cat((sincos_1d(channels // 2, grid[:, 0]), sincos_1d(channels // 2, grid[:, 1])), dim=-1)
+        emb = _UV_EMBEDDINGS[key] = (emb.reshape(h, w, channels) * ratio).permute(2, 0, 1)[None].to(dtype)
+    return emb
+
+
+_UV_EMBEDDINGS: dict = {}
 
 
 class ResidualConvUnit(nn.Module):
@@ -140,18 +150,28 @@ class DPTHead(nn.Module):
         return s.output_conv1(x)
 
     def forward(self, levels: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """levels: 4 x (B, h*w, dim_in) patch tokens; image_hw (H, W) -> values (B,H,W,output_dim-1), conf (B,H,W)."""
         height, width = image_hw
         h, w = height // self.patch_size, width // self.patch_size
+        x = levels[0]
+        sizes = [(oc, h, w) for oc in (p.out_channels for p in self.projects)]
+        sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
+        embeddings = [uv_embedding(c, sh, sw, width, height, x.dtype, x.device) for c, sh, sw in sizes]
+        dense = self.__dict__.get("_compiled_dense", self.dense)
+        return dense(levels, embeddings)
+
+    def dense(self, levels: Sequence[torch.Tensor], embeddings: Sequence[torch.Tensor]):
+        """``forward`` given the five uv embeddings (``uv_embedding``): the fixed-shape work, compiled whole
+        by ``regvggt.model.compile``."""
+        h, w = embeddings[0].shape[-2:]
         feats = []
         for i, tokens in enumerate(levels):
             x = self.norm(tokens)  # (B, h*w, dim_in)
             x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
-            x = add_uv_embedding(self.projects[i](x), width, height)
-            feats.append(self.resize_layers[i](x))
+            feats.append(self.resize_layers[i](self.projects[i](x) + embeddings[i]))
         x = self._fuse(feats)
-        x = F.interpolate(x, size=(h * self.patch_size, w * self.patch_size), mode="bilinear", align_corners=True)
-        x = add_uv_embedding(x, width, height)
-        x = self.scratch.output_conv2(x).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
+        x = F.interpolate(x, size=embeddings[4].shape[-2:], mode="bilinear", align_corners=True)
+        x = self.scratch.output_conv2(x + embeddings[4]).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
         values, conf = x[..., :-1], x[..., -1]
         values = torch.exp(values) if self.activation == "exp" else inverse_log(values)
         return values, 1 + conf.exp()

@@ -164,11 +164,21 @@ class Block(nn.Module):
         x = x + self.ls1(self.attn(self.norm1(x), rope=rope, attend=attend))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
-    def steps(self, x: torch.Tensor, rope: Optional[RopeFn] = None, tag: Any = None) -> AttentionSteps:
-        """``forward`` as a generator: yields ``(tag, q, k, v)``, is sent the attention output; returns x."""
+    def pre_attention(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
+        """x (B,N,C) -> q, k, v (B,N,H,D) in one dtype, q/k normed and rotated."""
         q, k, v = self.attn.project_qkv(self.norm1(x), rope)
         # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision;
         # attention (and any KV memory) takes one dtype, v's, as autocast's SDPA would.
-        out = yield tag, q.to(v.dtype), k.to(v.dtype), v
+        return q.to(v.dtype), k.to(v.dtype), v
+
+    def post_attention(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """x (B,N,C), attention output (B,N,H,D) -> the block's output (B,N,C)."""
         x = x + self.ls1(self.attn.project_out(out))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+    def steps(self, x: torch.Tensor, rope: Optional[RopeFn] = None, tag: Any = None) -> AttentionSteps:
+        """``forward`` as a generator: yields ``(tag, q, k, v)``, is sent the attention output; returns x."""
+        pre, post = self.__dict__.get("_compiled_pieces", (self.pre_attention, self.post_attention))
+        q, k, v = pre(x, rope)
+        out = yield tag, q, k, v
+        return post(x, out)

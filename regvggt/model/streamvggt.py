@@ -21,6 +21,7 @@ from torch import nn
 from ..memory.policy import FrameInfo, MemoryPolicy, RegVGGT
 from .aggregator import Aggregator
 from .camera_head import CameraHead
+from .compile import compile_pieces, is_compiled, uncompile_pieces
 from .config import StreamVGGTConfig
 from .dpt_head import DPTHead
 from .graphs import PieceGraphs
@@ -69,6 +70,8 @@ class StreamVGGT(nn.Module):
         dtype: Optional[torch.dtype] = None,
         outputs_to_cpu: bool = False,
         cuda_graphs: Optional[bool] = None,
+        compile: bool = False,
+        heads_dtype: Optional[torch.dtype] = None,
     ) -> "StreamSession":
         """Open a streaming session.
 
@@ -90,33 +93,48 @@ class StreamVGGT(nn.Module):
                 CUDA devices. Predictions are the same either way. A graphed
                 session keeps the weights it was captured with, whatever later
                 sessions do to the model.
+            compile: ``torch.compile`` the fixed-shape pieces (blocks, heads), fusing
+                their small kernels (``regvggt.model.compile``). The first frame
+                compiles them (tens of seconds; cached on disk for later processes).
+                The model keeps them compiled until a session opens with ``compile=False``.
+            heads_dtype: None (default): the camera, depth and point heads and the camera
+                trunk's cache run in float32, as in the official model. bfloat16 / float16
+                (with a half-precision ``dtype``): the heads run under autocast in it, their
+                weights stored in it, and the camera cache holds it: faster and half the
+                camera cache's memory, at the accuracy ``benchmarks/check_precision.py`` reports.
         """
         return StreamSession(
-            self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs
+            self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs,
+            compile=compile, heads_dtype=heads_dtype,
         )
 
-    def _matmul_params(self):
-        """(name, parameter) of the aggregator's Linear/Conv weights and biases: what autocast runs in half precision."""
-        for module_name, m in self.aggregator.named_modules():
-            if isinstance(m, (nn.Linear, nn.Conv2d)):
-                for name, p in m.named_parameters(recurse=False):
-                    yield f"{module_name}.{name}", p
+    def _matmul_params(self, heads: bool = False):
+        """(name, parameter) of the Linear/Conv weights and biases autocast runs in half precision: the
+        aggregator's, and with ``heads`` the camera, depth and point heads' too."""
+        modules = [("aggregator", self.aggregator)]
+        if heads:
+            modules += [("camera_head", self.camera_head), ("depth_head", self.depth_head), ("point_head", self.point_head)]
+        for prefix, module in modules:
+            for module_name, m in module.named_modules():
+                if isinstance(m, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+                    for name, p in m.named_parameters(recurse=False):
+                        yield f"{prefix}.{module_name}.{name}", p
 
-    def _store_matmul_weights(self, dtype: torch.dtype) -> None:
+    def _store_matmul_weights(self, dtype: torch.dtype, heads: bool = False) -> None:
         """Cast the matmul weights to ``dtype`` in place (the casts autocast makes). Their
         full-precision values stay on the CPU, so that a later float stream gets them back exactly."""
         self._full_precision_matmul, self._matmul_versions = {}, {}
-        for name, p in self._matmul_params():
+        for name, p in self._matmul_params(heads):
             self._full_precision_matmul[name] = p.detach().to("cpu", copy=True)
             p.data = p.data.to(dtype)
             self._matmul_versions[name] = p._version
-        self._matmul_dtype = dtype
+        self._matmul_dtype = (dtype, heads)
 
     def _restore_matmul_weights(self) -> bool:
         """Undo ``_store_matmul_weights`` -> True. When the weights were written since
         (``load_state_dict``, an optimizer step) the kept values are stale: the current
         ones are cast up instead -> False."""
-        params = dict(self._matmul_params())
+        params = dict(self._matmul_params(heads=self._matmul_dtype[1]))
         fresh = all(params[n]._version == v for n, v in self._matmul_versions.items())
         full_dtype = self.aggregator.camera_token.dtype
         for name, p in params.items():
@@ -182,7 +200,7 @@ class StreamSession:
     """Frame-by-frame inference with a memory policy; create with ``StreamVGGT.stream``."""
 
     def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False,
-                 cuda_graphs=None):
+                 cuda_graphs=None, compile=False, heads_dtype=None):
         if policy is None:
             policy = RegVGGT()
         if not isinstance(policy, MemoryPolicy):
@@ -191,11 +209,19 @@ class StreamSession:
             raise TypeError(f"dtype must be float32, float64, bfloat16, float16 or None, got {dtype}")
         if cuda_graphs is not None and not isinstance(cuda_graphs, bool):
             raise TypeError(f"cuda_graphs must be True, False or None, got {cuda_graphs!r}")
+        if not isinstance(compile, bool):
+            raise TypeError(f"compile must be True or False, got {compile!r}")
+        if heads_dtype is not None and (heads_dtype not in _HALF or dtype not in _HALF):
+            raise TypeError(
+                f"heads_dtype must be None (float32 heads) or, with dtype bfloat16/float16, bfloat16 or float16; "
+                f"got heads_dtype={heads_dtype} with dtype={dtype}"
+            )
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         stored_half = getattr(model, "_matmul_dtype", None)
-        if stored_half is not None and dtype != stored_half and not model._restore_matmul_weights():
+        wanted_half = (dtype, heads_dtype is not None) if dtype in _HALF else None
+        if stored_half is not None and wanted_half != stored_half and not model._restore_matmul_weights():
             warnings.warn(
-                f"the aggregator's matmul weights were stored in {stored_half} by an earlier half-precision "
+                f"the matmul weights were stored in {stored_half[0]} by an earlier half-precision "
                 "stream and written since, so their full-precision values are gone; they are cast up as they "
                 "are (reload the checkpoint for full precision)",
                 stacklevel=3,
@@ -205,14 +231,17 @@ class StreamSession:
         else:
             model.to(device=self.device)
         self.autocast_dtype = dtype if dtype in _HALF else None
+        self.heads_dtype = heads_dtype
         # autocast casts float32 only (a float64 model runs in float64 under it): store only what it would cast
         if (self.autocast_dtype is not None and model.aggregator.camera_token.dtype == torch.float32
-                and getattr(model, "_matmul_dtype", None) != self.autocast_dtype):
-            model._store_matmul_weights(self.autocast_dtype)
+                and getattr(model, "_matmul_dtype", None) != wanted_half):
+            model._store_matmul_weights(self.autocast_dtype, heads=heads_dtype is not None)
         if cuda_graphs and self.device.type != "cuda":
             raise ValueError(f"cuda_graphs=True needs a CUDA device, the stream runs on {self.device}")
         self.cuda_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
         model.eval()
+        if compile != is_compiled(model):
+            (compile_pieces if compile else uncompile_pieces)(model)
         self.model = model
         self.policy = policy
         self.outputs_to_cpu = bool(outputs_to_cpu)
@@ -260,7 +289,10 @@ class StreamSession:
         return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype, cache_enabled=False)
 
     def _full_precision(self):
-        return torch.autocast(device_type=self.device.type, enabled=False)
+        """The heads' precision: float32 (autocast off), or ``heads_dtype`` autocast."""
+        if self.heads_dtype is None:
+            return torch.autocast(device_type=self.device.type, enabled=False)
+        return torch.autocast(device_type=self.device.type, dtype=self.heads_dtype, cache_enabled=False)
 
     # -- one frame -----------------------------------------------------------------
 
@@ -272,7 +304,7 @@ class StreamSession:
         with self._autocast():
             levels = yield from model.aggregator.frame_steps(images, first_frame, self._keep)
         with self._full_precision():
-            if self.autocast_dtype is not None:
+            if self.autocast_dtype is not None and self.heads_dtype is None:
                 levels = {i: t.float() for i, t in levels.items()}
             last = levels[cfg.depth - 1]
             pose_enc = yield from model.camera_head.steps(last[:, 0])
@@ -280,6 +312,9 @@ class StreamSession:
             dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
             depth, depth_conf = model.depth_head(dpt_in, (height, width))
             points, points_conf = model.point_head(dpt_in, (height, width))
+            if self.heads_dtype is not None:  # predictions are float32 whatever the heads ran in
+                pose_enc, depth, depth_conf, points, points_conf = (
+                    t.float() for t in (pose_enc, depth, depth_conf, points, points_conf))
             extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, (height, width))
         return {
             "pose_enc": pose_enc,

@@ -3,13 +3,35 @@
 from __future__ import annotations
 
 import sys
-
-from ..errors import InputError
-from .parser import build_parser
+import warnings
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``regvggt`` and ``python -m regvggt``; returns the exit code."""
+    """Entry point of ``regvggt`` and ``python -m regvggt``; returns the exit code.
+
+    Ctrl-C at any point from here on, the imports of the command modules
+    included, ends with ``regvggt: interrupted`` and 130, without a
+    traceback. (``import regvggt`` itself, which loads torch, runs before.)
+    """
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("regvggt: interrupted", file=sys.stderr)
+        return 130
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Python warnings of the library (a checkpoint's dropped keys, a policy's note) as ``regvggt: warning:`` lines."""
+    from ..errors import warn
+
+    warn(str(message))
+
+
+def _main(argv: list[str] | None) -> int:
+    # The command modules import torch (seconds): inside main, so that a Ctrl-C meanwhile is handled.
+    from ..errors import InputError
+    from .parser import build_parser
+
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -19,11 +41,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     if args.command == "eval" and args.what is None:
-        print("regvggt: error: eval needs one of: trajectory, depth, points", file=sys.stderr)
+        print("regvggt: error: eval needs one of: trajectory, depth, points, run, saliency-rank", file=sys.stderr)
         return 2
     args._argv = argv
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return int(args.func(args) or 0)
     except InputError as e:
         print(f"regvggt: error: {e}", file=sys.stderr)
         return 2

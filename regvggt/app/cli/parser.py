@@ -7,9 +7,11 @@ import argparse
 from .bench import BENCHES, cmd_bench
 from .demo import cmd_demo
 from .evaluate import cmd_eval_depth, cmd_eval_points, cmd_eval_trajectory
+from .evaluate_run import cmd_eval_run, cmd_eval_saliency_rank
 from .info import cmd_info
 from .model import POLICIES
 from .reconstruct import cmd_reconstruct
+from .view import cmd_view
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'regvggt COMMAND -h' for a command's options. Docs: docs/cli.md",
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_reconstruct, _add_eval, _add_bench, _add_info):
+    for add in (_add_demo, _add_reconstruct, _add_view, _add_eval, _add_bench, _add_info):
         add(sub)
     return p
 
@@ -49,7 +51,8 @@ def _add_reconstruct(sub) -> None:
     r.add_argument("input", metavar="INPUT", help="image folder (natural sort), video file, single image, or glob "
                                                   "(quote it: 'frames/*.jpg')")
     r.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
-                   help="local .pth/.pt/.safetensors, or a hub id such as lch01/StreamVGGT")
+                   help="local .pth/.pt/.safetensors, a hub id such as lch01/StreamVGGT, or 'random' (random "
+                        "weights, tiny sizes unless --config: tries the pipeline in seconds; predictions meaningless)")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder (must not exist unless --overwrite)")
     r.add_argument("--policy", choices=POLICIES, default="regvggt",
                    help="KV memory policy (default: %(default)s); xstream/infinite/evict3r get RegVGGT's token "
@@ -57,6 +60,17 @@ def _add_reconstruct(sub) -> None:
     r.add_argument("--retention", type=float, default=0.01, help="retention ratio γ (default: %(default)s)")
     r.add_argument("--stride", type=int, default=1, help="use every N-th input frame (default: 1)")
     r.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    r.add_argument("--fps", type=float, default=None, metavar="F",
+                   help="sample F frames per second of the input's timestamps (video, live source, or images "
+                        "named by their time), e.g. --fps 1 as StreamVGGT's demo; not with --stride")
+    r.add_argument("--export", default="ply", metavar="LIST",
+                   help="comma-separated outputs for other tools: ply (points.ply), colmap (colmap/: images/ + "
+                        "sparse/0/, for COLMAP and Gaussian splatting), glb (scene.glb) (default: %(default)s)")
+    r.add_argument("--live-view", type=int, default=None, metavar="PORT",
+                   help="watch the reconstruction grow in the browser at http://HOST:PORT (needs viser: pip "
+                        "install regvggt[view]); after the last frame it keeps serving until Ctrl-C")
+    r.add_argument("--view-host", default="127.0.0.1", metavar="HOST",
+                   help="address the live viewer listens on (default: %(default)s; 0.0.0.0 for other machines)")
     r.add_argument("--device", default="auto", help="auto (default: GPU if any), cpu, cuda, cuda:N")
     r.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
     r.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run in --out")
@@ -74,21 +88,44 @@ def _add_reconstruct(sub) -> None:
                    help="preprocessed width (default: the model's img_size, 518 for the official model)")
     r.add_argument("--query-stride", type=int, default=None, help="RegVGGT saliency query stride (ablation)")
     r.add_argument("--config", default=None, metavar="JSON",
-                   help="model sizes (JSON file or object) for a checkpoint that is not the official size")
+                   help="model sizes (JSON file or object) for a checkpoint that is not the official size and "
+                        "carries no 'config' of its own; unknown keys are refused")
+    r.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
+                   help="calibrated pinhole camera in pixels of the input images (or a file with those 4 numbers "
+                        "or a 3x3 matrix): written to intrinsics.txt and used to unproject depth for the points")
     r.set_defaults(func=cmd_reconstruct)
+
+
+def _add_view(sub) -> None:
+    v = sub.add_parser("view", help="browse a reconstruction in the browser: points, cameras, a frame slider and "
+                                    "a confidence threshold (needs viser)")
+    v.add_argument("out", metavar="OUT", help="the --out folder of 'regvggt reconstruct'")
+    v.add_argument("--port", type=int, default=8080,
+                   help="HTTP port (default: %(default)s; the next free one if taken)")
+    v.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default: %(default)s; 0.0.0.0 to reach it from other machines)")
+    v.add_argument("--max-points", type=int, default=2_000_000,
+                   help="points drawn at most, a random subset beyond that (default: %(default)s)")
+    v.set_defaults(func=cmd_view)
 
 
 def _add_eval(sub) -> None:
     e = sub.add_parser("eval", help="trajectory, video-depth and point-cloud metrics")
     esub = e.add_subparsers(dest="what", metavar="WHAT")
-    t = esub.add_parser("trajectory", help="ATE and RPE of TUM trajectories with Sim(3) alignment")
-    t.add_argument("est", metavar="EST", help="estimated TUM file (e.g. poses_tum.txt)")
-    t.add_argument("gt", metavar="GT", help="ground-truth TUM file")
+    t = esub.add_parser("trajectory", help="ATE and RPE of an estimated TUM trajectory against a reference, "
+                                           "with Sim(3) alignment (files in evo's order: REF EST)")
+    t.add_argument("ref_pos", nargs="?", metavar="REF", help="reference (ground-truth) TUM file, as evo's first file")
+    t.add_argument("est_pos", nargs="?", metavar="EST", help="estimated TUM file (e.g. OUT/poses_tum.txt)")
+    t.add_argument("--ref", default=None, metavar="FILE", help="the reference TUM file, named explicitly")
+    t.add_argument("--est", default=None, metavar="FILE", help="the estimated TUM file, named explicitly")
     t.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3", help="default: %(default)s")
     t.add_argument("--match", choices=("timestamp", "order"), default="timestamp",
                    help="pair poses by nearest timestamp (default) or by row order")
     t.add_argument("--max-diff", type=float, default=0.01, help="timestamp tolerance in seconds (default: 0.01)")
     t.add_argument("--delta", type=int, default=1, help="RPE frame distance (default: 1)")
+    t.add_argument("--all-pairs", action="store_true",
+                   help="RPE over every pair (i, i+delta), evo's --all_pairs; default: pairs (0, delta), "
+                        "(delta, 2 delta), ... as evo (the same for --delta 1)")
     t.add_argument("--json", action="store_true", help="print one JSON object")
     t.set_defaults(func=cmd_eval_trajectory)
     dp = esub.add_parser("depth", help="video depth Abs Rel and δ<1.25 with per-sequence scale (and shift)")
@@ -103,8 +140,74 @@ def _add_eval(sub) -> None:
     pt.add_argument("gt", metavar="GT.ply")
     pt.add_argument("--k", type=int, default=30, help="neighbours for normal estimation (default: 30)")
     pt.add_argument("--max-points", type=int, default=None, help="random subset of each cloud, for speed")
+    pt.add_argument("--align", choices=("none", "icp", "median+icp"), default="none",
+                    help="bring PRED onto GT first: rigid point-to-point ICP from the identity, or a median "
+                         "centre/scale match then ICP (default: none, the clouds are already aligned)")
+    pt.add_argument("--icp-threshold", type=float, default=0.1,
+                    help="ICP correspondence distance, in GT units (default: %(default)s, the 7-Scenes/NRGBD protocol)")
     pt.add_argument("--json", action="store_true", help="print one JSON object")
     pt.set_defaults(func=cmd_eval_points)
+    _add_eval_run(esub)
+    _add_eval_saliency_rank(esub)
+
+
+def _add_eval_run(esub) -> None:
+    from ..evaluation.datasets import DATASETS
+    from ..evaluation.protocol import SETTINGS
+
+    r = esub.add_parser("run", help="the paper's evaluation over a dataset on disk: every policy at RegVGGT's "
+                                    "memory budget, tables and plots (docs/evaluation.md)")
+    r.add_argument("dataset", metavar="DATASET", choices=tuple(DATASETS),
+                   help="one of: " + ", ".join(DATASETS))
+    r.add_argument("root", metavar="ROOT", help="the dataset's folder, in its published layout (docs/evaluation.md)")
+    r.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
+                   help="local .pth/.pt/.safetensors, a hub id such as lch01/StreamVGGT, or 'random'")
+    r.add_argument("--out", required=True, metavar="DIR",
+                   help="results folder; a result already there is not run again")
+    r.add_argument("--setting", choices=SETTINGS, default="standard",
+                   help="standard (default): the dataset's stride and lengths, the baselines; robust: one frame "
+                        "in 100, whole sequences; ablation: RegVGGT's variants at the same total")
+    r.add_argument("--policies", default=None, metavar="LIST",
+                   help="comma-separated policy specs (default: regvggt,xstream,infinite,evict3r,full); with "
+                        "settings, separate by ';', e.g. 'regvggt;regvggt:anchor=off;regvggt:stride=3'")
+    r.add_argument("--lengths", default=None, metavar="LIST",
+                   help="comma-separated frames per sequence, or 'all' (default: the paper's for the dataset)")
+    r.add_argument("--stride", type=int, default=None, help="frame stride (default: the dataset's; robust: 100)")
+    r.add_argument("--sequences", default=None, metavar="LIST", help="comma-separated sequences (default: all)")
+    r.add_argument("--retention", type=float, default=0.01,
+                   help="RegVGGT's γ, which sets every policy's total (default: %(default)s)")
+    r.add_argument("--icp-threshold", type=float, default=0.1, help="3D reconstruction ICP distance (default: 0.1 m)")
+    r.add_argument("--voxel-size", type=float, default=0.0,
+                   help="voxel down-sampling of both clouds before ICP, for speed (default: 0, none)")
+    r.add_argument("--device", default="auto", help="auto (default: GPU if any), cpu, cuda, cuda:N")
+    r.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
+    r.add_argument("--image-size", type=int, default=None, help="preprocessed width (default: the model's, 518)")
+    r.add_argument("--no-cuda-graphs", action="store_true", help="run every frame eagerly")
+    r.add_argument("--config", default=None, metavar="JSON", help="model sizes (JSON file or object)")
+    r.set_defaults(func=cmd_eval_run)
+
+
+def _add_eval_saliency_rank(esub) -> None:
+    s = esub.add_parser("saliency-rank", help="trace a frame's token saliency through later frames in one layer "
+                                              "and head; Spearman rank correlation with that frame's ranking")
+    s.add_argument("input", metavar="INPUT", help="image folder, video file or glob, as for reconstruct")
+    s.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
+                   help="local .pth/.pt/.safetensors, a hub id such as lch01/StreamVGGT, or 'random'")
+    s.add_argument("--layer", type=int, required=True, help="0-based global layer (the paper's regulated: 10..16)")
+    s.add_argument("--head", type=int, required=True, help="0-based head")
+    s.add_argument("--out", required=True, metavar="DIR", help="folder for saliency_rank.csv/md/png, saliency.npy")
+    s.add_argument("--reference-frame", type=int, default=10, help="1-based frame whose tokens are traced (default: 10)")
+    s.add_argument("--query-stride", type=int, default=2, help="sampled-query grid (default: 2, RegVGGT's)")
+    s.add_argument("--policy", choices=("full", "regvggt"), default="full",
+                   help="memory the stream runs with (default: full, StreamVGGT's own context)")
+    s.add_argument("--retention", type=float, default=0.01, help="γ of --policy regvggt (default: %(default)s)")
+    s.add_argument("--stride", type=int, default=1, help="use every N-th input frame (default: 1)")
+    s.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    s.add_argument("--device", default="auto", help="auto (default: GPU if any), cpu, cuda, cuda:N")
+    s.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU), float32, bfloat16, float16")
+    s.add_argument("--image-size", type=int, default=None, help="preprocessed width (default: the model's, 518)")
+    s.add_argument("--config", default=None, metavar="JSON", help="model sizes (JSON file or object)")
+    s.set_defaults(func=cmd_eval_saliency_rank)
 
 
 def _add_bench(sub) -> None:

@@ -2,24 +2,55 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import time
 
+from ..errors import set_message_guard
+
 
 class Progress:
-    """tqdm when installed, else a plain status line (rewritten in place on a terminal)."""
+    """tqdm when installed, else a plain status line (rewritten in place on a terminal).
+
+    While it is open, every ``regvggt:`` message line (``warn``, ``info``)
+    starts on a line of its own: on a terminal tqdm's bar is cleared and
+    redrawn around it; elsewhere (a pipe, a log file) the bar's unfinished
+    line is ended first.
+    """
 
     def __init__(self, total: int | None, desc: str):
         self.total, self.n, self.t0 = total, 0, time.perf_counter()
         self._last_print = 0.0
+        self.tty = sys.stderr.isatty()
+        self._open_line = False  # the plain status line was printed without its newline
+        self._clean_at = None  # tqdm's last_print_n when its line was last ended for a message
         try:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True)
         except ImportError:
             self.bar = None
-        self.tty = sys.stderr.isatty()
+        set_message_guard(self._message_guard)
+
+    @contextlib.contextmanager
+    def _message_guard(self):
+        """Around one message line: give it a line of its own."""
+        if self.bar is not None and self.tty:
+            with self.bar.external_write_mode(file=sys.stderr):
+                yield
+            return
+        if self.bar is not None:
+            # tqdm redraws with a carriage return and no newline: its line is open once it drew since the last message
+            if self._clean_at != self.bar.last_print_n:
+                sys.stderr.write("\n")
+            yield
+            self._clean_at = self.bar.last_print_n
+            return
+        if self._open_line:
+            sys.stderr.write("\n")
+            self._open_line = False
+        yield
 
     def update(self, status: str) -> None:
         self.n += 1
@@ -35,12 +66,15 @@ class Progress:
         total = f"/{self.total}" if self.total else ""
         line = f"frame {self.n}{total}  {fps:.2f} frames/s  {status}"
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+        self._open_line = self.tty
 
     def close(self) -> None:
+        set_message_guard(None)
         if self.bar is not None:
             self.bar.close()
-        elif self.tty:
+        elif self._open_line:
             print(file=sys.stderr)
+            self._open_line = False
 
 
 class DeferSigint:

@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 import numpy as np
 import torch
 
 from ..errors import InputError, info, require_pil, warn
+from ..intrinsics import as_vector, parse_intrinsics, preprocess_transform, scale_intrinsics, unproject_depth
+from ..export import parse_exports
 from ..inputs import Preprocessor, RawFrame, discover, iter_frames
 from ..ply import select_points
 from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
-from .model import load_model, make_policy
+from .model import RANDOM, load_model, make_policy, policy_notes
 from .outputs import RunOutputs, check_out_dir, new_run_record, now, prepare_out_dir
 from .progress import DeferSigint, Progress
 
@@ -31,6 +34,29 @@ def _check_args(args) -> None:
         raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
     if not 0 < args.retention <= 1:
         raise InputError(f"--retention must be in (0, 1], got {args.retention}")
+    if not 0 <= args.conf_percentile <= 100:
+        raise InputError(f"--conf-percentile must be in [0, 100], got {args.conf_percentile}")
+    for name in ("points_per_frame", "max_points"):
+        if getattr(args, name) < 0:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.query_stride is not None and args.query_stride < 1:
+        raise InputError(f"--query-stride must be >= 1, got {args.query_stride}")
+    if args.image_size is not None and args.image_size < 1:
+        raise InputError(f"--image-size must be a positive multiple of the patch size (14), got {args.image_size}")
+    args.intrinsics_k = None
+    if getattr(args, "intrinsics", None) is not None:
+        try:
+            args.intrinsics_k = parse_intrinsics(args.intrinsics)
+        except ValueError as e:
+            raise InputError(f"--intrinsics: {e}") from None
+    args.export = parse_exports(getattr(args, "export", None))
+    if getattr(args, "fps", None) is not None and (not args.fps > 0 or args.stride != 1):
+        raise InputError(f"--fps must be > 0 and is not combined with --stride, got --fps {args.fps} "
+                         f"--stride {args.stride}")
+    if getattr(args, "live_view", None) is not None:
+        from ..viewer import check_live_view
+
+        check_live_view(args.live_view)
 
 
 def cmd_reconstruct(args) -> int:
@@ -38,21 +64,55 @@ def cmd_reconstruct(args) -> int:
     _check_args(args)
     require_pil()
     src = discover(args.input)
-    planned = src.planned_frames(args.stride, args.max_frames)
+    fps = getattr(args, "fps", None)
+    planned = src.planned_frames(args.stride, args.max_frames, fps=fps)
     check_out_dir(args.out, args.overwrite)
     config = load_config_arg(args.config)
+    if args.image_size is not None and (config is not None or args.checkpoint == RANDOM):
+        _check_image_size(args.image_size, int((config or {}).get("patch_size", 14)))  # known before the load
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
 
     model = load_model(args.checkpoint, config)
-    prepare_out_dir(args.out, args.overwrite)
     cfg = model_config(model)
     width = args.image_size or int(cfg["img_size"])
+    _check_image_size(width, int(cfg["patch_size"]))
+    prepare_out_dir(args.out, args.overwrite)
     run = new_run_record(args, src, planned, dtype, width, cfg, device)
-    rec = Reconstruction(args, model, cfg, device, dtype, planned, RunOutputs(args.out, run, not args.no_depth_png))
-    code = rec.stream(iter_frames(src, args.stride, args.max_frames), Preprocessor(width, int(cfg["patch_size"])))
-    return rec.report(code)
+    if args.intrinsics_k is not None:
+        run["settings"]["intrinsics"] = {"given": args.intrinsics, "fx_fy_cx_cy": as_vector(args.intrinsics_k).tolist()}
+    live = None
+    if getattr(args, "live_view", None) is not None:
+        from ..viewer import LiveView
+
+        live = LiveView(args.live_view, host=args.view_host)
+    try:
+        try:
+            outputs = RunOutputs(args.out, run, not args.no_depth_png, exports=args.export,
+                                 sinks=(live,) if live else ())
+        except OSError as e:  # e.g. the disk is full, or the folder was made read-only meanwhile
+            raise InputError(f"--out {args.out}: cannot write the output files: {e.strerror or e}"
+                             + (f" ({e.filename})" if e.filename else "")) from None
+        rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs)
+        code = rec.stream(iter_frames(src, args.stride, args.max_frames, fps=fps),
+                          Preprocessor(width, int(cfg["patch_size"])))
+        code = rec.report(code)
+        if live is not None and code == 0:
+            live.wait()  # the finished scene stays in the browser until Ctrl-C
+    finally:
+        if live is not None:
+            live.stop()
+    return code
+
+
+def _check_image_size(width: int, patch: int) -> None:
+    """``--image-size`` must be a multiple of the patch size: the frame is cut into whole patches."""
+    if width < patch or width % patch:
+        lo = max(patch, width // patch * patch)
+        hint = f"{lo} or {lo + patch}" if lo != width else f"{lo + patch}"
+        raise InputError(f"--image-size must be a positive multiple of the model's patch size {patch} "
+                         f"(e.g. {hint}), got {width}")
 
 
 class Reconstruction:
@@ -66,6 +126,7 @@ class Reconstruction:
         self.series = {"frame": [], "tokens": [], "kv_mib": [], "latency_ms": []}
         self.rng = np.random.default_rng(0)  # the random subset of points per frame
         self.points_full_warned = False
+        self.k_used = None  # --intrinsics scaled to the preprocessed frame, (3, 3)
         self.t_start = time.perf_counter()
 
     # ------------------------------------------------------------------ the loop
@@ -74,13 +135,16 @@ class Reconstruction:
         """Predict and write every frame; returns 0, or 130 on Ctrl-C. ``run.json`` records how it ended."""
         run, code = self.run, 0
         try:
-            for raw in frames:
-                if not self._readable(raw):
-                    continue
-                img = pre(raw.image, raw.name)  # (3, H, W) float32 in [0, 1]
-                if self.session is None:
-                    self._open_session(raw, img)
-                self._process(raw, img)
+            with warnings.catch_warnings():
+                # the zero per-frame budget is said by policy_notes, with the CLI's options
+                warnings.filterwarnings("ignore", message=r"RegVGGT: floor\(retention")
+                for raw in frames:
+                    if not self._readable(raw):
+                        continue
+                    img = pre(raw.image, raw.name)  # (3, H, W) float32 in [0, 1]
+                    if self.session is None:
+                        self._open_session(raw, img, pre)
+                    self._process(raw, img)
             if run["frames_done"] == 0:
                 raise InputError(f"no frame of {self.args.input} could be read")
             run["status"] = "completed"
@@ -113,7 +177,7 @@ class Reconstruction:
         self.run["frames_skipped"].append(raw.name)
         return False
 
-    def _open_session(self, raw: RawFrame, img: torch.Tensor) -> None:
+    def _open_session(self, raw: RawFrame, img: torch.Tensor, pre: Preprocessor) -> None:
         """The first frame fixes the token count, hence the policy's budget: open the session now."""
         args = self.args
         h, w = img.shape[-2:]
@@ -123,23 +187,44 @@ class Reconstruction:
         self.run["settings"].update(image_size=[w, h], tokens_per_frame=n_tok, budget=budget, policy_repr=repr(policy))
         info(f"frames {raw.image.shape[1]}x{raw.image.shape[0]} -> {w}x{h} ({n_tok} tokens); "
              f"policy {policy!r} on {self.device} ({dtype_name(self.dtype)})")
+        policy_notes(policy, n_tok, int(self.cfg["depth"]))
+        if args.intrinsics_k is not None:
+            self._use_intrinsics(raw, (w, h), pre)
         self.session = self.model.stream(policy=policy, device=self.device, dtype=self.dtype, outputs_to_cpu=True,
                                          cuda_graphs=False if args.no_cuda_graphs else None)
         self.progress = Progress(self.planned, "reconstruct")
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
 
+    def _use_intrinsics(self, raw: RawFrame, size: tuple[int, int], pre: Preprocessor) -> None:
+        """``--intrinsics`` (pixels of the input image) -> pixels of the preprocessed frame, said and recorded."""
+        h0, w0 = raw.image.shape[:2]
+        *_, expect = preprocess_transform(w0, h0, pre.target, pre.patch)
+        if tuple(expect) != tuple(size):  # the preprocessing and the scaling must be one rule
+            raise InputError(f"--intrinsics: internal size mismatch {expect} vs {size}; please report it")
+        self.k_used = scale_intrinsics(self.args.intrinsics_k, w0, h0, pre.target, pre.patch)
+        used = as_vector(self.k_used)
+        self.run["settings"]["intrinsics"].update(input_size=[w0, h0], used=used.tolist(), points="depth")
+        info(f"--intrinsics for {w0}x{h0} input -> fx {used[0]:.2f} fy {used[1]:.2f} cx {used[2]:.2f} "
+             f"cy {used[3]:.2f} at {size[0]}x{size[1]}; points unprojected from the depth map")
+
     def _process(self, raw: RawFrame, img: torch.Tensor) -> None:
         """Predict one frame, then write it to every file (all together, see :class:`DeferSigint`)."""
         pred, latency = self._predict(img)
+        if self.k_used is not None:
+            # calibrated: the cloud is the depth map seen through the given camera at the predicted pose,
+            # ranked by the depth head's confidence (every file and export reads these two keys)
+            pred["intrinsic"] = self.k_used
+            pred["world_points"] = unproject_depth(pred["depth"], self.k_used, pred["extrinsic"])
+            pred["world_points_conf"] = pred["depth_conf"]
         rep = self.session.memory()
         k = self.run["frames_done"]
         rgb = (img.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
         points = select_points(pred["world_points"], pred["world_points_conf"], rgb, self._points_to_take(),
-                               self.args.conf_percentile, self.rng)
+                               self.args.conf_percentile, self.rng, return_index=True)
         row = self._memory_row(k, raw, latency, rep)
         with DeferSigint():
-            self.out.write_frame(k, raw, (img.shape[-1], img.shape[-2]), pred, points, row)
+            self.out.write_frame(k, raw, (img.shape[-1], img.shape[-2]), pred, points, row, image=rgb)
         tokens = sum(rep.tokens_per_layer)
         self.series["frame"].append(k)
         self.series["tokens"].append(tokens)
@@ -155,14 +240,15 @@ class Reconstruction:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         latency = (time.perf_counter() - t0) * 1e3
-        keys = ("extrinsic", "intrinsic", "depth", "world_points", "world_points_conf")
+        keys = ("extrinsic", "intrinsic", "depth", "depth_conf", "world_points", "world_points_conf")
         out = {name: pred[name][0].detach().float().cpu().numpy() for name in keys}
-        out["depth"] = out["depth"].reshape(out["depth"].shape[0], out["depth"].shape[1])
+        for name in ("depth", "depth_conf"):
+            out[name] = out[name].reshape(out[name].shape[0], out[name].shape[1])
         return out, latency
 
     def _points_to_take(self) -> int:
         """``--points-per-frame``, less once ``points.ply`` nears ``--max-points`` (said once)."""
-        take = max(0, min(self.args.points_per_frame, self.args.max_points - self.out.ply.count))
+        take = max(0, min(self.args.points_per_frame, self.args.max_points - self.out.points_count))
         if take == 0 and not self.points_full_warned:
             warn(f"points.ply reached --max-points {self.args.max_points}; later frames add no points")
             self.points_full_warned = True
@@ -195,12 +281,16 @@ class Reconstruction:
         run, out = self.run, self.args.out
         done = run["frames_done"]
         if code == 130:
-            info(f"interrupted after {done} frames; the files in {out} are complete up to frame {done - 1} "
-                 "(see run.json)")
+            if done == 0:
+                info(f"interrupted before the first frame; nothing was reconstructed (run.json in {out} "
+                     "records the run as interrupted)")
+            else:
+                info(f"interrupted after {done} frames; the files in {out} are complete up to frame {done - 1} "
+                     "(see run.json)")
             return code
         fps = done / max(run["elapsed_s"], 1e-9)
         info(f"done: {done} frames in {run['elapsed_s']:.1f} s ({fps:.2f} frames/s), "
-             f"{self.out.ply.count} points; KV memory at the end {self.series['kv_mib'][-1]:.1f} MiB; "
+             f"{self.out.points_count} points; KV memory at the end {self.series['kv_mib'][-1]:.1f} MiB; "
              f"outputs in {out}")
         if run["frames_skipped"]:
             warn(f"{len(run['frames_skipped'])} unreadable image(s) were skipped (listed in run.json)")

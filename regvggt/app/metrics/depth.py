@@ -1,11 +1,15 @@
 """Video depth: Abs Rel and δ<1.25 after one scale (median ratio), or one scale and shift
-(least squares), per sequence."""
+(least squares), per sequence; and the CUT3R / TTT3R video-depth protocol (:func:`video_depth_metrics`:
+an L1 scale, or an L1 scale and shift, per sequence)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["align_depth", "depth_metrics"]
+__all__ = [
+    "align_depth", "depth_metrics", "l1_scale", "l1_scale_shift", "video_depth_metrics", "aligned_depth_scores",
+    "resize_bicubic", "VIDEO_ALIGNMENTS",
+]
 
 
 def align_depth(pred: np.ndarray, gt: np.ndarray, mode: str) -> tuple[float, float]:
@@ -113,3 +117,120 @@ def depth_metrics(
         "frames": len(preds),
         "pixels": int(pred.size),
     }
+
+
+# --------------------------------------------------------------------------- #
+# The CUT3R / TTT3R video-depth protocol
+# --------------------------------------------------------------------------- #
+
+VIDEO_ALIGNMENTS = ("scale", "scale&shift", "metric")
+
+
+def l1_scale(pred: np.ndarray, gt: np.ndarray, iterations: int = 10) -> float:
+    """CUT3R's per-sequence scale (``align_with_scale``): iteratively reweighted least squares for
+    ``min_s sum |s·pred - gt|`` (weights ``1 / |s·pred - gt|``), 10 steps from ``mean(gt) / mean(pred)``,
+    clipped to at least 1e-3."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    s = np.mean(gt) / np.mean(pred)
+    for _ in range(iterations):
+        w = 1.0 / (np.abs(s * pred - gt) + 1e-8)
+        s = np.sum(w * pred * gt) / np.sum(w * pred ** 2)
+    return float(max(s, 1e-3))
+
+
+def l1_scale_shift(pred: np.ndarray, gt: np.ndarray, lr: float = 1e-4, max_iters: int = 1000,
+                   tol: float = 1e-6) -> tuple[float, float]:
+    """CUT3R's per-sequence scale and shift (``align_with_lad2``): Adam on ``sum |s·pred + t - gt|`` from
+    ``s = median(gt) / median(pred)`` (lower medians, as torch), ``t = 0``, ``lr`` 1e-4, at most 1000 steps,
+    stopping when the loss changes by less than ``tol``."""
+    import torch
+
+    p = torch.as_tensor(np.asarray(pred, dtype=np.float64))
+    g = torch.as_tensor(np.asarray(gt, dtype=np.float64))
+    s = torch.tensor([(g.median() / p.median()).item()], dtype=torch.float64, requires_grad=True)
+    t = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([s, t], lr=lr)
+    prev = None
+    with torch.enable_grad():
+        for _ in range(max_iters):
+            opt.zero_grad()
+            loss = torch.sum(torch.abs(s * p + t - g))
+            loss.backward()
+            opt.step()
+            if prev is not None and abs(prev - loss.item()) < tol:
+                break
+            prev = loss.item()
+    return float(s.detach()), float(t.detach())
+
+
+def resize_bicubic(pred: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bicubic resize of one map to ``shape`` (OpenCV's INTER_CUBIC kernel, a = -0.75, as torch's)."""
+    if pred.shape == tuple(shape):
+        return np.asarray(pred, dtype=np.float64)
+    import torch
+
+    t = torch.from_numpy(np.ascontiguousarray(pred, dtype=np.float32))[None, None]
+    t = torch.nn.functional.interpolate(t, size=tuple(shape), mode="bicubic", align_corners=False)
+    return t[0, 0].numpy().astype(np.float64)
+
+
+def video_depth_metrics(preds, gts, max_depth: float | None = 70.0,
+                        alignments=("scale", "scale&shift")) -> dict:
+    """Video depth of one sequence as CUT3R / TTT3R evaluate it (``eval/video_depth``).
+
+    Predictions are resized to the GT's size (bicubic); valid pixels are
+    ``0 < gt < max_depth``; one alignment is fitted over all valid pixels of
+    the sequence: ``"scale"`` (:func:`l1_scale`), ``"scale&shift"``
+    (:func:`l1_scale_shift`) or ``"metric"`` (none). Then
+    ``AbsRel = mean(|d - g| / g)`` and ``δ<1.25 = mean(max(d/g, g/d) < 1.25)``
+    (d clamped to >= 1e-5 for δ). Datasets average sequences weighted by ``pixels``.
+
+    Args:
+        preds: ``(h, w)`` predicted maps (or ``(T, h, w)``); gts: ``(H, W)`` GT maps in metres, same count.
+    Returns:
+        ``{"pixels": int, "frames": int, "<align>": {"abs_rel", "delta_1.25", "scale", "shift"}, ...}``.
+    """
+    if len(preds) != len(gts):
+        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
+    if len(preds) == 0:
+        raise ValueError("no depth maps to evaluate")
+    pv, gv = [], []
+    for i, (p, g) in enumerate(zip(preds, gts)):
+        g = np.asarray(g, dtype=np.float64).squeeze()
+        p = np.asarray(p, dtype=np.float64).squeeze()
+        if p.ndim != 2 or g.ndim != 2:
+            raise ValueError(f"frame {i}: depth maps must be 2-D, got {p.shape} and {g.shape}")
+        p = resize_bicubic(p, g.shape)
+        valid = g > 0
+        if max_depth is not None:
+            valid &= g < max_depth
+        pv.append(p[valid])
+        gv.append(g[valid])
+    pred, gt = np.concatenate(pv), np.concatenate(gv)
+    if pred.size == 0:
+        raise ValueError("no valid ground-truth pixels (need 0 < GT < max_depth)")
+    return {"pixels": int(pred.size), "frames": len(preds), **aligned_depth_scores(pred, gt, alignments)}
+
+
+def aligned_depth_scores(pred: np.ndarray, gt: np.ndarray, alignments=("scale", "scale&shift")) -> dict:
+    """Abs Rel and δ<1.25 of valid pixels ``pred``, ``gt`` (P,) after each alignment of :data:`VIDEO_ALIGNMENTS`
+    fitted over all of them -> ``{align: {"abs_rel", "delta_1.25", "scale", "shift"}}``."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    bad = [a for a in alignments if a not in VIDEO_ALIGNMENTS]
+    if bad:
+        raise ValueError(f"alignments {bad} unknown; choose from {VIDEO_ALIGNMENTS}")
+    out: dict = {}
+    for align in alignments:
+        s, b = 1.0, 0.0
+        if align == "scale":
+            s = l1_scale(pred, gt)
+        elif align == "scale&shift":
+            s, b = l1_scale_shift(pred, gt)
+        d = s * pred + b
+        abs_rel = float(np.mean(np.abs(d - gt) / gt))
+        d = np.maximum(d, 1e-5)
+        delta = float(np.mean(np.maximum(d / gt, gt / d) < 1.25))
+        out[align] = {"abs_rel": abs_rel, "delta_1.25": delta, "scale": s, "shift": b}
+    return out

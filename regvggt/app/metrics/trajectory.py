@@ -1,9 +1,11 @@
 """Camera trajectories: TUM files, timestamp association, Sim(3) alignment, ATE and RPE.
 
-ATE RMSE and RPE (translation, rotation in degrees) between consecutive
-frames after one Sim(3) Umeyama alignment of the estimated camera centres to
+ATE RMSE and RPE (translation, rotation in degrees) between frames ``delta``
+apart after one Sim(3) Umeyama alignment of the estimated camera centres to
 the ground truth, as in the CUT3R / TTT3R protocol (evo ``ape``/``rpe`` with
-``align=True, correct_scale=True, delta=1 frame``). Only numpy is needed.
+``align=True, correct_scale=True, delta=1 frame``). RPE pairs follow evo:
+``(0, δ), (δ, 2δ), ...`` by default, every ``(i, i + δ)`` with ``all_pairs``
+(the two agree for ``δ = 1``). Only numpy is needed.
 
 Poses are camera-to-world ``(N, 4, 4)`` float64 arrays unless said otherwise.
 """
@@ -30,6 +32,7 @@ __all__ = [
     "apply_sim3",
     "ate",
     "rpe",
+    "rpe_pairs",
     "trajectory_metrics",
 ]
 
@@ -146,24 +149,35 @@ def read_tum(path: str | os.PathLike) -> Trajectory:
     """Read a TUM trajectory file (:data:`TUM_COLUMNS` per line).
 
     Lines starting with ``#`` and blank lines are skipped; commas are accepted
-    as separators too. Raises ``ValueError`` naming the file and line on a
-    malformed row.
+    as separators too. Raises ``ValueError`` naming the file (and the line) on
+    a file that is not text, a malformed row, a value that is not finite, a
+    zero quaternion, or a file without poses.
     """
     rows = []
-    with open(path, "r", encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) != 8:
-                raise ValueError(f"{path}:{lineno}: expected 8 values '{TUM_COLUMNS}', got {len(parts)}")
-            try:
-                rows.append([float(p) for p in parts])
-            except ValueError:
-                raise ValueError(f"{path}:{lineno}: not a number in {line!r}") from None
+    try:
+        with open(path, "r", encoding="utf-8") as f:
+            lines = f.readlines()
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a text file (byte {e.start} is not UTF-8); expected '{TUM_COLUMNS}' "
+                         "per line") from None
+    for lineno, line in enumerate(lines, 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise ValueError(f"{path}:{lineno}: expected 8 values '{TUM_COLUMNS}', got {len(parts)}")
+        try:
+            row = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: not a number in {line!r}") from None
+        if not all(math.isfinite(v) for v in row):
+            raise ValueError(f"{path}:{lineno}: a value is not finite in {line!r}")
+        if not any(row[4:8]):
+            raise ValueError(f"{path}:{lineno}: zero quaternion (qx qy qz qw all 0) in {line!r}")
+        rows.append(row)
     if not rows:
-        raise ValueError(f"{path}: no poses in file")
+        raise ValueError(f"{path}: no poses in file (expected '{TUM_COLUMNS}' per line)")
     return poses_from_tum(np.array(rows))
 
 
@@ -309,20 +323,37 @@ def ate(est: np.ndarray, gt: np.ndarray) -> float:
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-def rpe(est: np.ndarray, gt: np.ndarray, delta: int = 1) -> tuple[float, float]:
-    """Relative pose error between frames ``i`` and ``i + delta``: ``(trans RMSE, rot RMSE in degrees)``.
+def rpe_pairs(n: int, delta: int = 1, all_pairs: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i, j)`` of the RPE over ``n`` poses, as evo's ``filter_pairs_by_index``.
 
-    Error of pair ``i`` is ``E_i = (G_i^-1 G_{i+δ})^-1 (P_i^-1 P_{i+δ})`` (evo's
-    ``rpe`` with ``all_pairs=True``); translation is ``|t(E_i)|``, rotation is
-    the angle of ``R(E_i)``.
+    Default: consecutive poses of ``0, δ, 2δ, ...``, i.e. ``(0, δ), (δ, 2δ), ...``;
+    ``all_pairs``: every ``(i, i + δ)``.
+    Returns ``(i, j)``, int64 ``(K,)`` each.
+    """
+    if isinstance(delta, bool) or not isinstance(delta, (int, np.integer)) or delta < 1:
+        raise ValueError(f"rpe: delta must be a positive int, got {delta!r}")
+    if all_pairs:
+        i = np.arange(max(n - delta, 0))
+        return i, i + delta
+    ids = np.arange(0, n, delta)
+    return ids[:-1], ids[1:]
+
+
+def rpe(est: np.ndarray, gt: np.ndarray, delta: int = 1, all_pairs: bool = False) -> tuple[float, float]:
+    """Relative pose error over the pairs of :func:`rpe_pairs`: ``(trans RMSE, rot RMSE in degrees)``.
+
+    Error of pair ``(i, j)`` is ``E = (G_i^-1 G_j)^-1 (P_i^-1 P_j)`` (evo's
+    ``rpe``, default pairs or ``all_pairs``); translation is ``|t(E)|``,
+    rotation is the angle of ``R(E)``.
 
     Args:
         est, gt: ``(N, 4, 4)`` camera-to-world poses, associated and aligned.
     """
     if len(est) <= delta:
         raise ValueError(f"rpe: need more than delta={delta} poses, got {len(est)}")
-    rel_est = _inv_se3(est[:-delta]) @ est[delta:]
-    rel_gt = _inv_se3(gt[:-delta]) @ gt[delta:]
+    i, j = rpe_pairs(len(est), delta, all_pairs)
+    rel_est = _inv_se3(est[i]) @ est[j]
+    rel_gt = _inv_se3(gt[i]) @ gt[j]
     err = _inv_se3(rel_gt) @ rel_est
     trans = np.linalg.norm(err[:, :3, 3], axis=1)
     rot = _rotation_angle_deg(err[:, :3, :3])
@@ -336,6 +367,7 @@ def trajectory_metrics(
     match: str = "timestamp",
     max_diff: float = 0.01,
     delta: int = 1,
+    all_pairs: bool = False,
 ) -> dict:
     """ATE and RPE of an estimated trajectory against ground truth.
 
@@ -346,10 +378,13 @@ def trajectory_metrics(
         match: ``"timestamp"`` (one-to-one nearest within ``max_diff`` seconds)
             or ``"order"`` (row ``i`` with row ``i``; lengths must agree).
         delta: RPE frame distance.
+        all_pairs: RPE over every pair ``(i, i + delta)`` instead of evo's
+            default ``(0, δ), (δ, 2δ), ...`` (see :func:`rpe_pairs`).
     Returns:
         dict with ``ate``, ``rpe_trans``, ``rpe_rot`` (degrees), ``scale`` (of
-        the alignment), ``pairs`` (matched poses) and ``gt_length`` (path
-        length of the matched ground truth, for context).
+        the alignment), ``pairs`` (matched poses), ``rpe_pairs`` (pose pairs
+        of the RPE) and ``gt_length`` (path length of the matched ground
+        truth, for context).
     """
     if match == "timestamp":
         ie, ig = associate(est.timestamps, gt.timestamps, max_diff)
@@ -361,21 +396,16 @@ def trajectory_metrics(
         ie = ig = np.arange(len(est))
     else:
         raise ValueError(f"match must be 'timestamp' or 'order', got {match!r}")
-    if len(ie) < 3:
-        raise ValueError(
-            f"only {len(ie)} poses matched between the trajectories (need >= 3); "
-            f"timestamps differ by more than max_diff={max_diff}? "
-            "Try a larger --max-diff, or --match order for per-frame files."
-        )
+    if align not in ("sim3", "se3", "none"):
+        raise ValueError(f"align must be 'sim3', 'se3' or 'none', got {align!r}")
+    _check_matched(len(ie), len(est), len(gt), align, match, max_diff, delta)
     pe, pg = est.poses[ie], gt.poses[ig]
     if align in ("sim3", "se3"):
         s, r, t = umeyama(pe[:, :3, 3], pg[:, :3, 3], with_scale=(align == "sim3"))
         pe = apply_sim3(pe, s, r, t)
-    elif align == "none":
-        s = 1.0
     else:
-        raise ValueError(f"align must be 'sim3', 'se3' or 'none', got {align!r}")
-    rpe_t, rpe_r = rpe(pe, pg, delta)
+        s = 1.0
+    rpe_t, rpe_r = rpe(pe, pg, delta, all_pairs)
     gt_len = float(np.linalg.norm(np.diff(pg[:, :3, 3], axis=0), axis=1).sum())
     return {
         "ate": ate(pe, pg),
@@ -383,5 +413,26 @@ def trajectory_metrics(
         "rpe_rot": rpe_r,
         "scale": float(s),
         "pairs": int(len(ie)),
+        "rpe_pairs": int(len(rpe_pairs(len(ie), delta, all_pairs)[0])),
         "gt_length": gt_len,
     }
+
+
+def _check_matched(matched: int, n_est: int, n_gt: int, align: str, match: str, max_diff: float, delta: int) -> None:
+    """Enough matched poses for the alignment (Umeyama: 3 points fix a rotation) and for one RPE pair."""
+    need_align = 3 if align in ("sim3", "se3") else 1
+    need = max(need_align, delta + 1)
+    if matched >= need:
+        return
+    shorter = min(n_est, n_gt)
+    if match == "timestamp" and matched < min(shorter, need):
+        raise ValueError(
+            f"only {matched} of {shorter} poses matched by timestamp (need {need}): the timestamps differ by "
+            f"more than max_diff={max_diff} s; try a larger --max-diff, or --match order for per-frame files"
+        )
+    why = []
+    if matched < need_align:
+        why.append(f"{align} alignment needs at least 3 poses (fewer points do not fix a rotation)")
+    if matched <= delta:
+        why.append(f"RPE with delta={delta} needs at least {delta + 1}")
+    raise ValueError(f"{matched} matched poses (est {n_est}, gt {n_gt}): " + " and ".join(why))

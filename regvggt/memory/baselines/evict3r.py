@@ -1,126 +1,239 @@
-"""Evict3R and RegulatedEvict3R."""
+"""Evict3R: eviction by cumulative attention received, layer budgets by attention variance; and RegulatedEvict3R."""
 
 from __future__ import annotations
 
 import math
+from typing import Iterable, Optional, Union
 
 import torch
-import torch.nn.functional as F
 
-from ..policy import FrameInfo, LayerMemory, _check_retention, _check_stride, regvggt_budget
-from .budget_policy import BudgetPolicy
+from ...ops.dispatch import select_backend
+from ...ops.reference import default_scale
+from ...ops.saliency import saliency_of
+from ..policy import DEFAULT_REGULATED_LAYERS, FrameInfo, LayerMemory, MemoryPolicy, RegVGGT, retained_per_frame
 
 __all__ = ["Evict3R", "RegulatedEvict3R"]
 
+UPSTREAM = "soroush-mim/evict3r@164fac4a14180fabc2e77bd06fb5e0aa51128556"  # models/streamvggt.py (rule, budgets)
 
-def _column_attention(q: torch.Tensor, keys: torch.Tensor, lse: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """Attention each key receives from the queries, head-averaged: q (B,N,H,D), keys (B,H,L,D), lse (B,H,N) -> (B,1,L).
+DEFAULT_TEMP = 0.5  # StreamVGGT.inference(temp=0.5) upstream
+_SCORE_DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32,
+                 "float64": torch.float64}
 
-    Mean over queries of softmax probabilities exp(q.k*scale - lse), computed
-    in float32 chunks of keys so that (N x L) probabilities never coexist.
+
+def _check_positive(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _check_score_dtype(score_dtype) -> torch.dtype:
+    dtype = _SCORE_DTYPES.get(score_dtype) if isinstance(score_dtype, str) else score_dtype
+    if dtype not in _SCORE_DTYPES.values():
+        raise TypeError(
+            f"score_dtype must be one of torch.float16, torch.bfloat16, torch.float32, torch.float64 (or its name), "
+            f"got {score_dtype!r}"
+        )
+    return dtype
+
+
+def attention_received(q: torch.Tensor, keys: torch.Tensor, lse: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    """Attention each key receives from the frame: summed over queries, averaged over query heads.
+
+    q (B,N,H,D), keys (B,Hk,L,D) (the whole context, the frame's keys last),
+    lse (B,H,N) over that context, queries: all rows of q -> (B,L), float32
+    (float64 for float64 inputs). The probabilities come from q, k and the LSE
+    (the saliency kernel over every key), never as an (N x L) matrix in memory.
     """
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    qh = q.transpose(1, 2).float()  # (B,H,N,D)
-    out = []
-    for start in range(0, keys.shape[2], chunk):
-        kc = keys[:, :, start : start + chunk].float()
-        p = torch.exp((qh @ kc.transpose(-1, -2)) * scale - lse.float()[..., None])  # (B,H,N,c)
-        out.append(p.mean(dim=2).mean(dim=1, keepdim=True))
-    return torch.cat(out, dim=-1)
+    backend = select_backend(q.device, q.dtype, headdim=q.shape[-1]).name
+    sal = saliency_of(backend, q, keys.transpose(1, 2), lse, queries, default_scale(q.shape[-1], None))
+    return sal.sum(dim=1) / q.shape[2]
 
 
-class Evict3R(BudgetPolicy):
-    """Evict3R-like eviction by cumulative attention received.
+def _all_queries(mem: LayerMemory, n: int, device) -> torch.Tensor:
+    key = ("evict3r_queries", n, str(device))
+    if key not in mem.shared:
+        mem.shared[key] = torch.arange(n, device=device)
+    return mem.shared[key]
 
-    After attention every row's head-averaged attention received from the
-    current frame's queries is added to its total; the score is that total
-    over the number of frames it has been exposed to. The first frame and the
-    special (camera/register) tokens are never evicted (while they fit the
-    layer budget). Layer budgets: the total ``budget * num_layers`` is spread
-    over layers in proportion to the variance of their scores at the previous
-    frame (uniform on the first two frames), each layer keeping at least N;
-    the per-layer average never exceeds ``budget``.
+
+class _CumulativeAttention(MemoryPolicy):
+    """Evict3R's scoring and eviction; subclasses say how many rows each layer keeps after a frame.
+
+    Per layer, rows ``score`` (B,1,L) in ``score_dtype`` (the running sum of
+    attention received times the context length; inf for protected rows) and
+    ``exposure`` (B,1,L) int32 (frames that have attended to the row, its own
+    included). ``shared["evict3r_variance"]`` holds each layer's variance of
+    this frame's attention received until ``end_frame`` reads it.
     """
 
-    def min_budget(self, num_tokens):
-        return num_tokens
-
-    def total_budget(self, frame: FrameInfo) -> int:
-        """Per-layer average budget at this frame (fixed here)."""
-        return self.budget
-
-    def _check(self, frame):
-        need = self.min_budget(frame.num_tokens)
-        if self.total_budget(frame) < need:
-            raise ValueError(
-                f"budget={self.total_budget(frame)} is too small for {type(self).__name__} with N={frame.num_tokens} "
-                f"tokens per frame: the first frame alone needs {need}"
-            )
+    temp: float
+    score_dtype: torch.dtype
 
     def needs_lse(self, mem, frame):
-        return True
-
-    def tiers(self, mem, frame):
-        # 2: first frame, 1: special tokens of later frames, 0: the rest
-        first = mem.rows["frame"] == 0
-        special = mem.rows["token"] < frame.patch_start_idx
-        return first.to(torch.int8) * 2 + (special & ~first).to(torch.int8)
-
-    def layer_budget(self, mem, frame):
-        shared = mem.shared
-        if shared.get("alloc_frame") != frame.index:
-            shared["alloc"] = self._allocate(shared.get("variance", {}), frame)
-            shared["alloc_frame"] = frame.index
-        return shared["alloc"][mem.layer]
-
-    def _allocate(self, variance: dict, frame: FrameInfo) -> list[int]:
-        layers, n = frame.num_layers, frame.num_tokens
-        total = self.total_budget(frame) * layers
-        free = total - n * layers
-        weights = [max(float(variance.get(i, 0.0)), 0.0) for i in range(layers)]
-        if len(variance) < layers or sum(weights) <= 0.0 or not math.isfinite(sum(weights)):
-            weights = [1.0] * layers
-        shares = [free * w / sum(weights) for w in weights]
-        extra = [math.floor(s) for s in shares]
-        # hand the rounding remainder to the largest fractional parts, lower layer first on ties
-        for i in sorted(range(layers), key=lambda i: (-(shares[i] - extra[i]), i))[: free - sum(extra)]:
-            extra[i] += 1
-        return [n + e for e in extra]
+        return frame.index > 0
 
     def update(self, mem, q, k, v, lse, frame):
-        old = len(mem)
-        self._append_current(mem, k, v, frame)
-        received = _column_attention(q, mem.arena.k, lse)  # (B,1,L)
-        b, n = k.shape[0], k.shape[1]
-        if old:
-            mem.rows["total"] = torch.cat((mem.rows["total"] + received[..., :old], received[..., old:]), dim=-1)
-            mem.rows["exposure"] = torch.cat(
-                (mem.rows["exposure"] + 1, torch.ones(b, 1, n, device=k.device)), dim=-1
-            )
-        else:
-            mem.rows["total"] = received
-            mem.rows["exposure"] = torch.ones(b, 1, n, device=k.device)
-        self._prune(mem, self.layer_budget(mem, frame), q, k, v, lse, frame)
-        evictable = self.tiers(mem, frame) == 0
-        score = mem.rows["total"] / mem.rows["exposure"]
-        if evictable.any():
-            mem.shared.setdefault("variance", {})[mem.layer] = float(score[evictable].var(unbiased=False))
+        arena = mem.arena
+        old = len(arena)
+        arena.append(k, v)
+        mem.record(frame.index, range(k.shape[1]))
+        b, n = k.shape[:2]
+        if frame.index == 0:  # the first frame is never evicted (inf) and scored by no later frame
+            mem.rows["score"] = torch.full((b, 1, n), math.inf, dtype=self.score_dtype, device=k.device)
+            mem.rows["exposure"] = torch.ones((b, 1, n), dtype=torch.int32, device=k.device)
+            return
+        received = attention_received(q, arena.k, lse, _all_queries(mem, n, q.device))  # (B, L)
+        mem.shared.setdefault("evict3r_variance", {})[mem.layer] = received.var(dim=-1, unbiased=False).mean()
+        # rounded to score_dtype once, then summed in it, as upstream's float16 running sum
+        fresh = (received * float(old + n)).to(self.score_dtype)[:, None]
+        fresh[..., old : old + frame.patch_start_idx] = math.inf  # the frame's special tokens stay
+        mem.rows["score"] = torch.cat((fresh[..., :old] + mem.rows["score"], fresh[..., old:]), dim=-1)
+        mem.rows["exposure"] = torch.cat(
+            (mem.rows["exposure"] + 1, torch.ones((b, 1, n), dtype=torch.int32, device=k.device)), dim=-1
+        )
 
-    def score(self, mem, q, k, v, lse, frame):
-        return mem.rows["total"] / mem.rows["exposure"]
+    def layer_keep(self, memory: list[LayerMemory], alphas: torch.Tensor, frame: FrameInfo) -> Optional[list[int]]:
+        """Rows each layer keeps after ``frame`` (None: no eviction); alphas (L,) = softmax(-var / temp)."""
+        raise NotImplementedError
+
+    def end_frame(self, memory, camera_memory, frame):
+        pending = memory[0].shared.pop("evict3r_variance", None) if memory else None
+        if pending is None or len(pending) != len(memory):
+            return
+        variance = torch.stack([pending[i] for i in range(len(memory))])
+        keep = self.layer_keep(memory, torch.softmax(-variance / self.temp, dim=0), frame)
+        if keep is not None:
+            for mem, rows in zip(memory, keep):
+                _evict(mem, len(mem) - rows, frame)
 
 
-class RegulatedEvict3R(Evict3R):
-    """Evict3R's scoring under RegVGGT's growing budget instead of a fixed one.
+def _evict(mem: LayerMemory, count: int, frame: FrameInfo) -> None:
+    """Drop the ``count`` rows of lowest ``score / (exposure + 1e-6)``, the same rows in every head.
 
-    At frame t the per-layer average budget is ``N + (t-1) * floor(retention
-    * N)`` (what RegVGGT's regulated layers hold), spread over layers by score
-    variance as in ``Evict3R``.
+    Equal scores (upstream's topk leaves their order open) go older row
+    first, except that the first frame's rows go last: with a budget below
+    the protected (inf) rows, later frames' special tokens are dropped first.
+    """
+    if count <= 0:
+        return
+    count = min(count, len(mem))
+    exposure = mem.rows["exposure"][:, 0]
+    score = mem.rows["score"][:, 0] / (exposure.to(torch.float32) + 1e-6)  # float32 (float64 scores: float64)
+    first = exposure == frame.index + 1  # rows exposed to every frame so far: the first frame's
+    order = torch.sort(first.to(torch.int8), dim=-1, stable=True).indices
+    ranked = order.gather(-1, torch.sort(score.gather(-1, order), dim=-1, stable=True).indices)
+    mem.keep(torch.sort(ranked[:, count:], dim=-1).values[:, None])
+
+
+class Evict3R(_CumulativeAttention):
+    """Evict3R (``soroush-mim/evict3r@164fac4``, ``StreamVGGT.inference(eviction=True)``).
+
+    Every global layer caches all K/V and scores each row by the attention it
+    receives: at every frame after the first, the frame's attention to the
+    layer's context ``[cache ; frame]``, averaged over heads and summed over
+    the N queries, times the context length, is rounded to ``score_dtype``
+    and added to the row's running sum. The first frame's rows and every
+    frame's special tokens score inf (never evicted while anything else is
+    left). After frame t (0-based, t >= 1, except the last of ``num_frames``)
+    layer l keeps ``N(t+1) - int(N(t+1) - P·T·L·N·alpha_l)`` rows (int
+    truncates toward zero; a layer holding fewer keeps all), where
+    ``alpha = softmax(-var / temp)`` over layers and ``var_l`` is the variance
+    of layer l's attention received at this frame over its context (lower
+    variance, more budget). It drops the rows of lowest
+    ``sum / (exposure + 1e-6)`` (exposure: frames that attended to the row),
+    the same rows in every head; the rest stay in stream order. A stream
+    longer than ``num_frames`` goes on evicting to the same budgets. The
+    camera trunk's cache is not evicted. With B > 1 each sample ranks its
+    own rows and the variance is averaged over the batch.
+
+    Args:
+        P: the fraction of the full cache ``T·L·N`` the layers keep in total.
+        temp: softmax temperature of the layer split (upstream default 0.5).
+        num_frames: T, the sequence length the budget is computed from.
+        score_dtype: dtype of the running sums (upstream: float16, which
+            saturates to inf on long sequences; float32 avoids it).
     """
 
-    def __init__(self, retention: float = 0.01):
-        self.retention = _check_retention(retention)
-        self.budget = None  # set per frame by the schedule
+    def __init__(self, P: float, temp: float = DEFAULT_TEMP, num_frames: Optional[int] = None,
+                 score_dtype=torch.float16):
+        self.P = _check_positive("P", P)
+        self.temp = _check_positive("temp", temp)
+        if num_frames is None:
+            raise TypeError("Evict3R needs num_frames, the sequence length its budget P * T * L * N is computed from")
+        if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1:
+            raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
+        self.num_frames = num_frames
+        self.score_dtype = _check_score_dtype(score_dtype)
 
-    def total_budget(self, frame):
-        return regvggt_budget(frame.num_tokens, frame.index + 1, self.retention)
+    def layer_keep(self, memory, alphas, frame):
+        if frame.index == self.num_frames - 1:  # upstream's last frame: nothing attends to the cache after it
+            return None
+        seen = frame.num_tokens * (frame.index + 1)
+        total = self.num_frames * frame.num_layers * frame.num_tokens
+        remove = (seen - total * self.P * alphas).int().tolist()  # rows evicted since the start, per layer
+        return [min(len(mem), max(0, seen - r)) for mem, r in zip(memory, remove)]
+
+
+class RegulatedEvict3R(_CumulativeAttention):
+    """Evict3R's scoring under RegVGGT's per-frame regulation instead of a fixed budget.
+
+    Rows are scored and evicted as in ``Evict3R`` (``soroush-mim/evict3r@164fac4``), after every frame. After
+    the t-th frame (t = 1, 2, ...) the layers keep ``L·N + R·(t-1)·floor(retention·N)``
+    rows in total, what RegVGGT with the same ``retention`` and
+    ``regulated_layers`` (R of the L layers) holds; the total is split by
+    ``softmax(-var / temp)`` as in Evict3R, integers by the largest
+    remainders, no layer above the rows it has (the excess goes to the
+    others in proportion).
+
+    Args:
+        retention: RegVGGT's gamma.
+        regulated_layers: RegVGGT's regulated layers (default 10..16, or ``"all"``).
+        temp: softmax temperature of the layer split.
+        score_dtype: dtype of the running sums.
+    """
+
+    def __init__(self, retention: float = 0.01,
+                 regulated_layers: Union[str, Iterable[int]] = DEFAULT_REGULATED_LAYERS,
+                 temp: float = DEFAULT_TEMP, score_dtype=torch.float16):
+        self._schedule = RegVGGT(retention=retention, regulated_layers=regulated_layers)
+        self.retention = self._schedule.retention
+        self.regulated_layers = self._schedule.regulated_layers
+        self.temp = _check_positive("temp", temp)
+        self.score_dtype = _check_score_dtype(score_dtype)
+
+    def new_memory(self, num_layers):
+        self._schedule.new_memory(num_layers)  # RegVGGT's check of the layers against the model
+        return super().new_memory(num_layers)
+
+    def total(self, frame: FrameInfo) -> int:
+        """Rows summed over layers after ``frame``: L·N + R·index·floor(retention·N) (index 0-based)."""
+        regulated = sum(self._schedule.is_regulated(i) for i in range(frame.num_layers))
+        per_frame = retained_per_frame(self.retention, frame.num_tokens)
+        return frame.num_layers * frame.num_tokens + regulated * frame.index * per_frame
+
+    def layer_keep(self, memory, alphas, frame):
+        return _spread(self.total(frame), alphas.tolist(), [len(m) for m in memory])
+
+
+def _spread(total: int, weights: list[float], caps: list[int]) -> list[int]:
+    """``total`` split in proportion to ``weights``, none above its cap (the excess re-split), integers by
+    the largest remainders (lower index first on ties); sum(caps) >= total."""
+    share = [0.0] * len(weights)
+    free = list(range(len(weights)))
+    left = total
+    while free:
+        weight = sum(weights[i] for i in free)
+        part = {i: left * (weights[i] / weight if weight > 0 else 1 / len(free)) for i in free}
+        over = [i for i in free if part[i] >= caps[i]]
+        if not over:
+            share = [part.get(i, s) for i, s in enumerate(share)]
+            break
+        for i in over:
+            share[i] = caps[i]
+            left -= caps[i]
+        free = [i for i in free if i not in over]
+    out = [min(caps[i], math.floor(s)) for i, s in enumerate(share)]
+    for i in sorted(free, key=lambda i: (out[i] - share[i], i))[: max(0, total - sum(out))]:
+        out[i] += 1
+    return out

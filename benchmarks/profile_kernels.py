@@ -1,0 +1,100 @@
+"""What a streamed frame's GPU time is made of: its kernels by kind, with and without ``compile``.
+
+    python benchmarks/profile_kernels.py [--warm 12] [--frames 5] [--compile] [--no-cuda-graphs] [--bf16-heads] [--batch B] [--top 25]
+
+Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights, 518x392, bf16), then
+records ``--frames`` more under ``torch.profiler`` (kernels inside replayed CUDA graphs included) and
+prints, per frame: wall time, summed kernel time, kernel count, the time per kind of kernel (matrix
+products, attention, convolutions, normalization, fused Triton, copies and casts, other elementwise)
+and the ``--top`` kernels by time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import time
+from collections import defaultdict
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+import regvggt
+from regvggt.model import StreamVGGTConfig
+
+KINDS = [  # (kind, pattern on the kernel name), first match wins
+    ("attention (ours)", r"_attention|_attn_|_regulate|_decode|_split"),
+    ("attention (cuDNN/flash)", r"cudnn|fmha|flash|sdpa|attention"),
+    ("matmul", r"gemm|cutlass|sm90_xmma|nvjet|matmul|splitK|gemv|dot_kernel"),
+    ("conv", r"conv|implicit|winograd|wgrad|dgrad|fprop"),
+    ("layout (nchw<->nhwc)", r"nchw|nhwc|transpose"),
+    ("norm", r"layer_norm|LayerNorm|norm_kernel|welford"),
+    ("fused (inductor)", r"^triton_"),
+    ("copy / cast", r"copy|cast|Copy"),
+    ("reduce", r"reduce|Reduce|softmax"),
+    ("upsample", r"upsample|interp|bilinear"),
+    ("elementwise", r"elementwise|vectorized|unrolled|CatArray|index"),
+]
+
+
+def kind_of(name: str) -> str:
+    for kind, pattern in KINDS:
+        if re.search(pattern, name):
+            return kind
+    return "other"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--warm", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--no-cuda-graphs", action="store_true")
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--bf16-heads", action="store_true", help="heads and camera cache in bf16 (heads_dtype)")
+    ap.add_argument("--top", type=int, default=25)
+    args = ap.parse_args(argv)
+    if not torch.cuda.is_available():
+        print("profile_kernels: needs a CUDA GPU. Nothing to do.")
+        return 0
+    device = torch.device("cuda")
+    with torch.device(device):
+        model = regvggt.StreamVGGT.from_config(StreamVGGTConfig())
+    session = model.stream(policy=regvggt.RegVGGT(), dtype=torch.bfloat16, compile=args.compile,
+                           cuda_graphs=not args.no_cuda_graphs,
+                           heads_dtype=torch.bfloat16 if args.bf16_heads else None)
+    gen = torch.Generator(device=device).manual_seed(0)
+    frames = [torch.rand(args.batch, 3, 392, 518, device=device, generator=gen) for _ in range(args.warm + args.frames)]
+    for f in frames[: args.warm]:
+        session.step(f)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for f in frames[args.warm:]:
+            session.step(f)
+        torch.cuda.synchronize()
+        wall_ms = (time.perf_counter() - t0) * 1e3 / args.frames
+    per_name, count = defaultdict(float), defaultdict(int)
+    for e in prof.events():
+        if e.device_type == torch.autograd.DeviceType.CUDA:
+            per_name[e.name] += e.device_time / 1e3 / args.frames
+            count[e.name] += 1
+    per_kind, kind_count = defaultdict(float), defaultdict(int)
+    for name, ms in per_name.items():
+        per_kind[kind_of(name)] += ms
+        kind_count[kind_of(name)] += count[name] / args.frames
+    total = sum(per_name.values())
+    launches = sum(count.values()) / args.frames
+    label = f"compile={args.compile} cuda_graphs={not args.no_cuda_graphs} B={args.batch} bf16_heads={args.bf16_heads}"
+    print(f"profile_kernels: {torch.cuda.get_device_name(device)}, {label}: frame wall {wall_ms:.2f} ms, "
+          f"kernels {total:.2f} ms in {launches:.0f} launches")
+    for kind, ms in sorted(per_kind.items(), key=lambda kv: -kv[1]):
+        print(f"  {kind:<26} {ms:7.2f} ms  {kind_count[kind]:6.0f} launches")
+    print("  top kernels:")
+    for name, ms in sorted(per_name.items(), key=lambda kv: -kv[1])[: args.top]:
+        print(f"  {ms:7.3f} ms {count[name] / args.frames:5.0f}x  {name[:110]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""``run_evaluation``: stream every sequence of a dataset through every policy at equal budget, score, tabulate.
+
+For each sequence, policy and sequence length: the policy is built at
+RegVGGT's total for that length (``regvggt.memory.budget``), the first
+``length`` frames stream through the model, the task's metrics are computed
+(:mod:`.tasks`) and one row is appended to ``out/results.jsonl``
+(:mod:`.results`); a row already there is not run again. A policy whose
+memory does not depend on the length (RegVGGT, FullCache) streams once, to
+the longest length asked, and every shorter length is scored on its prefix.
+A run out of GPU memory records ``oom`` for the lengths it did not reach.
+At the end the tables and plots are rewritten (:mod:`.tables`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Iterable, Optional, Union
+
+import numpy as np
+import torch
+
+from ...memory.budget import budget_caveat, budget_shortfall, equal_budget, policy_total
+from ...memory.policy import regulated_layers_for
+from ..cli.progress import Progress
+from ..errors import InputError, warn
+from ..inputs import Preprocessor, load_image
+from .datasets import EvalDataset, Sequence
+from .protocol import DEFAULT_POLICIES, PolicySpec, parse_policy
+from .results import ResultStore
+from .tables import write_tables
+from .tasks import collector_for
+
+__all__ = ["run_evaluation"]
+
+_NEEDED = {"pose": ("extrinsic",), "recon": ("world_points",), "depth": ("depth",)}
+
+
+class _Frames:
+    """The model inputs of one sequence, decoded and preprocessed on demand (``(3, H, W)`` float32)."""
+
+    def __init__(self, seq: Sequence, target: int, patch: int, match_depth: bool):
+        self.seq, self.target, self.patch, self.match_depth = seq, target, patch, match_depth
+        self.pre = Preprocessor(target, patch)
+
+    def image(self, i: int) -> torch.Tensor:
+        frame = self.seq.frames[i]
+        try:
+            rgb = load_image(frame.image)
+        except FileNotFoundError:
+            raise InputError(f"{self.seq.dataset} sequence {self.seq.name}: missing file {frame.image}") from None
+        if self.match_depth:  # GT points live on the depth grid: the colour image is resized onto it first
+            from PIL import Image
+
+            h, w = self.seq.depth(i).shape
+            if rgb.shape[:2] != (h, w):
+                rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.Resampling.BILINEAR))
+        return self.pre(rgb, frame.image)
+
+
+def _specs(policies) -> list[PolicySpec]:
+    out = []
+    for p in policies:
+        try:
+            out.append(parse_policy(p) if isinstance(p, str) else p)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+    return out
+
+
+def run_evaluation(
+    model,
+    dataset: EvalDataset,
+    out: str,
+    policies: Optional[Iterable[Union[str, PolicySpec]]] = None,
+    lengths: Optional[Iterable[Union[int, str]]] = None,
+    retention: float = 0.01,
+    device=None,
+    dtype: Optional[torch.dtype] = None,
+    image_size: Optional[int] = None,
+    cuda_graphs: Optional[bool] = None,
+    crop: Optional[int] = 224,
+    icp_threshold: float = 0.1,
+    voxel_size: float = 0.0,
+    progress: bool = True,
+) -> list[dict]:
+    """Evaluate ``model`` on ``dataset`` for every policy at equal budget; results, tables and plots in ``out``.
+
+    Args:
+        model: a ``StreamVGGT``. dataset: an :class:`~.datasets.EvalDataset` (``open_dataset``).
+        policies: specs (see :mod:`.protocol`), default :data:`~.protocol.DEFAULT_POLICIES`.
+        lengths: frames per sequence (after the stride), ``"all"`` for the whole sequence;
+            default the dataset's. A sequence shorter than a length is scored on all its frames.
+        retention: RegVGGT's γ, which sets everyone's total.
+        image_size: preprocessed width (default the model's ``img_size``).
+        crop, icp_threshold, voxel_size: the 3D-reconstruction protocol's settings.
+    Returns:
+        The rows of this dataset in ``out/results.jsonl`` (earlier ones included).
+    """
+    specs = _specs(DEFAULT_POLICIES if policies is None else policies)
+    lengths = list(dataset.lengths if lengths is None else lengths)
+    if not specs or not lengths:
+        raise InputError("nothing to evaluate: no policy or no sequence length")
+    bad = [x for x in lengths if x != "all" and (isinstance(x, bool) or not isinstance(x, int) or x < 1)]
+    if bad:
+        raise InputError(f"sequence lengths must be positive ints or 'all', got {bad}")
+    store = ResultStore(out)
+    cfg = model.config
+    target, patch = image_size or cfg.img_size, cfg.patch_size
+    if device is None:
+        device = next(model.parameters()).device
+    device = torch.device(device)
+    options = dict(target=target, patch=patch, crop=crop, icp_threshold=icp_threshold, voxel_size=voxel_size)
+    for seq in dataset.sequences():
+        if len(seq) == 0:
+            raise InputError(f"{dataset.name} sequence {seq.name}: no frame at stride {dataset.stride}")
+        frames_for = {str(x): len(seq) if x == "all" else min(x, len(seq)) for x in lengths}
+        seq.check(max(frames_for.values()), depth=dataset.task != "pose")
+        source = _Frames(seq, target, patch, match_depth=dataset.task == "recon")
+        for spec in specs:
+            todo = [x for x in lengths if not store.has(dataset.name, seq.name, dataset.stride, x, spec.label)]
+            if not todo:
+                continue
+            first = source.image(0)
+            n_tok = cfg.num_special_tokens + (first.shape[1] // patch) * (first.shape[2] // patch)
+            budget_of = lambda n: equal_budget(n_tok, n, retention, cfg.depth, regulated_layers_for(cfg.depth))  # noqa
+            longest = max(frames_for[str(x)] for x in todo)
+            if spec.length_independent(budget_of(longest)):
+                groups = [(longest, todo)]
+            else:
+                by_n: dict[int, list] = {}
+                for x in todo:
+                    by_n.setdefault(frames_for[str(x)], []).append(x)
+                groups = sorted(by_n.items())
+            for n_run, xs in groups:
+                run = _Run(model, dataset, seq, spec, source, budget_of(n_run), device, dtype, cuda_graphs,
+                           options, progress)
+                for x in xs:
+                    n = frames_for[str(x)]
+                    store.add(run.row(x, n, budget_of(n)))
+    rows = [r for r in store.all() if r["dataset"] == dataset.name]
+    write_tables(out, store.all())
+    return rows
+
+
+class _Run:
+    """One stream of one sequence through one policy, and its rows."""
+
+    def __init__(self, model, dataset, seq, spec, source, budget, device, dtype, cuda_graphs, options, progress):
+        self.dataset, self.seq, self.spec = dataset, seq, spec
+        self.policy, self.error, self.note = None, None, budget_caveat(spec.name, budget)
+        self.kv_tokens: list[int] = []
+        self.elapsed, self.peak_mib, self.oom_at = 0.0, None, None
+        short = budget_shortfall(spec.name, budget)
+        if short is not None:
+            self.error = f"infeasible: {short}"
+            return
+        try:
+            self.policy = spec.build(budget)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"policy {spec.label}: {e}") from None
+        self.collector = collector_for(dataset.task, seq, **options)
+        self._stream(model, source, budget.num_frames, device, dtype, cuda_graphs, progress)
+
+    def _stream(self, model, source, n, device, dtype, cuda_graphs, progress) -> None:
+        session = model.stream(policy=self.policy, device=device, dtype=dtype, outputs_to_cpu=True,
+                               cuda_graphs=cuda_graphs)
+        bar = Progress(n, f"{self.dataset.name} {self.seq.name} {self.spec.label}") if progress else None
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        needed = _NEEDED[self.dataset.task]
+        try:
+            for i in range(n):
+                image = source.image(i)
+                t0 = time.perf_counter()
+                pred = session.step(image)
+                self.elapsed += time.perf_counter() - t0
+                self.collector.add(i, {k: pred[k][0].float().numpy() for k in needed})
+                self.kv_tokens.append(sum(session.memory().tokens_per_layer))
+                if bar is not None:
+                    bar.update(f"KV {self.kv_tokens[-1]} rows/head")
+        except torch.cuda.OutOfMemoryError:
+            self.oom_at = len(self.kv_tokens)
+            warn(f"{self.seq.name} {self.spec.label}: out of GPU memory at frame {self.oom_at + 1}")
+        finally:
+            if bar is not None:
+                bar.close()
+            if device.type == "cuda":
+                self.peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
+            del session
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
+
+    def row(self, length, n: int, budget) -> dict:
+        """The result of the first ``n`` frames (requested ``length``)."""
+        row = {"dataset": self.dataset.name, "task": self.dataset.task, "sequence": self.seq.name,
+               "stride": self.dataset.stride, "length": length, "frames": n, "policy": self.spec.label,
+               "budget_total": budget.total, "retention": budget.retention, "tokens_per_frame": budget.num_tokens}
+        if self.note:
+            row["note"] = self.note
+        if self.error is not None:
+            return {**row, "status": "infeasible", "error": self.error}
+        row["policy_repr"] = repr(self.policy)
+        row["policy_total"] = policy_total(self.spec.name, budget, self.spec.build(budget))
+        done = len(self.kv_tokens)
+        if n > done:
+            return {**row, "status": "oom", "frames_done": done}
+        row.update(kv_tokens=self.kv_tokens[n - 1], kv_tokens_max=int(max(self.kv_tokens[:n])),
+                   fps=done / self.elapsed if self.elapsed else None, peak_gpu_mib=self.peak_mib)
+        try:
+            row.update(self.collector.metrics(n))
+        except ValueError as e:
+            return {**row, "status": "failed", "error": str(e)}
+        row["status"] = "ok"
+        return row
+
+
+def describe(rows: list[dict]) -> str:
+    """One line: how many rows ended how."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    return ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "nothing"
+
