@@ -14,7 +14,6 @@ Kernel API: ``flash_attn_with_saliency``, ``grid_query_index``, ``KVArena``,
 """
 
 from .memory import (
-    BudgetPolicy,
     Evict3R,
     FullCache,
     InfiniteVGGT,
@@ -53,7 +52,6 @@ __all__ = [
     "MemoryPolicy",
     "FullCache",
     "RegVGGT",
-    "BudgetPolicy",
     "XStreamVGGT",
     "InfiniteVGGT",
     "Evict3R",

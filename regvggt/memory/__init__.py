@@ -1,7 +1,7 @@
 """KV memory: the growable arena, the policies that decide what it keeps, and one regulated layer step."""
 
 from .arena import KVArena
-from .baselines import BudgetPolicy, Evict3R, InfiniteVGGT, RegulatedEvict3R, XStreamVGGT
+from .baselines import Evict3R, InfiniteVGGT, RegulatedEvict3R, XStreamVGGT
 from .policy import (
     DEFAULT_REGULATED_LAYERS,
     FrameInfo,
@@ -25,7 +25,6 @@ __all__ = [
     "MemoryPolicy",
     "FullCache",
     "RegVGGT",
-    "BudgetPolicy",
     "XStreamVGGT",
     "InfiniteVGGT",
     "Evict3R",

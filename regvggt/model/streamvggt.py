@@ -54,7 +54,8 @@ class StreamVGGT(nn.Module):
     def from_pretrained(cls, path_or_hub_id: str = "lch01/StreamVGGT", config=None) -> "StreamVGGT":
         """Load a checkpoint: a local .pth/.pt/.safetensors state_dict (or dict with a "model" key), or a hub id.
 
-        ``config`` gives the sizes (default: official). The load is strict:
+        ``config`` gives the sizes (default: the ``config`` a checkpoint dict carries, else the
+        official sizes; an explicit one wins, with a warning when they differ). The load is strict:
         missing, unexpected or shape-mismatched keys raise
         ``CheckpointMismatchError`` listing them; ``track_head.*`` keys are
         dropped with a warning that counts them. See ``regvggt.model.loading``.

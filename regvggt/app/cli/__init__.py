@@ -4,7 +4,7 @@
 
     regvggt demo                                     # no checkpoint, no download
     regvggt reconstruct INPUT --checkpoint CKPT --out DIR [--policy regvggt|full|xstream|infinite|evict3r]
-    regvggt eval trajectory EST.txt GT.txt [--json]
+    regvggt eval trajectory --ref GT.txt --est EST.txt [--json]
     regvggt eval depth PRED GT [--json]
     regvggt eval points PRED.ply GT.ply [--json]
     regvggt bench                                    # kernel microbenchmarks (GPU, source checkout)

@@ -5,9 +5,8 @@ scoring under RegVGGT's per-frame regulation). ``regvggt.memory.budget`` maps
 RegVGGT's total token budget onto each one's own knob.
 """
 
-from .budget_policy import BudgetPolicy
 from .evict3r import Evict3R, RegulatedEvict3R
 from .infinitevggt import InfiniteVGGT
 from .xstreamvggt import XStreamVGGT
 
-__all__ = ["BudgetPolicy", "XStreamVGGT", "InfiniteVGGT", "Evict3R", "RegulatedEvict3R"]
+__all__ = ["XStreamVGGT", "InfiniteVGGT", "Evict3R", "RegulatedEvict3R"]
