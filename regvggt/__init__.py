@@ -10,35 +10,41 @@ Layers, each importing only those below it:
 
 Kernel API: ``flash_attn_with_saliency``, ``grid_query_index``, ``KVArena``,
 ``regulated_attention``. Model API: ``StreamVGGT`` and the memory policies
-(``FullCache``, ``RegVGGT`` and the baselines); the model loads on first use.
+(``FullCache``, ``RegVGGT`` and the baselines). Every name loads on first use.
 """
 
-from .memory import (
-    Evict3R,
-    FullCache,
-    InfiniteVGGT,
-    KVArena,
-    MemoryPolicy,
-    RegulatedEvict3R,
-    RegVGGT,
-    XStreamVGGT,
-    regulated_attention,
-    regvggt_budget,
-)
-from .ops import reference
-from .ops.attention import AttentionResult, flash_attn_with_saliency
-from .ops.query_index import grid_query_index
+import importlib
 
 __version__ = "0.1.0"
 
+# Every public name loads on first use: ``import regvggt`` (and the ``regvggt`` command's start,
+# where Ctrl-C must not print a traceback) does not import torch until something needs it.
+_LAZY = {
+    **dict.fromkeys(
+        ("Evict3R", "FullCache", "InfiniteVGGT", "KVArena", "MemoryPolicy", "RegulatedEvict3R", "RegVGGT",
+         "XStreamVGGT", "regulated_attention", "regvggt_budget"),
+        ".memory",
+    ),
+    "reference": ".ops.reference",
+    "AttentionResult": ".ops.attention",
+    "flash_attn_with_saliency": ".ops.attention",
+    "grid_query_index": ".ops.query_index",
+    "StreamVGGT": ".model",
+}
+
 
 def __getattr__(name):
-    # The model imports lazily so that the kernel API stays light.
-    if name == "StreamVGGT":
-        from .model import StreamVGGT
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'regvggt' has no attribute {name!r}")
+    loaded = importlib.import_module(module, __name__)
+    value = loaded if name == "reference" else getattr(loaded, name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
 
-        return StreamVGGT
-    raise AttributeError(f"module 'regvggt' has no attribute {name!r}")
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 
 __all__ = [

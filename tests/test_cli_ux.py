@@ -152,7 +152,7 @@ def test_ctrl_c_before_the_first_frame(tmp_path, capsys, imgs, monkeypatch):
 
 _CTRL_C_DURING_IMPORT = r"""
 import os, signal, sys
-import regvggt  # the package itself; what follows is what main() and __main__ import
+import regvggt  # the package itself imports nothing heavy (not torch); main() and __main__ do
 
 MODULE, HOW = sys.argv[1], sys.argv[2]
 
@@ -173,7 +173,7 @@ runpy.run_module("regvggt", run_name="__main__", alter_sys=True)
 
 
 @pytest.mark.parametrize("module, how", [("regvggt.app.cli.parser", "entry"), ("regvggt.app.cli.parser", "-m"),
-                                         ("regvggt.app.cli.main", "-m")])
+                                         ("regvggt.app.cli.main", "-m"), ("torch", "entry"), ("torch", "-m")])
 def test_ctrl_c_during_imports(module, how):
     r = subprocess.run([sys.executable, "-c", _CTRL_C_DURING_IMPORT, module, how], capture_output=True, text=True,
                        cwd=ROOT, timeout=120)

@@ -278,3 +278,39 @@ def test_config_defaults_are_official():
     assert (cfg.trunk_depth, cfg.camera_heads, cfg.num_register_tokens, cfg.patch_size) == (4, 16, 4, 14)
     with pytest.raises(ValueError, match=r"embed_dim \(30\) must be divisible by num_heads \(4\)"):
         regvggt.model.StreamVGGTConfig.from_dict({"embed_dim": 30, "num_heads": 4})
+
+
+def test_half_precision_heads_keep_float32_outputs_and_restore_the_weights():
+    model = random_model(TINY, seed=4).float()
+    frames = images(3).float()
+    policy = RegVGGT(retention=0.2, regulated_layers=[1, 2])
+    _, ref = run(model, policy, frames, dtype=torch.float32)
+    session, fast = run(model, policy, frames, dtype=torch.bfloat16, heads_dtype=torch.bfloat16)
+    assert {m.arena.dtype for m in session.camera_memory} == {torch.bfloat16}  # the camera cache too
+    assert model.camera_head.pose_branch.fc1.weight.dtype == torch.bfloat16
+    for t, (a, b) in enumerate(zip(fast, ref)):
+        for name in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+            assert a[name].dtype == torch.float32
+            err = ((a[name] - b[name]).norm() / b[name].norm()).item()
+            assert err < 5e-2, f"frame {t}: {name} {err:.2e}"
+    _, again = run(model, policy, frames, dtype=torch.float32)  # float32 weights come back exactly
+    for a, b in zip(again, ref):
+        for name in OUTPUTS:
+            torch.testing.assert_close(a[name], b[name], rtol=0, atol=0)
+    with pytest.raises(TypeError, match="heads_dtype"):
+        model.stream(dtype=torch.float32, heads_dtype=torch.bfloat16)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="compiling the pieces is checked on the GPU (minutes on a CPU)")
+def test_compiled_pieces_give_the_eager_results():
+    frames = images(4).float().cuda()
+    model = random_model(TINY, seed=3).float().cuda()
+    policy = RegVGGT(retention=0.2, regulated_layers=[1, 2])
+    _, eager = run(model, policy, frames, dtype=torch.float32, cuda_graphs=False)
+    for graphs in (False, True):
+        session, compiled = run(model, policy, frames, dtype=torch.float32, cuda_graphs=graphs, compile=True)
+        for t, (a, b) in enumerate(zip(compiled, eager)):
+            for name in OUTPUTS:
+                torch.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-4, msg=f"frame {t}: {name}")
+    model.stream(compile=False)
+    assert "_compiled_pieces" not in vars(model.aggregator.global_blocks[0])

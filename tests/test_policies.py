@@ -199,3 +199,33 @@ def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():
         session.step(torch.rand(3, 28, 42))
     n = 5 + 2 * 3
     assert session.memory().tokens_per_layer == [n] * 4
+
+
+def test_layer_memory_origins_survive_merges_and_keeps():
+    from regvggt.memory.policy import LayerMemory
+
+    g = torch.Generator().manual_seed(0)
+    b, h, d, n = 2, 3, 8, 6
+    mem, want = LayerMemory(0, {}), [[[] for _ in range(h)] for _ in range(b)]  # want[b][h] = [(frame, token)]
+    for frame in range(150):  # more than one merge of the pending records
+        if frame % 3 == 0:  # a whole frame, the same tokens in every head
+            tokens = range(n)
+            per_head = [[list(tokens)] * h] * b
+        else:  # a few tokens chosen per head
+            t = torch.stack([torch.stack([torch.randperm(n, generator=g)[:2].sort().values for _ in range(h)])
+                             for _ in range(b)])
+            tokens, per_head = t, t.tolist()
+        count = len(per_head[0][0])
+        mem.arena_for(torch.zeros(b, 1, h, d)).append(torch.zeros(b, count, h, d), torch.zeros(b, count, h, d))
+        mem.record(frame, tokens)
+        for i in range(b):
+            for j in range(h):
+                want[i][j] += [(frame, tok) for tok in per_head[i][j]]
+        if frame % 40 == 39:  # a policy evicts: each head keeps its own rows
+            keep = torch.stack([torch.stack([torch.randperm(len(mem), generator=g)[: len(mem) // 2].sort().values
+                                             for _ in range(h)]) for _ in range(b)])
+            mem.keep(keep)
+            want = [[[want[i][j][r] for r in keep[i, j].tolist()] for j in range(h)] for i in range(b)]
+    origins = mem.origins()
+    assert origins.dtype == torch.int64 and origins.shape == (b, h, len(mem), 2)
+    assert [[[tuple(r) for r in origins[i, j].tolist()] for j in range(h)] for i in range(b)] == want

@@ -127,7 +127,8 @@ class LayerMemory:
         self.arena: Optional[KVArena] = None
         self.rows: dict[str, torch.Tensor] = {}
         self._records: list[tuple[int, Union[range, torch.Tensor]]] = []
-        self._origins: Optional[torch.Tensor] = None  # (B, G, len, 2) of the rows before the pending records
+        self._frames: Optional[torch.Tensor] = None  # (B|1, G|1, len) int32 frame of each merged row
+        self._tokens: Optional[torch.Tensor] = None  # (B|1, G|1, len) token within its frame
 
     def arena_for(self, k: torch.Tensor, capacity: Optional[int] = None) -> KVArena:
         if self.arena is None:
@@ -147,32 +148,42 @@ class LayerMemory:
         """Note the origin of rows just appended: tokens ``tokens`` of frame ``frame_index``.
 
         tokens: a ``range`` (the same tokens in every head) or (B, G, n) int
-        token indices (G = heads, or 1). Kept as given; ``origins`` builds the table.
+        token indices (G = heads, or 1). Notes are merged into compact int32
+        tables every ``_MERGE_EVERY`` of them (frames once per row, tokens per
+        head), so a long stream keeps ~4 bytes per row and head, not one small
+        tensor per frame.
         """
         self._records.append((frame_index, tokens))
+        if len(self._records) >= _MERGE_EVERY:
+            self._merge()
+
+    def _merge(self) -> None:
+        """Append the pending records to the frame (B, 1|G, len) and token (B, G', len) tables."""
+        if not self._records:
+            return
+        b, device = self.arena.batch, self.arena.device
+        frames, tokens = [] if self._frames is None else [self._frames], [] if self._tokens is None else [self._tokens]
+        for frame_index, t in self._records:
+            if isinstance(t, range):  # arange runs on the device: no host-to-device copy, no sync
+                t = torch.arange(t.start, t.stop, device=device).expand(b, 1, -1)
+            tokens.append(t.to(_TOKEN_DTYPE))
+            frames.append(torch.full((1, 1, t.shape[-1]), frame_index, dtype=torch.int32, device=device))
+        self._frames, self._tokens = _cat_rows(frames, b), _cat_rows(tokens, b)
+        self._records = []
 
     def origins(self) -> torch.Tensor:
         """(B, G, len, 2) int64: (frame, token) of the stream each row came from; G = 1 while every head
         holds the same tokens, else the arena's heads."""
-        if self._records:
-            b = self.arena.batch
-            device = self.arena.device
-            parts = [] if self._origins is None else [self._origins]
-            for frame_index, tokens in self._records:
-                if isinstance(tokens, range):  # arange runs on the device: no host-to-device copy, no sync
-                    tokens = torch.arange(tokens.start, tokens.stop, device=device).expand(b, 1, -1)
-                tokens = tokens.to(torch.int64)
-                parts.append(torch.stack((torch.full_like(tokens, frame_index), tokens), dim=-1))
-            g = max(p.shape[1] for p in parts)
-            self._origins = torch.cat([p.expand(b, g, -1, 2) for p in parts], dim=2)
-            self._records = []
-        if self._origins is None:
+        self._merge()
+        if self._tokens is None:
             return torch.zeros(0, 1, 0, 2, dtype=torch.int64)
-        return self._origins
+        g = max(self._frames.shape[1], self._tokens.shape[1])
+        shape = (self._tokens.shape[0], g, self._tokens.shape[2])
+        return torch.stack((self._frames.expand(shape).long(), self._tokens.expand(shape).long()), dim=-1)
 
     def keep(self, index: torch.Tensor) -> None:
         """Keep only rows ``index`` (B, G, n) ascending, G = 1 (same rows in every head) or heads."""
-        origins = self.origins()
+        self._merge()
         arena = self.arena
         b, h, _, d = arena.k.shape
         full = index.expand(b, h, -1)
@@ -183,8 +194,26 @@ class LayerMemory:
         arena.append(k.transpose(1, 2), v.transpose(1, 2))
         for name, t in self.rows.items():
             self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
-        rows = index if origins.shape[1] == index.shape[1] else full
-        self._origins = origins.expand(b, rows.shape[1], -1, 2).gather(2, rows[..., None].expand(-1, -1, -1, 2))
+        if self._tokens is not None:
+            self._frames, self._tokens = (_gather_rows(t, index, b) for t in (self._frames, self._tokens))
+
+
+_MERGE_EVERY = 64
+_TOKEN_DTYPE = torch.int32  # int16 would overflow past 32767 tokens a frame
+
+
+def _cat_rows(parts: list[torch.Tensor], batch: int) -> torch.Tensor:
+    """Concatenate (B|1, G|1, n) parts along rows, broadcasting batch and heads to the widest part."""
+    g = max(p.shape[1] for p in parts)
+    b = batch if any(p.shape[0] > 1 for p in parts) else 1
+    return torch.cat([p.expand(b, g, -1) for p in parts], dim=-1)
+
+
+def _gather_rows(table: torch.Tensor, index: torch.Tensor, batch: int) -> torch.Tensor:
+    """table (B|1, G|1, len) at rows index (B, G', n) -> (B|.., max(G, G'), n)."""
+    g = max(table.shape[1], index.shape[1])
+    b = max(table.shape[0], index.shape[0])
+    return table.expand(b, g, -1).gather(-1, index.expand(b, g, -1))
 
 
 def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> torch.Tensor:

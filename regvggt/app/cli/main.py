@@ -11,7 +11,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Ctrl-C at any point from here on, the imports of the command modules
     included, ends with ``regvggt: interrupted`` and 130, without a
-    traceback. (``import regvggt`` itself, which loads torch, runs before.)
+    traceback (``import regvggt`` loads nothing heavy: its names load on first use).
     """
     try:
         return _main(argv)
