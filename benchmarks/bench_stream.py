@@ -10,7 +10,7 @@ holds. It prints a table at frames 10, 100, 1000 (and every ``--report``
 frame) and writes one CSV row per frame.
 
     python benchmarks/bench_stream.py [--frames 1000] [--csv benchmarks/out/stream.csv]
-        [--policies regvggt,full,regvggt-eager] [--dtype bf16] [--max-seconds 240]
+        [--policies regvggt,full,regvggt-eager,xstream,infinite,evict3r] [--dtype bf16] [--max-seconds 240]
     python benchmarks/bench_stream.py --tiny --frames 20   # a tiny model: checks the script on any device
 """
 
@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 import regvggt
+from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 from regvggt.model import StreamVGGT, StreamVGGTConfig
 
 MIB = 2**20
@@ -39,6 +40,9 @@ POLICIES = {
     "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
                                    {"compile": True, "heads_dtype": torch.bfloat16}),
 }
+# the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
+for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
+    POLICIES[_name] = (f"{_label} (equal budget)", _name, {})
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_used_mib",
           "other_mib", "kv_tokens_max_layer", "status"]
@@ -89,7 +93,13 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
-    session = model.stream(policy=make(), device=device, dtype=args.dtype_t, **stream_kw)
+    if isinstance(make, str):  # a baseline: its knob from RegVGGT's total over this stream
+        cfg = model.config
+        n = cfg.num_special_tokens + (args.height // cfg.patch_size) * (args.width // cfg.patch_size)
+        policy = policy_at_equal_budget(make, equal_budget(n, args.frames, num_layers=cfg.depth))
+    else:
+        policy = make()
+    session = model.stream(policy=policy, device=device, dtype=args.dtype_t, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
     rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
     for frame in range(1, args.frames + 1):

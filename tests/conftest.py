@@ -31,3 +31,17 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def ckpt(tmp_path_factory):
+    """A tiny checkpoint, a plain state_dict (no config inside), and its config JSON: (path.pth, path.json)."""
+    import json
+
+    from regvggt.model import StreamVGGT, StreamVGGTConfig
+
+    d = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    torch.save(StreamVGGT.from_config(StreamVGGTConfig.tiny()).state_dict(), d / "tiny.pth")
+    (d / "tiny.json").write_text(json.dumps(StreamVGGTConfig.tiny().to_dict()))
+    return str(d / "tiny.pth"), str(d / "tiny.json")

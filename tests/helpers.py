@@ -1,5 +1,9 @@
-"""Shared test data and tolerances."""
+"""Shared test data, tolerances and the golden fixtures."""
 
+import os
+from pathlib import Path
+
+import pytest
 import torch
 
 from regvggt.ops.dispatch import BACKENDS
@@ -53,3 +57,45 @@ def separated_qkv(b, sq, sk, h, d, dtype, device, salient=8, boost=3.0):
             weights = torch.linspace(1.0, 2.0, salient, device=device)[:, None]
             k[bi, rows, hi] += boost * weights * direction[bi, 0, hi] / direction[bi, 0, hi].norm()
     return q, k.to(dtype), v
+
+
+# ----------------------------------------------------------------------------- golden fixtures
+
+DATA = Path(__file__).resolve().parent / "data"
+GOLDEN_RTOL = 1e-6
+GOLDEN_OUTPUTS = ["pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "last_tokens"]
+
+
+def load_golden(*names: str) -> dict:
+    """The golden fixtures ``tests/data/<name>`` merged into one dict. A missing one skips the test, except
+    under CI: the golden comparison is the proof of the model and of each baseline, so CI never skips it."""
+    paths = [DATA / n for n in names]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        (pytest.fail if os.environ.get("CI") else pytest.skip)(f"golden fixture not found: {missing}")
+    merged: dict = {}
+    for p in paths:
+        merged.update(torch.load(p, weights_only=False))
+    return merged
+
+
+def golden_model(fixture: dict):
+    """The fixture's model: built from its config, its official-named state_dict loaded strictly."""
+    from regvggt.model import StreamVGGT
+
+    model = StreamVGGT.from_config(fixture["config"])
+    model.load_state_dict(fixture["state_dict"], strict=True)
+    return model
+
+
+def assert_matches_golden(pred: dict, ref: dict, name: str, frame: int) -> None:
+    """One output of one frame against the reference code's, to GOLDEN_RTOL of each value (plus 1e-12 of
+    the largest); the reference keeps depth's trailing channel, (H, W, 1)."""
+    ours = pred[name][0][..., None] if name == "depth" else pred[name][0]
+    theirs = ref[name]
+    assert ours.dtype == torch.float64, f"frame {frame} {name}: {ours.dtype}"
+    assert ours.shape == theirs.shape, f"frame {frame} {name}: shape {tuple(ours.shape)} vs {tuple(theirs.shape)}"
+    err = (ours - theirs).abs()
+    bound = GOLDEN_RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
+    worst = (err / theirs.abs().max()).max().item()
+    assert bool((err <= bound).all()), f"frame {frame} {name}: max error {worst:.3e} relative to max |ref|"

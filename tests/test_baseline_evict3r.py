@@ -1,8 +1,6 @@
 """Evict3R against the fork's golden outputs; RegulatedEvict3R against RegVGGT's schedule; both on synthetic frames."""
 
 import math
-import os
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,10 +10,7 @@ from regvggt.memory import Evict3R, FrameInfo, FullCache, RegulatedEvict3R
 from regvggt.memory.baselines import evict3r as evict3r_module
 from regvggt.model import StreamVGGT, StreamVGGTConfig
 
-DATA = Path(__file__).resolve().parent / "data"
-FIXTURE, MODEL = DATA / "evict3r_tiny_s0.pt", DATA / "baselines_tiny_s0_model.pt"
-OUTPUTS = ["pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "last_tokens"]
-RTOL = 1e-6
+from helpers import GOLDEN_OUTPUTS as OUTPUTS, assert_matches_golden, golden_model, load_golden
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -51,14 +46,7 @@ class Recorded:
 
 @pytest.fixture(scope="module")
 def fixture():
-    missing = [str(p) for p in (FIXTURE, MODEL) if not p.exists()]
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"golden fixture not found: {missing}")
-        pytest.skip(f"golden fixture not found: {missing}")
-    fx = torch.load(FIXTURE, weights_only=False)
-    fx.update(torch.load(MODEL, weights_only=False))
-    return fx
+    return load_golden("evict3r_tiny_s0.pt", "baselines_tiny_s0_model.pt")
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +54,7 @@ def streamed(fixture):
     """Per frame: predictions, memory report; and the recorder of the policy's internals."""
     p = fixture["params"]
     rec = Recorded(Evict3R(p["P"], p["temp"], p["len_frames"], score_dtype=getattr(torch, p["score_dtype"])))
-    model = StreamVGGT.from_config(fixture["config"])
-    model.load_state_dict(fixture["state_dict"], strict=True)
-    session = model.stream(policy=rec.policy, dtype=torch.float64)
+    session = golden_model(fixture).stream(policy=rec.policy, dtype=torch.float64)
     frames = []
     for img in fixture["images"]:
         pred = session.step(img, return_tokens=True)
@@ -91,13 +77,7 @@ def test_outputs_match_upstream(fixture, streamed, name):
     frames, _ = streamed
     assert len(frames) == len(fixture["outputs"]) == fixture["images"].shape[0]
     for t, ((pred, *_), ref) in enumerate(zip(frames, fixture["outputs"])):
-        ours = pred[name][0][..., None] if name == "depth" else pred[name][0]  # upstream keeps depth's channel
-        theirs = ref[name]
-        assert ours.dtype == torch.float64 and ours.shape == theirs.shape, f"frame {t} {name}"
-        err = (ours - theirs).abs()
-        bound = RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
-        worst = (err / theirs.abs().max()).max().item()
-        assert bool((err <= bound).all()), f"frame {t} {name}: max error {worst:.3e} relative to max |ref|"
+        assert_matches_golden(pred, ref, name, t)
 
 
 def test_cache_rows_match_upstream(fixture, streamed):

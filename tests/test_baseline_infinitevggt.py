@@ -1,20 +1,13 @@
 """InfiniteVGGT: the fork's own golden outputs at a tiny size, and the rule against a plain re-statement of it."""
 
-import os
-from pathlib import Path
-
 import pytest
 import torch
 import torch.nn.functional as F
 
 import regvggt
 from regvggt.memory import FrameInfo, InfiniteVGGT
-from regvggt.model import StreamVGGT
 
-DATA = Path(__file__).resolve().parent / "data"
-FIXTURE, MODEL = DATA / "infinitevggt_tiny_s0.pt", DATA / "baselines_tiny_s0_model.pt"
-OUTPUTS = ["pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "last_tokens"]
-RTOL = 1e-6
+from helpers import GOLDEN_OUTPUTS as OUTPUTS, assert_matches_golden, golden_model, load_golden
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -24,22 +17,13 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 @pytest.fixture(scope="module")
 def fixture():
-    missing = [str(p) for p in (FIXTURE, MODEL) if not p.exists()]
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"golden fixture not found: {missing}")
-        pytest.skip(f"golden fixture not found: {missing}")
-    fx = torch.load(FIXTURE, weights_only=False)
-    fx.update(torch.load(MODEL, weights_only=False))
-    return fx
+    return load_golden("infinitevggt_tiny_s0.pt", "baselines_tiny_s0_model.pt")
 
 
 @pytest.fixture(scope="module")
 def streamed(fixture):
     """Per frame: predictions, memory report, the policy's budgets and layer scores after the frame."""
-    model = StreamVGGT.from_config(fixture["config"])
-    model.load_state_dict(fixture["state_dict"], strict=True)
-    session = model.stream(policy=InfiniteVGGT(**fixture["params"]), dtype=torch.float64)
+    session = golden_model(fixture).stream(policy=InfiniteVGGT(**fixture["params"]), dtype=torch.float64)
     frames = []
     for img in fixture["images"]:
         pred = session.step(img, return_tokens=True)
@@ -59,13 +43,7 @@ def test_fixture_is_this_rule(fixture):
 def test_outputs_match_upstream(fixture, streamed, name):
     assert len(streamed) == len(fixture["outputs"]) == fixture["images"].shape[0]
     for t, ((pred, *_), ref) in enumerate(zip(streamed, fixture["outputs"])):
-        ours = pred[name][0][..., None] if name == "depth" else pred[name][0]  # upstream keeps depth's channel
-        theirs = ref[name]
-        assert ours.dtype == torch.float64 and ours.shape == theirs.shape, f"frame {t} {name}"
-        err = (ours - theirs).abs()
-        bound = RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
-        worst = (err / theirs.abs().max()).max().item()
-        assert bool((err <= bound).all()), f"frame {t} {name}: max error {worst:.3e} relative to max |ref|"
+        assert_matches_golden(pred, ref, name, t)
 
 
 def test_cache_rows_match_upstream(fixture, streamed):

@@ -1,21 +1,13 @@
 """XStreamVGGT: the fork's own golden outputs on the tiny model, and its pruning rule on synthetic q/k/v."""
 
-import os
-from pathlib import Path
-
 import pytest
 import torch
 
-import regvggt
 from regvggt.memory import FrameInfo, XStreamVGGT
 from regvggt.memory.baselines.xstreamvggt import UPSTREAM
 from regvggt.ops.reference import attention_reference
 
-DATA = Path(__file__).resolve().parent / "data"
-FIXTURE = DATA / "xstreamvggt_tiny_s0.pt"
-MODEL = DATA / "baselines_tiny_s0_model.pt"
-RTOL = 1e-6
-OUTPUTS = ["pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "last_tokens"]
+from helpers import GOLDEN_OUTPUTS as OUTPUTS, assert_matches_golden, golden_model, load_golden
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -23,30 +15,19 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 # ----------------------------------------------------------------------------- golden fixture
 
 
-def _load(path: Path):
-    if not path.exists():
-        if os.environ.get("CI"):  # the golden comparison is the baseline's proof: CI never skips it
-            pytest.fail(f"golden fixture not found: {path}")
-        pytest.skip(f"golden fixture not found: {path}")
-    return torch.load(path, weights_only=False)
-
-
 @pytest.fixture(scope="module")
 def fixture():
-    return _load(FIXTURE)
+    return load_golden("xstreamvggt_tiny_s0.pt", "baselines_tiny_s0_model.pt")
 
 
 @pytest.fixture(scope="module")
 def streamed(fixture):
     """Every frame's predictions and memory report of the tiny model under the fixture's knobs."""
-    weights = _load(MODEL)
-    model = regvggt.StreamVGGT.from_config(weights["config"])
-    model.load_state_dict(weights["state_dict"], strict=True)
     params = fixture["params"]
     policy = XStreamVGGT(params["KV_CACHE_SIZE"], pool_size=params["KV_POOL_SIZE"])
-    session = model.stream(policy=policy, dtype=torch.float64)
+    session = golden_model(fixture).stream(policy=policy, dtype=torch.float64)
     out = []
-    for img in weights["images"]:
+    for img in fixture["images"]:
         pred = session.step(img, return_tokens=True)
         rep = session.memory()
         out.append((pred, rep.tokens_per_layer, rep.origins, rep.camera_tokens_per_layer, rep.camera_origins))
@@ -62,14 +43,7 @@ def test_fixture_is_this_rule(fixture):
 def test_outputs_match_upstream_every_frame(fixture, streamed, name):
     assert len(streamed) == len(fixture["outputs"])
     for t, ((pred, *_), ref) in enumerate(zip(streamed, fixture["outputs"])):
-        ours, theirs = pred[name][0], ref[name]
-        if name == "depth":  # the fork's head keeps a trailing channel: (H, W, 1)
-            ours = ours[..., None]
-        assert ours.dtype == torch.float64 and ours.shape == theirs.shape, f"frame {t} {name}: {tuple(ours.shape)}"
-        err = (ours - theirs).abs()
-        bound = RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
-        worst = (err / theirs.abs().max()).max().item()
-        assert bool((err <= bound).all()), f"frame {t} {name}: max error {worst:.3e} relative to max |ref|"
+        assert_matches_golden(pred, ref, name, t)
 
 
 def test_global_cache_matches_upstream_every_frame(fixture, streamed):

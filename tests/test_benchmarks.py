@@ -31,6 +31,16 @@ def test_stream_benchmark_writes_rows_with_the_leak_check_and_a_plot(tmp_path, c
     assert _script("plot_stream").main([str(out)]) == 0 and out.with_suffix(".png").stat().st_size > 0
 
 
+def test_stream_benchmark_runs_the_baselines_at_equal_budget(tmp_path, capsys):
+    out = tmp_path / "stream.csv"
+    bench = _script("bench_stream")
+    assert bench.main(["--tiny", "--frames", "4", "--policies", "xstream,infinite,evict3r", "--csv", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["policy"] for r in rows} == {"XStreamVGGT (equal budget)", "InfiniteVGGT (equal budget)",
+                                           "Evict3R (equal budget)"}
+    assert all(r["status"] == "ok" for r in rows) and len(rows) == 12
+
+
 def test_precision_and_profile_scripts_run(capsys):
     assert _script("check_precision").main(["--tiny", "--frames", "2"]) == 0
     assert "world_points" in capsys.readouterr().out

@@ -25,17 +25,6 @@ TINY = StreamVGGTConfig.tiny().to_dict()  # width 64, 4 global layers, 56-pixel 
 N_TINY = 1 + 4 + (42 // 14) * (56 // 14)  # 70x56 frames -> 56x42 -> 3x4 patches + 5 special tokens = 17
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    """A tiny checkpoint (plain state_dict) and its config JSON."""
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    model = regvggt.StreamVGGT.from_config(TINY)
-    torch.save(model.state_dict(), d / "tiny.pth")
-    (d / "tiny.json").write_text(json.dumps(TINY))
-    return str(d / "tiny.pth"), str(d / "tiny.json")
-
-
 def _images(folder, n=3, size=(70, 56), seed=0, names=None):
     os.makedirs(folder, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -502,3 +491,15 @@ def test_reconstruct_without_cuda_graphs(tmp_path, capsys, ckpt):
     code, _, err = _reconstruct(capsys, ckpt, inp, tmp_path / "out", "--no-cuda-graphs", "--points-per-frame", "50")
     assert code == 0, err
     assert _run_json(tmp_path / "out")["frames_done"] == 2
+
+
+def test_half_heads_needs_a_half_dtype_and_is_recorded(tmp_path, capsys, ckpt):
+    inp = _images(tmp_path / "imgs", n=2)
+    code, _, err = _reconstruct(capsys, ckpt, inp, tmp_path / "refused", "--half-heads")
+    assert code == 2 and "--half-heads" in err and "float32" in err
+    assert not (tmp_path / "refused").exists()  # refused before anything was written
+    out = tmp_path / "out"
+    code, _, err = _reconstruct(capsys, ckpt, inp, out, "--half-heads", "--dtype", "bfloat16")
+    assert code == 0, err
+    settings = _run_json(out)["settings"]
+    assert settings["half_heads"] is True and settings["compile"] is False and settings["dtype"] == "bfloat16"

@@ -37,16 +37,6 @@ def _one_thread(one_thread):
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    """A tiny plain state_dict (no config inside) and its config JSON."""
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    torch.save(StreamVGGT.from_config(TINY).state_dict(), d / "tiny.pth")
-    (d / "tiny.json").write_text(json.dumps(TINY))
-    return str(d / "tiny.pth"), str(d / "tiny.json")
-
-
-@pytest.fixture(scope="module")
 def imgs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("imgs")
     rng = np.random.default_rng(0)

@@ -6,9 +6,7 @@ import struct
 
 import numpy as np
 import pytest
-import torch
 
-import regvggt
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.export import EXPORT_FORMATS, ExportFrame, Exports, parse_exports
@@ -16,7 +14,6 @@ from regvggt.app.export.colmap import ColmapWriter, read_colmap_binary
 from regvggt.app.export.glb import GlbWriter, frustum_segments, glb_accessor, read_glb
 from regvggt.app.metrics.trajectory import quat_to_rotmat
 from regvggt.app.ply import read_ply
-from regvggt.model import StreamVGGTConfig
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -280,16 +277,6 @@ def test_exports_holder_writes_each_format(tmp_path):
     assert ex.points_count == 100 == len(read_ply(str(tmp_path / "points.ply"))["points"])
 
 
-TINY = StreamVGGTConfig.tiny().to_dict()
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    torch.save(regvggt.StreamVGGT.from_config(TINY).state_dict(), d / "tiny.pth")
-    (d / "tiny.json").write_text(json.dumps(TINY))
-    return str(d / "tiny.pth"), str(d / "tiny.json")
 
 
 def _images(folder, n=3):

@@ -4,51 +4,26 @@ The model is built from the fixture's config, loaded strictly from its
 (official-named) state_dict and streamed frame by frame with FullCache().
 """
 
-import os
-from pathlib import Path
-
 import pytest
 import torch
 
 import regvggt
 from regvggt.model import StreamVGGT
 
-_NAME = "streamvggt_tiny_s0.pt"
-_CANDIDATES = [
-    Path(__file__).resolve().parent / "data" / _NAME,  # the copy kept with the tests
-    Path(os.environ.get("REGVGGT_FIXTURES", "/nonexistent")) / _NAME,
-]
-FIXTURE = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[0])
-
-RTOL = 1e-6
-
+from helpers import GOLDEN_OUTPUTS, assert_matches_golden, golden_model, load_golden
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def fixture():
-    if not FIXTURE.exists():
-        if os.environ.get("CI"):  # the golden comparison is the model's proof: CI never skips it
-            pytest.fail(f"golden fixture not found: {FIXTURE}")
-        pytest.skip(f"fixture not found: {FIXTURE}")
-    return torch.load(FIXTURE, weights_only=False)
+    return load_golden("streamvggt_tiny_s0.pt")
 
 
 @pytest.fixture(scope="module")
 def streamed(fixture):
-    model = StreamVGGT.from_config(fixture["config"])
-    model.load_state_dict(fixture["state_dict"], strict=True)
-    session = model.stream(policy=regvggt.FullCache(), dtype=torch.float64)
+    session = golden_model(fixture).stream(policy=regvggt.FullCache(), dtype=torch.float64)
     return [session.step(img, return_tokens=True) for img in fixture["images"]]
-
-
-def _ours(pred: dict, name: str) -> torch.Tensor:
-    if name == "pose_enc":
-        return pred["pose_enc"][0]
-    if name == "depth":  # the official head keeps a trailing channel: (H, W, 1)
-        return pred["depth"][0][..., None]
-    return pred[name][0]
 
 
 def test_state_dict_matches_checkpoint_layout(fixture):
@@ -58,17 +33,11 @@ def test_state_dict_matches_checkpoint_layout(fixture):
     assert ours == theirs
 
 
-@pytest.mark.parametrize("name", ["pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "last_tokens"])
+@pytest.mark.parametrize("name", GOLDEN_OUTPUTS)
 def test_every_frame_matches_official(fixture, streamed, name):
     assert len(streamed) == len(fixture["outputs"]) == fixture["images"].shape[0]
     for t, (pred, ref) in enumerate(zip(streamed, fixture["outputs"])):
-        ours, theirs = _ours(pred, name), ref[name]
-        assert ours.dtype == torch.float64
-        assert ours.shape == theirs.shape, f"frame {t} {name}: shape {tuple(ours.shape)} vs {tuple(theirs.shape)}"
-        err = (ours - theirs).abs()
-        bound = RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
-        worst = (err / theirs.abs().max()).max().item()
-        assert bool((err <= bound).all()), f"frame {t} {name}: max error {worst:.3e} relative to max |ref|"
+        assert_matches_golden(pred, ref, name, t)
 
 
 def test_camera_outputs_are_consistent(streamed, fixture):

@@ -5,20 +5,16 @@ import fractions
 import functools
 import http.server
 import json
-import os
 import threading
 import time
 
 import numpy as np
 import pytest
-import torch
 
-import regvggt
 from regvggt.app import inputs, video
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.metrics import trajectory
-from regvggt.model import StreamVGGTConfig
 
 av = pytest.importorskip("av")
 Image = pytest.importorskip("PIL.Image")
@@ -267,16 +263,6 @@ def test_http_stream_through_pyav(tmp_path, http_server):
 # reconstruct on a video
 # --------------------------------------------------------------------------- #
 
-TINY = StreamVGGTConfig.tiny().to_dict()
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    torch.save(regvggt.StreamVGGT.from_config(TINY).state_dict(), d / "tiny.pth")
-    (d / "tiny.json").write_text(json.dumps(TINY))
-    return str(d / "tiny.pth"), str(d / "tiny.json")
 
 
 def _reconstruct(capsys, ckpt, inp, out, *extra):

@@ -19,14 +19,11 @@ import urllib.request
 
 import numpy as np
 import pytest
-import torch
 
-import regvggt
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.export import ExportFrame
 from regvggt.app.export.viewdata import THUMBNAIL_WIDTH, ViewDataWriter, load_view_data, view_record
-from regvggt.model import StreamVGGTConfig
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -281,16 +278,6 @@ def test_browser_draws_the_scene_and_follows_the_controls(tmp_path, viewer):
 # reconstruct --live-view
 # --------------------------------------------------------------------------- #
 
-TINY = StreamVGGTConfig.tiny().to_dict()
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    torch.save(regvggt.StreamVGGT.from_config(TINY).state_dict(), d / "tiny.pth")
-    (d / "tiny.json").write_text(json.dumps(TINY))
-    return str(d / "tiny.pth"), str(d / "tiny.json")
 
 
 def test_live_view_grows_while_streaming(tmp_path, capsys, ckpt, viewer, monkeypatch):

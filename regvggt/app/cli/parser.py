@@ -84,6 +84,12 @@ def _add_reconstruct(sub) -> None:
     r.add_argument("--no-depth-png", action="store_true", help="write depth .npy only, no colorized .png")
     r.add_argument("--no-cuda-graphs", action="store_true",
                    help="run every frame eagerly (default on a GPU: replay each frame's fixed-shape work as CUDA graphs)")
+    r.add_argument("--compile", action="store_true",
+                   help="torch.compile each frame's fixed-shape pieces (fewer, fused kernels: ~40%% faster frames on "
+                        "an H100; the first frame compiles them, ~30 s, cached on disk afterwards)")
+    r.add_argument("--half-heads", action="store_true",
+                   help="run the camera, depth and point heads and the camera cache in --dtype's half precision "
+                        "instead of float32 (faster, half the camera cache; accuracy in benchmarks/RESULTS.md)")
     r.add_argument("--image-size", type=int, default=None,
                    help="preprocessed width (default: the model's img_size, 518 for the official model)")
     r.add_argument("--query-stride", type=int, default=None, help="RegVGGT saliency query stride (ablation)")

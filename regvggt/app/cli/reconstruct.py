@@ -72,6 +72,9 @@ def cmd_reconstruct(args) -> int:
         _check_image_size(args.image_size, int((config or {}).get("patch_size", 14)))  # known before the load
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
+    if args.half_heads and dtype not in (torch.bfloat16, torch.float16):
+        raise InputError(f"--half-heads runs the heads in --dtype's half precision; the run is {dtype_name(dtype)} "
+                         "(pass --dtype bfloat16 or float16, the default on a GPU)")
     info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
 
     model = load_model(args.checkpoint, config)
@@ -191,7 +194,8 @@ class Reconstruction:
         if args.intrinsics_k is not None:
             self._use_intrinsics(raw, (w, h), pre)
         self.session = self.model.stream(policy=policy, device=self.device, dtype=self.dtype, outputs_to_cpu=True,
-                                         cuda_graphs=False if args.no_cuda_graphs else None)
+                                         cuda_graphs=False if args.no_cuda_graphs else None, compile=args.compile,
+                                         heads_dtype=self.dtype if args.half_heads else None)
         self.progress = Progress(self.planned, "reconstruct")
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)

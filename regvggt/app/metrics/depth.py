@@ -74,24 +74,7 @@ def depth_metrics(
         ``delta_1.25_ss`` (scale & shift), ``scale``, ``scale_ss``, ``shift_ss``,
         ``frames``, ``pixels``.
     """
-    if len(preds) != len(gts):
-        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
-    if len(preds) == 0:
-        raise ValueError("no depth maps to evaluate")
-    pv, gv = [], []
-    for i, (p, g) in enumerate(zip(preds, gts)):
-        p = np.asarray(p, dtype=np.float64).squeeze()
-        g = np.asarray(g, dtype=np.float64).squeeze()
-        if p.ndim != 2 or g.ndim != 2:
-            raise ValueError(f"frame {i}: depth maps must be 2-D, got {p.shape} and {g.shape}")
-        p = _resize_to(p, g.shape)
-        valid = np.isfinite(g) & np.isfinite(p) & (g > min_depth)
-        if max_depth is not None:
-            valid &= g < max_depth
-        pv.append(p[valid])
-        gv.append(g[valid])
-    pred = np.concatenate(pv)
-    gt = np.concatenate(gv)
+    pred, gt = _valid_pixels(preds, gts, _resize_to, min_depth, max_depth, finite=True)
     if pred.size == 0:
         raise ValueError("no valid ground-truth pixels (need GT > 0)")
     hi = np.inf if max_depth is None else max_depth
@@ -164,6 +147,30 @@ def l1_scale_shift(pred: np.ndarray, gt: np.ndarray, lr: float = 1e-4, max_iters
     return float(s.detach()), float(t.detach())
 
 
+def _valid_pixels(preds, gts, resize, min_depth: float, max_depth, finite: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame's prediction resized to its GT -> (pred, gt) 1-D over the pixels with
+    ``min_depth < gt (< max_depth)`` (and both finite when ``finite``), all frames together."""
+    if len(preds) != len(gts):
+        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
+    if len(preds) == 0:
+        raise ValueError("no depth maps to evaluate")
+    pv, gv = [], []
+    for i, (p, g) in enumerate(zip(preds, gts)):
+        p = np.asarray(p, dtype=np.float64).squeeze()
+        g = np.asarray(g, dtype=np.float64).squeeze()
+        if p.ndim != 2 or g.ndim != 2:
+            raise ValueError(f"frame {i}: depth maps must be 2-D, got {p.shape} and {g.shape}")
+        p = resize(p, g.shape)
+        valid = g > min_depth
+        if finite:
+            valid &= np.isfinite(g) & np.isfinite(p)
+        if max_depth is not None:
+            valid &= g < max_depth
+        pv.append(p[valid])
+        gv.append(g[valid])
+    return np.concatenate(pv), np.concatenate(gv)
+
+
 def resize_bicubic(pred: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Bicubic resize of one map to ``shape`` (OpenCV's INTER_CUBIC kernel, a = -0.75, as torch's)."""
     if pred.shape == tuple(shape):
@@ -191,23 +198,7 @@ def video_depth_metrics(preds, gts, max_depth: float | None = 70.0,
     Returns:
         ``{"pixels": int, "frames": int, "<align>": {"abs_rel", "delta_1.25", "scale", "shift"}, ...}``.
     """
-    if len(preds) != len(gts):
-        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
-    if len(preds) == 0:
-        raise ValueError("no depth maps to evaluate")
-    pv, gv = [], []
-    for i, (p, g) in enumerate(zip(preds, gts)):
-        g = np.asarray(g, dtype=np.float64).squeeze()
-        p = np.asarray(p, dtype=np.float64).squeeze()
-        if p.ndim != 2 or g.ndim != 2:
-            raise ValueError(f"frame {i}: depth maps must be 2-D, got {p.shape} and {g.shape}")
-        p = resize_bicubic(p, g.shape)
-        valid = g > 0
-        if max_depth is not None:
-            valid &= g < max_depth
-        pv.append(p[valid])
-        gv.append(g[valid])
-    pred, gt = np.concatenate(pv), np.concatenate(gv)
+    pred, gt = _valid_pixels(preds, gts, resize_bicubic, 0.0, max_depth, finite=False)
     if pred.size == 0:
         raise ValueError("no valid ground-truth pixels (need 0 < GT < max_depth)")
     return {"pixels": int(pred.size), "frames": len(preds), **aligned_depth_scores(pred, gt, alignments)}
