@@ -99,7 +99,7 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
         policy = policy_at_equal_budget(make, equal_budget(n, args.frames, num_layers=cfg.depth))
     else:
         policy = make()
-    session = model.stream(policy=policy, device=device, dtype=args.dtype_t, **stream_kw)
+    session = model.stream(policy=policy, device=device, dtype=args.dtype_t, expected_frames=args.frames, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
     rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
     for frame in range(1, args.frames + 1):

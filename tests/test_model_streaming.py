@@ -314,3 +314,42 @@ def test_compiled_pieces_give_the_eager_results():
                 torch.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-4, msg=f"frame {t}: {name}")
     model.stream(compile=False)
     assert "_compiled_pieces" not in vars(model.aggregator.global_blocks[0])
+
+
+@pytest.mark.parametrize("policy", [RegVGGT(retention=0.2, regulated_layers=[1, 2]),
+                                    RegVGGT(retention=0.2, regulated_layers=[1], anchor=False), FullCache()],
+                         ids=["regvggt", "no-anchor", "full"])
+def test_expected_frames_allocate_each_arena_once_and_exactly(tiny, policy):
+    frames = images(6)
+    session = tiny.stream(policy=policy, expected_frames=5)
+    capacities = None
+    for t, img in enumerate(frames):
+        session.step(img)
+        arenas = [m.arena for m in (*session.memory_layers, *session.camera_memory) if m.arena is not None]
+        if t == 0:
+            capacities = [a.capacity for a in arenas]
+        elif t < 5:
+            assert [a.capacity for a in arenas] == capacities, f"frame {t}: an arena was resized"
+        if t == 4:  # the expected end: every arena full, no spare room
+            rep = session.memory()
+            assert rep.bytes == rep.used_bytes and len(arenas) == len(session.memory_layers) + 4
+    assert session.memory().frames == 6  # a longer stream grows as before
+    with pytest.raises(ValueError, match="expected_frames"):
+        tiny.stream(expected_frames=0)
+
+
+def test_expected_frames_that_do_not_fit_fall_back_to_growing(tiny, monkeypatch):
+    from regvggt.memory import arena as arena_module
+
+    real = arena_module.KVArena._empty
+
+    def tight(self, capacity):
+        if capacity > 200:
+            raise torch.OutOfMemoryError("simulated")
+        return real(self, capacity)
+
+    monkeypatch.setattr(arena_module.KVArena, "_empty", tight)
+    session = tiny.stream(policy=FullCache(), expected_frames=1000)  # 25,000 rows a layer: not there
+    for img in images(3):
+        session.step(img)
+    assert session.memory().tokens_per_layer == [3 * N] * TINY["depth"]

@@ -127,13 +127,23 @@ class LayerMemory:
         self.arena: Optional[KVArena] = None
         self.rows: dict[str, torch.Tensor] = {}
         self._records: list[tuple[int, Union[range, torch.Tensor]]] = []
+        self.expected_rows: Optional[int] = None  # rows held at the stream's expected end, if known
         self._frames: Optional[torch.Tensor] = None  # (B|1, G|1, len) int32 frame of each merged row
         self._tokens: Optional[torch.Tensor] = None  # (B|1, G|1, len) token within its frame
 
     def arena_for(self, k: torch.Tensor, capacity: Optional[int] = None) -> KVArena:
+        """The arena, allocated on first use from k (B, S, H, D): room for ``expected_rows`` when the stream
+        said how long it is and the policy how much it keeps, else for ``capacity`` rows (default S)."""
         if self.arena is None:
             b, s, h, d = k.shape
-            self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=s if capacity is None else capacity)
+            guess = s if capacity is None else capacity
+            if self.expected_rows is not None:
+                try:
+                    self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=self.expected_rows)
+                except torch.OutOfMemoryError:  # the whole stream does not fit up front: grow as rows come
+                    self.expected_rows = None
+            if self.arena is None:
+                self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=guess)
         return self.arena
 
     def __len__(self) -> int:
@@ -255,6 +265,15 @@ class MemoryPolicy:
     def needs_lse(self, mem: LayerMemory, frame: FrameInfo) -> bool:
         return False
 
+    def rows_after(self, layer: int, frame: FrameInfo, num_frames: int) -> Optional[int]:
+        """Rows per head global layer ``layer`` holds after ``num_frames`` frames like ``frame``, when the rule
+        knows it ahead (its arena is then allocated once, exactly); None: it grows as rows come."""
+        return None
+
+    def camera_rows_after(self, num_frames: int, iterations: int) -> Optional[int]:
+        """The same for each camera trunk block: ``camera_attend`` keeps every refinement iteration."""
+        return num_frames * iterations
+
     def before_attention(self, mem: LayerMemory, q, k, v, frame: FrameInfo) -> None:
         """Hook to prune ``mem`` before the frame attends to it (default: nothing)."""
 
@@ -294,6 +313,9 @@ class MemoryPolicy:
 
 class FullCache(MemoryPolicy):
     """Official StreamVGGT: every token of every frame stays, in every global layer."""
+
+    def rows_after(self, layer, frame, num_frames):
+        return num_frames * frame.num_tokens
 
     def update(self, mem, q, k, v, lse, frame):
         mem.arena.append(k, v)
@@ -378,6 +400,11 @@ class RegVGGT(MemoryPolicy):
 
     def topk(self, frame: FrameInfo) -> int:
         return retained_per_frame(self.retention, frame.num_tokens)
+
+    def rows_after(self, layer, frame, num_frames):
+        anchor = frame.num_tokens if self.anchor else 0
+        regulated_frames = num_frames - 1 if self.anchor else num_frames
+        return anchor + (regulated_frames * self.topk(frame) if self.is_regulated(layer) else 0)
 
     def needs_lse(self, mem, frame):
         regulating = frame.index > 0 or not self.anchor

@@ -73,6 +73,7 @@ class StreamVGGT(nn.Module):
         cuda_graphs: Optional[bool] = None,
         compile: bool = False,
         heads_dtype: Optional[torch.dtype] = None,
+        expected_frames: Optional[int] = None,
     ) -> "StreamSession":
         """Open a streaming session.
 
@@ -103,10 +104,14 @@ class StreamVGGT(nn.Module):
                 (with a half-precision ``dtype``): the heads run under autocast in it, their
                 weights stored in it, and the camera cache holds it: faster and half the
                 camera cache's memory, at the accuracy ``benchmarks/check_precision.py`` reports.
+            expected_frames: how many frames the stream will have, when known: a policy
+                that knows what it keeps (``RegVGGT``, ``FullCache``; every camera cache)
+                allocates each arena once, at its size after that many frames, so it is
+                never copied to grow and holds no spare room. Longer streams still grow.
         """
         return StreamSession(
             self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs,
-            compile=compile, heads_dtype=heads_dtype,
+            compile=compile, heads_dtype=heads_dtype, expected_frames=expected_frames,
         )
 
     def _matmul_params(self, heads: bool = False):
@@ -201,7 +206,7 @@ class StreamSession:
     """Frame-by-frame inference with a memory policy; create with ``StreamVGGT.stream``."""
 
     def __init__(self, model: StreamVGGT, policy=None, device=None, dtype=None, outputs_to_cpu=False,
-                 cuda_graphs=None, compile=False, heads_dtype=None):
+                 cuda_graphs=None, compile=False, heads_dtype=None, expected_frames=None):
         if policy is None:
             policy = RegVGGT()
         if not isinstance(policy, MemoryPolicy):
@@ -212,6 +217,10 @@ class StreamSession:
             raise TypeError(f"cuda_graphs must be True, False or None, got {cuda_graphs!r}")
         if not isinstance(compile, bool):
             raise TypeError(f"compile must be True or False, got {compile!r}")
+        if expected_frames is not None and (isinstance(expected_frames, bool) or not isinstance(expected_frames, int)
+                                            or expected_frames < 1):
+            raise ValueError(f"expected_frames must be a positive int or None, got {expected_frames!r}")
+        self.expected_frames = expected_frames
         if heads_dtype is not None and (heads_dtype not in _HALF or dtype not in _HALF):
             raise TypeError(
                 f"heads_dtype must be None (float32 heads) or, with dtype bfloat16/float16, bfloat16 or float16; "
@@ -372,6 +381,8 @@ class StreamSession:
             patch_start_idx=model.aggregator.patch_start_idx,
             num_layers=cfg.depth,
         )
+        if self.frames == 0 and self.expected_frames is not None:
+            self._size_arenas(frame)
         attend = self._attend(frame)
         # The first frame runs eagerly: it takes the first-frame tokens, and warms every kernel up for the capture.
         graphs = self._frame_graphs(images) if self.frames > 0 else None
@@ -386,6 +397,15 @@ class StreamSession:
         if self.outputs_to_cpu:
             return {n: pred[n].cpu() for n in names}
         return {n: pred[n].clone() if graphs is not None else pred[n] for n in names}
+
+    def _size_arenas(self, frame: FrameInfo) -> None:
+        """Tell each memory the rows its policy will hold after ``expected_frames`` (allocated on first use)."""
+        t = self.expected_frames
+        for mem in self.memory_layers:
+            mem.expected_rows = self.policy.rows_after(mem.layer, frame, t)
+        camera_rows = self.policy.camera_rows_after(t, self.model.camera_head.iterations)
+        for mem in self.camera_memory:
+            mem.expected_rows = camera_rows
 
     # -- accounting ----------------------------------------------------------------
 

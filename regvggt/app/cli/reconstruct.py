@@ -195,7 +195,8 @@ class Reconstruction:
             self._use_intrinsics(raw, (w, h), pre)
         self.session = self.model.stream(policy=policy, device=self.device, dtype=self.dtype, outputs_to_cpu=True,
                                          cuda_graphs=False if args.no_cuda_graphs else None, compile=args.compile,
-                                         heads_dtype=self.dtype if args.half_heads else None)
+                                         heads_dtype=self.dtype if args.half_heads else None,
+                                         expected_frames=self.planned)
         self.progress = Progress(self.planned, "reconstruct")
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)

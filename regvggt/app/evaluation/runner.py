@@ -163,7 +163,7 @@ class _Run:
 
     def _stream(self, model, source, n, device, dtype, cuda_graphs, progress) -> None:
         session = model.stream(policy=self.policy, device=device, dtype=dtype, outputs_to_cpu=True,
-                               cuda_graphs=cuda_graphs)
+                               cuda_graphs=cuda_graphs, expected_frames=n)
         bar = Progress(n, f"{self.dataset.name} {self.seq.name} {self.spec.label}") if progress else None
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)

@@ -67,6 +67,9 @@ class XStreamVGGT(MemoryPolicy):
 
     # -- hooks ---------------------------------------------------------------------
 
+    def camera_rows_after(self, num_frames, iterations):
+        return None  # capped: ``_append`` sizes the arena for the cap
+
     def update(self, mem: LayerMemory, q, k, v, lse, frame: FrameInfo) -> None:
         self._append(mem, k, v)
         mem.record(frame.index, _tokens(mem, 0, k.shape[1], k.device))
