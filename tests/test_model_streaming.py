@@ -353,3 +353,12 @@ def test_expected_frames_that_do_not_fit_fall_back_to_growing(tiny, monkeypatch)
     for img in images(3):
         session.step(img)
     assert session.memory().tokens_per_layer == [3 * N] * TINY["depth"]
+
+
+def test_origins_have_every_stream_of_a_batch(tiny):
+    session = tiny.stream(policy=FullCache())
+    for img in images(2, batch=3):
+        session.step(img)
+    for origins in session.memory().origins:
+        assert origins.shape == (3, TINY["num_heads"], 2 * N, 2)
+        assert origins[2, -1, -1].tolist() == [1, N - 1]

@@ -188,7 +188,7 @@ class LayerMemory:
         if self._tokens is None:
             return torch.zeros(0, 1, 0, 2, dtype=torch.int64)
         g = max(self._frames.shape[1], self._tokens.shape[1])
-        shape = (self._tokens.shape[0], g, self._tokens.shape[2])
+        shape = (self.arena.batch, g, self._tokens.shape[2])
         return torch.stack((self._frames.expand(shape).long(), self._tokens.expand(shape).long()), dim=-1)
 
     def keep(self, index: torch.Tensor) -> None:
@@ -205,7 +205,7 @@ class LayerMemory:
         for name, t in self.rows.items():
             self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
         if self._tokens is not None:
-            self._frames, self._tokens = (_gather_rows(t, index, b) for t in (self._frames, self._tokens))
+            self._frames, self._tokens = (_gather_rows(t, index) for t in (self._frames, self._tokens))
 
 
 _MERGE_EVERY = 64
@@ -219,7 +219,7 @@ def _cat_rows(parts: list[torch.Tensor], batch: int) -> torch.Tensor:
     return torch.cat([p.expand(b, g, -1) for p in parts], dim=-1)
 
 
-def _gather_rows(table: torch.Tensor, index: torch.Tensor, batch: int) -> torch.Tensor:
+def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """table (B|1, G|1, len) at rows index (B, G', n) -> (B|.., max(G, G'), n)."""
     g = max(table.shape[1], index.shape[1])
     b = max(table.shape[0], index.shape[0])

@@ -183,9 +183,9 @@ class MemoryReport:
     def _read_origins(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         if self._origins is None:
             layers, cams = self._layers or ((), ())
-            def expand(mem):
+            def expand(mem):  # a table shared by the heads, shown per head
                 o = mem.origins()
-                return o.expand(o.shape[0], mem.arena.nheads, -1, 2) if mem.arena is not None else o
+                return o.expand(-1, mem.arena.nheads, -1, 2) if mem.arena is not None else o
             self._origins = ([expand(m) for m in layers], [expand(m) for m in cams])
         return self._origins
 
@@ -298,7 +298,7 @@ class StreamSession:
         # no cast cache: the weights are stored in the autocast dtype already, and graph capture needs it off
         return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype, cache_enabled=False)
 
-    def _full_precision(self):
+    def _heads_precision(self):
         """The heads' precision: float32 (autocast off), or ``heads_dtype`` autocast."""
         if self.heads_dtype is None:
             return torch.autocast(device_type=self.device.type, enabled=False)
@@ -313,7 +313,7 @@ class StreamSession:
         height, width = images.shape[-2:]
         with self._autocast():
             levels = yield from model.aggregator.frame_steps(images, first_frame, self._keep)
-        with self._full_precision():
+        with self._heads_precision():
             if self.autocast_dtype is not None and self.heads_dtype is None:
                 levels = {i: t.float() for i, t in levels.items()}
             last = levels[cfg.depth - 1]
@@ -343,7 +343,7 @@ class StreamSession:
             if tag[0] == "global":
                 with self._autocast():
                     return self.policy.attend(self.memory_layers[tag[1]], q, k, v, frame)
-            with self._full_precision():
+            with self._heads_precision():
                 return self.policy.camera_attend(self.camera_memory[tag[1]], q, k, v, frame, tag[2])
 
         return attend
