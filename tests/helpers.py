@@ -99,3 +99,13 @@ def assert_matches_golden(pred: dict, ref: dict, name: str, frame: int) -> None:
     bound = GOLDEN_RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
     worst = (err / theirs.abs().max()).max().item()
     assert bool((err <= bound).all()), f"frame {frame} {name}: max error {worst:.3e} relative to max |ref|"
+
+
+def run_cli(capsys, *argv):
+    """``regvggt ARGV`` in-process -> (exit code, stdout, stderr); no traceback may reach the user."""
+    from regvggt.app.cli.main import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    return code, out, err

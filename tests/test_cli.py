@@ -13,11 +13,12 @@ import regvggt
 from regvggt.memory.budget import equal_budget
 from regvggt.app import inputs, writers
 from regvggt.app.cli import bench
-from regvggt.app.cli.main import main
 from regvggt.app.cli.outputs import MEMORY_COLUMNS
 from regvggt.app.metrics import trajectory
 from regvggt.app.ply import read_ply, write_ply
 from regvggt.model import StreamVGGTConfig
+
+from helpers import run_cli as _run
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -33,13 +34,6 @@ def _images(folder, n=3, size=(70, 56), seed=0, names=None):
         arr = rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
         Image.fromarray(arr).save(os.path.join(folder, name))
     return str(folder)
-
-
-def _run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    assert "Traceback" not in err
-    return code, out, err
 
 
 def _reconstruct(capsys, ckpt, inp, out, *extra):

@@ -17,12 +17,13 @@ import torch
 
 import regvggt
 from regvggt.app import writers
-from regvggt.app.cli.main import main
 from regvggt.app.cli.progress import Progress
 from regvggt.app.errors import warn
 from regvggt.app.metrics import trajectory as T
 from regvggt.app.ply import read_ply
 from regvggt.model import CheckpointError, StreamVGGT, StreamVGGTConfig
+
+from helpers import run_cli as _run
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -43,13 +44,6 @@ def imgs(tmp_path_factory):
     for i in range(2):
         Image.fromarray(rng.integers(0, 255, (56, 70, 3), dtype=np.uint8)).save(folder / f"frame_{i}.png")
     return str(folder)
-
-
-def _run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    assert "Traceback" not in err
-    return code, out, err
 
 
 def _random(capsys, imgs, out, *extra):

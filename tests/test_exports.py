@@ -7,13 +7,14 @@ import struct
 import numpy as np
 import pytest
 
-from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.export import EXPORT_FORMATS, ExportFrame, Exports, parse_exports
 from regvggt.app.export.colmap import ColmapWriter, read_colmap_binary
 from regvggt.app.export.glb import GlbWriter, frustum_segments, glb_accessor, read_glb
 from regvggt.app.metrics.trajectory import quat_to_rotmat
 from regvggt.app.ply import read_ply
+
+from helpers import run_cli
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -288,10 +289,8 @@ def _images(folder, n=3):
 
 
 def _reconstruct(capsys, ckpt, inp, out, *extra):
-    code = main(["reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", str(out),
-                 "--device", "cpu", *extra])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
+    code, _, err = run_cli(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
+                           "--device", "cpu", *extra)
     return code, err
 
 

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from regvggt.app import inputs, video
-from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.metrics import trajectory
+
+from helpers import run_cli
 
 av = pytest.importorskip("av")
 Image = pytest.importorskip("PIL.Image")
@@ -266,10 +267,8 @@ def test_http_stream_through_pyav(tmp_path, http_server):
 
 
 def _reconstruct(capsys, ckpt, inp, out, *extra):
-    code = main(["reconstruct", str(inp), "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", str(out),
-                 "--device", "cpu", "--no-depth-png", *extra])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
+    code, _, err = run_cli(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
+                           "--device", "cpu", "--no-depth-png", *extra)
     return code, err
 
 

@@ -153,10 +153,10 @@ class DPTHead(nn.Module):
         """levels: 4 x (B, h*w, dim_in) patch tokens; image_hw (H, W) -> values (B,H,W,output_dim-1), conf (B,H,W)."""
         height, width = image_hw
         h, w = height // self.patch_size, width // self.patch_size
-        x = levels[0]
-        sizes = [(oc, h, w) for oc in (p.out_channels for p in self.projects)]
+        sizes = [(p.out_channels, h, w) for p in self.projects]
         sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
-        embeddings = [uv_embedding(c, sh, sw, width, height, x.dtype, x.device) for c, sh, sw in sizes]
+        like = levels[0]
+        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes]
         dense = self.__dict__.get("_compiled_dense", self.dense)
         return dense(levels, embeddings)
 
