@@ -373,7 +373,7 @@ def test_run_recon_and_depth(tmp_path, tiny):
     (r,) = run_evaluation(tiny, ds, str(tmp_path / "o2"), policies=["full"], lengths=["all"], progress=False)
     assert r["status"] == "ok" and r["frames"] == 4 and r["length"] == "all"
     ds = open_dataset("bonn", make_bonn(tmp_path / "bonn", seqs=("balloon2",), n=33), sequences=["balloon2"])
-    (r,) = run_evaluation(tiny, ds, str(tmp_path / "o3"), policies=["regvggt"], lengths=[50], retention=0.2,
+    (r,) = run_evaluation(tiny, ds, str(tmp_path / "o3"), policies=["regvggt"], lengths=["all"], retention=0.2,
                            progress=False)
     assert r["status"] == "ok" and r["frames"] == 3 and r["pixels"] == 3 * (H * W - 25)
     assert 0 <= r["delta_1.25"] <= 1 and r["abs_rel_ss"] >= 0

@@ -13,7 +13,7 @@ from ..evaluation.protocol import DEFAULT_POLICIES, ROBUST_STRIDE, ablation_poli
 from ..evaluation.runner import describe, run_evaluation
 from ..inputs import Preprocessor, discover, iter_frames
 from ..runtime import load_config_arg, resolve_device, resolve_dtype
-from .model import load_model
+from .model import RANDOM, RANDOM_SEED, load_model
 
 
 def _int_list(value: str, what: str) -> list:
@@ -53,9 +53,16 @@ def cmd_eval_run(args) -> int:
     rows = run_evaluation(model, dataset, args.out, policies=policies, lengths=lengths, retention=args.retention,
                           device=device, dtype=dtype, image_size=args.image_size,
                           cuda_graphs=False if args.no_cuda_graphs else None, icp_threshold=args.icp_threshold,
-                          voxel_size=args.voxel_size)
+                          voxel_size=args.voxel_size, checkpoint=_checkpoint_label(args.checkpoint))
     info(f"done: {describe(rows)}; tables.md, summary.csv, results.csv and plots in {args.out}")
     return 0
+
+
+def _checkpoint_label(checkpoint: str) -> str:
+    """How the rows name the weights (the weights' digest is what resuming compares)."""
+    if checkpoint == RANDOM:
+        return f"random (seed {RANDOM_SEED})"
+    return os.path.abspath(checkpoint) if os.path.exists(checkpoint) else checkpoint
 
 
 def _table_frames(frames: np.ndarray, reference: int) -> list[int]:

@@ -4,7 +4,9 @@ For each sequence, policy and sequence length: the policy is built at
 RegVGGT's total for that length (``regvggt.memory.budget``), the first
 ``length`` frames stream through the model, the task's metrics are computed
 (:mod:`.tasks`) and one row is appended to ``out/results.jsonl``
-(:mod:`.results`); a row already there is not run again. A policy whose
+(:mod:`.results`); a row already there is not run again, and rows of other
+settings (weights, retention, dtype, ...) stop the run. A sequence shorter
+than a length has no row at that length. A policy whose
 memory does not depend on the length (RegVGGT, FullCache) streams once, to
 the longest length asked, and every shorter length is scored on its prefix.
 A run out of GPU memory records ``oom`` for the lengths it did not reach.
@@ -14,19 +16,20 @@ At the end the tables and plots are rewritten (:mod:`.tables`).
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Iterable, Optional, Union
 
 import numpy as np
 import torch
 
 from ...memory.budget import budget_caveat, budget_shortfall, equal_budget, policy_total
-from ...memory.policy import regulated_layers_for
+from ...memory.policy import regulated_layers_for, retained_per_frame
 from ..cli.progress import Progress
-from ..errors import InputError, warn
+from ..errors import InputError, info, warn
 from ..inputs import Preprocessor, load_image
 from .datasets import EvalDataset, Sequence
-from .protocol import DEFAULT_POLICIES, PolicySpec, parse_policy
-from .results import ResultStore
+from .protocol import DEFAULT_POLICIES, PolicySpec, least_retention, parse_policy
+from .results import ResultStore, weights_digest
 from .tables import write_tables
 from .tasks import collector_for
 
@@ -82,6 +85,7 @@ def run_evaluation(
     icp_threshold: float = 0.1,
     voxel_size: float = 0.0,
     progress: bool = True,
+    checkpoint: Optional[str] = None,
 ) -> list[dict]:
     """Evaluate ``model`` on ``dataset`` for every policy at equal budget; results, tables and plots in ``out``.
 
@@ -89,12 +93,15 @@ def run_evaluation(
         model: a ``StreamVGGT``. dataset: an :class:`~.datasets.EvalDataset` (``open_dataset``).
         policies: specs (see :mod:`.protocol`), default :data:`~.protocol.DEFAULT_POLICIES`.
         lengths: frames per sequence (after the stride), ``"all"`` for the whole sequence;
-            default the dataset's. A sequence shorter than a length is scored on all its frames.
+            default the dataset's. A sequence shorter than a length has no row at that length.
         retention: RegVGGT's γ, which sets everyone's total.
         image_size: preprocessed width (default the model's ``img_size``).
         crop, icp_threshold, voxel_size: the 3D-reconstruction protocol's settings.
+        checkpoint: what the weights are called in the rows and tables (their digest is what is compared).
     Returns:
         The rows of this dataset in ``out/results.jsonl`` (earlier ones included).
+    Raises:
+        InputError: bad arguments; ``SettingsMismatch`` when ``out`` holds rows of other settings.
     """
     specs = _specs(DEFAULT_POLICIES if policies is None else policies)
     lengths = list(dataset.lengths if lengths is None else lengths)
@@ -103,25 +110,41 @@ def run_evaluation(
     bad = [x for x in lengths if x != "all" and (isinstance(x, bool) or not isinstance(x, int) or x < 1)]
     if bad:
         raise InputError(f"sequence lengths must be positive ints or 'all', got {bad}")
-    store = ResultStore(out)
     cfg = model.config
     target, patch = image_size or cfg.img_size, cfg.patch_size
     if device is None:
         device = next(model.parameters()).device
     device = torch.device(device)
     options = dict(target=target, patch=patch, crop=crop, icp_threshold=icp_threshold, voxel_size=voxel_size)
+    settings = _settings(model, retention, device, dtype, options, checkpoint)
+    store = ResultStore(out, settings)
+    if store.rows:
+        info(f"{len(store.rows)} results already in {store.path} (same settings): not run again")
+    warned_tokens: set[int] = set()
     for seq in dataset.sequences():
         if len(seq) == 0:
             raise InputError(f"{dataset.name} sequence {seq.name}: no frame at stride {dataset.stride}")
-        frames_for = {str(x): len(seq) if x == "all" else min(x, len(seq)) for x in lengths}
+        frames_for = {str(x): len(seq) if x == "all" else x for x in lengths if x == "all" or x <= len(seq)}
+        short = [str(x) for x in lengths if str(x) not in frames_for]
+        if short:
+            info(f"{dataset.name} {seq.name}: {len(seq)} frames: no result at length{'s' * (len(short) > 1)} "
+                 f"{', '.join(short)} (longer than the sequence)")
+        if not frames_for:
+            continue
         seq.check(max(frames_for.values()), depth=dataset.task != "pose")
         source = _Frames(seq, target, patch, match_depth=dataset.task == "recon")
         for spec in specs:
-            todo = [x for x in lengths if not store.has(dataset.name, seq.name, dataset.stride, x, spec.label)]
+            todo = [x for x in lengths if str(x) in frames_for
+                    and not store.has(dataset.name, seq.name, dataset.stride, x, spec.label)]
             if not todo:
                 continue
             first = source.image(0)
             n_tok = cfg.num_special_tokens + (first.shape[1] // patch) * (first.shape[2] // patch)
+            if spec.name != "full" and retained_per_frame(retention, n_tok) == 0 and n_tok not in warned_tokens:
+                warned_tokens.add(n_tok)
+                warn(f"retention {retention} keeps floor({retention} x {n_tok}) = 0 tokens per frame: RegVGGT holds "
+                     f"the first frame only, and so does every policy's total; retention {least_retention(n_tok)} "
+                     "or more keeps one token per frame")
             budget_of = lambda n: equal_budget(n_tok, n, retention, cfg.depth, regulated_layers_for(cfg.depth))  # noqa
             longest = max(frames_for[str(x)] for x in todo)
             if spec.length_independent(budget_of(longest)):
@@ -132,14 +155,30 @@ def run_evaluation(
                     by_n.setdefault(frames_for[str(x)], []).append(x)
                 groups = sorted(by_n.items())
             for n_run, xs in groups:
-                run = _Run(model, dataset, seq, spec, source, budget_of(n_run), device, dtype, cuda_graphs,
-                           options, progress)
+                with warnings.catch_warnings():  # the policy's own zero-retention warning: said above, once
+                    warnings.filterwarnings("ignore", message=r"RegVGGT: floor\(retention")
+                    run = _Run(model, dataset, seq, spec, source, budget_of(n_run), device, dtype, cuda_graphs,
+                               options, progress)
                 for x in xs:
                     n = frames_for[str(x)]
                     store.add(run.row(x, n, budget_of(n)))
     rows = [r for r in store.all() if r["dataset"] == dataset.name]
     write_tables(out, store.all())
     return rows
+
+
+def _settings(model, retention: float, device: torch.device, dtype, options: dict,
+              checkpoint: Optional[str]) -> dict:
+    """Everything besides the row's key that changes its numbers (the fingerprint of :mod:`.results`)."""
+    import regvggt
+
+    weights_dtype = next(model.parameters()).dtype
+    # the 3D-reconstruction settings count for every task, so that datasets of any task can share an --out
+    recon = {k: options[k] for k in ("crop", "icp_threshold", "voxel_size")}
+    return {"checkpoint": checkpoint or "(a model object)", "weights": weights_digest(model),
+            "config": model.config.to_dict(), "retention": float(retention), "image_size": options["target"],
+            "dtype": str(dtype or weights_dtype).replace("torch.", ""), "device": device.type, **recon,
+            "regvggt": regvggt.__version__, "torch": torch.__version__.split("+")[0]}
 
 
 class _Run:

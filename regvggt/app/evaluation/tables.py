@@ -3,7 +3,10 @@
 Per (dataset, stride, length, policy) the metrics are averaged over the
 sequences that finished (``ok``): a plain mean for camera pose and 3D
 reconstruction, weighted by valid pixels for video depth (as CUT3R / TTT3R
-average). A cell whose every sequence ran out of memory reads ``OOM``.
+average). A cell whose every sequence ran out of memory reads ``OOM``; a cell
+averaged over fewer sequences than the dataset has (the others are shorter
+than that length) is marked ``†``. The rows must all have one fingerprint
+(:mod:`.results`): the tables never mix settings.
 
 Files: ``results.csv`` (every row), ``summary.csv`` (the averages),
 ``tables.md`` (one table per dataset and metric: policies x lengths) and
@@ -32,14 +35,17 @@ def summarize(rows: list[dict]) -> list[dict]:
     for r in rows:
         groups[(r["dataset"], int(r["stride"]), str(r["length"]), r["policy"])].append(r)
     policy_order: dict[str, int] = {}
+    names: dict[tuple, set] = defaultdict(set)
     for r in rows:
         policy_order.setdefault(r["policy"], len(policy_order))
+        names[(r["dataset"], int(r["stride"]))].add(r["sequence"])
     out = []
     for (dataset, stride, length, policy), rs in groups.items():
         task = rs[0]["task"]
         ok = [r for r in rs if r["status"] == "ok"]
         s = {"dataset": dataset, "task": task, "stride": stride, "length": length, "policy": policy,
-             "sequences": len(rs), "ok": len(ok), "oom": sum(r["status"] == "oom" for r in rs),
+             "sequences": len(rs), "of": len(names[(dataset, stride)]), "ok": len(ok),
+             "oom": sum(r["status"] == "oom" for r in rs),
              "budget_total": round(sum(r["budget_total"] for r in rs) / len(rs), 1)}
         weights = [r.get("pixels", 1) if task == "depth" else 1 for r in ok]
         for key, _, _ in METRICS[task]:
@@ -68,17 +74,26 @@ def _cell(s: dict | None, key: str) -> str:
     if s is None:
         return "–"
     if key in s:
-        return f"{s[key]:.4f}" if isinstance(s[key], float) else str(s[key])
+        value = f"{s[key]:.4f}" if isinstance(s[key], float) else str(s[key])
+        return value + ("†" if s["sequences"] < s["of"] else "")
     return "OOM" if s["oom"] and s["oom"] == s["sequences"] else "–"
 
 
-def _markdown(summary: list[dict]) -> str:
+def _settings_line(settings: dict | None) -> str:
+    if not settings:
+        return "Settings: not recorded."
+    shown = {k: v for k, v in settings.items() if k != "config"}
+    return "Settings: " + ", ".join(f"{k} `{v}`" for k, v in shown.items()) + "."
+
+
+def _markdown(summary: list[dict], settings: dict | None = None) -> str:
     by_ds: dict[tuple, list[dict]] = defaultdict(list)
     for s in summary:
         by_ds[(s["dataset"], s["stride"])].append(s)
     lines = ["# Evaluation", "",
              "Every policy at RegVGGT's total memory for the sequence (rows per head over all global layers, "
-             "`budget_total`); means over the sequences of each dataset.", ""]
+             "`budget_total`); means over the sequences of each dataset. A length longer than every sequence "
+             "has no column.", "", _settings_line(settings), ""]
     for (dataset, stride), ss in by_ds.items():
         lengths = sorted({s["length"] for s in ss}, key=_length_key)
         policies = list(dict.fromkeys(s["policy"] for s in ss))
@@ -88,6 +103,9 @@ def _markdown(summary: list[dict]) -> str:
                       "| policy | " + " | ".join(lengths) + " |", "|---|" + "---|" * len(lengths)]
             for p in policies:
                 lines.append(f"| {p} | " + " | ".join(_cell(cell.get((p, x)), key) for x in lengths) + " |")
+            if any(s["sequences"] < s["of"] for s in ss):
+                lines += ["", f"† mean over fewer than the {ss[0]['of']} sequences: the others are shorter "
+                              "than the length"]
             lines.append("")
     return "\n".join(lines)
 
@@ -118,13 +136,17 @@ def _plot(path: str, ss: list[dict]) -> None:
 
 def write_tables(out: str, rows: list[dict]) -> list[str]:
     """Write the CSVs, the Markdown tables and the plots of ``rows`` into ``out``; -> the paths written."""
+    prints = {r.get("fingerprint") for r in rows}
+    if len(prints) > 1:
+        raise ValueError(f"rows of {len(prints)} different settings (fingerprints "
+                         f"{', '.join(sorted(map(str, prints)))}): tables are made of one setting's rows")
     os.makedirs(out, exist_ok=True)
     summary = summarize(rows)
     paths = [os.path.join(out, n) for n in ("results.csv", "summary.csv", "tables.md")]
-    _write_csv(paths[0], rows)
+    _write_csv(paths[0], [{k: v for k, v in r.items() if k != "settings"} for r in rows])
     _write_csv(paths[1], summary)
     with open(paths[2], "w", encoding="utf-8") as f:
-        f.write(_markdown(summary) + "\n")
+        f.write(_markdown(summary, rows[0].get("settings") if rows else None) + "\n")
     by_ds: dict[tuple, list[dict]] = defaultdict(list)
     for s in summary:
         by_ds[(s["dataset"], s["stride"])].append(s)
