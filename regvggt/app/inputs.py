@@ -71,6 +71,8 @@ class Source:
     paths: list = field(default_factory=list)
     length: int | None = None  # frames in the source (None: unknown video length)
     fps: float | None = None
+    length_exact: bool = True  # False: a video's length estimated from its duration
+    decoded: int | None = None  # frames the decoder delivered, once a video was read to its end
 
     def describe(self) -> str:
         if self.kind == "images":
@@ -122,8 +124,8 @@ def discover(spec: str) -> Source:
     if os.path.isfile(spec):
         low = spec.lower()
         if low.endswith(VIDEO_EXTS):
-            length, fps = probe_video(spec)
-            return Source("video", spec, [spec], length, fps)
+            length, fps, exact = probe_video(spec)
+            return Source("video", spec, [spec], length, fps, exact)
         if low.endswith(IMAGE_EXTS):
             return Source("images", spec, [spec], 1)
         raise InputError(
@@ -173,17 +175,19 @@ def iter_frames(src: Source, stride: int = 1, max_frames: int | None = None, fps
             src.planned_frames(fps=fps)  # raises for images without timestamps
         frames = _iter_images(src.paths, sampler, max_frames)
     else:
-        frames = _iter_video(src.spec, sampler, max_frames)
+        frames = _iter_video(src, sampler, max_frames)
     yield from (background(frames, prefetch, "regvggt-decode") if prefetch > 0 else frames)
 
 
-def _iter_video(spec: str, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
-    n = 0
-    for i, t, img in iter_video(spec, sampler):
+def _iter_video(src: Source, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
+    """The video's frames; at its end (not at ``max_frames``) ``src.decoded`` says how many the decoder gave."""
+    n, stats, spec = 0, {}, src.spec
+    for i, t, img in iter_video(spec, sampler, stats=stats):
         if max_frames is not None and n >= max_frames:
             return
         n += 1
         yield RawFrame(i, f"{spec}#{i}", float(t) if t is not None else float(i), img)
+    src.decoded = stats.get("decoded")
 
 
 def _iter_live(spec: str, sampler: FrameSampler, max_frames: int | None) -> Iterator[RawFrame]:
@@ -221,12 +225,16 @@ def _iter_images(all_paths: list, sampler: FrameSampler, max_frames: int | None)
 def load_image(path: str) -> np.ndarray:
     """Read an image file as ``(H, W, 3)`` uint8 RGB.
 
+    The EXIF orientation (phone photos) is applied, as image viewers do.
     Transparent images are composited on white and everything else converted
     to RGB, as the official ``load_and_preprocess_images`` does.
     """
     Image = require_pil()
+    from PIL import ImageOps
+
     with Image.open(path) as im:
         im.load()  # force the full decode here, so a truncated file fails now
+        im = ImageOps.exif_transpose(im)
         if im.mode in ("RGBA", "LA") or (im.mode == "P" and "transparency" in im.info):
             im = im.convert("RGBA")
             bg = Image.new("RGBA", im.size, (255, 255, 255, 255))
@@ -260,14 +268,20 @@ class Preprocessor:
     The first frame fixes the output size (official "crop" rule, see
     :func:`preprocessed_size`); a later frame with a different size is
     resized straight to that size so every frame has the same token grid,
-    and that is reported once.
+    and that is reported once. A frame of another aspect ratio (a portrait
+    photo among landscape ones) is distorted by that: each is named in a
+    warning (the first :attr:`NAMED` of them) and listed in :attr:`reshaped`.
     """
+
+    NAMED = 5
+    ASPECT_TOL = 0.01  # relative; rounding of odd sizes stays below it
 
     def __init__(self, target: int = 518, patch: int = 14):
         self.target, self.patch = target, patch
         self.first_size: tuple[int, int] | None = None  # (W, H) of the first input
         self.size: tuple[int, int] | None = None  # (W, H) after preprocessing
         self.mixed_warned = False
+        self.reshaped: list[str] = []  # frames of another aspect ratio than the first
 
     def __call__(self, image: np.ndarray, name: str = "") -> torch.Tensor:
         """``image (H, W, 3) uint8`` -> ``(3, H', W')`` float32."""
@@ -284,6 +298,7 @@ class Preprocessor:
                 top = (full_h - self.size[1]) // 2
                 im = im.crop((0, top, w, top + self.size[1]))
         else:
+            self._check_aspect(w0, h0, name)
             if not self.mixed_warned:
                 warn(
                     f"images have different sizes ({name or 'a frame'} is {w0}x{h0}, the first was "
@@ -294,3 +309,15 @@ class Preprocessor:
             im = im.resize(self.size, Image.Resampling.BICUBIC)
         arr = np.asarray(im, dtype=np.float32) / 255.0
         return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
+
+    def _check_aspect(self, w0: int, h0: int, name: str) -> None:
+        fw, fh = self.first_size
+        if abs((w0 / h0) / (fw / fh) - 1) <= self.ASPECT_TOL:
+            return
+        self.reshaped.append(name)
+        if len(self.reshaped) <= self.NAMED:
+            last = len(self.reshaped) == self.NAMED
+            more = " (further such frames are not named; run.json lists them)" if last else ""
+            warn(f"{name or 'a frame'} is {w0}x{h0} (aspect {w0 / h0:.2f}), not the first frame's {fw}x{fh} "
+                 f"({fw / fh:.2f}): it is stretched to {self.size[0]}x{self.size[1]}, which distorts its geometry; "
+                 f"reconstruct frames of one shape together{more}")

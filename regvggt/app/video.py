@@ -93,62 +93,98 @@ def count_sampled(times: Iterable[float], fps: float) -> int:
 # Files
 # --------------------------------------------------------------------------- #
 
-def probe_video(path: str) -> tuple[int | None, float | None]:
-    """Open ``path`` once to check it decodes; returns (frame count or None, fps or None)."""
+class NoVideoStream(ValueError):
+    """The file opens, but holds no video stream (e.g. audio only)."""
+
+
+def _missing_plugin(e: Exception) -> bool:
+    """imageio without a plugin for this format: it says nothing about the file, only what is not installed."""
+    return "could not find a backend" in str(e).lower()
+
+
+def _decode_error(path: str, errors: list) -> InputError:
+    """Why no backend decoded ``path``: a missing decoder (with the install hint) only when that is the cause.
+
+    ``errors``: ``(backend, exception)`` of each backend tried.
+    """
+    real = [(b, e) for b, e in errors if not _missing_plugin(e)]
+    if not real:
+        return InputError(f"cannot decode video {path}: {NO_DECODER}")
+    said = "; ".join(f"{b}: {type(e).__name__}: {one_line(e)}" for b, e in real)
+    if any(isinstance(e, NoVideoStream) for _, e in real):
+        return InputError(f"{path} has no video stream (an audio-only file?) ({said})")
+    return InputError(f"cannot decode video {path}: the file is corrupt, truncated or not a video ({said})")
+
+
+def probe_video(path: str) -> tuple[int | None, float | None, bool]:
+    """Open ``path`` once to check it decodes; returns (frame count or None, fps or None, whether the count is exact).
+
+    A container that does not store its frame count (e.g. MKV) gets one
+    estimated from its duration and frame rate (``exact`` False).
+    """
     backends = video_backends()
     if not backends:
         raise InputError(f"cannot decode video {path}: {NO_DECODER}")
     errors = []
     for b in backends:
         try:
-            return _PROBES[b](path)
+            n, fps, *duration = _PROBES[b](path)
         except Exception as e:
-            errors.append(f"{b}: {type(e).__name__}: {one_line(e)}")
-    raise InputError(f"cannot decode video {path} ({'; '.join(errors)})")
+            errors.append((b, e))
+            continue
+        if n is None and duration and duration[0] and fps:
+            return max(1, round(duration[0] * fps)), fps, False
+        return n, fps, True
+    raise _decode_error(path, errors)
 
 
-def iter_video(path: str, select: Callable[[int, float | None], bool] | None = None
+def iter_video(path: str, select: Callable[[int, float | None], bool] | None = None, stats: dict | None = None
                ) -> Iterator[tuple[int, float | None, np.ndarray]]:
     """``(frame number, time in s or None, (H, W, 3) uint8 RGB)`` of every frame ``select(i, t)`` keeps.
 
     Frames that ``select`` drops are decoded but never converted to RGB. A
-    stream that breaks midway ends with a warning.
+    stream that breaks midway ends with a warning. ``stats["decoded"]``
+    counts the frames the decoder delivered, kept or not.
     """
     backends = video_backends()
     if not backends:
         raise InputError(f"cannot decode video {path}: {NO_DECODER}")
     select = select or (lambda i, t: True)
+    stats = {} if stats is None else stats
     errors = []
     for b in backends:
         it = _ITERS[b](path, select)
-        started = False
+        stats["decoded"] = 0
         try:
             for item in it:
-                started = True
+                stats["decoded"] += 1
                 if item is not None:
                     yield item
-            if started:
+            if stats["decoded"]:
                 return
             raise ValueError("no frame decoded")
         except (GeneratorExit, InputError):
             raise
         except Exception as e:
-            if not started:  # this backend could not even start: try the next
-                errors.append(f"{b}: {type(e).__name__}: {one_line(e)}")
+            if not stats["decoded"]:  # this backend could not even start: try the next
+                errors.append((b, e))
                 continue
             warn(f"video {path}: decoding stopped early: {type(e).__name__}: {one_line(e)}")
             return
-    raise InputError(f"cannot decode video {path} ({'; '.join(errors)})")
+    raise _decode_error(path, errors)
 
 
 def _probe_av(path):
     import av
 
     with av.open(path) as c:
+        if not c.streams.video:
+            kinds = sorted({s.type for s in c.streams}) or ["no"]
+            raise NoVideoStream(f"{'/'.join(kinds)} streams only")
         s = c.streams.video[0]
         next(c.decode(s))  # a header alone is not enough: decode one frame
         fps = float(s.average_rate) if s.average_rate else None
-        return (int(s.frames) or None), fps
+        return (int(s.frames) or None), fps, (c.duration / 1e6 if c.duration else None)
 
 
 def _probe_cv2(path):

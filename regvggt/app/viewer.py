@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import socket
 import threading
 import time
 
@@ -40,16 +41,42 @@ def require_viser():
     return viser
 
 
+def check_port(port: int, flag: str = "--port") -> None:
+    """A TCP port number, or 0 for any free one."""
+    if not 0 <= int(port) <= 65535:
+        raise InputError(f"{flag}: a port is 1..65535 (or 0 for any free one), got {port}")
+
+
 def check_live_view(port: int) -> None:
     """Raise :class:`InputError` before any slow work when ``--live-view PORT`` cannot work."""
-    if not 0 <= int(port) <= 65535:
-        raise InputError(f"--live-view: a port is 0..65535, got {port}")
+    check_port(port, "--live-view")
     require_viser()
 
 
-def start_server(host: str = "127.0.0.1", port: int = 8080):
+def check_listen(host: str, flag: str = "--host") -> None:
+    """Raise :class:`InputError` when nothing can listen on ``host``.
+
+    viser tries the next port on every bind error and, when none binds,
+    waits forever in its thread: an address that is not this machine's
+    must be refused here.
+    """
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+    except (socket.gaierror, UnicodeError) as e:
+        raise InputError(f"{flag} {host}: cannot resolve it ({getattr(e, 'strerror', None) or e})") from None
+    try:
+        with socket.socket(family, kind, proto) as sock:
+            sock.bind(addr)
+    except OSError as e:
+        raise InputError(f"{flag} {host}: cannot listen there ({e.strerror or e}); use 127.0.0.1, or 0.0.0.0 "
+                         "for every interface") from None
+
+
+def start_server(host: str = "127.0.0.1", port: int = 8080, host_flag: str = "--host", port_flag: str = "--port"):
     """A viser server on ``host:port`` (the next free port when taken); its own banner is not printed."""
     viser = require_viser()
+    check_port(port, port_flag)
+    check_listen(host, host_flag)
     with contextlib.redirect_stdout(io.StringIO()):
         try:
             server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -201,6 +228,8 @@ def serve(out: str, host: str = "127.0.0.1", port: int = 8080, max_points: int =
     Raises :class:`InputError` when ``out`` has no view data or viser is missing.
     """
     require_viser()
+    check_port(port)
+    check_listen(host)  # before the frames load
     frames = load_view_data(out)
     if max_points < 1:
         raise InputError(f"--max-points must be >= 1, got {max_points}")
@@ -230,7 +259,7 @@ class LiveView:
 
     def __init__(self, port: int = 8080, host: str = "127.0.0.1"):
         self.host = host
-        self.server = start_server(host, port)
+        self.server = start_server(host, port, "--view-host", "--live-view")
         self.scene = SceneViewer(self.server, follow=True)
         self.url = url_of(self.server, host)
         info(f"live view at {self.url}")

@@ -9,15 +9,21 @@ or Ctrl-C is a valid file:
 * :class:`CsvWriter`         ``memory.csv``
 * :func:`write_json_atomic`  ``run.json``
 
+Whole-file outputs (depth maps, ``run.json``) are written through
+:func:`atomic_open`: a kill mid-write leaves the old file or none, never
+half of one.
+
 The point cloud is written by :mod:`regvggt.app.ply`, the plot by :mod:`regvggt.app.plots`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
+import zipfile
 
 import numpy as np
 
@@ -132,26 +138,71 @@ def colorize_depth(depth: np.ndarray) -> np.ndarray:
     return rgb
 
 
+TMP_SUFFIX = ".tmp"  # atomic_open's temporary name: the final name + this
+
+
+@contextlib.contextmanager
+def atomic_open(path: str, mode: str = "wb", fsync: bool = False, **kw):
+    """Open ``path + ".tmp"`` for writing; on success it replaces ``path`` in one step (``os.replace``).
+
+    On an error the temporary file is removed and the error raised, so
+    ``path`` is never left half-written.
+    """
+    tmp = path + TMP_SUFFIX
+    try:
+        with open(tmp, mode, **kw) as f:
+            yield f
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        if isinstance(e, OSError) and e.filename is None:  # a failed write() names no file: name ours
+            raise OSError(e.errno, e.strerror or str(e), path) from e
+        raise
+
+
 def save_depth(folder: str, frame: int, depth: np.ndarray, png: bool = True) -> str:
-    """Write ``folder/NNNNNN.npy`` (float32 ``(H, W)``) and the colorized ``NNNNNN.png``."""
+    """Write ``folder/NNNNNN.npy`` (float32 ``(H, W)``) and the colorized ``NNNNNN.png``, each atomically."""
     path = os.path.join(folder, f"{frame:06d}.npy")
-    np.save(path, np.asarray(depth, dtype=np.float32))
+    with atomic_open(path) as f:
+        np.save(f, np.asarray(depth, dtype=np.float32))
     if png:
         Image = require_pil()
-        Image.fromarray(colorize_depth(depth)).save(os.path.join(folder, f"{frame:06d}.png"))
+        with atomic_open(os.path.join(folder, f"{frame:06d}.png")) as f:
+            Image.fromarray(colorize_depth(depth)).save(f, format="PNG")
     return path
 
 
-def load_depth_stack(path: str, png_scale: float | None = None) -> list:
+def _load_npy(path: str) -> np.ndarray:
+    """One depth ``.npy``; a truncated or unreadable file is an :class:`InputError` naming it."""
+    try:
+        return np.load(path)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # numpy's errors for a cut or foreign file
+        raise InputError(f"cannot read depth file {path}: {' '.join(str(e).split()) or type(e).__name__} "
+                         "(truncated or not a .npy file)") from None
+
+
+def load_depth_stack(path: str, png_scale: float | None = None, frames: int | None = None) -> list:
     """Depth maps from a folder of ``.npy`` (or 16-bit ``.png`` with ``png_scale``) files or one ``.npy`` stack.
 
-    Returns a list of ``(H, W)`` float arrays, in natural file order.
-    Raises :class:`InputError` when nothing is found.
+    Returns a list of ``(H, W)`` float arrays, in natural file order. With
+    ``frames`` (a ``reconstruct`` run's complete frames), a folder gives
+    exactly ``000000.npy`` .. of those frames. Raises :class:`InputError`
+    when nothing is found or a file cannot be read.
     """
+    if os.path.isdir(path) and frames is not None:
+        names = [f"{k:06d}.npy" for k in range(frames)]
+        missing = [n for n in names if not os.path.isfile(os.path.join(path, n))]
+        if missing:
+            raise InputError(f"{path}: run.json says {frames} frames are complete, but {missing[0]} is missing")
+        return [_load_npy(os.path.join(path, n)).astype(np.float64).squeeze() for n in names]
     if os.path.isdir(path):
         names = sorted((n for n in os.listdir(path) if n.lower().endswith(".npy")), key=natural_key)
         if names:
-            return [np.load(os.path.join(path, n)).astype(np.float64).squeeze() for n in names]
+            return [_load_npy(os.path.join(path, n)).astype(np.float64).squeeze() for n in names]
         pngs = sorted((n for n in os.listdir(path) if n.lower().endswith(".png")), key=natural_key)
         if pngs and png_scale:
             Image = require_pil()
@@ -163,7 +214,7 @@ def load_depth_stack(path: str, png_scale: float | None = None) -> list:
             )
         raise InputError(f"no .npy depth files in {path}")
     if os.path.isfile(path) and path.lower().endswith((".npy", ".npz")):
-        a = np.load(path)
+        a = _load_npy(path)
         if isinstance(a, np.lib.npyio.NpzFile):
             a = a[a.files[0]]
         a = np.asarray(a, dtype=np.float64)
@@ -208,13 +259,9 @@ def read_csv(path: str) -> list:
 
 def write_json_atomic(path: str, obj: dict) -> None:
     """Write JSON via a temp file and ``os.replace`` so a reader never sees half a file."""
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
+    with atomic_open(path, "w", fsync=True, encoding="utf-8") as f:
         json.dump(obj, f, indent=2, default=_json_default)
         f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _json_default(o):

@@ -109,8 +109,33 @@ def cmd_eval_trajectory(args) -> int:
     return _emit(args, f"trajectory: {est_path} against reference {ref_path}", r, rows)
 
 
+def _complete_frames(depth_dir: str) -> int | None:
+    """Frames a ``reconstruct`` run finished, from the ``run.json`` beside its ``depth/`` folder (None: no such run).
+
+    A run that was killed may have written files of a frame it never
+    finished; ``run.json``'s ``frames_done`` is counted only after a frame's
+    files are all in place.
+    """
+    path = os.path.join(os.path.dirname(os.path.abspath(depth_dir)), "run.json")
+    if os.path.basename(os.path.normpath(depth_dir)) != "depth" or not os.path.isfile(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            run = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(run, dict) and run.get("command") == "reconstruct" and isinstance(run.get("frames_done"), int)):
+        return None
+    return run["frames_done"]
+
+
 def cmd_eval_depth(args) -> int:
-    preds = load_depth_stack(args.pred)
+    frames = _complete_frames(args.pred) if os.path.isdir(args.pred) else None
+    if frames is not None:
+        extra = sum(1 for n in os.listdir(args.pred) if n.endswith(".npy")) - frames
+        if extra > 0:
+            info(f"{args.pred}: run.json says {frames} frames are complete; {extra} later .npy file(s) are left out")
+    preds = load_depth_stack(args.pred, frames=frames)
     gts = load_depth_stack(args.gt, png_scale=args.png_scale)
     if len(preds) != len(gts):
         raise InputError(f"{len(preds)} predicted depth maps in {args.pred} but {len(gts)} in {args.gt}")

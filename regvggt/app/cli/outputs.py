@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import datetime as _dt
+import errno
+import json
 import os
-import shutil
+import re
 import sys
 
 from ..errors import InputError, warn
@@ -13,36 +15,68 @@ from ..export.viewdata import VIEW_DIR
 from ..info import device_info, versions
 from ..plots import plot_memory
 from ..runtime import dtype_name
-from ..writers import CsvWriter, IntrinsicsWriter, TumWriter, save_depth, w2c_to_c2w, write_json_atomic
+from ..writers import TMP_SUFFIX, CsvWriter, IntrinsicsWriter, TumWriter, save_depth, w2c_to_c2w, write_json_atomic
 
 FILES = ("poses_tum.txt", "intrinsics.txt", "points.ply", "memory.csv", "memory.png", "run.json")
-# what a previous run may have left; --overwrite removes these
-OUTPUT_NAMES = FILES + ("depth", "run.json.tmp", VIEW_DIR, "colmap", "scene.glb", "scene.glb.tmp",
-                        "scene.glb.positions.tmp", "scene.glb.colors.tmp")
 MEMORY_COLUMNS = ["frame", "source_index", "name", "timestamp", "latency_ms", "tokens_total", "tokens_max",
                   "kv_bytes", "kv_used_bytes", "gpu_allocated_bytes", "gpu_peak_bytes"]
+TOOL = "regvggt"  # run.json's "tool": how --overwrite knows a run.json is ours
+# a per-frame file: NNNNNN.EXT, or its temporary name while written (NNNNNN.EXT.tmp, NNNNNN.tmp.EXT)
+FRAME_FILE = re.compile(r"^(\d{6})(?:\.tmp)?\.([a-z]+)(?:\.tmp)?$")
 
 
 def now() -> str:
     return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
 
 
-def check_out_dir(out: str, overwrite: bool) -> None:
-    """Refuse an ``--out`` that cannot become this run's folder, creating nothing (checked before any slow work).
+def written_record(exports=DEFAULT_EXPORTS, depth_png: bool = True) -> dict:
+    """``run.json``'s ``written``: what this run creates in ``--out``, the only things a later ``--overwrite`` removes.
 
-    Refused: a file; an existing, non-empty folder without ``--overwrite``; a
-    path below a file; a place without write permission or on a read-only
-    file system.
+    ``files`` are paths (each also with ``.tmp`` appended, its name while
+    written); ``frames`` maps a folder to the extensions of its
+    ``NNNNNN.EXT`` files, one per frame up to ``frames_done`` (that frame
+    may have been mid-write); ``folders`` are removed once empty.
     """
+    exports = parse_exports(exports)
+    files = ["run.json", "poses_tum.txt", "intrinsics.txt", "memory.csv", "memory.png"]
+    frames = {"depth": ["npy", "png"] if depth_png else ["npy"], VIEW_DIR: ["npz"]}
+    folders = ["depth", VIEW_DIR]
+    if "ply" in exports:
+        files.append(EXPORT_OUTPUTS["ply"])
+    if "glb" in exports:
+        glb = EXPORT_OUTPUTS["glb"]
+        files += [glb, glb + ".positions.tmp", glb + ".colors.tmp"]
+    if "colmap" in exports:
+        files += [f"colmap/sparse/0/{n}.{e}" for n in ("cameras", "images", "points3D") for e in ("bin", "txt")]
+        frames["colmap/images"] = ["jpg"]
+        folders += ["colmap/images", "colmap/sparse/0", "colmap/sparse", "colmap"]
+    return {"files": files, "frames": frames, "folders": folders}
+
+
+def check_out_dir(out: str, overwrite: bool, written: dict | None = None) -> None:
+    """Refuse an ``--out`` that cannot become this run's folder, creating and removing nothing.
+
+    Refused: an empty name; a file; an existing, non-empty folder without
+    ``--overwrite``; with it, a folder where this run would replace or mix
+    with anything an earlier regvggt run (its ``run.json``) did not write; a
+    path below a file; a place without write permission or on a read-only
+    file system. ``written`` is this run's :func:`written_record`.
+    """
+    if not str(out).strip():
+        raise InputError(f"--out must name an output folder, got {str(out)!r} (e.g. --out out/scene)")
     if os.path.exists(out) and not os.path.isdir(out):
         raise InputError(f"--out {out} exists and is not a folder")
     if os.path.isdir(out):
         try:
-            entries = os.listdir(out)
+            entries = sorted(os.listdir(out))
         except OSError as e:
             raise InputError(f"--out {out}: cannot list the folder ({e.strerror})") from None
         if entries and not overwrite:
-            raise InputError(f"output folder {out} already exists and is not empty; pass --overwrite to replace it")
+            raise InputError(f"output folder {out} already exists and is not empty (it holds {_names(entries)}); "
+                             "pass --overwrite to replace the outputs of an earlier regvggt run there, or choose "
+                             "another --out")
+        if entries:
+            _removal_plan(out, written or written_record())
         where = out
     else:
         where = os.path.dirname(os.path.abspath(out))
@@ -56,6 +90,11 @@ def check_out_dir(out: str, overwrite: bool) -> None:
         raise InputError(f"--out {out}: no permission to write in {where}")
 
 
+def _names(names: list, at_most: int = 5) -> str:
+    shown = ", ".join(names[:at_most])
+    return shown + (f" and {len(names) - at_most} more" if len(names) > at_most else "")
+
+
 def _read_only(path: str) -> bool:
     try:
         return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
@@ -63,26 +102,111 @@ def _read_only(path: str) -> bool:
         return False
 
 
-def prepare_out_dir(out: str, overwrite: bool) -> None:
-    """Create ``--out`` and ``--out/depth``; with ``--overwrite``, remove a previous run's files, only those."""
-    check_out_dir(out, overwrite)
+def _previous_run(out: str) -> dict | None:
+    """The ``run.json`` of an earlier regvggt run in ``out``; None when there is none; refused when foreign."""
+    path = os.path.join(out, "run.json")
+    if not os.path.lexists(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            run = json.load(f)
+    except (OSError, ValueError) as e:
+        run, why = None, f"cannot read it as JSON: {type(e).__name__}"
+    else:
+        why = "it has no 'tool': 'regvggt' and no list of the files it wrote"
+    if not (isinstance(run, dict) and run.get("tool") == TOOL and isinstance(run.get("written"), dict)):
+        raise InputError(f"--overwrite: {path} is not a run.json of regvggt reconstruct ({why}), so nothing in "
+                         f"{out} is known to be regvggt's; --overwrite removes only what such a record lists. "
+                         "Move the folder's files yourself, or choose another --out")
+    return run
+
+
+def _relative(rel) -> str | None:
+    """A path inside ``--out`` from run.json, or None for one that is absolute or leaves the folder."""
+    if not isinstance(rel, str) or not rel or os.path.isabs(rel):
+        return None
+    rel = os.path.normpath(rel)
+    return None if rel == ".." or rel.startswith(".." + os.sep) else rel
+
+
+def _removal_plan(out: str, written: dict) -> tuple[list, list]:
+    """``(files, folders)`` of an earlier run in ``out`` that ``--overwrite`` removes (folders: once empty).
+
+    Raises :class:`InputError`, naming them, when this run (``written``)
+    would replace or write into anything that run did not write.
+    """
+    prev = _previous_run(out)
+    files, folders, ours = [], [], set()
+    if prev is not None:
+        w = prev["written"]
+        for rel in filter(None, map(_relative, w.get("files", []))):
+            files += [p for p in (rel, rel + TMP_SUFFIX) if os.path.isfile(os.path.join(out, p))]
+        frames = int(prev.get("frames_done") or 0) + 1  # the frame after the last complete one may be half-written
+        for folder, exts in (w.get("frames") or {}).items():
+            folder = _relative(folder)
+            if folder is None or not os.path.isdir(os.path.join(out, folder)):
+                continue
+            ours.add(folder)
+            for name in sorted(os.listdir(os.path.join(out, folder))):
+                m = FRAME_FILE.match(name)
+                if m and int(m[1]) < frames and m[2] in exts and os.path.isfile(os.path.join(out, folder, name)):
+                    files.append(os.path.join(folder, name))
+        folders = sorted(filter(None, map(_relative, w.get("folders", []))), key=lambda p: -p.count(os.sep))
+    removed = set(files)
+    conflicts = [rel for rel in written["files"] if os.path.lexists(os.path.join(out, rel)) and rel not in removed]
+    for folder in written["frames"]:
+        d = os.path.join(out, folder)
+        if os.path.lexists(d) and not os.path.isdir(d):
+            conflicts.append(folder)
+        elif os.path.isdir(d) and folder not in ours:  # e.g. a dataset's own depth/: never written into
+            conflicts.append(folder + "/")
+        elif os.path.isdir(d):  # a frame file of ours would replace one named like it; other files stay
+            conflicts += [os.path.join(folder, n) for n in sorted(os.listdir(d))
+                          if FRAME_FILE.match(n) and os.path.join(folder, n) not in removed]
+    if conflicts:
+        raise InputError(
+            f"--out {out} --overwrite: {_names(sorted(set(conflicts)))} "
+            f"{'is' if len(set(conflicts)) == 1 else 'are'} not listed as written by an earlier regvggt run "
+            f"({'no run.json there' if prev is None else 'its run.json'}), and this run would replace or write "
+            "into them; nothing was removed. Move them away, or choose another --out"
+        )
+    return files, folders
+
+
+def prepare_out_dir(out: str, overwrite: bool, written: dict | None = None) -> None:
+    """Create ``--out`` and ``--out/depth``; with ``--overwrite``, first remove an earlier run's files, only those.
+
+    Only what that run's ``run.json`` lists as written is removed
+    (:func:`written_record`); folders only when nothing else is left in them.
+    """
+    written = written or written_record()
+    check_out_dir(out, overwrite, written)
     try:
         if os.path.isdir(out) and os.listdir(out):
-            for name in OUTPUT_NAMES:
-                p = os.path.join(out, name)
-                if os.path.isdir(p):
-                    shutil.rmtree(p)
-                elif os.path.exists(p):
-                    os.remove(p)
+            files, folders = _removal_plan(out, written)
+            for rel in files:
+                os.remove(os.path.join(out, rel))
+            for rel in folders:
+                d = os.path.join(out, rel)
+                if os.path.isdir(d) and not os.listdir(d):
+                    os.rmdir(d)
         os.makedirs(os.path.join(out, "depth"), exist_ok=True)
     except OSError as e:  # e.g. read-only file system, no permission, disk full
-        where = f" ({e.filename})" if e.filename else ""
-        raise InputError(f"--out {out}: cannot create the output folder: {e.strerror or e}{where}") from None
+        raise InputError(f"--out {out}: cannot create the output folder: {os_error_text(e, out)}") from None
+
+
+def os_error_text(e: OSError, where: str) -> str:
+    """An OSError as the user reads it; a full disk is said as such, with the path."""
+    path = e.filename or where
+    if e.errno == errno.ENOSPC:
+        return f"no space left on device (writing {path})"
+    return f"{e.strerror or e} ({path})"
 
 
 def new_run_record(args, src, planned: int | None, dtype, image_width: int, cfg: dict, device) -> dict:
     """The first ``run.json``: what runs, on what, with which settings; the loop fills in the rest."""
     return {
+        "tool": TOOL,
         "command": "reconstruct",
         "argv": sys.argv[1:] if args._argv is None else list(args._argv),
         "status": "running",
@@ -103,6 +227,7 @@ def new_run_record(args, src, planned: int | None, dtype, image_width: int, cfg:
         "frames_skipped": [],
         "last_frame": None,
         "outputs": _output_names(parse_exports(getattr(args, "export", None))),
+        "written": written_record(getattr(args, "export", None), not args.no_depth_png),
     }
 
 
@@ -165,17 +290,26 @@ class RunOutputs:
         self.save_run()
 
     def close(self, series: dict, policy: str) -> None:
-        """Close the writers and draw ``memory.png`` (when any frame finished and matplotlib is there)."""
-        for w in (self.tum, self.intrinsics, self.memory):
-            w.close()
+        """Close the writers and draw ``memory.png`` (when any frame finished and matplotlib is there).
+
+        Best effort: a writer that cannot finish (e.g. the disk is full) is
+        warned about, and the others are still closed.
+        """
+        for name, w in (("poses_tum.txt", self.tum), ("intrinsics.txt", self.intrinsics), ("memory.csv", self.memory)):
+            try:
+                w.close()
+            except OSError as e:
+                warn(f"{name} not completed: {os_error_text(e, self.paths[name])}")
         try:
             self.exports.close()
         except OSError as e:
-            warn(f"an export was not completed: {e}")
+            warn(f"an export was not completed: {os_error_text(e, self.out)}")
         if series["frame"]:
             try:
                 plot_memory({policy: series}, self.paths["memory.png"],
                             f"regvggt reconstruct: policy {policy}, {self.run['frames_done']} frames")
             except InputError as e:
                 warn(f"memory.png not written: {e}")
+            except OSError as e:
+                warn(f"memory.png not written: {os_error_text(e, self.paths['memory.png'])}")
 

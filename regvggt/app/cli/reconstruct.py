@@ -22,8 +22,9 @@ from ..export import parse_exports
 from ..inputs import Preprocessor, RawFrame, discover, iter_frames
 from ..ply import select_points
 from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
+from ...model.config import StreamVGGTConfig
 from .model import RANDOM, load_model, make_policy, policy_notes
-from .outputs import RunOutputs, check_out_dir, new_run_record, now, prepare_out_dir
+from .outputs import RunOutputs, check_out_dir, new_run_record, now, os_error_text, prepare_out_dir, written_record
 from .progress import DeferSigint, Progress
 
 
@@ -39,6 +40,8 @@ def _check_args(args) -> None:
     for name in ("points_per_frame", "max_points"):
         if getattr(args, name) < 0:
             raise InputError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+        if getattr(args, name) == 0:
+            warn(f"--{name.replace('_', '-')} 0: points.ply (and the point clouds of the exports) will hold no points")
     if args.query_stride is not None and args.query_stride < 1:
         raise InputError(f"--query-stride must be >= 1, got {args.query_stride}")
     if args.image_size is not None and args.image_size < 1:
@@ -54,9 +57,10 @@ def _check_args(args) -> None:
         raise InputError(f"--fps must be > 0 and is not combined with --stride, got --fps {args.fps} "
                          f"--stride {args.stride}")
     if getattr(args, "live_view", None) is not None:
-        from ..viewer import check_live_view
+        from ..viewer import check_listen, check_live_view
 
         check_live_view(args.live_view)
+        check_listen(args.view_host, "--view-host")
 
 
 def cmd_reconstruct(args) -> int:
@@ -66,10 +70,12 @@ def cmd_reconstruct(args) -> int:
     src = discover(args.input)
     fps = getattr(args, "fps", None)
     planned = src.planned_frames(args.stride, args.max_frames, fps=fps)
-    check_out_dir(args.out, args.overwrite)
+    written = written_record(args.export, not args.no_depth_png)
+    check_out_dir(args.out, args.overwrite, written)
     config = load_config_arg(args.config)
     if args.image_size is not None and (config is not None or args.checkpoint == RANDOM):
-        _check_image_size(args.image_size, int((config or {}).get("patch_size", 14)))  # known before the load
+        known = StreamVGGTConfig.from_dict(config).to_dict() if config else StreamVGGTConfig.tiny().to_dict()
+        _check_image_size(args.image_size, known)  # known before the load
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     if args.half_heads and dtype not in (torch.bfloat16, torch.float16):
@@ -80,8 +86,8 @@ def cmd_reconstruct(args) -> int:
     model = load_model(args.checkpoint, config)
     cfg = model_config(model)
     width = args.image_size or int(cfg["img_size"])
-    _check_image_size(width, int(cfg["patch_size"]))
-    prepare_out_dir(args.out, args.overwrite)
+    _check_image_size(width, cfg, say=True)
+    prepare_out_dir(args.out, args.overwrite, written)
     run = new_run_record(args, src, planned, dtype, width, cfg, device)
     if args.intrinsics_k is not None:
         run["settings"]["intrinsics"] = {"given": args.intrinsics, "fx_fy_cx_cy": as_vector(args.intrinsics_k).tolist()}
@@ -95,9 +101,8 @@ def cmd_reconstruct(args) -> int:
             outputs = RunOutputs(args.out, run, not args.no_depth_png, exports=args.export,
                                  sinks=(live,) if live else ())
         except OSError as e:  # e.g. the disk is full, or the folder was made read-only meanwhile
-            raise InputError(f"--out {args.out}: cannot write the output files: {e.strerror or e}"
-                             + (f" ({e.filename})" if e.filename else "")) from None
-        rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs)
+            raise InputError(f"--out {args.out}: cannot write the output files: {os_error_text(e, args.out)}") from None
+        rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs, src)
         code = rec.stream(iter_frames(src, args.stride, args.max_frames, fps=fps),
                           Preprocessor(width, int(cfg["patch_size"])))
         code = rec.report(code)
@@ -109,20 +114,52 @@ def cmd_reconstruct(args) -> int:
     return code
 
 
-def _check_image_size(width: int, patch: int) -> None:
-    """``--image-size`` must be a multiple of the patch size: the frame is cut into whole patches."""
+MAX_SIZE_FACTOR = 4  # --image-size above this many times the trained width is refused
+
+
+def _check_image_size(width: int, cfg: dict, say: bool = False) -> None:
+    """``--image-size``: a multiple of the patch size (whole patches), at most 4x the trained width.
+
+    Above the trained width it is allowed, and (``say``) warned about with
+    the cost: tokens grow with the square of the width, attention with the
+    fourth power.
+    """
+    patch, trained = int(cfg.get("patch_size", 14)), int(cfg.get("img_size", 518))
     if width < patch or width % patch:
         lo = max(patch, width // patch * patch)
         hint = f"{lo} or {lo + patch}" if lo != width else f"{lo + patch}"
         raise InputError(f"--image-size must be a positive multiple of the model's patch size {patch} "
                          f"(e.g. {hint}), got {width}")
+    if width <= trained:
+        return
+    cost = _size_cost(width, cfg)
+    if width > MAX_SIZE_FACTOR * trained:
+        raise InputError(f"--image-size {width} is more than {MAX_SIZE_FACTOR}x the width the model was trained at "
+                         f"({trained}); {cost}. Use at most {MAX_SIZE_FACTOR * trained // patch * patch}")
+    if say:
+        warn(f"--image-size {width} is above the width the model was trained at ({trained}): predictions may be "
+             f"worse, and {cost}")
+
+
+def _size_cost(width: int, cfg: dict) -> str:
+    """What a frame ``width`` pixels wide costs against the trained width, for 4:3 frames."""
+    patch, trained = int(cfg.get("patch_size", 14)), int(cfg.get("img_size", 518))
+
+    def tokens(w: int) -> int:
+        return tokens_per_frame(cfg, w, max(patch, round(0.75 * w / patch) * patch))
+
+    n, n0 = tokens(width), tokens(trained)
+    # every global layer keeps the first frame's K and V (the anchor), 2 bytes a value in bf16
+    anchor = 2 * n * int(cfg.get("embed_dim", 1024)) * int(cfg.get("depth", 24)) * 2
+    return (f"a 4:3 frame is {n:,} tokens ({n0:,} at {trained}), {n / n0:.0f}x the memory and {(n / n0) ** 2:.0f}x "
+            f"the attention time; the first frame's K/V alone take {anchor / 2**30:.1f} GiB")
 
 
 class Reconstruction:
     """One ``reconstruct`` run: the session, the per-frame loop, and the bookkeeping around it."""
 
-    def __init__(self, args, model, cfg: dict, device, dtype, planned: int | None, outputs: RunOutputs):
-        self.args, self.model, self.cfg = args, model, cfg
+    def __init__(self, args, model, cfg: dict, device, dtype, planned: int | None, outputs: RunOutputs, src=None):
+        self.args, self.model, self.cfg, self.src = args, model, cfg, src
         self.device, self.dtype, self.planned = device, dtype, planned
         self.out, self.run = outputs, outputs.run
         self.session, self.progress = None, None
@@ -130,6 +167,7 @@ class Reconstruction:
         self.rng = np.random.default_rng(0)  # the random subset of points per frame
         self.points_full_warned = False
         self.k_used = None  # --intrinsics scaled to the preprocessed frame, (3, 3)
+        self.pre = None
         self.t_start = time.perf_counter()
 
     # ------------------------------------------------------------------ the loop
@@ -137,6 +175,7 @@ class Reconstruction:
     def stream(self, frames, pre: Preprocessor) -> int:
         """Predict and write every frame; returns 0, or 130 on Ctrl-C. ``run.json`` records how it ended."""
         run, code = self.run, 0
+        self.pre = pre
         try:
             with warnings.catch_warnings():
                 # the zero per-frame budget is said by policy_notes, with the CLI's options
@@ -150,6 +189,7 @@ class Reconstruction:
                     self._process(raw, img)
             if run["frames_done"] == 0:
                 raise InputError(f"no frame of {self.args.input} could be read")
+            self._check_truncated()
             run["status"] = "completed"
         except KeyboardInterrupt:
             run["status"] = "interrupted"
@@ -157,6 +197,10 @@ class Reconstruction:
         except InputError as e:
             run["status"], run["error"] = "failed", str(e)
             raise
+        except OSError as e:  # a full disk, a folder removed meanwhile: said in one line, not a traceback
+            run["status"], run["error"] = "failed", os_error_text(e, self.args.out)
+            raise InputError(f"{os_error_text(e, self.args.out)}; stopped after {run['frames_done']} frames, the "
+                             f"files in {self.args.out} hold those (run.json records the run as failed)") from None
         except torch.cuda.OutOfMemoryError as e:
             run["status"], run["error"] = "failed", f"out of memory: {' '.join(str(e).split())[:300]}"
             raise InputError(
@@ -169,6 +213,22 @@ class Reconstruction:
         finally:
             self._finish()
         return code
+
+    def _check_truncated(self) -> None:
+        """A video that decodes fewer frames than it says it has (a cut file): warned and recorded in run.json."""
+        src = self.src
+        decoded = getattr(src, "decoded", None)
+        if decoded is None:
+            return
+        self.run["input"]["frames_decoded"] = decoded
+        if src.length is None or decoded >= src.length - (0 if src.length_exact else max(2, src.length // 50)):
+            return
+        done = self.run["frames_done"]
+        self.run["truncated_input"] = {"frames_in_source": src.length, "frames_decoded": decoded,
+                                       "frames_planned": self.planned, "frames_processed": done}
+        warn(f"video {src.spec} ended after {decoded} of the {src.length} frames its header announces (the file "
+             f"may be truncated): {done} frames processed of {self.planned} planned (recorded in run.json as "
+             "truncated_input)")
 
     def _readable(self, raw: RawFrame) -> bool:
         """False for an undecodable image that ``--on-bad-image skip`` skips; ``stop`` raises."""
@@ -254,7 +314,8 @@ class Reconstruction:
     def _points_to_take(self) -> int:
         """``--points-per-frame``, less once ``points.ply`` nears ``--max-points`` (said once)."""
         take = max(0, min(self.args.points_per_frame, self.args.max_points - self.out.points_count))
-        if take == 0 and not self.points_full_warned:
+        # a 0 given on the command line was said at the start; this is the cap being reached
+        if take == 0 and self.args.points_per_frame > 0 and self.args.max_points > 0 and not self.points_full_warned:
             warn(f"points.ply reached --max-points {self.args.max_points}; later frames add no points")
             self.points_full_warned = True
         return take
@@ -279,7 +340,12 @@ class Reconstruction:
         self.out.close(self.series, self.args.policy)
         self.run["finished"] = now()
         self.run["elapsed_s"] = round(time.perf_counter() - self.t_start, 3)
-        self.out.save_run()
+        if self.pre is not None and self.pre.reshaped:
+            self.run["frames_reshaped"] = self.pre.reshaped
+        try:
+            self.out.save_run()
+        except OSError as e:  # best effort: the run's real error (e.g. a full disk) is what the user must see
+            warn(f"run.json not updated: {os_error_text(e, self.args.out)}")
 
     def report(self, code: int) -> int:
         """The closing message; returns the exit code."""
