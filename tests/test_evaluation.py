@@ -11,7 +11,6 @@ import regvggt
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.evaluation import open_dataset, parse_policy, run_evaluation, summarize
-from regvggt.app.evaluation.tasks import model_grid
 from regvggt.app.metrics import depth as D
 from regvggt.app.metrics import points as P
 from regvggt.app.metrics.trajectory import quat_to_rotmat, rotmat_to_quat
@@ -20,6 +19,7 @@ from regvggt.model.config import StreamVGGTConfig
 Image = pytest.importorskip("PIL.Image")
 
 W, H = 70, 56  # replica frames: preprocessed to 56x42 for the tiny model (17 tokens)
+RW, RH = 640, 480  # 7-Scenes / NRGBD replicas: the size their fixed intrinsics are for
 K = np.array([[60.0, 0, 34.5], [0, 60.0, 27.5], [0, 0, 1]])
 
 
@@ -27,8 +27,8 @@ K = np.array([[60.0, 0, 34.5], [0, 60.0, 27.5], [0, 0, 1]])
 # Replicas of the published layouts
 # --------------------------------------------------------------------------- #
 
-def _rgb(path, seed):
-    arr = np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
+def _rgb(path, seed, w=W, h=H):
+    arr = np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     Image.fromarray(arr).save(path)
 
@@ -89,9 +89,9 @@ def make_scannet(root, scene="scene0707_00", n=14):
     return root
 
 
-def _scene_depth(i):
-    """A tilted plane with a bump: depth (H, W) in metres, one invalid corner."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+def _scene_depth(i, w=W, h=H):
+    """A tilted plane with a bump: depth (h, w) in metres, one invalid corner."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64) * (W / w)
     d = 1.5 + 0.01 * u + 0.005 * v + 0.2 * np.exp(-((u - 35) ** 2 + (v - 28) ** 2) / 60) + 0.01 * i
     d[:5, :5] = 0.0
     return d
@@ -104,8 +104,8 @@ def make_7scenes(root, n=8):
         for s in seqs:
             base = os.path.join(root, scene, f"seq-{s:02d}")
             for i, c2w in enumerate(_poses(n, s)):
-                _rgb(os.path.join(base, f"frame-{i:06d}.color.png"), 100 * s + i)
-                _depth_png(os.path.join(base, f"frame-{i:06d}.depth.proj.png"), _scene_depth(i), 1000)
+                _rgb(os.path.join(base, f"frame-{i:06d}.color.png"), 100 * s + i, RW, RH)
+                _depth_png(os.path.join(base, f"frame-{i:06d}.depth.proj.png"), _scene_depth(i, RW, RH), 1000)
                 np.savetxt(os.path.join(base, f"frame-{i:06d}.pose.txt"), c2w)
     return root
 
@@ -114,8 +114,8 @@ def make_nrgbd(root, scene="breakfast_room", n=8, nan_at=3):
     base = os.path.join(root, scene)
     lines = []
     for i, c2w in enumerate(_poses(n)):
-        _rgb(os.path.join(base, "images", f"img{i}.png"), i)
-        _depth_png(os.path.join(base, "depth", f"depth{i}.png"), _scene_depth(i), 1000)
+        _rgb(os.path.join(base, "images", f"img{i}.png"), i, RW, RH)
+        _depth_png(os.path.join(base, "depth", f"depth{i}.png"), _scene_depth(i, RW, RH), 1000)
         gl = c2w.copy()
         gl[:, 1:3] *= -1
         lines += ["nan nan nan nan\n"] * 4 if i == nan_at else [" ".join(f"{v:.9f}" for v in r) + "\n" for r in gl]
@@ -152,8 +152,9 @@ def test_scannet_reader_stride_and_numeric_order(tmp_path):
     ds = open_dataset("scannet", make_scannet(tmp_path / "sn", n=14))
     assert ds.stride == 3
     (seq,) = ds.sequences()
-    assert [os.path.basename(f.image) for f in seq.frames] == ["0.jpg", "3.jpg", "6.jpg", "9.jpg", "12.jpg"]
-    np.testing.assert_allclose(seq.c2w(4), _poses(14)[12])
+    # 14 // 3 frames, as the reference's preparation (frame 12 starts a short last stride: left out)
+    assert [os.path.basename(f.image) for f in seq.frames] == ["0.jpg", "3.jpg", "6.jpg", "9.jpg"]
+    np.testing.assert_allclose(seq.c2w(3), _poses(14)[9])
 
 
 def test_7scenes_reader_test_split_and_gt_points(tmp_path):
@@ -162,8 +163,8 @@ def test_7scenes_reader_test_split_and_gt_points(tmp_path):
     seq = next(iter(ds.sequences()))
     assert len(seq) == 4 and seq.frames[1].image.endswith("frame-000002.color.png")
     pts, valid = seq.world_points(1)
-    d, c2w, k = _scene_depth(2), _poses(8, 1)[2], seq.intrinsics
-    v, u = 40, 17  # by hand: back-project pixel (u, v) with the depth, then camera -> world
+    d, c2w, k = _scene_depth(2, RW, RH), _poses(8, 1)[2], seq.intrinsics
+    v, u = 400, 170  # by hand: back-project pixel (u, v) with the depth, then camera -> world
     cam = np.array([(u - k[0, 2]) * d[v, u] / k[0, 0], (v - k[1, 2]) * d[v, u] / k[1, 1], d[v, u]])
     np.testing.assert_allclose(pts[v, u], c2w[:3, :3] @ cam + c2w[:3, 3], atol=2e-3)  # mm depth rounding
     assert not valid[0, 0] and valid[v, u]
@@ -174,8 +175,9 @@ def test_nrgbd_reader_opengl_poses_and_nan(tmp_path):
     (seq,) = ds.sequences()
     assert len(seq) == 4  # stride 2
     np.testing.assert_allclose(seq.c2w(2), _poses(8)[4], atol=1e-8)  # OpenGL -> OpenCV undone
-    assert not np.isfinite(seq.c2w(1)).any()  # frame 2 had a nan pose
-    assert not seq.world_points(1)[1].any()
+    # frame 2 had a nan pose: the reference's identity (OpenGL, so flipped), its points kept
+    np.testing.assert_array_equal(seq.c2w(1), np.diag([1.0, -1.0, -1.0, 1.0]))
+    assert seq.world_points(1)[1].sum() == RH * RW - 25
 
 
 def test_bonn_reader_drops_first_30(tmp_path):
@@ -199,16 +201,6 @@ def test_incomplete_datasets_name_the_missing_file(tmp_path):
         open_dataset("scannet", tmp_path / "nowhere")
     with pytest.raises(InputError, match="no sequence"):
         open_dataset("nrgbd", tmp_path)
-
-
-def test_model_grid_matches_preprocessing():
-    from regvggt.app.inputs import Preprocessor
-
-    for size in ((70, 56), (640, 480), (480, 640)):
-        pre = Preprocessor(518, 14)
-        out = pre(np.zeros((size[1], size[0], 3), np.uint8))
-        w, full, top, h = model_grid(*size, 518, 14)
-        assert (out.shape[2], out.shape[1]) == (w, h) and top + h <= full
 
 
 # --------------------------------------------------------------------------- #

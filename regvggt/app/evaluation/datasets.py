@@ -6,12 +6,14 @@ evaluation code (``datasets_preprocess/long_prepare_*.py``, ``eval/mv_recon/data
 * ``tum`` -- TUM RGB-D (dynamics): ``SEQ/rgb.txt``, ``SEQ/groundtruth.txt`` (and the
   images they list); rgb and ground truth associated by timestamp (0.02 s), stride 1.
 * ``scannet`` -- ScanNet as its SensReader exports it: ``SCENE/color/<i>.jpg``,
-  ``SCENE/pose/<i>.txt`` (camera-to-world), ``depth/``, ``intrinsic/``; stride 3.
+  ``SCENE/pose/<i>.txt`` (camera-to-world), ``depth/``, ``intrinsic/``; stride 3, and
+  ``n // 3`` frames of an ``n``-frame scene (TTT3R's ``long_prepare_scannet.py``).
 * ``7scenes`` -- ``SCENE/seq-XX/frame-XXXXXX.color.png``, ``.depth.proj.png`` (the
-  depth registered to colour; ``.depth.png`` otherwise), ``.pose.txt``; the sequences
-  of each scene's ``TestSplit.txt`` (every ``seq-*`` without one); stride 2.
+  depth registered to colour; required), ``.pose.txt``; the sequences of each scene's
+  ``TestSplit.txt`` (every ``seq-*`` without one); stride 2.
 * ``nrgbd`` -- Neural RGB-D: ``SCENE/images/img<i>.png``, ``SCENE/depth/depth<i>.png``,
-  ``SCENE/poses.txt`` (4 rows per OpenGL camera-to-world pose, ``nan`` for none); stride 2.
+  ``SCENE/poses.txt`` (4 rows per OpenGL camera-to-world pose; a ``nan`` one is the
+  identity, as the reference loader reads it); stride 2.
 * ``bonn`` -- Bonn RGB-D Dynamic: ``rgbd_bonn_<seq>/rgb/*.png``, ``depth/*.png`` (5000
   per metre), ``groundtruth.txt``; the first 30 frames dropped, stride 1.
 
@@ -26,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import InputError, warn
+from ..errors import InputError
 from ..inputs import natural_key
 from ..metrics.trajectory import associate, quat_to_rotmat
 
@@ -93,14 +95,17 @@ class Sequence:
         d[d < 1e-3] = 0.0
         return d
 
-    def world_points(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """GT points of frame ``i`` from depth, intrinsics and pose: ``(H, W, 3)`` world, ``(H, W)`` valid."""
+    def world_points(self, i: int, grid=None) -> tuple[np.ndarray, np.ndarray]:
+        """GT points of frame ``i`` from depth, intrinsics and pose: ``(H, W, 3)`` world, ``(H, W)`` valid;
+        on the depth's grid, or on the model's (``grid``: a :class:`~.preprocess.CropRescale`, whose K it uses)."""
         d = self.depth(i)
-        c2w = self.c2w(i)
-        k = self.intrinsics
-        h, w = d.shape
+        k = self.intrinsics if grid is None else grid.K
         if k is None:
             raise ValueError(f"{self.dataset} has no intrinsics for GT points")
+        if grid is not None:
+            d = grid.depth(d)
+        c2w = self.c2w(i)
+        h, w = d.shape
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         cam = np.stack(((u - k[0, 2]) * d / k[0, 0], (v - k[1, 2]) * d / k[1, 1], d), axis=-1)
         valid = d > 0
@@ -154,7 +159,8 @@ class EvalDataset:
     """A dataset on disk: its task, the paper's stride and sequence lengths, and its sequences.
 
     Subclasses set ``name``, ``task`` (``pose``, ``recon`` or ``depth``),
-    ``stride``, ``lengths`` and implement ``_names`` and ``_load``.
+    ``stride``, ``lengths`` and implement ``_names`` and ``_load``. The model input
+    of each task is its reference harness's (:mod:`.preprocess`).
     """
 
     name = ""
@@ -242,6 +248,13 @@ class ScanNet(EvalDataset):
                         os.path.join(base, "pose", i + ".txt")) for k, i in enumerate(ids)]
         return Sequence(self.name, name, frames)
 
+    def sequences(self):
+        for name in self.sequence_names:
+            seq = self._load(name)
+            # as the reference's preparation: n // stride frames (a short last stride is left out)
+            seq.frames = seq.frames[: len(seq.frames) // self.stride * self.stride: self.stride]
+            yield seq
+
 
 class SevenScenes(EvalDataset):
     name, title, task, stride = "7scenes", "7-Scenes", "recon", 2
@@ -264,15 +277,14 @@ class SevenScenes(EvalDataset):
     def _load(self, name):
         base = _need(os.path.join(self.root, name), f"7scenes sequence {name}")
         count = len([n for n in os.listdir(base) if n.endswith(".color.png")])
-        frames, raw = [], False
+        frames = []
         for i in range(count):
             stem = os.path.join(base, f"frame-{i:06d}")
-            depth = stem + ".depth.proj.png"
-            if not os.path.isfile(depth) and os.path.isfile(stem + ".depth.png"):
-                depth, raw = stem + ".depth.png", True
-            frames.append(Frame(stem + ".color.png", None, depth, float(i), stem + ".pose.txt"))
-        if raw:
-            warn(f"7scenes {name}: no .depth.proj.png (depth registered to colour); using the raw .depth.png")
+            frames.append(Frame(stem + ".color.png", None, stem + ".depth.proj.png", float(i), stem + ".pose.txt"))
+        missing = [f.depth for f in frames if not os.path.isfile(f.depth)]
+        if missing:  # the raw .depth.png is registered to the depth camera, not the colour one: not a substitute
+            raise InputError(f"7scenes sequence {name}: {len(missing)} of {count} frames have no .depth.proj.png "
+                             f"(the depth registered to colour, e.g. {missing[0]})")
         return Sequence(self.name, name, frames, self.intrinsics, 1000.0, 10.0)
 
 
@@ -293,10 +305,10 @@ class NRGBD(EvalDataset):
             lines = [ln for ln in f if ln.strip()]
         poses = []
         for i in range(0, len(lines) - 3, 4):
-            if "nan" in lines[i].lower():
-                poses.append(None)
-                continue
-            c2w = np.array([[float(x) for x in ln.split()] for ln in lines[i: i + 4]])
+            if "nan" in lines[i].lower():  # the reference's identity, flipped as the others: its points are kept
+                c2w = np.eye(4)
+            else:
+                c2w = np.array([[float(x) for x in ln.split()] for ln in lines[i: i + 4]])
             c2w[:, 1:3] *= -1.0  # OpenGL -> OpenCV camera axes
             poses.append(c2w)
         if len(poses) < count:

@@ -28,6 +28,7 @@ from ..cli.progress import Progress
 from ..errors import InputError, info, warn
 from ..inputs import Preprocessor, load_image
 from .datasets import EvalDataset, Sequence
+from .preprocess import PREPROCESSING, dust3r_eval_resize, recon_grid
 from .protocol import DEFAULT_POLICIES, PolicySpec, least_retention, parse_policy
 from .results import ResultStore, weights_digest
 from .tables import write_tables
@@ -39,11 +40,13 @@ _NEEDED = {"pose": ("extrinsic",), "recon": ("world_points",), "depth": ("depth"
 
 
 class _Frames:
-    """The model inputs of one sequence, decoded and preprocessed on demand (``(3, H, W)`` float32)."""
+    """The model inputs of one sequence as its task's reference harness makes them (:mod:`.preprocess`),
+    decoded on demand (``(3, H, W)`` float32 in [0, 1])."""
 
-    def __init__(self, seq: Sequence, target: int, patch: int, match_depth: bool):
-        self.seq, self.target, self.patch, self.match_depth = seq, target, patch, match_depth
+    def __init__(self, seq: Sequence, task: str, target: int, patch: int):
+        self.seq, self.task, self.target, self.patch = seq, task, target, patch
         self.pre = Preprocessor(target, patch)
+        self.grid = recon_grid(seq, target, patch) if task == "recon" else None
 
     def image(self, i: int) -> torch.Tensor:
         frame = self.seq.frames[i]
@@ -51,13 +54,18 @@ class _Frames:
             rgb = load_image(frame.image)
         except FileNotFoundError:
             raise InputError(f"{self.seq.dataset} sequence {self.seq.name}: missing file {frame.image}") from None
-        if self.match_depth:  # GT points live on the depth grid: the colour image is resized onto it first
+        if self.task == "depth":
+            rgb = dust3r_eval_resize(rgb, self.target, self.patch)
+        elif self.task == "recon":  # the GT lives on the depth grid: the colour image is resized onto it first
             from PIL import Image
 
             h, w = self.seq.depth(i).shape
             if rgb.shape[:2] != (h, w):
                 rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.Resampling.BILINEAR))
-        return self.pre(rgb, frame.image)
+            rgb = self.grid.image(rgb)
+        else:
+            return self.pre(rgb, frame.image)
+        return torch.from_numpy(np.asarray(rgb, dtype=np.float32) / 255.0).permute(2, 0, 1).contiguous()
 
 
 def _specs(policies) -> list[PolicySpec]:
@@ -132,7 +140,10 @@ def run_evaluation(
         if not frames_for:
             continue
         seq.check(max(frames_for.values()), depth=dataset.task != "pose")
-        source = _Frames(seq, target, patch, match_depth=dataset.task == "recon")
+        try:
+            source = _Frames(seq, dataset.task, target, patch)
+        except ValueError as e:
+            raise InputError(f"{dataset.name} sequence {seq.name}: {e}") from None
         for spec in specs:
             todo = [x for x in lengths if str(x) in frames_for
                     and not store.has(dataset.name, seq.name, dataset.stride, x, spec.label)]
@@ -177,7 +188,8 @@ def _settings(model, retention: float, device: torch.device, dtype, options: dic
     recon = {k: options[k] for k in ("crop", "icp_threshold", "voxel_size")}
     return {"checkpoint": checkpoint or "(a model object)", "weights": weights_digest(model),
             "config": model.config.to_dict(), "retention": float(retention), "image_size": options["target"],
-            "dtype": str(dtype or weights_dtype).replace("torch.", ""), "device": device.type, **recon,
+            "dtype": str(dtype or weights_dtype).replace("torch.", ""), "device": device.type,
+            "preprocessing": PREPROCESSING, **recon,
             "regvggt": regvggt.__version__, "torch": torch.__version__.split("+")[0]}
 
 

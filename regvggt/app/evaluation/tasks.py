@@ -19,6 +19,7 @@ from ..metrics.depth import resize_bicubic, aligned_depth_scores
 from ..metrics.points import reconstruction_metrics
 from ..metrics.trajectory import Trajectory, trajectory_metrics
 from .datasets import Sequence
+from .preprocess import recon_grid
 
 __all__ = ["METRICS", "Collector", "PoseCollector", "ReconCollector", "DepthCollector", "collector_for"]
 
@@ -72,36 +73,18 @@ class PoseCollector(Collector):
         return {"ate": r["ate"], "rpe_trans": r["rpe_trans"], "rpe_rot": r["rpe_rot"], "pairs": r["pairs"]}
 
 
-def _nearest(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Nearest-neighbour resize of (H, W, ...) to ``shape`` (pixel centres), as PIL's NEAREST."""
-    h, w = a.shape[:2]
-    rows = np.minimum(((np.arange(shape[0]) + 0.5) * h / shape[0]).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(shape[1]) + 0.5) * w / shape[1]).astype(np.int64), w - 1)
-    return a[rows][:, cols]
-
-
-def model_grid(width: int, height: int, target: int, patch: int) -> tuple[int, int, int, int]:
-    """How the preprocessing maps a ``width x height`` frame: ``(W, resized_H, top, H)`` -- resized to
-    ``W x resized_H``, then rows ``[top, top + H)`` kept (see ``regvggt.app.inputs.Preprocessor``)."""
-    from ..inputs import preprocessed_size
-
-    w, h = preprocessed_size(width, height, target, patch)
-    full = max(round(height * (target / width) / patch) * patch, patch)
-    return w, full, (full - h) // 2 if full > h else 0, h
-
-
 class ReconCollector(Collector):
+    """Keeps, per frame, the GT points on the model's grid (depth by nearest, the adjusted intrinsics)."""
+
     def __init__(self, seq, **options):
         super().__init__(seq, **options)
+        self.grid = recon_grid(seq, options["target"], options["patch"])
         self.pred, self.gt, self.valid = [], [], []
 
     def add(self, i, pred):
-        pts, valid = self.seq.world_points(i)
-        h0, w0 = valid.shape
-        w, full, top, h = model_grid(w0, h0, self.options["target"], self.options["patch"])
-        grid = lambda a: _nearest(a, (full, w))[top: top + h]  # noqa: E731
-        self.gt.append(grid(pts).astype(np.float32))
-        self.valid.append(grid(valid))
+        pts, valid = self.seq.world_points(i, self.grid)
+        self.gt.append(pts.astype(np.float32))
+        self.valid.append(valid)
         self.pred.append(np.asarray(pred["world_points"], dtype=np.float32))
         self.count += 1
 
@@ -128,11 +111,7 @@ class DepthCollector(Collector):
         self.pred, self.gt = [], []
 
     def add(self, i, pred):
-        g = self.seq.depth(i)
-        h0, w0 = g.shape
-        w, full, top, h = model_grid(w0, h0, self.options["target"], self.options["patch"])
-        if top or h != full:  # a portrait frame was cropped: score the GT rows the model saw
-            g = g[round(top * h0 / full): round((top + h) * h0 / full)]
+        g = self.seq.depth(i)  # the model saw the whole frame (resized, not cropped)
         p = resize_bicubic(np.asarray(pred["depth"], dtype=np.float64).squeeze(), g.shape)
         valid = (g > 0) & (g < self.max_depth)
         self.pred.append(p[valid].astype(np.float32))
