@@ -38,6 +38,8 @@ __all__ = [
     "FrameInfo",
     "LayerMemory",
     "MemoryPolicy",
+    "StepCheckpoint",
+    "StreamState",
     "FullCache",
     "RegVGGT",
     "regulated_layers_for",
@@ -130,6 +132,8 @@ class LayerMemory:
         self.expected_rows: Optional[int] = None  # rows held at the stream's expected end, if known
         self._frames: Optional[torch.Tensor] = None  # (B|1, G|1, len) int32 frame of each merged row
         self._tokens: Optional[torch.Tensor] = None  # (B|1, G|1, len) token within its frame
+        self._saved: Optional[tuple] = None  # the state at ``begin``
+        self._undo: Optional[list] = None  # what each ``keep`` since ``begin`` dropped (None: one under way)
 
     def arena_for(self, k: torch.Tensor, capacity: Optional[int] = None) -> KVArena:
         """The arena, allocated on first use from k (B, S, H, D): room for ``expected_rows`` when the stream
@@ -197,15 +201,118 @@ class LayerMemory:
         arena = self.arena
         b, h, _, d = arena.k.shape
         full = index.expand(b, h, -1)
+        undo = _dropped_rows(arena, index) if self._undo is not None else None
         gather = full[..., None].expand(-1, -1, -1, d)
         k = arena.k.gather(2, gather)
         v = arena.v.gather(2, gather)
+        if undo is not None:
+            self._undo.append(None)  # the rows are being rewritten: not undoable until done
         arena.clear()  # storage is reused; the gathered copies are written back in order
         arena.append(k.transpose(1, 2), v.transpose(1, 2))
+        if undo is not None:
+            self._undo[-1] = (full, *undo)
         for name, t in self.rows.items():
             self.rows[name] = t.gather(-1, index if t.shape[1] == index.shape[1] else full)
         if self._tokens is not None:
             self._frames, self._tokens = (_gather_rows(t, index) for t in (self._frames, self._tokens))
+
+    # -- undoing a failed frame ------------------------------------------------------
+
+    def begin(self) -> None:
+        """Note the state now, for ``rollback``. Cheap: lengths and references, no copy of the rows.
+
+        Between ``begin`` and ``commit`` the arena only grows at its end, except in ``keep``,
+        which saves the rows it drops (what undoing it needs). Bookkeeping tensors and origin
+        tables are replaced, never written in place, so the old ones stay valid as they are.
+        """
+        arena = self.arena
+        self._saved = (arena, 0 if arena is None else arena._length, self._records, len(self._records),
+                       self._frames, self._tokens, dict(self.rows) if self.rows else None, self.expected_rows)
+        self._undo = []
+
+    def commit(self) -> None:
+        """Keep what changed since ``begin``."""
+        self._saved = self._undo = None
+
+    def rollback(self) -> None:
+        """Put back the state at ``begin``; RuntimeError if a ``keep`` was cut off while rewriting the rows."""
+        arena, length, records, count, frames, tokens, rows, expected = self._saved
+        if arena is not None:  # an arena made since is dropped whole
+            if any(entry is None for entry in self._undo):
+                raise RuntimeError(f"layer {self.layer}: an eviction was interrupted while it rewrote the memory")
+            for entry in reversed(self._undo):
+                _unkeep(arena, *entry)
+            _truncate(arena, length)
+        self.arena = arena
+        del records[count:]  # ``record`` appends to this list; ``_merge`` only replaces it
+        self._records, self._frames, self._tokens, self.expected_rows = records, frames, tokens, expected
+        self.rows = rows or {}
+        self.commit()
+
+
+def _truncate(arena: KVArena, length: int) -> None:
+    """Forget the rows past ``length`` (the arena's valid prefix is its ``_length`` rows)."""
+    if not 0 <= length <= len(arena):
+        raise RuntimeError(f"cannot truncate an arena of {len(arena)} rows to {length}")
+    arena._length = length
+
+
+def _dropped_rows(arena: KVArena, index: torch.Tensor):
+    """The rows ``keep(index)`` drops: (B, H, m) their indices, (B, H, m, D) their keys and values."""
+    b, h, length, d = arena.k.shape
+    dropped = torch.ones((*index.shape[:-1], length), dtype=torch.int8, device=index.device).scatter_(-1, index, 0)
+    # stable: the kept rows (0) first, then the dropped ones (1) in ascending order
+    rows = torch.sort(dropped, dim=-1, stable=True).indices[..., index.shape[-1] :].expand(b, h, -1)
+    gather = rows[..., None].expand(-1, -1, -1, d)
+    return rows, arena.k.gather(2, gather), arena.v.gather(2, gather)
+
+
+def _unkeep(arena: KVArena, kept: torch.Tensor, rows: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> None:
+    """Undo a ``keep``: kept (B, H, n) rows it kept, now first; rows, k, v: what it dropped."""
+    _truncate(arena, kept.shape[-1])  # rows appended since that keep go first
+    b, h, n, d = arena.k.shape
+    whole = []
+    for now, gone in ((arena.k, k), (arena.v, v)):
+        t = now.new_empty((b, h, n + rows.shape[-1], d))
+        t.scatter_(2, kept[..., None].expand(-1, -1, -1, d), now)
+        t.scatter_(2, rows[..., None].expand(-1, -1, -1, d), gone)
+        whole.append(t.transpose(1, 2))
+    arena.clear()
+    arena.append(*whole)
+
+
+class StreamState:
+    """Per-stream policy state kept in ``LayerMemory.shared`` and changed in place during a frame:
+    ``copy`` returns an independent copy, which a failed frame puts back in its place."""
+
+    def copy(self) -> "StreamState":
+        raise NotImplementedError
+
+
+class StepCheckpoint:
+    """A stream's memories as they are before a frame: ``restore`` puts them back after a failure,
+    ``release`` keeps the frame's changes. Costs a few references per layer, no copy of the rows.
+
+    Every ``shared`` dict is copied shallowly (``StreamState`` values deeply, with their ``copy``).
+    """
+
+    def __init__(self, memories: Iterable[LayerMemory]):
+        self.memories = list(memories)
+        shared = {id(m.shared): m.shared for m in self.memories}.values()
+        self.shared = [(d, {k: v.copy() if isinstance(v, StreamState) else v for k, v in d.items()}) for d in shared]
+        for mem in self.memories:
+            mem.begin()
+
+    def restore(self) -> None:
+        for mem in self.memories:
+            mem.rollback()
+        for d, saved in self.shared:
+            d.clear()
+            d.update(saved)
+
+    def release(self) -> None:
+        for mem in self.memories:
+            mem.commit()
 
 
 _MERGE_EVERY = 64
@@ -250,6 +357,11 @@ class MemoryPolicy:
     Subclasses override ``update`` (after attention); a policy that prunes
     before attention overrides ``before_attention``; ``needs_lse`` asks the
     kernel for the log-sum-exp when ``update`` uses it.
+
+    A frame that fails part-way is undone (``StepCheckpoint``) when the policy changes the
+    memory only through ``KVArena.append`` / ``regulate``, ``LayerMemory.record`` / ``keep``,
+    by replacing (not writing into) ``rows`` tensors and ``shared`` entries, or through
+    ``StreamState`` entries of ``shared``.
     """
 
     def new_memory(self, num_layers: int) -> list[LayerMemory]:

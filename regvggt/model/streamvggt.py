@@ -18,7 +18,7 @@ from typing import Any, Mapping, Optional, Union
 import torch
 from torch import nn
 
-from ..memory.policy import FrameInfo, MemoryPolicy, RegVGGT
+from ..memory.policy import FrameInfo, MemoryPolicy, RegVGGT, StepCheckpoint
 from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .compile import compile_pieces, is_compiled, uncompile_pieces
@@ -264,6 +264,7 @@ class StreamSession:
         self._keep = cfg.head_layers
         self._graphs: Optional[PieceGraphs] = None
         self._graph_tensors: list[torch.Tensor] = []
+        self._failed: Optional[str] = None  # why the stream cannot go on, after a failure it could not undo
 
     # -- input ---------------------------------------------------------------------
 
@@ -369,8 +370,40 @@ class StreamSession:
         (B,H,W), ``depth_conf`` (B,H,W), ``world_points`` (B,H,W,3),
         ``world_points_conf`` (B,H,W); with ``return_tokens`` also
         ``last_tokens`` (B,N,2C), the last aggregator layer's output.
+
+        A step that raises (out of memory, KeyboardInterrupt, ...) leaves the
+        stream as it was before it, so calling it again gives what an
+        uninterrupted stream would. Where that cannot be done, the next
+        ``step`` raises RuntimeError (``reset`` or a new session starts over).
         """
+        if self._failed is not None:
+            raise RuntimeError(self._failed)
         images = self._prepare(image)
+        before = (self.frames, self._shape)
+        saved = StepCheckpoint((*self.memory_layers, *self.camera_memory))
+        try:
+            out = self._step(images, return_tokens)
+        except BaseException as exc:
+            self._undo(saved, before, exc)
+            raise
+        saved.release()
+        return out
+
+    def _undo(self, saved: StepCheckpoint, before: tuple, exc: BaseException) -> None:
+        """Put the stream back as it was before the frame that raised ``exc``, or mark it unusable."""
+        self.frames, self._shape = before
+        try:
+            saved.restore()
+        except BaseException as undo_exc:
+            self._failed = (
+                f"frame {self.frames} failed with {type(exc).__name__}: {exc}; the stream could not be restored as it "
+                f"was before that frame ({type(undo_exc).__name__}: {undo_exc}), so it cannot go on: open a new "
+                "session with model.stream(...) (or call reset())"
+            )
+            if hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(self._failed)
+
+    def _step(self, images: torch.Tensor, return_tokens: bool) -> dict[str, torch.Tensor]:
         model, cfg = self.model, self.model.config
         b, _, height, width = images.shape
         h, w = height // cfg.patch_size, width // cfg.patch_size
@@ -385,18 +418,21 @@ class StreamSession:
             self._size_arenas(frame)
         attend = self._attend(frame)
         # The first frame runs eagerly: it takes the first-frame tokens, and warms every kernel up for the capture.
+        # Graphs hold no stream state (each replay rewrites their buffers), so a failed frame leaves them usable.
         graphs = self._frame_graphs(images) if self.frames > 0 else None
         if graphs is not None:
             pred = graphs.run([images], attend)  # graph-owned: copied below before the next frame reuses them
         else:
             pred = run_steps(self._frame_steps(images, first_frame=self.frames == 0), attend)
         self.policy.end_frame(self.memory_layers, self.camera_memory, frame)
-        self.frames += 1
-        self._shape = (b, height, width)
         names = [n for n in pred if return_tokens or n != "last_tokens"]
         if self.outputs_to_cpu:
-            return {n: pred[n].cpu() for n in names}
-        return {n: pred[n].clone() if graphs is not None else pred[n] for n in names}
+            out = {n: pred[n].cpu() for n in names}
+        else:
+            out = {n: pred[n].clone() if graphs is not None else pred[n] for n in names}
+        self.frames += 1
+        self._shape = (b, height, width)
+        return out
 
     def _size_arenas(self, frame: FrameInfo) -> None:
         """Tell each memory the rows its policy will hold after ``expected_frames`` (allocated on first use)."""
@@ -432,6 +468,7 @@ class StreamSession:
         self.frames = 0
         self._shape = None
         self._graphs, self._graph_tensors = None, []  # the next stream may take another resolution
+        self._failed = None
 
     def __repr__(self) -> str:
         return f"StreamSession(policy={self.policy!r}, frames={self.frames}, device={self.device})"

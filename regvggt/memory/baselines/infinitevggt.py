@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import warnings
 from typing import Optional
 
@@ -9,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from ...ops.attention import flash_attn_with_saliency
-from ..policy import FrameInfo, LayerMemory, MemoryPolicy
+from ..policy import FrameInfo, LayerMemory, MemoryPolicy, StreamState
 
 __all__ = ["InfiniteVGGT"]
 
@@ -19,7 +20,7 @@ _STATE = "infinitevggt"
 _TEMPERATURE = 0.5  # of the softmax that splits the budget
 
 
-class _StreamBudgets:
+class _StreamBudgets(StreamState):
     """Per-stream state shared by the layers: each layer's last mean score and this frame's budgets.
 
     scores: (L,) on the K/V device (float64), the mean eviction score of each
@@ -33,6 +34,12 @@ class _StreamBudgets:
         self.frame = 0
         self.budgets = policy.layer_budgets(torch.zeros(num_layers))
         self.warned = False
+
+    def copy(self) -> "_StreamBudgets":
+        other = copy.copy(self)
+        if self.scores is not None:  # the layers write their scores into it in place
+            other.scores = self.scores.clone()
+        return other
 
     def begin(self, policy: "InfiniteVGGT", frame: int) -> None:
         """Budgets of ``frame`` from the scores the layers left at the frame before (one host sync)."""
