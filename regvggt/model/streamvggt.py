@@ -74,6 +74,7 @@ class StreamVGGT(nn.Module):
         compile: bool = False,
         heads_dtype: Optional[torch.dtype] = None,
         expected_frames: Optional[int] = None,
+        shard_memory=None,
     ) -> "StreamSession":
         """Open a streaming session.
 
@@ -108,7 +109,17 @@ class StreamVGGT(nn.Module):
                 that knows what it keeps (``RegVGGT``, ``FullCache``; every camera cache)
                 allocates each arena once, at its size after that many frames, so it is
                 never copied to grow and holds no spare room. Longer streams still grow.
+            shard_memory: a ``torch.distributed`` process group (or True: the default group)
+                whose ranks all run this same stream: each layer's memory is spread over
+                them, one shard a rank, and each frame's attention merges the shards' partial
+                results exactly (``regvggt.memory.sharded``), so memory and long-memory
+                attention per GPU fall as 1/ranks. Append-only policies (``RegVGGT``,
+                ``FullCache``) only.
         """
+        if shard_memory is not None and shard_memory is not False:
+            from ..memory.sharded import ShardedMemory  # torch.distributed only where it is asked for
+
+            policy = ShardedMemory(RegVGGT() if policy is None else policy, None if shard_memory is True else shard_memory)
         return StreamSession(
             self, policy, device=device, dtype=dtype, outputs_to_cpu=outputs_to_cpu, cuda_graphs=cuda_graphs,
             compile=compile, heads_dtype=heads_dtype, expected_frames=expected_frames,
