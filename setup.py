@@ -7,19 +7,25 @@ Environment flags:
   REGVGGT_FORCE_CUDA_BUILD=1  build the CUDA part even without a visible GPU
                               (still needs a CUDA-enabled torch and nvcc)
   REGVGGT_SKIP_EXT=1          build no extension at all (pure Python)
-  REGVGGT_CUDA_ARCH           e.g. "9.0" (default: 8.0;9.0 when no GPU is visible)
+  REGVGGT_CUDA_ARCH           e.g. "9.0" (default "8.0;9.0+PTX": A100, H100/H200, newer cards
+                              through the PTX)
 A machine without CUDA never fails the install: the extension falls back to
-CPU only, and without torch at build time to pure Python.
+CPU only, and without torch at build time to pure Python. The extension is
+built against the torch found at build time, so build without isolation
+(``pip install --no-build-isolation .``, ``python -m build --no-isolation``)
+to build it against the torch that will run it.
 """
 
 import glob
 import os
 import warnings
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
-PACKAGES = ["regvggt", "regvggt.model", "regvggt.kernels"]
-PACKAGE_DIR = {"regvggt.kernels": "kernels"}  # Triton kernels live in the top-level kernels/
+# Every package under regvggt/, plus the Triton kernels, which live in the top-level kernels/
+PACKAGES = find_packages(include=["regvggt", "regvggt.*"]) + ["regvggt.kernels"]
+PACKAGE_DIR = {"regvggt.kernels": "kernels"}
+DEFAULT_CUDA_ARCHS = "8.0;9.0+PTX"
 
 
 def _flag(name: str) -> bool:
@@ -57,9 +63,8 @@ def extensions():
 
     cxx = ["-O3"]
     if with_cuda:
-        os.environ.setdefault(
-            "TORCH_CUDA_ARCH_LIST", os.environ.get("REGVGGT_CUDA_ARCH", "8.0;9.0")
-        )
+        archs = os.environ.get("REGVGGT_CUDA_ARCH") or os.environ.get("TORCH_CUDA_ARCH_LIST") or DEFAULT_CUDA_ARCHS
+        os.environ["TORCH_CUDA_ARCH_LIST"] = archs
         ext = cpp_extension.CUDAExtension(
             "regvggt._C",
             cpp_sources + cu_sources,

@@ -75,7 +75,7 @@ def load_golden(*names: str) -> dict:
         (pytest.fail if os.environ.get("CI") else pytest.skip)(f"golden fixture not found: {missing}")
     merged: dict = {}
     for p in paths:
-        merged.update(torch.load(p, weights_only=False))
+        merged.update(torch.load(p, weights_only=True))  # fixtures are data: tensors, numbers, strings
     return merged
 
 

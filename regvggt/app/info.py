@@ -52,10 +52,33 @@ def device_info(device: torch.device) -> dict:
     return d
 
 
-def _extension_line() -> str:
+def extension_ops() -> dict[str, list[str]]:
+    """Each C++ op of ``regvggt._C`` -> the dispatch keys it has kernels for, e.g. ``["CPU", "CUDA"]``."""
     if not gather_append.available():
-        return f"extension regvggt._C: not built ({gather_append.unavailable_reason()})"
-    return "extension regvggt._C: built, CUDA ops " + ("yes" if gather_append.cuda_available() else "no")
+        return {}
+    ops = {}
+    for qualified in sorted(n for n in torch._C._dispatch_get_all_op_names() if n.startswith("regvggt::")):
+        name = qualified.split("::", 1)[1]
+        keys = [k for k in ("CPU", "CUDA") if torch._C._dispatch_has_kernel_for_dispatch_key(qualified, k)]
+        if keys:  # ops registered from Python (Triton, reference) have CompositeExplicitAutograd kernels only
+            ops[name] = keys
+    return ops
+
+
+def _extension_lines() -> list[str]:
+    if not gather_append.available():
+        return [f"extension regvggt._C: not built ({gather_append.unavailable_reason()})"]
+    ext = gather_append._C
+    built = ext.torch_version() if hasattr(ext, "torch_version") else "unknown"
+    lines = [f"extension regvggt._C: built against torch {built}, CUDA ops "
+             + ("yes" if ext.has_cuda() else "no (built without CUDA)")]
+    if ext.has_cuda():
+        archs = ext.cuda_archs() if hasattr(ext, "cuda_archs") else ""
+        shown = ", ".join(f"sm_{a[:-1]}" for a in archs.split(",") if a) or "unknown"
+        lines.append(f"  compiled for {shown}" + ("" if torch.cuda.is_available() else "; no GPU visible"))
+    for name, keys in extension_ops().items():
+        lines.append(f"  op regvggt::{name}: {', '.join(keys)}")
+    return lines
 
 
 def _backend_lines(device: torch.device) -> list[str]:
@@ -78,7 +101,7 @@ def report() -> str:
         f"python {platform.python_version()} ({sys.executable})",
         f"torch {torch.__version__} (CUDA {torch.version.cuda or 'none'})",
         f"triton {_version('triton')}",
-        _extension_line(),
+        *_extension_lines(),
     ]
     devices = [torch.device("cpu")]
     if torch.cuda.is_available():

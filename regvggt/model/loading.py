@@ -38,6 +38,8 @@ HUB_PROBE_TIMEOUT = 3.0  # seconds to reach the hub (or the proxy) before it cou
 IGNORED_PREFIXES = ("track_head.",)
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _SHOWN = 20  # keys listed per kind of mismatch
+# torch.load(weights_only=True) before 2.6 can run code from a crafted file (CVE-2025-32434)
+SAFE_PICKLE_TORCH = (2, 6)
 
 
 class CheckpointError(ValueError):
@@ -120,6 +122,11 @@ def sniff_format(path: str | os.PathLike) -> str:
     )
 
 
+def _torch_version() -> tuple[int, int]:
+    major, minor = re.match(r"(\d+)\.(\d+)", torch.__version__).groups()
+    return int(major), int(minor)
+
+
 def _torch_load_error(path: Path, exc: Exception) -> CheckpointError:
     """torch.load's failure, said in our words: what is wrong with the file, not how to unpickle it unsafely."""
     text = str(exc)
@@ -168,6 +175,12 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], O
         except json.JSONDecodeError as exc:
             raise CheckpointError(f"checkpoint {path}: its metadata 'config' is not JSON ({exc})") from None
         return sd, config if isinstance(config, dict) else None
+    if _torch_version() < SAFE_PICKLE_TORCH:
+        raise CheckpointError(
+            f"checkpoint {path} is a pickle, and torch {torch.__version__}'s weights_only loader has published "
+            f"bypasses; upgrade to torch>={'.'.join(map(str, SAFE_PICKLE_TORCH))} or convert the checkpoint to "
+            ".safetensors on a machine that has it"
+        )
     try:
         with warnings.catch_warnings():  # e.g. "Detected pickle protocol ..." on a damaged file
             warnings.simplefilter("ignore")
