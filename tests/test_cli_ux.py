@@ -21,6 +21,7 @@ from regvggt.app.cli.progress import Progress
 from regvggt.app.errors import warn
 from regvggt.app.metrics import trajectory as T
 from regvggt.app.ply import read_ply
+from regvggt.memory.policy import retained_per_frame
 from regvggt.model import CheckpointError, StreamVGGT, StreamVGGTConfig
 
 from helpers import run_cli as _run
@@ -290,7 +291,8 @@ def test_policy_warns_once_when_nothing_is_kept():
         for f in frames:
             session.step(f)
     msgs = [str(w.message) for w in got if "RegVGGT: floor" in str(w.message)]
-    assert len(msgs) == 1 and "floor(0.01 * 17) = 0" in msgs[0] and "1/N = 0.05882" in msgs[0]
+    assert len(msgs) == 1 and "floor(0.01 * 17) = 0" in msgs[0] and "at least 0.05883 keeps one" in msgs[0]
+    assert retained_per_frame(0.05883, 17) == 1  # the retention it suggests keeps a token
     assert session.memory().tokens_per_layer == [17, 17, 17, 17]
     with warnings.catch_warnings(record=True) as got:
         warnings.simplefilter("always")

@@ -6,6 +6,7 @@ unsharded stream's rows, each held by one rank (the first frame's by every rank)
 """
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -63,8 +64,14 @@ def _torchrun(tmp_path, ranks, policy, frames):
     env = dict(os.environ, OMP_NUM_THREADS="1", TRITON_INTERPRET=os.environ.get("TRITON_INTERPRET", "1"))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks),
            str(WORKER), str(tmp_path), policy, str(frames)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the ranks too, not only the launcher
+        raise
+    assert proc.returncode == 0, stderr[-4000:]
     return [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(ranks)]
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
+from decimal import ROUND_CEILING, Context, Decimal
 from fractions import Fraction
 from typing import Iterable, Optional, Union
 
@@ -43,6 +44,7 @@ __all__ = [
     "FullCache",
     "RegVGGT",
     "regulated_layers_for",
+    "least_retention",
     "regvggt_budget",
     "retained_per_frame",
 ]
@@ -54,6 +56,12 @@ __all__ = [
 def retained_per_frame(retention: float, num_tokens: int) -> int:
     """``floor(retention * num_tokens)``, exact for decimal retentions (0.29 * 100 -> 29, not 28)."""
     return math.floor(Fraction(str(float(retention))) * int(num_tokens))
+
+
+def least_retention(num_tokens: int) -> float:
+    """The smallest retention of 4 significant digits that keeps a token of ``num_tokens`` per frame:
+    1/N rounded up (1/17 = 0.0588235... -> 0.05883; rounded to nearest, 0.05882 keeps none)."""
+    return float(Context(prec=4, rounding=ROUND_CEILING).divide(Decimal(1), Decimal(int(num_tokens))))
 
 
 def regvggt_budget(num_tokens: int, num_frames: int, retention: float = 0.01) -> int:
@@ -524,8 +532,8 @@ class RegVGGT(MemoryPolicy):
             mem.shared["warned_topk_zero"] = True  # once per stream
             warnings.warn(
                 f"RegVGGT: floor(retention * N) = floor({self.retention} * {frame.num_tokens}) = 0, so the memory "
-                f"keeps no token of any frame after the first; a retention of at least 1/N = "
-                f"{1 / frame.num_tokens:.4g} keeps one per frame",
+                f"keeps no token of any frame after the first; a retention of at least "
+                f"{least_retention(frame.num_tokens)} keeps one per frame",
                 stacklevel=2,
             )
         return regulating and self.is_regulated(mem.layer) and self.topk(frame) > 0
