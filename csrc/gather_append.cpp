@@ -72,8 +72,9 @@ void check_args(const at::Tensor& k, const at::Tensor& v, const at::Tensor& inde
                     " and ", arena_v.strides());
   const int64_t n = index.size(2), C = arena_k.size(2);
   TORCH_CHECK_VALUE(start >= 0, "gather_append: start must be >= 0, got ", start);
-  TORCH_CHECK_VALUE(start + n <= C, "gather_append: rows [start, start + n) = [", start, ", ", start + n,
-                    ") exceed the arena capacity C = ", C);
+  // n <= C - start, not start + n <= C: a huge start would overflow the sum and pass
+  TORCH_CHECK_VALUE(n <= C - start, "gather_append: rows [start, start + n) with start = ", start, " and n = ", n,
+                    " exceed the arena capacity C = ", C);
 }
 
 void gather_append_cpu(const at::Tensor& k, const at::Tensor& v, const at::Tensor& index,

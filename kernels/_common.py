@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import threading
 
 import torch
 import triton
@@ -70,10 +71,34 @@ def num_sms(device: torch.device) -> int:
 
 
 def on_device(device: torch.device):
-    """Triton launches on the current CUDA device, not the tensors': switch only when they differ."""
-    if device.type != "cuda" or device.index == torch.cuda.current_device():
+    """Triton launches on the current CUDA device, not the tensors': switch only when they differ.
+    CPU launches (the interpreter) go one at a time: ``interpreted_launch``."""
+    if device.type != "cuda":
+        return interpreted_launch()
+    if device.index == torch.cuda.current_device():
         return contextlib.nullcontext()
     return torch.cuda.device(device)
+
+
+_INTERPRETER_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def interpreted_launch():
+    """Hold around an interpreted launch: the Triton interpreter keeps the program id and its
+    patches of ``triton.language`` in globals, so two threads' launches would run each other's
+    programs. A launch cut short (an error, Ctrl-C) has left the tickets of the programs that
+    ran set: they are zeroed, or every later launch of that kind would merge too early.
+    (On CUDA an enqueued kernel always runs to its end, which re-zeroes them; a fault that
+    stops it leaves the CUDA context unusable anyway.)"""
+    with _INTERPRETER_LOCK:
+        try:
+            yield
+        except BaseException:
+            for key, buf in list(_TICKETS.items()):
+                if key[0] != "cuda":
+                    buf.zero_()
+            raise
 
 
 def unit_last_stride(t: torch.Tensor) -> torch.Tensor:
@@ -87,9 +112,10 @@ _SCRATCH: dict = {}
 
 def stream_key(device: torch.device) -> tuple:
     """(device type, index, raw stream handle): a cheap per-stream key (no Stream object).
-    The ``stream`` argument of the buffers below."""
+    The ``stream`` argument of the buffers below. Off CUDA there are no streams: each thread
+    gets its own buffers (the calling thread's id stands for the stream)."""
     if device.type != "cuda":
-        return (device.type, device.index, 0)
+        return (device.type, device.index, threading.get_ident())
     index = device.index if device.index is not None else torch.cuda.current_device()
     return ("cuda", index, torch._C._cuda_getCurrentRawStream(index))
 
@@ -132,8 +158,8 @@ def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype, s
     if buf is None or buf.dtype != dtype or buf.numel() < numel:
         buf = torch.empty(max(numel, 1), dtype=dtype, device=device)
         _SCRATCH[key] = buf
-        for stale in [v for v in _SCRATCH_VIEWS if v[0] == key]:  # views of the old buffer
-            del _SCRATCH_VIEWS[stale]
+        for stale in [v for v in list(_SCRATCH_VIEWS) if v[0] == key]:  # views of the old buffer
+            _SCRATCH_VIEWS.pop(stale, None)  # list(): other threads may add views meanwhile
     if len(_SCRATCH_VIEWS) >= 4096:
         _SCRATCH_VIEWS.clear()
     view = _SCRATCH_VIEWS[(key, shape, dtype)] = buf[:numel].view(shape)

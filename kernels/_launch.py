@@ -10,7 +10,7 @@ to 1 / divisible by 16 / 32- vs 64-bit, every constexpr and launch option),
 and later launches call it directly.
 
 The interpreter, launch hooks (profilers set them) and ``set_fast_launch(False)``
-always take Triton's own path.
+always take Triton's own path; the interpreter's one launch at a time.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from triton import knobs
 
-from ._common import INTERPRET
+from ._common import INTERPRET, interpreted_launch
 
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 _MAX_VARIANTS = 4096  # cached launch keys per kernel (the compiled kernels themselves are Triton's)
@@ -82,6 +82,9 @@ class KernelLauncher:
         Triton specializes on but pointer alignment (dtypes, scalar values' classes and divisibility,
         constexprs, launch options); the variant is then looked up without scanning the scalars."""
         if not fast_launch_enabled() or _hooked():
+            if INTERPRET:  # one interpreted launch at a time, tickets clean after an interrupted one
+                with interpreted_launch():
+                    return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
             return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
         device = torch.cuda.current_device()
         if signature is not None:

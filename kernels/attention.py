@@ -275,6 +275,8 @@ def _attn_fwd_kernel(
     # they get out = 0 and lse = -inf.
     l_ref = tl.where(l_i == 0.0, 1.0, l_i)
     out = acc * (1.0 / l_ref)[:, None]
+    if CAUSAL or WINDOW_LEFT:  # p = 0 times a NaN value of a hidden key is NaN: such a row is still 0
+        out = tl.where((l_i == 0.0)[:, None], 0.0, out)
     lse2 = tl.where(l_i == 0.0, float("-inf"), m_i + tl.math.log2(l_ref))
 
     o_ptrs = O + off_b * stride_ob + off_h * stride_oh + offs_m[:, None] * stride_os + offs_d[None, :]

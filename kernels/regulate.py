@@ -21,7 +21,8 @@ Design of the fused launch (grid ``(B*HK, cdiv(Sk, BLOCK_N))``):
    for its head; it alone sees the whole saliency row and runs the top-k and
    the gather, then re-zeroes its ticket so the cached ticket buffer is ready
    for the next launch (no memset launch per call).
-3. Top-k: saliency is >= 0, so its fp32 bit pattern orders like its value;
+3. Top-k: saliency is >= 0 (a NaN gets +NaN's bits, above +inf's, as torch.sort ranks
+   it), so its fp32 bit pattern orders like its value;
    packing ``bits << 32 | (2**31 - 1 - j)`` into one int64 key makes every
    key unique and makes "max key" mean "largest value, then lowest index" -
    exactly ``topk_reference``'s tie rule - with a single ``tl.max`` per pick
@@ -57,8 +58,9 @@ _MAX_PICKS = 64  # topk up to this keeps its picks in registers (a P x P rank)
 
 @triton.jit
 def _pack_keys(sal, offs, mask):
-    """sal float32 >= 0, offs int32 -> unique int64 keys: larger value, then lower index, wins."""
-    bits = sal.to(tl.int32, bitcast=True).to(tl.int64)
+    """sal float32 >= 0 or NaN, offs int32 -> unique int64 keys: larger value, then lower index, wins.
+    A NaN, whatever its sign bit and payload, ranks above +inf (as torch.sort ranks it)."""
+    bits = tl.where(sal != sal, 0x7FC00000, sal.to(tl.int32, bitcast=True)).to(tl.int64)
     key = (bits << 32) + (2147483647 - offs).to(tl.int64)
     return tl.where(mask, key, -1)
 
@@ -130,10 +132,10 @@ def _attention_tile(q_base, sq_s, rows, mask_m, kt, lse2, qk_scale,
     return tl.exp2(s * qk_scale - lse2[:, None])
 
 
-@triton.jit(do_not_specialize=["start"])  # start moves every frame: no recompiles
+@triton.jit(do_not_specialize=["Sq", "start"])  # start moves every frame: no recompiles
 def _regulate_kernel(
     q_ptr, k_ptr, v_ptr, lse_ptr, qidx_ptr, sal_ptr, ticket_ptr, index_ptr, ak_ptr, av_ptr,
-    Sk, Nq, HK, group, topk, start,
+    Sq, Sk, Nq, HK, group, topk, start,
     sq_b, sq_s, sq_h,
     sk_b, sk_s, sk_h,
     sv_b, sv_s, sv_h,
@@ -173,10 +175,12 @@ def _regulate_kernel(
     # p is summed over the query tiles (and query heads) elementwise, in registers, and over
     # the rows once at the end: a row reduction per tile would cross warps through shared memory.
     acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+    # A query row outside [0, Sq) (an index edited past its check) is masked like padding: never read.
     for g in range(group):
         hq = h * group + g
         mask_t = offs_t < Nq
         rows = tl.load(qidx_ptr + offs_t, mask=mask_t, other=0)
+        mask_t = mask_t & (rows >= 0) & (rows < Sq)
         q_base = q_ptr + b * sq_b + hq * sq_h
         lse_base = lse_ptr + b * sl_b + hq * sl_h
         lse2 = _sampled_lse2(lse_base, sl_s, rows, mask_t)
@@ -184,6 +188,7 @@ def _regulate_kernel(
             offs_next = m0 + BLOCK_M + offs_t
             mask_next = offs_next < Nq
             rows_next = tl.load(qidx_ptr + offs_next, mask=mask_next, other=0)
+            mask_next = mask_next & (rows_next >= 0) & (rows_next < Sq)
             acc += _attention_tile(q_base, sq_s, rows, mask_t, kt, lse2, qk_scale, D, HEAD_DIM, IEEE, UPCAST)
             lse2 = _sampled_lse2(lse_base, sl_s, rows_next, mask_next)
             rows, mask_t = rows_next, mask_next
@@ -284,7 +289,7 @@ def _prepare(q, k, v, lse, query_index, arena_k, arena_v, topk, softmax_scale, r
     tail_block = config.get("tail_block") or _MAX_TAIL_BLOCK
     max_picks = config.get("max_picks", _MAX_PICKS)
     tail = min(max(next_power_of_2(Sk), 16), tail_block)
-    head = (Sk, query_index.numel(), HK, H // HK, topk)
+    head = (q.shape[1], Sk, query_index.numel(), HK, H // HK, topk)
     tail_scalars = (
         *q.stride()[:3], *k.stride()[:3],
         *(v.stride()[:3] if regulate else (0, 0, 0)),
@@ -370,7 +375,8 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
 
     q (B,Sq,H,D), k (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,) rows of q
     -> saliency float32 (B,HK,Sk): S_j = sum_i exp(q_i.k_j*scale - lse_i), i in query_index,
-    summed over the query heads h * H/HK ... of each K/V head h.
+    summed over the query heads h * H/HK ... of each K/V head h. Rows of query_index outside
+    [0, Sq) are left out (never read), as ``saliency_reference`` defines.
     ``_config`` (``SALIENCY_SETTINGS``) is for benchmarks and tests. The shape checks run on a
     signature's first call.
     """
@@ -392,12 +398,14 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     q (B,Sq,H,D), k/v (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
     arena_k/arena_v (B,HK,C,D) in k's dtype with C >= start + topk
     -> chosen indices (B,HK,topk) int64, ascending (each K/V head ranks its query heads' summed saliency).
-    Ties break toward the lower token index. ``_config`` (block_n, block_m, num_warps, num_stages,
+    Ties break toward the lower token index; NaN saliency ranks above every number. Rows of
+    query_index outside [0, Sq) are left out of the saliency. ``_config`` (block_n, block_m, num_warps, num_stages,
     tail_block, max_picks) is for benchmarks and tests. The shape checks run on a signature's first call.
     """
     B, HK = k.shape[0], k.shape[2]
-    if start < 0 or start + topk > arena_k.shape[2] or start + topk > arena_v.shape[2]:
-        raise ValueError(f"rows [{start}, {start + topk}) do not fit the arena of capacity {arena_k.shape[2]}")
+    if start < 0 or topk > min(arena_k.shape[2], arena_v.shape[2]) - start:  # no sum: a NumPy int64 would wrap
+        raise ValueError(f"rows [start, start + topk) with start = {start} and topk = {topk} do not fit the arena "
+                         f"of capacity {arena_k.shape[2]}")
     index = torch.empty((B, HK, topk), dtype=torch.int64, device=q.device)
     if B * HK * topk == 0:
         _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v)

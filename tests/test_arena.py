@@ -68,6 +68,39 @@ def test_oom_leaves_the_arena_intact(monkeypatch):
     assert len(arena) == 7
 
 
+@pytest.mark.parametrize("grow", ["append", "reserve", "regulate"])
+def test_oom_on_the_second_buffer_leaves_the_arena_exactly_as_before(monkeypatch, grow):
+    """K's new buffer is allocated, V's fails: neither may be swapped in (k, v, capacity, len, contents)."""
+    arena = regvggt.KVArena(1, 2, 16, capacity=5)
+    arena.append(*_kv(5))
+    before = (arena._k, arena._v, arena.capacity, len(arena), arena.k.clone(), arena.v.clone())
+    real, calls = arena._empty, []
+
+    def second_fails(capacity):
+        calls.append(capacity)
+        if len(calls) % 2 == 0:
+            raise torch.OutOfMemoryError(f"simulated: no room for {capacity} rows")
+        return real(capacity)
+
+    monkeypatch.setattr(arena, "_empty", second_fails)
+    with pytest.raises(torch.OutOfMemoryError):
+        if grow == "append":
+            arena.append(*_kv(3))
+        elif grow == "reserve":
+            arena.reserve(40)
+        else:
+            q, k, v = torch.randn(1, 6, 2, 16), *_kv(6)
+            arena.regulate(q, k, v, torch.zeros(1, 2, 6), topk=2, backend="reference")
+    assert calls  # a resize was tried
+    assert arena._k is before[0] and arena._v is before[1]
+    assert (arena.capacity, len(arena)) == before[2:4]
+    assert torch.equal(arena.k, before[4]) and torch.equal(arena.v, before[5])
+    monkeypatch.undo()
+    k, v = _kv(3)
+    arena.append(k, v)  # and it goes on as if nothing happened
+    assert torch.equal(arena.k[:, :, :5], before[4]) and torch.equal(arena.v[:, :, 5:], v.transpose(1, 2))
+
+
 def test_single_row_appends_resize_logarithmically():
     arena, resizes = regvggt.KVArena(1, 1, 16, capacity=1), 0
     for _ in range(4000):

@@ -6,6 +6,7 @@ and a GPU is visible; the .cu file is compile-checked wherever nvcc exists.
 
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -113,7 +114,7 @@ def _bad_calls(device):
         (ValueError, r"arena_k and arena_v need a unit stride in D",
          (k, v, index, ak.transpose(2, 3).contiguous().transpose(2, 3), av, 0)),
         (ValueError, r"start must be >= 0, got -1", (k, v, index, ak, av, -1)),
-        (ValueError, r"rows \[start, start \+ n\) = \[7, 14\) exceed the arena capacity C = 13",
+        (ValueError, r"rows \[start, start \+ n\) with start = 7 and n = 7 exceed the arena capacity C = 13",
          (k, v, index, ak, av, 7)),
     ]
 
@@ -125,6 +126,59 @@ def test_argument_errors(device, which):
     exc, msg, args = _bad_calls(device)[which]
     with pytest.raises(exc, match=msg):
         _ext.gather_append_native(*args)
+
+
+HUGE_STARTS = [2**63 - 1, 2**63 - 7, 2**62, 2**32 - 3]
+
+
+@needs_ext
+@pytest.mark.parametrize("device", DEVICES)
+def test_huge_start_is_rejected_without_overflow(device):
+    """start + n would wrap past int64 and pass a ``start + n <= C`` check: the op must reject it
+    before writing. In a child process, as a missed check corrupts the heap."""
+    script = f"""
+import torch
+from regvggt.ops import gather_append as ext
+k = v = torch.randn(2, 37, 3, 16, device={device!r})
+index = torch.zeros(2, 3, 7, dtype=torch.long, device={device!r})
+ak, av = (torch.full((2, 3, 13, 16), -777.0, device={device!r}) for _ in range(2))
+for start in {HUGE_STARTS!r}:
+    try:
+        ext.gather_append_native(k, v, index, ak, av, start)
+    except ValueError as exc:
+        assert f"start = {{start}} and n = 7 exceed the arena capacity C = 13" in str(exc), exc
+    else:
+        raise SystemExit(f"start={{start}} passed")
+assert bool((ak == -777).all()) and bool((av == -777).all())
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize("start", HUGE_STARTS + [-1])
+def test_huge_start_is_rejected_by_the_python_paths(start):
+    from regvggt.ops.gather_append import gather_append
+
+    k, v, index, ak, av = case()
+    with pytest.raises(ValueError, match=r"exceed the arena capacity C = 13|start must be >= 0"):
+        gather_append_reference(k, v, index, ak, av, start)
+    if not _ext.available():
+        with pytest.raises(ValueError, match=r"exceed the arena capacity C = 13"):
+            gather_append(k, v, index, ak, av, start)
+    assert bool((ak == -777).all()) and bool((av == -777).all())
+
+
+def test_huge_start_is_rejected_by_the_triton_regulate():
+    pytest.importorskip("triton")
+    np = pytest.importorskip("numpy")
+    from regvggt.kernels import regulate
+
+    q, k, v = (torch.randn(1, 9, 2, 16) for _ in range(3))
+    ak, av = torch.zeros(1, 2, 13, 16), torch.zeros(1, 2, 13, 16)
+    for start in (2**63 - 1, np.int64(2**63 - 2)):  # a NumPy int64 would wrap in start + topk
+        with pytest.raises(ValueError, match=r"start = \d+ and topk = 3 do not fit the arena of capacity 13"):
+            regulate.regulate(q, k, v, torch.zeros(1, 2, 9), torch.arange(9), 3, ak, av, start, softmax_scale=0.25)
 
 
 @needs_ext

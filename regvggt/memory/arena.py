@@ -64,14 +64,12 @@ class KVArena:
         return torch.empty((self.batch, self.nheads, capacity, self.headdim), dtype=self.dtype, device=self.device)
 
     def _resize(self, capacity: int) -> None:
-        # K moves before V is allocated, so a resize holds one extra buffer at a time, not two. An OOM
-        # leaves a valid arena: its capacity is the smaller buffer's.
-        for name in ("_k", "_v"):
-            old = getattr(self, name)
-            new = self._empty(capacity)
-            new[:, :, : self._length] = old[:, :, : self._length]
-            setattr(self, name, new)
-            del old
+        # Both new buffers exist before either is swapped in: an OOM on the second leaves the arena
+        # exactly as it was (same buffers, capacity and rows), at the price of a peak of two old and two new.
+        k, v = self._empty(capacity), self._empty(capacity)
+        k[:, :, : self._length] = self._k[:, :, : self._length]
+        v[:, :, : self._length] = self._v[:, :, : self._length]
+        self._k, self._v = k, v
 
     def reserve(self, capacity: int) -> None:
         """Preallocate room for ``capacity`` rows in total (no-op if already there)."""

@@ -142,12 +142,12 @@ def flash_attn_with_saliency(
         k, v: (batch, seqlen_k, nheads_k, headdim), the current frame's keys/values;
             nheads_k divides nheads (GQA / MQA: query head h reads K/V head h // (nheads // nheads_k)).
         dropout_p: must be 0 (no dropout).
-        softmax_scale: defaults to 1/sqrt(headdim).
+        softmax_scale: a finite real number; defaults to 1/sqrt(headdim).
         causal: mask bottom-right aligned over the whole context ``[k_cache ; k]`` (as flash-attn
             aligns it over its cache): query i sees key j iff j <= i + Lk - Sq.
         window_size: (left, right); query i sees keys j with i + Lk - Sq - left <= j <= i + Lk - Sq + right,
             -1 unlimited.
-        softcap: > 0 caps the scaled scores s as ``softcap * tanh(s / softcap)``.
+        softcap: finite; > 0 caps the scaled scores s as ``softcap * tanh(s / softcap)``.
         alibi_slopes: float32 (nheads,) or (batch, nheads); adds ``-slope * |i + Lk - Sq - j|`` to the scores.
         deterministic: accepted; every backward here is deterministic.
         return_attn_probs: return ``(out, lse, None)`` as flash-attn does without dropout
@@ -157,6 +157,8 @@ def flash_attn_with_saliency(
             headdim)) or ``"blhd"`` (flash-attn's kv-cache: (batch, length, nheads_k, headdim)).
         saliency_queries: rows of ``q`` (1-D ints) whose normalized attention to the current keys
             is summed into the saliency, or None. Needs plain attention (no mask, softcap or ALiBi).
+            A row outside [0, seqlen_q) raises ValueError; one written in place without a version
+            bump (``.data``, NumPy) after its check is left out of the saliency, never read.
         return_lse: also return the log-sum-exp over the whole context.
         backend: "reference" | "triton" | "cuda"; default ``$REGVGGT_BACKEND`` or the best available.
 
@@ -166,7 +168,8 @@ def flash_attn_with_saliency(
         natural log, and saliency (batch, nheads_k, seqlen_k) float32 (summed over each K/V
         head's query heads); unrequested fields are None. float64 inputs give float64 lse and
         saliency. ``out`` and ``lse`` are differentiable with respect to q, k, v, k_cache and
-        v_cache; saliency is not.
+        v_cache; saliency is not. NaN in, NaN out (``reference.py`` says where); a query
+        that sees no key gets out 0 and lse -inf.
     """
     want_saliency = saliency_queries is not None
     direct = calls_backend_directly(q, k, v, k_cache, v_cache)  # also False under torch.compile
@@ -212,7 +215,7 @@ def _check_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap,
         raise ValueError(f"dropout_p must be 0.0 (no dropout), got {dropout_p}")
     window_size = checks.check_window(window_size)
     checks.check_alibi(alibi_slopes, q)
-    softcap = float(softcap)
+    softcap = checks.check_real("softcap", softcap)
     if softcap < 0.0:
         raise ValueError(f"softcap must be >= 0 (0 disables it), got {softcap}")
     scale = default_scale(q.shape[-1], softmax_scale)

@@ -6,6 +6,8 @@ problems raise ``ValueError``, wrong types and dtypes ``TypeError``.
 
 from __future__ import annotations
 
+import math
+import numbers
 import weakref
 from collections.abc import Sequence
 
@@ -82,6 +84,8 @@ def check_qkv(q, k, v) -> None:
     if k.shape != v.shape:
         raise ValueError(f"k and v must have one shape, got k {tuple(k.shape)} and v {tuple(v.shape)}")
     b, _, h, d = q.shape
+    if d < 1:
+        raise ValueError(f"q must have headdim >= 1, got {describe(q)}")
     hk = k.shape[2]
     if k.shape[0] != b or k.shape[3] != d or hk < 1 or h % hk:
         raise ValueError(
@@ -128,6 +132,17 @@ def check_cache(k_cache, v_cache, k: torch.Tensor, layout: str = "bhld"):
     return k_cache, v_cache
 
 
+def check_real(name: str, value) -> float:
+    """A finite real number (int, float, NumPy scalar; not bool) -> float."""
+    if value.__class__ is not float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+        value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
 def check_window(window_size) -> tuple[int, int]:
     """(left, right) ints; -1 (any negative) is unlimited."""
     try:
@@ -167,7 +182,11 @@ def _forget(ref, key, table=_checked_indices) -> None:
 
 
 def check_query_index(index, seqlen_q: int, device: torch.device) -> torch.Tensor:
-    """Sampled query rows -> int64 (Nq,) on ``device``, every row in [0, seqlen_q)."""
+    """Sampled query rows -> int64 (Nq,) on ``device``, every row in [0, seqlen_q).
+
+    A tensor's values are checked once per version. An edit that skips the version counter
+    (through ``.data`` or a NumPy view) is not seen: the kernels and the reference then leave
+    a row outside [0, seqlen_q) out of the saliency, and never read it."""
     compiling = torch.compiler.is_compiling()  # values are data: checked in eager mode only
     entry = None if compiling else _checked_indices.get(id(index))
     if entry is not None and entry[0]() is index and entry[1] == index._version and entry[2] < seqlen_q:

@@ -12,6 +12,14 @@ Runs on any device, any head dim, and in float64. Layouts follow flash-attn
 
 Arithmetic is float32 (float64 for float64 inputs); outputs come back in the
 input dtype, LSE and saliency in float32 unless the inputs are float64.
+
+NaN in, NaN out (as flash-attn and SDPA): a NaN in query row i makes out row i
+and lse i NaN; a NaN in key j makes every row that sees key j NaN; a NaN in
+value j makes every row that sees key j NaN in that channel (rows that do not see
+it may be NaN too: the kernels multiply masked keys by 0 within a tile, as
+flash-attn does). Only a row that sees no key at all is defined whatever the
+inputs: out 0, lse -inf. A NaN saliency ranks above every number in the top-k
+(as ``torch.sort`` and ``torch.topk`` rank it), ties toward the lower index.
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ import math
 
 import torch
 
+from .checks import check_real
+
 
 def stats_dtype(dtype: torch.dtype) -> torch.dtype:
     """Arithmetic, LSE and saliency dtype for inputs of ``dtype``: float64 for float64, else float32."""
@@ -27,7 +37,12 @@ def stats_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def default_scale(headdim: int, softmax_scale: float | None) -> float:
-    return 1.0 / math.sqrt(headdim) if softmax_scale is None else float(softmax_scale)
+    """``softmax_scale`` (a finite real number), else 1/sqrt(headdim)."""
+    if softmax_scale is None:
+        if headdim < 1:
+            raise ValueError(f"headdim must be >= 1, got {headdim}")
+        return 1.0 / math.sqrt(headdim)
+    return check_real("softmax_scale", softmax_scale)
 
 
 def _group(t: torch.Tensor, nheads: int) -> torch.Tensor:
@@ -101,6 +116,8 @@ def attention_reference(
     """
     acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
+    if softcap != 0.0:
+        softcap = check_real("softcap", softcap)
     h = q.shape[2]
     kh, vh = k.transpose(1, 2).to(acc), v.transpose(1, 2).to(acc)  # (B,Hk,Sk,D)
     if k_cache is not None:
@@ -108,8 +125,15 @@ def attention_reference(
         vh = torch.cat([v_cache.to(acc), vh], dim=2)
     scores = scores_reference(q, _group(kh, h), scale, causal, window_size, softcap, alibi_slopes)
     lse = torch.logsumexp(scores, dim=-1)  # (B,H,Sq)
-    probs = torch.exp(scores - lse[..., None]).nan_to_num(0.0)
-    out = (probs @ _group(vh, h)).transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
+    probs = torch.exp(scores - lse[..., None])  # NaN scores stay NaN: NaN in, NaN out
+    masked = causal or window_size[0] >= 0 or window_size[1] >= 0
+    if masked:  # a row that sees no key has probs (-inf) - (-inf) = NaN: it is out 0, lse -inf
+        no_key = torch.isneginf(lse)[..., None]
+        probs = probs.masked_fill(no_key, 0.0)
+    out = probs @ _group(vh, h)
+    if masked:  # 0 * a NaN value is still NaN
+        out = out.masked_fill(no_key, 0.0)
+    out = out.transpose(1, 2).to(q.dtype).contiguous()  # (B,Sq,H,D) row-major, as the kernels
     return out, lse.to(acc)  # autocast may have run the products in 16 bits
 
 
@@ -151,14 +175,19 @@ def saliency_reference(
     query_index (Nq,) rows of q -> saliency (B,Hk,Sk):
     ``S_j = sum_i exp(q_i . k_j * scale - lse_i)`` for i in query_index, summed
     over the query heads that share K/V head (GQA: ``H // Hk`` of them).
+    A row outside [0, Sq) is never read: it counts as q_i = 0, lse_i = +inf, i.e. adds 0
+    (as the kernels mask it; the API's checks reject such an index before any backend runs).
     """
     acc = stats_dtype(q.dtype)
     scale = default_scale(q.shape[-1], softmax_scale)
-    b, _, h, _ = q.shape
+    b, sq, h, _ = q.shape
     hk = k.shape[2]
-    qs = q[:, query_index].transpose(1, 2).to(acc)  # (B,H,Nq,D)
+    rows = query_index.clamp(0, max(sq - 1, 0))
+    valid = (rows == query_index)[:, None]  # (Nq, 1)
+    qs = torch.where(valid[..., None], q[:, rows], 0).transpose(1, 2).to(acc)  # (B,H,Nq,D)
+    lse_s = torch.where(valid.T, lse[:, :, rows], float("inf"))[..., None].to(acc)  # (B,H,Nq,1)
     kh = _group(k.transpose(1, 2).to(acc), h)  # (B,H,Sk,D)
-    scores = (qs @ kh.transpose(-1, -2)) * scale - lse[:, :, query_index, None].to(acc)
+    scores = (qs @ kh.transpose(-1, -2)) * scale - lse_s
     return torch.exp(scores).sum(dim=2).reshape(b, hk, h // hk, -1).sum(dim=2)
 
 
@@ -193,9 +222,12 @@ def gather_append_reference(
     """Write the chosen rows of the current frame into the arena, in place.
 
     k/v (B,Sk,Hk,D), index (B,Hk,n) -> arena_k/arena_v (B,Hk,C,D) rows
-    [start, start+n) receive ``k[b, index[b,h,i], h]``.
+    [start, start+n) receive ``k[b, index[b,h,i], h]``; they must lie in [0, C).
     """
     n = index.shape[-1]
+    if start < 0 or n > min(arena_k.shape[2], arena_v.shape[2]) - start:  # no sum: a NumPy int64 would wrap
+        raise ValueError(f"gather_append: rows [start, start + n) with start = {start} and n = {n} exceed the "
+                         f"arena capacity C = {arena_k.shape[2]}")
     gidx = index[..., None].expand(-1, -1, -1, k.shape[-1])
     arena_k[:, :, start : start + n] = k.transpose(1, 2).gather(2, gidx).to(arena_k.dtype)
     arena_v[:, :, start : start + n] = v.transpose(1, 2).gather(2, gidx).to(arena_v.dtype)
