@@ -176,7 +176,9 @@ def test_checkpoint_random(tmp_path, capsys, imgs):
     assert code == 0, err
     assert err.count("predictions are meaningless") == 1 and "regvggt: warning: --checkpoint random" in err
     run = json.loads((out / "run.json").read_text())
-    assert run["status"] == "completed" and run["model_config"] == TINY and run["settings"]["image_size"] == [56, 42]
+    # the tiny sizes at 252-wide frames, so that floor(γN) >= 1 (RANDOM_CONFIG)
+    assert run["status"] == "completed" and run["model_config"] == dict(TINY, img_size=252)
+    assert run["settings"]["image_size"] == [252, 196]
     # the same weights every run: seed 0
     torch.manual_seed(0)
     ref = StreamVGGT.from_config(TINY).state_dict()
@@ -270,14 +272,17 @@ def test_unknown_config_key(tmp_path, capsys, imgs, ckpt):
 
 
 def test_zero_tokens_per_frame_and_regulated_layers(tmp_path, capsys, imgs):
-    # N = 17 tokens per frame, gamma = 0.01: floor(0.17) = 0
-    code, _, err = _random(capsys, imgs, tmp_path / "out")
+    # the tiny sizes at their own 56-wide frames: N = 17 tokens per frame, gamma = 0.01: floor(0.17) = 0
+    tiny = ("--config", json.dumps(TINY))
+    code, _, err = _random(capsys, imgs, tmp_path / "out", *tiny)
     assert code == 0, err
     assert err.count("floor(retention x N) = floor(0.01 x 17) = 0") == 1
     assert "keeps only the first frame; --retention 0.05883 or more" in err
     assert "RegVGGT regulates global layer 2 of 0-3 (the official model's 10-16 of 24" in err
     assert "RegVGGT: floor" not in err  # the policy's own warning is not said twice
-    code, _, err = _random(capsys, imgs, tmp_path / "out2", "--retention", "0.06", "--max-frames", "1")
+    code, _, err = _random(capsys, imgs, tmp_path / "out2", "--retention", "0.06", "--max-frames", "1", *tiny)
+    assert code == 0 and "floor(" not in err
+    code, _, err = _random(capsys, imgs, tmp_path / "out3", "--max-frames", "1")  # random's own sizes keep 2
     assert code == 0 and "floor(" not in err
 
 
@@ -522,7 +527,7 @@ def test_hub_without_network_fails_fast(tmp_path, monkeypatch, capsys, imgs):
 def test_reconstruct_with_intrinsics(tmp_path, capsys, imgs):
     out = tmp_path / "out"
     code, _, err = _random(capsys, imgs, out, "--max-frames", "1", "--intrinsics", "60,60,35,28",
-                           "--conf-percentile", "0", "--points-per-frame", "100000")
+                           "--conf-percentile", "0", "--points-per-frame", "100000", "--config", json.dumps(TINY))
     assert code == 0, err
     # 70x56 -> 56x42: sx = 0.8, sy = 0.75
     used = [48.0, 45.0, 35.5 * 0.8 - 0.5, 28.5 * 0.75 - 0.5]

@@ -261,7 +261,7 @@ def test_glb_empty_and_bad_files(tmp_path):
 def test_parse_exports():
     assert parse_exports(None) == ("ply",)
     assert parse_exports("colmap, GLB,colmap") == ("colmap", "glb")
-    assert set(EXPORT_FORMATS) == {"ply", "colmap", "glb"}
+    assert set(EXPORT_FORMATS) == {"ply", "colmap", "glb", "predictions"}
     with pytest.raises(InputError, match="unknown format 'obj'"):
         parse_exports("ply,obj")
     with pytest.raises(InputError, match="unknown format ''"):
@@ -309,10 +309,16 @@ def test_reconstruct_export_all(tmp_path, capsys, ckpt):
     run = json.loads((out / "run.json").read_text())
     assert run["settings"]["export"] == ["colmap", "glb", "ply"]
     assert {"colmap", "glb", "ply", "view"} <= set(run["outputs"])
-    # the COLMAP poses are the run's poses
+    # the COLMAP cameras are the run's cameras, carried to the input frames' size (70x56 -> 56x42: sx 0.8, sy 0.75)
     ext = np.array([[float(v) for v in line.split()] for line in (out / "intrinsics.txt").read_text().splitlines()
                     if not line.startswith("#")])
-    assert [m["cameras"][i + 1]["width"] for i in range(3)] == list(ext[:, 2].astype(int))
+    assert list(ext[:, 2:4].astype(int)[0]) == [56, 42]
+    assert [(m["cameras"][i + 1]["width"], m["cameras"][i + 1]["height"]) for i in range(3)] == [(70, 56)] * 3
+    params = np.array([m["cameras"][i + 1]["params"] for i in range(3)])
+    want = (ext[:, 4:] + [0, 0, 0.5, 0.5]) / [0.8, 0.75, 0.8, 0.75]
+    ok = np.isfinite(want)  # a tiny random model's fx may be inf (replaced in the model, see valid_camera)
+    assert ok[:, 1:].all()
+    np.testing.assert_allclose(params[ok], want[ok], rtol=1e-5)
     pycolmap = pytest.importorskip("pycolmap")
     assert pycolmap.Reconstruction(sparse).num_points3D() == n_ply
     # --overwrite removes the previous run's exports

@@ -108,7 +108,8 @@ def test_viewer_without_viser(tmp_path, capsys, monkeypatch):
     out = write_view(tmp_path / "out", plane_frames(n=1))
     code = main(["view", out])
     err = capsys.readouterr().err
-    assert code == 2 and "the viewer needs the 'viser' package" in err and "regvggt[view]" in err
+    assert code == 2 and "the viewer needs the 'viser' package" in err and "pip install viser" in err
+    assert "pip install regvggt[" not in err  # not on an index: the package itself is named
     code = main(["reconstruct", out, "--checkpoint", "x.pth", "--out", str(tmp_path / "o"), "--live-view", "0"])
     err = capsys.readouterr().err
     assert code == 2 and "'viser'" in err and not (tmp_path / "o").exists()
@@ -151,6 +152,48 @@ def test_scene_controls(tmp_path, viewer):
             assert r.status == 200 and b"<html" in r.read().lower()
     finally:
         server.stop()
+
+
+def test_view_frames_the_scene_plays_and_scales(tmp_path, viewer):
+    frames = plane_frames(n=6)
+    out = write_view(tmp_path / "a", frames)
+    server, scene = viewer.serve(out, port=0)
+    try:
+        # the points in front of the initial camera and inside its (vertical) field of view, but for outliers
+        cam = server.initial_camera
+        pos, look, up = (np.array(v, np.float64) for v in (cam.position, cam.look_at, cam.up))
+        fwd = (look - pos) / np.linalg.norm(look - pos)
+        xyz = np.concatenate([f["xyz"] for f in scene.frames]).astype(np.float64)
+        rel = xyz - pos
+        depth = rel @ fwd
+        off_axis = np.linalg.norm(rel - depth[:, None] * fwd, axis=1)
+        inside = np.arctan2(off_axis, depth) < float(cam.fov) / 2
+        assert (depth > 0).all() and inside.mean() > 0.98 and np.arctan2(off_axis, depth).max() > float(cam.fov) / 4
+        # play: the slider steps through every frame from the first, then stops
+        scene.fps.value = 30
+        seen = []
+        scene.frame.on_update(lambda _: seen.append(int(scene.frame.value)))
+        scene.toggle_play()
+        assert scene.play.label == "pause"
+        scene._player.join(timeout=10)
+        assert seen == list(range(6)) and scene.play.label == "play" and not scene._playing.is_set()
+        scene.fps.value = 1
+        scene.toggle_play()
+        scene.toggle_play()  # pause
+        scene._player.join(timeout=5)
+        assert not scene._player.is_alive() and int(scene.frame.value) < 5
+    finally:
+        server.stop()
+    # the same scene 10x larger: points and frustums 10x larger
+    big = [ExportFrame(f.index, f.name, f.timestamp, f.image, f.extrinsic * [1, 1, 1, 10], f.intrinsic,
+                       f.world_points * 10, f.conf, f.xyz * 10, f.rgb, f.pixels) for f in frames]
+    server2, scene2 = viewer.serve(write_view(tmp_path / "b", big), port=0)
+    server3, scene3 = viewer.serve(out, port=0)
+    try:
+        assert scene2.scale == pytest.approx(10 * scene3.scale, rel=1e-5)
+    finally:
+        server2.stop()
+        server3.stop()
 
 
 # --------------------------------------------------------------------------- #

@@ -26,7 +26,7 @@ class MissingExtra(InputError):
     def __init__(self, module: str, purpose: str, extra: str = "cli"):
         super().__init__(
             f"{purpose} needs the '{module}' package, which is not installed: "
-            f"pip install {module if module != 'PIL' else 'pillow'}  (or: pip install regvggt[{extra}])"
+            f"pip install {module if module != 'PIL' else 'pillow'}  (part of regvggt's '{extra}' extra)"
         )
 
 

@@ -310,6 +310,16 @@ class Preprocessor:
         arr = np.asarray(im, dtype=np.float32) / 255.0
         return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
 
+    def transform(self, w0: int, h0: int) -> tuple[float, float, int]:
+        """``(sx, sy, top)`` that took a ``w0 x h0`` input to the preprocessed size (after the first frame):
+        the "crop" rule for the first frame's size, a plain resize for any other."""
+        from .intrinsics import preprocess_transform
+
+        if (w0, h0) == self.first_size:
+            sx, sy, top, _ = preprocess_transform(w0, h0, self.target, self.patch)
+            return sx, sy, top
+        return self.size[0] / w0, self.size[1] / h0, 0
+
     def _check_aspect(self, w0: int, h0: int, name: str) -> None:
         fw, fh = self.first_size
         if abs((w0 / h0) / (fw / fh) - 1) <= self.ASPECT_TOL:

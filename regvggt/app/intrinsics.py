@@ -14,7 +14,8 @@ import re
 
 import numpy as np
 
-__all__ = ["parse_intrinsics", "preprocess_transform", "scale_intrinsics", "unproject_depth", "as_vector"]
+__all__ = ["parse_intrinsics", "preprocess_transform", "scale_intrinsics", "to_original", "unproject_depth",
+           "as_vector"]
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 
@@ -99,6 +100,18 @@ def scale_intrinsics(k: np.ndarray, width: int, height: int, target: int = 518, 
         raise ValueError(f"K must be (3, 3), got shape {k.shape}")
     sx, sy, top, _ = preprocess_transform(width, height, target, patch)
     return _matrix(k[0, 0] * sx, k[1, 1] * sy, (k[0, 2] + 0.5) * sx - 0.5, (k[1, 2] + 0.5) * sy - 0.5 - top)
+
+
+def to_original(k: np.ndarray, sx: float, sy: float, top: int) -> np.ndarray:
+    """``K`` of a preprocessed frame -> ``K`` of its original image, the inverse of :func:`scale_intrinsics`.
+
+    The frame was resized by ``(sx, sy)`` and then lost its ``top`` rows
+    (:func:`preprocess_transform`): a preprocessed pixel centre ``u'`` sits
+    at ``(u' + 0.5) / sx - 0.5`` in the original (OpenCV pixels), ``v'`` at
+    ``(v' + top + 0.5) / sy - 0.5``; focal lengths divide by the scale.
+    """
+    k = np.asarray(k, dtype=np.float64)
+    return _matrix(k[0, 0] / sx, k[1, 1] / sy, (k[0, 2] + 0.5) / sx - 0.5, (k[1, 2] + top + 0.5) / sy - 0.5)
 
 
 def unproject_depth(depth: np.ndarray, k: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:

@@ -38,5 +38,10 @@ def plot_memory(series: dict, path: str, title: str) -> None:
         axes[0].legend()
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from .writers import atomic_open
+
+    try:
+        with atomic_open(path) as f:  # a kill mid-write leaves the old plot or none
+            fig.savefig(f, format="png", dpi=110)
+    finally:
+        plt.close(fig)

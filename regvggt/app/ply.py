@@ -181,6 +181,7 @@ def select_points(
     conf_percentile: float = 50.0,
     rng: np.random.Generator | None = None,
     return_index: bool = False,
+    keep: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
     """Confident, subsampled, coloured points of one frame.
 
@@ -191,6 +192,7 @@ def select_points(
     Args:
         world_points: ``(H, W, 3)``; conf: ``(H, W)``; image: ``(H, W, 3)`` uint8.
         return_index: also return each point's flat pixel index (``row * W + col``).
+        keep: ``(H, W)`` bool, False for pixels a mask removes (:func:`background_mask`), after the percentile.
     Returns:
         ``xyz (n, 3)`` float32, ``rgb (n, 3)`` uint8 (, ``pixels (n,)`` int64, ascending).
     """
@@ -200,6 +202,8 @@ def select_points(
     ok = np.isfinite(p).all(1) & np.isfinite(c)
     if conf_percentile > 0 and ok.any():
         ok &= c >= np.percentile(c[ok], conf_percentile)
+    if keep is not None:
+        ok &= np.asarray(keep, bool).reshape(-1)
     idx = np.flatnonzero(ok)
     if len(idx) > max_points:
         rng = rng or np.random.default_rng(0)
@@ -207,3 +211,20 @@ def select_points(
     if return_index:
         return p[idx].astype(np.float32), rgb[idx], idx.astype(np.int64)
     return p[idx].astype(np.float32), rgb[idx]
+
+
+def background_mask(image: np.ndarray, black: bool = False, white: bool = False) -> np.ndarray | None:
+    """``(H, W)`` bool, False on background pixels of ``image (H, W, 3)`` uint8; None when no filter is on.
+
+    As VGGT's demos: black background is an RGB sum under 16, white
+    background every channel above 240.
+    """
+    if not (black or white):
+        return None
+    rgb = np.asarray(image, dtype=np.int32)
+    keep = np.ones(rgb.shape[:2], bool)
+    if black:
+        keep &= rgb.sum(-1) >= 16
+    if white:
+        keep &= ~(rgb > 240).all(-1)
+    return keep

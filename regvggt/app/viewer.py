@@ -7,12 +7,16 @@ points and one frustum per frame, with these controls:
 * **frame** -- show frames up to this one (or only this one, with *only this frame*);
 * **confidence percentile** -- per frame, hide points below this percentile of
   the frame's confidence (``reconstruct --conf-percentile``'s rule);
-* **point size**, **show cameras**, and, while streaming, **follow the newest frame**.
+* **point size**, **show cameras**, and, while streaming, **follow the newest frame**;
+* **play** -- steps the frame slider through the frames at **frames per second** (again: pause).
+
+Points and frustums are sized by the scene's typical depth; ``regvggt view``
+starts with the whole scene in view.
 
 :func:`serve` shows a finished run's ``OUT/view/`` (``regvggt view``);
 :class:`LiveView` is a per-frame sink that shows a run as it streams
 (``regvggt reconstruct --live-view PORT``). viser is an optional
-dependency (``pip install regvggt[view]``), imported only here.
+dependency (``pip install viser``), imported only here.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from .writers import w2c_to_c2w
 
 
 def require_viser():
-    """Import ``viser`` or raise :class:`MissingExtra` (``pip install regvggt[view]``)."""
+    """Import ``viser`` or raise :class:`MissingExtra` (``pip install viser``)."""
     try:
         import viser
     except ImportError:
@@ -107,13 +111,17 @@ class SceneViewer:
         self.server, self.max_points_per_frame = server, max_points_per_frame
         self.frames: list[dict] = []
         self.points, self.cameras = [], []  # scene handles per frame
-        self.scale: float | None = None  # frustum depth, from the first frame
+        self.scale: float | None = None  # the scene's typical depth: frustum and point sizes (first frame, or all)
         self._lock = threading.RLock()
+        self._player: threading.Thread | None = None
+        self._playing = threading.Event()
         server.scene.set_up_direction("-y")  # OpenCV world: the first camera's y axis points down
         gui = server.gui
         self.status = gui.add_markdown("waiting for frames")
         self.frame = gui.add_slider("frame", min=0, max=1, step=1, initial_value=0,
                                     hint="show the frames up to this one")
+        self.play = gui.add_button("play", hint="step the frame slider through the frames, from the first")
+        self.fps = gui.add_slider("frames per second", min=1, max=30, step=1, initial_value=5)
         self.only = gui.add_checkbox("only this frame", False)
         self.conf = gui.add_slider("confidence percentile", min=0, max=99, step=1, initial_value=50,
                                    hint="per frame, hide points below this percentile of its confidence")
@@ -126,6 +134,7 @@ class SceneViewer:
         self.show_cameras.on_update(lambda _: self._update_visibility())
         self.conf.on_update(lambda _: self._redraw_points())
         self.size.on_update(lambda _: self._redraw_points())
+        self.play.on_click(lambda _: self.toggle_play())
 
     # ------------------------------------------------------------------ frames
 
@@ -138,8 +147,8 @@ class SceneViewer:
                 d = d | {k: d[k][keep] for k in ("xyz", "rgb", "conf")}
             k = len(self.frames)
             self.frames.append(d)
-            if self.scale is None:
-                self.scale = self._scene_scale(d)
+            if k == 0:
+                self.scale = self.scale or self._scene_scale(d)
                 self._set_initial_camera(d)
             self.points.append(self._draw_points(k))
             self.cameras.append(self._draw_camera(k))
@@ -171,6 +180,46 @@ class SceneViewer:
         cam.position = tuple(centre - fwd * self.scale * 0.5 - down * self.scale * 0.3)
         cam.look_at = tuple(float(v) for v in target)
         cam.up = tuple(-down)
+
+    def frame_scene(self, frames: list[dict]) -> None:
+        """Aim the initial camera so that the points of all ``frames`` (their 2-98 percentile box, the
+        outliers of a point map left out) fill the view, from behind and above the first camera."""
+        xyz = np.concatenate([np.asarray(f["xyz"], np.float64)[::max(1, len(f["xyz"]) // 500)] for f in frames])
+        xyz = xyz[np.isfinite(xyz).all(1)]
+        if len(xyz) == 0:
+            return
+        lo, hi = np.percentile(xyz, [2, 98], axis=0)
+        centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
+        c2w = w2c_to_c2w(frames[0]["extrinsic"])
+        fwd, down = c2w[:3, 2], c2w[:3, 1]
+        cam = self.server.initial_camera
+        half_fov = float(getattr(cam, "fov", math.radians(50))) / 2
+        view = fwd + 0.4 * down  # looking forward and a little down
+        view /= np.linalg.norm(view)
+        cam.position = tuple(float(v) for v in centre - view * 1.1 * radius / math.sin(half_fov))  # the box's sphere
+        cam.look_at = tuple(float(v) for v in centre)
+        cam.up = tuple(float(v) for v in -down)
+
+    def toggle_play(self) -> None:
+        """Start stepping the frame slider at ``frames per second`` (from the first frame), or stop it."""
+        if self._playing.is_set():
+            self._playing.clear()
+            return
+        self._playing.set()
+        self.play.label = "pause"
+        self._player = threading.Thread(target=self._run_player, name="regvggt-play", daemon=True)
+        self._player.start()
+
+    def _run_player(self) -> None:
+        try:
+            t = 0
+            while self._playing.is_set() and t < len(self.frames):
+                self.frame.value = t
+                t += 1
+                time.sleep(1.0 / max(1.0, float(self.fps.value)))
+        finally:
+            self._playing.clear()
+            self.play.label = "play"
 
     def _mask(self, k: int) -> np.ndarray:
         c = self.frames[k]["conf"]
@@ -235,8 +284,12 @@ def serve(out: str, host: str = "127.0.0.1", port: int = 8080, max_points: int =
         raise InputError(f"--max-points must be >= 1, got {max_points}")
     server = start_server(host, port)
     scene = SceneViewer(server, max_points_per_frame=max(1, max_points // len(frames)))
+    # all frames are known: sizes from the typical depth over them, the view around all of their points
+    step = max(1, len(frames) // 50)
+    scene.scale = float(np.median([scene._scene_scale(d) for d in frames[::step]]))
     for d in frames:
         scene.add_frame(d)
+    scene.frame_scene(frames)
     scene.frame.value = len(frames) - 1
     return server, scene
 

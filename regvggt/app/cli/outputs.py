@@ -50,6 +50,11 @@ def written_record(exports=DEFAULT_EXPORTS, depth_png: bool = True) -> dict:
         files += [f"colmap/sparse/0/{n}.{e}" for n in ("cameras", "images", "points3D") for e in ("bin", "txt")]
         frames["colmap/images"] = ["jpg"]
         folders += ["colmap/images", "colmap/sparse/0", "colmap/sparse", "colmap"]
+    if "predictions" in exports:
+        from ..export.predictions import ARRAYS
+
+        files += [f"predictions/{name}.npy" for name in ARRAYS]
+        folders.append("predictions")
     return {"files": files, "frames": frames, "folders": folders}
 
 
@@ -219,7 +224,12 @@ def new_run_record(args, src, planned: int | None, dtype, image_width: int, cfg:
                      "points_per_frame": args.points_per_frame, "max_points": args.max_points,
                      "on_bad_image": args.on_bad_image, "cuda_graphs": not args.no_cuda_graphs,
                      "compile": args.compile, "half_heads": args.half_heads,
-                     "export": list(parse_exports(getattr(args, "export", None)))},
+                     "export": list(parse_exports(getattr(args, "export", None))),
+                     "points": getattr(args, "points", None),
+                     "colmap_resolution": getattr(args, "colmap_resolution", None),
+                     "colmap_camera": getattr(args, "colmap_camera", None),
+                     "mask_black_bg": getattr(args, "mask_black_bg", False),
+                     "mask_white_bg": getattr(args, "mask_white_bg", False)},
         "model_config": cfg,
         "versions": versions(),
         "device": device_info(device),
@@ -242,18 +252,19 @@ def _output_names(exports) -> dict:
 class RunOutputs:
     """Every file of one run, open for the whole run; :meth:`write_frame` adds one frame to all of them.
 
-    ``exports`` names the formats of :mod:`regvggt.app.export` (``ply``, ``colmap``, ``glb``);
+    ``exports`` names the formats of :mod:`regvggt.app.export` (``ply``, ``colmap``, ``glb``, ``predictions``);
+    ``colmap`` the options of its COLMAP writer;
     ``sinks`` are more per-frame sinks (e.g. the live viewer), closed with the rest.
     """
 
-    def __init__(self, out: str, run: dict, depth_png: bool = True, exports=DEFAULT_EXPORTS, sinks=()):
+    def __init__(self, out: str, run: dict, depth_png: bool = True, exports=DEFAULT_EXPORTS, sinks=(), colmap=None):
         self.out, self.run, self.depth_png = out, run, depth_png
         self.paths = {name: os.path.join(out, name) for name in FILES}
         self.depth_dir = os.path.join(out, "depth")
         self.save_run()
         self.tum = TumWriter(self.paths["poses_tum.txt"])
         self.intrinsics = IntrinsicsWriter(self.paths["intrinsics.txt"])
-        self.exports = Exports(out, exports, extra=sinks)
+        self.exports = Exports(out, exports, extra=sinks, colmap=colmap)
         self.memory = CsvWriter(self.paths["memory.csv"], MEMORY_COLUMNS)
 
     @property
@@ -265,7 +276,7 @@ class RunOutputs:
         write_json_atomic(self.paths["run.json"], self.run)
 
     def write_frame(self, k: int, raw, size: tuple[int, int], pred: dict, points: tuple, row: dict,
-                    image=None) -> None:
+                    image=None, cloud=None, transform=(1.0, 1.0, 0), keep=None) -> None:
         """Frame ``k`` into every file, then ``run.json`` records it as done.
 
         Args:
@@ -277,12 +288,17 @@ class RunOutputs:
                 with ``return_index=True``).
             row: the frame's ``memory.csv`` row.
             image: ``(H, W, 3)`` uint8, the preprocessed frame.
+            cloud: ``(world_points (H, W, 3), conf (H, W))`` the exports take (``--points``); default
+                the point head's.
+            transform: ``(sx, sy, top)`` from ``raw.image`` to ``image``; keep: the background mask or None.
         """
         self.tum.write(raw.timestamp, w2c_to_c2w(pred["extrinsic"]))
         self.intrinsics.write(k, raw.timestamp, size[0], size[1], pred["intrinsic"])
         save_depth(self.depth_dir, k, pred["depth"], png=self.depth_png)
+        xyz_map, conf_map = cloud or (pred["world_points"], pred["world_points_conf"])
         self.exports.add(ExportFrame(k, raw.name, raw.timestamp, image, pred["extrinsic"], pred["intrinsic"],
-                                     pred["world_points"], pred["world_points_conf"], *points))
+                                     xyz_map, conf_map, *points, original=raw.image, transform=transform, keep=keep,
+                                     pred=pred))
         self.memory.write(row)
         self.run["frames_done"] = k + 1
         self.run["last_frame"] = {"frame": k, "source_index": raw.index, "name": raw.name,

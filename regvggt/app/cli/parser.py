@@ -65,10 +65,26 @@ def _add_reconstruct(sub) -> None:
                         "named by their time), e.g. --fps 1 as StreamVGGT's demo; not with --stride")
     r.add_argument("--export", default="ply", metavar="LIST",
                    help="comma-separated outputs for other tools: ply (points.ply), colmap (colmap/: images/ + "
-                        "sparse/0/, for COLMAP and Gaussian splatting), glb (scene.glb) (default: %(default)s)")
+                        "sparse/0/, for COLMAP and Gaussian splatting), glb (scene.glb), predictions "
+                        "(predictions/*.npy: VGGT-named per-frame arrays) (default: %(default)s)")
+    r.add_argument("--points", choices=("pointmap", "depth"), default=None,
+                   help="the points of points.ply, scene.glb and the COLMAP model: the point-map head's "
+                        "(pointmap; the default) or the depth map unprojected with the predicted cameras (depth; "
+                        "the default with --intrinsics, which needs it)")
+    r.add_argument("--colmap-resolution", choices=("original", "model"), default="original",
+                   help="COLMAP images and cameras at the input frames' own size (original, default: the decoded "
+                        "frames are written, intrinsics mapped exactly through the preprocessing) or at the "
+                        "model's preprocessed size (model)")
+    r.add_argument("--colmap-camera", choices=("per-frame", "shared"), default="per-frame",
+                   help="one PINHOLE camera per frame (default), or one shared by all frames of a size (a video), "
+                        "the median of their predicted intrinsics")
+    r.add_argument("--mask-black-bg", action="store_true",
+                   help="drop points on black background pixels (RGB sum < 16), as VGGT's demo; every export")
+    r.add_argument("--mask-white-bg", action="store_true",
+                   help="drop points on white background pixels (all channels > 240), as VGGT's demo; every export")
     r.add_argument("--live-view", type=int, default=None, metavar="PORT",
                    help="watch the reconstruction grow in the browser at http://HOST:PORT (needs viser: pip "
-                        "install regvggt[view]); after the last frame it keeps serving until Ctrl-C")
+                        "install viser); after the last frame it keeps serving until Ctrl-C")
     r.add_argument("--view-host", default="127.0.0.1", metavar="HOST",
                    help="address the live viewer listens on (default: %(default)s; 0.0.0.0 for other machines)")
     r.add_argument("--device", default="auto", help="auto (default: GPU if any), cpu, cuda, cuda:N")

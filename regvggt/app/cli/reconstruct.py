@@ -10,6 +10,7 @@ interrupted or failed) is recorded in ``run.json``.
 from __future__ import annotations
 
 import os
+import shlex
 import time
 import warnings
 
@@ -20,7 +21,7 @@ from ..errors import InputError, info, require_pil, warn
 from ..intrinsics import as_vector, parse_intrinsics, preprocess_transform, scale_intrinsics, unproject_depth
 from ..export import parse_exports
 from ..inputs import Preprocessor, RawFrame, discover, iter_frames
-from ..ply import select_points
+from ..ply import background_mask, select_points
 from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
 from ...model.config import StreamVGGTConfig
 from .model import RANDOM, load_model, make_policy, policy_notes
@@ -53,6 +54,15 @@ def _check_args(args) -> None:
         except ValueError as e:
             raise InputError(f"--intrinsics: {e}") from None
     args.export = parse_exports(getattr(args, "export", None))
+    points = getattr(args, "points", None)
+    if points == "pointmap" and args.intrinsics_k is not None:
+        raise InputError("--points pointmap: the point head ignores --intrinsics; with --intrinsics the points are "
+                         "the depth map unprojected through that camera (--points depth, the default then)")
+    args.points = points or ("depth" if args.intrinsics_k is not None else "pointmap")
+    for flag, value, default in (("--colmap-camera", getattr(args, "colmap_camera", None), "per-frame"),
+                                 ("--colmap-resolution", getattr(args, "colmap_resolution", None), "original")):
+        if value not in (None, default) and "colmap" not in args.export:
+            warn(f"{flag} {value} has no effect without --export colmap (--export is {','.join(args.export)})")
     if getattr(args, "fps", None) is not None and (not args.fps > 0 or args.stride != 1):
         raise InputError(f"--fps must be > 0 and is not combined with --stride, got --fps {args.fps} "
                          f"--stride {args.stride}")
@@ -73,6 +83,10 @@ def cmd_reconstruct(args) -> int:
     written = written_record(args.export, not args.no_depth_png)
     check_out_dir(args.out, args.overwrite, written)
     config = load_config_arg(args.config)
+    if args.checkpoint == RANDOM and config is None:
+        config = RANDOM_CONFIG
+        info(f"--checkpoint random: the tiny sizes at {RANDOM_CONFIG['img_size']}-wide frames, so that RegVGGT "
+             "keeps tokens of every frame and memory.png shows the regulation (pass --config for other sizes)")
     if args.image_size is not None and (config is not None or args.checkpoint == RANDOM):
         known = StreamVGGTConfig.from_dict(config).to_dict() if config else StreamVGGTConfig.tiny().to_dict()
         _check_image_size(args.image_size, known)  # known before the load
@@ -99,7 +113,9 @@ def cmd_reconstruct(args) -> int:
     try:
         try:
             outputs = RunOutputs(args.out, run, not args.no_depth_png, exports=args.export,
-                                 sinks=(live,) if live else ())
+                                 sinks=(live,) if live else (),
+                                 colmap={"resolution": getattr(args, "colmap_resolution", "original"),
+                                         "camera": getattr(args, "colmap_camera", "per-frame")})
         except OSError as e:  # e.g. the disk is full, or the folder was made read-only meanwhile
             raise InputError(f"--out {args.out}: cannot write the output files: {os_error_text(e, args.out)}") from None
         rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs, src)
@@ -115,6 +131,9 @@ def cmd_reconstruct(args) -> int:
 
 
 MAX_SIZE_FACTOR = 4  # --image-size above this many times the trained width is refused
+# --checkpoint random without --config: 252-wide frames are 18 x 14 patches + 5 = 257 tokens, so floor(0.01 x 257)
+# = 2 tokens per frame are kept (the 56-wide tiny default has 17 tokens and keeps none: flat memory lines)
+RANDOM_CONFIG = StreamVGGTConfig.tiny(img_size=252).to_dict()
 
 
 def _check_image_size(width: int, cfg: dict, say: bool = False) -> None:
@@ -277,19 +296,24 @@ class Reconstruction:
         """Predict one frame, then write it to every file (all together, see :class:`DeferSigint`)."""
         pred, latency = self._predict(img)
         if self.k_used is not None:
-            # calibrated: the cloud is the depth map seen through the given camera at the predicted pose,
-            # ranked by the depth head's confidence (every file and export reads these two keys)
-            pred["intrinsic"] = self.k_used
-            pred["world_points"] = unproject_depth(pred["depth"], self.k_used, pred["extrinsic"])
-            pred["world_points_conf"] = pred["depth_conf"]
+            pred["intrinsic"] = self.k_used  # calibrated: the given camera, in every file
+        if self.args.points == "depth":
+            # the depth map seen through the frame's camera at the predicted pose, ranked by the depth head's
+            # confidence; the point head's own points stay in pred (the predictions export)
+            cloud = (unproject_depth(pred["depth"], pred["intrinsic"], pred["extrinsic"]), pred["depth_conf"])
+        else:
+            cloud = (pred["world_points"], pred["world_points_conf"])
         rep = self.session.memory()
         k = self.run["frames_done"]
         rgb = (img.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
-        points = select_points(pred["world_points"], pred["world_points_conf"], rgb, self._points_to_take(),
-                               self.args.conf_percentile, self.rng, return_index=True)
+        keep = background_mask(rgb, self.args.mask_black_bg, self.args.mask_white_bg)
+        points = select_points(*cloud, rgb, self._points_to_take(), self.args.conf_percentile, self.rng,
+                               return_index=True, keep=keep)
         row = self._memory_row(k, raw, latency, rep)
+        transform = self.pre.transform(raw.image.shape[1], raw.image.shape[0])
         with DeferSigint():
-            self.out.write_frame(k, raw, (img.shape[-1], img.shape[-2]), pred, points, row, image=rgb)
+            self.out.write_frame(k, raw, (img.shape[-1], img.shape[-2]), pred, points, row, image=rgb, cloud=cloud,
+                                 transform=transform, keep=keep)
         tokens = sum(rep.tokens_per_layer)
         self.series["frame"].append(k)
         self.series["tokens"].append(tokens)
@@ -365,4 +389,22 @@ class Reconstruction:
              f"outputs in {out}")
         if run["frames_skipped"]:
             warn(f"{len(run['frames_skipped'])} unreadable image(s) were skipped (listed in run.json)")
+        info(next_steps(out, self.args.export))
         return 0
+
+
+def next_steps(out: str, exports) -> str:
+    """What to do with a finished run's folder: the viewer, a splatting trainer on the COLMAP model, the arrays."""
+    q = shlex.quote(str(out))
+    lines = ["next:", f"  browse it:          regvggt view {q}"]
+    if "colmap" in exports:
+        colmap = shlex.quote(os.path.join(str(out), "colmap"))
+        lines += [f"  Gaussian splatting: python train.py -s {colmap}",
+                  "                      (an example: graphdeco-inria/gaussian-splatting; or nerfstudio:",
+                  f"                      ns-train splatfacto --data {colmap} colmap --colmap-path sparse/0)"]
+    if "predictions" in exports:
+        lines.append(f"  the predictions:    {os.path.join(str(out), 'predictions')}/*.npy  (np.load(..., "
+                     "mmap_mode='r'); docs/cli.md, 'predictions/')")
+    else:
+        lines.append("  per-frame arrays:   rerun with --export predictions for VGGT-named .npy files")
+    return "\n".join(lines)

@@ -8,6 +8,7 @@ Every writer here is a *sink*: ``add(frame)`` once per finished frame (an
   frames in ``colmap/images/`` (:mod:`.colmap`): the layout Gaussian-splatting
   trainers read (``train.py -s OUT/colmap``)
 * ``glb``    -- ``scene.glb``, points and camera frustums in one glTF 2.0 binary (:mod:`.glb`)
+* ``predictions`` -- ``predictions/*.npy``, the per-frame arrays under VGGT's names (:mod:`.predictions`)
 
 :class:`~.viewdata.ViewDataWriter` (``view/NNNNNN.npz``, what ``regvggt
 view`` shows) is written on every run. :class:`Exports` holds the sinks of
@@ -23,10 +24,10 @@ import numpy as np
 
 from ..errors import InputError
 
-EXPORT_FORMATS = ("ply", "colmap", "glb")
+EXPORT_FORMATS = ("ply", "colmap", "glb", "predictions")
 DEFAULT_EXPORTS = ("ply",)
 # what each format writes under --out (for run.json and --overwrite)
-EXPORT_OUTPUTS = {"ply": "points.ply", "colmap": "colmap", "glb": "scene.glb"}
+EXPORT_OUTPUTS = {"ply": "points.ply", "colmap": "colmap", "glb": "scene.glb", "predictions": "predictions"}
 
 
 @dataclass
@@ -40,9 +41,16 @@ class ExportFrame:
         image: ``(H, W, 3)`` uint8 RGB, the preprocessed frame the model saw.
         extrinsic: ``(3, 4)`` world-to-camera ``[R | t]``, OpenCV axes.
         intrinsic: ``(3, 3)`` pinhole matrix in pixels of ``image``.
-        world_points: ``(H, W, 3)``; conf: ``(H, W)`` (the point head's).
+        world_points: ``(H, W, 3)``; conf: ``(H, W)``: the cloud of ``--points`` (the point head's, or the
+            depth unprojected with the depth head's confidence).
         xyz, rgb, pixels: the frame's selected points ``(n, 3)`` float32, ``(n, 3)``
             uint8 and the flat pixel index ``(n,)`` (``row * W + col``) of each.
+        original: ``(H0, W0, 3)`` uint8, the decoded input frame (None: not kept).
+        transform: ``(sx, sy, top)`` that took ``original`` to ``image``
+            (:meth:`~regvggt.app.inputs.Preprocessor.transform`).
+        keep: ``(H, W)`` bool, False where a background mask removes the pixel (None: none).
+        pred: the model's raw arrays of the frame (``extrinsic``, ``intrinsic``, ``depth``,
+            ``depth_conf``, ``world_points``, ``world_points_conf``), for the predictions export.
     """
 
     index: int
@@ -56,6 +64,10 @@ class ExportFrame:
     xyz: np.ndarray
     rgb: np.ndarray
     pixels: np.ndarray
+    original: np.ndarray | None = None
+    transform: tuple[float, float, int] = (1.0, 1.0, 0)
+    keep: np.ndarray | None = None
+    pred: dict | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -90,16 +102,17 @@ class Exports:
         formats: names from :data:`EXPORT_FORMATS`.
         view_data: write ``view/NNNNNN.npz`` for ``regvggt view``.
         extra: more sinks (objects with ``add(frame)`` and ``close()``), e.g. a live viewer.
+        colmap: keyword arguments of :class:`~.colmap.ColmapWriter` (``resolution``, ``camera``).
     """
 
-    def __init__(self, out: str, formats=DEFAULT_EXPORTS, view_data: bool = True, extra=()):
+    def __init__(self, out: str, formats=DEFAULT_EXPORTS, view_data: bool = True, extra=(), colmap=None):
         formats = parse_exports(formats)
         self.formats = formats
         self.points_count = 0  # points written per format (every format takes the same points)
         self.sinks = []
         try:
             for name in formats:
-                self.sinks.append(_open_format(name, out))
+                self.sinks.append(_open_format(name, out, colmap or {}))
             if view_data:
                 from .viewdata import ViewDataWriter
 
@@ -142,14 +155,18 @@ class PlySink:
         self.writer.close()
 
 
-def _open_format(name: str, out: str):
+def _open_format(name: str, out: str, colmap: dict):
     path = os.path.join(out, EXPORT_OUTPUTS[name])
     if name == "ply":
         return PlySink(path)
     if name == "colmap":
         from .colmap import ColmapWriter
 
-        return ColmapWriter(path)
+        return ColmapWriter(path, **colmap)
+    if name == "predictions":
+        from .predictions import PredictionsWriter
+
+        return PredictionsWriter(path)
     from .glb import GlbWriter
 
     return GlbWriter(path)

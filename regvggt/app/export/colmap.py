@@ -2,8 +2,8 @@
 
 Layout (what Gaussian-splatting trainers read: ``train.py -s OUT/colmap``)::
 
-    OUT/colmap/images/NNNNNN.jpg                 the preprocessed frames the model saw
-    OUT/colmap/sparse/0/cameras.bin  .txt        one PINHOLE camera per frame (fx fy cx cy, pixels of those frames)
+    OUT/colmap/images/NNNNNN.jpg                 the input frames at their own size (or the model's frames)
+    OUT/colmap/sparse/0/cameras.bin  .txt        one PINHOLE camera per frame, or one shared (pixels of those images)
     OUT/colmap/sparse/0/images.bin   .txt        world-to-camera pose (qw qx qy qz, tx ty tz) + 2D observations
     OUT/colmap/sparse/0/points3D.bin .txt        xyz, rgb, reprojection error, track (image_id, point2D_idx)
 
@@ -12,9 +12,13 @@ endian; ``camera_t``/``image_t``/``point2D_t`` uint32, ``point3D_t``
 uint64). Camera ``k + 1`` belongs to image ``k + 1`` = output frame ``k``.
 COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV (and
 ``intrinsics.txt``) at (0, 0): the principal point is written as
-``(cx + 0.5, cy + 0.5)``, focal lengths as they are. Each point is observed
+``(cx + 0.5, cy + 0.5)``, focal lengths as they are. At the original
+resolution both are carried back through the preprocessing's resize by
+``(sx, sy)`` and crop of ``top`` rows: ``fx / sx``, ``fy / sy``,
+``(cx + 0.5) / sx``, ``(cy + top + 0.5) / sy``. Each point is observed
 once, in the frame it came from, at that pixel's centre ``(col + 0.5, row +
-0.5)``; its error is the distance in pixels between that observation and
+0.5)`` (at the original resolution ``((col + 0.5) / sx, (row + 0.5 + top) /
+sy)``); its error is the distance in pixels between that observation and
 the point projected by the frame's camera (-1 when the point is behind the
 camera). A camera
 COLMAP cannot hold (a focal length that is not finite and positive, a pose
@@ -142,54 +146,83 @@ def reprojection_error(xyz: np.ndarray, extrinsic: np.ndarray, intrinsic: np.nda
     return err
 
 
+COLMAP_RESOLUTIONS = ("original", "model")
+COLMAP_CAMERAS = ("per-frame", "shared")
+
+
 class ColmapWriter:
     """``root/images`` + ``root/sparse/0`` (binary and text), one frame per :meth:`add`.
 
     Args:
         root: the model's folder (``OUT/colmap``).
         image_ext: ``".jpg"`` (quality 95, no chroma subsampling) or ``".png"`` for the frames in ``images/``.
+        resolution: ``"original"``: the decoded input frames at their own size, cameras and observations
+            mapped onto them (:func:`~regvggt.app.intrinsics.to_original`); a frame without its original
+            is written as the model saw it. ``"model"``: the preprocessed frames and their cameras.
+        camera: ``"per-frame"``: camera ``k + 1`` for frame ``k``; ``"shared"``: one camera per image size
+            (one for a video), the median of its frames' ``fx, fy, cx, cy``, rewritten after each frame.
     """
 
-    def __init__(self, root: str, image_ext: str = ".jpg"):
+    def __init__(self, root: str, image_ext: str = ".jpg", resolution: str = "original", camera: str = "per-frame"):
         if image_ext not in (".jpg", ".png"):
             raise ValueError(f"ColmapWriter: image_ext must be '.jpg' or '.png', got {image_ext!r}")
-        self.root, self.image_ext = root, image_ext
+        if resolution not in COLMAP_RESOLUTIONS:
+            raise ValueError(f"ColmapWriter: resolution must be one of {COLMAP_RESOLUTIONS}, got {resolution!r}")
+        if camera not in COLMAP_CAMERAS:
+            raise ValueError(f"ColmapWriter: camera must be one of {COLMAP_CAMERAS}, got {camera!r}")
+        self.root, self.image_ext, self.resolution, self.shared = root, image_ext, resolution, camera == "shared"
         self.images_dir = os.path.join(root, "images")
         self.sparse_dir = os.path.join(root, "sparse", "0")
         os.makedirs(self.images_dir, exist_ok=True)
         os.makedirs(self.sparse_dir, exist_ok=True)
         self.next_point_id = 1
         self.fixed_warned = False
+        self.shared_params = {}  # (W, H) -> (camera id, [per-frame (fx, fy, cx, cy)])
         self.files = {}
-        for name in ("cameras", "images", "points3D"):
+        names = ("images", "points3D") if self.shared else ("cameras", "images", "points3D")
+        for name in names:
             self.files[name + ".bin"] = _Counted(os.path.join(self.sparse_dir, name + ".bin"), True)
             txt = name + ".txt"
             self.files[txt] = _Counted(os.path.join(self.sparse_dir, txt), False, _TEXT_HEADERS[txt])
+        if self.shared:
+            self._write_shared_cameras()
 
     def add(self, frame) -> None:
         """Frame ``frame`` (an :class:`~regvggt.app.export.ExportFrame`): its image, camera, pose and points."""
+        from ..writers import atomic_open
+
         Image = require_pil()
         k = frame.index
-        image_id = camera_id = k + 1
+        image_id = k + 1
         name = f"{k:06d}{self.image_ext}"
-        w, h = frame.size
-        im = Image.fromarray(np.ascontiguousarray(frame.image))
+        original = self.resolution == "original" and frame.original is not None
+        image = frame.original if original else frame.image
+        sx, sy, top = frame.transform if original else (1.0, 1.0, 0)
+        h, w = image.shape[:2]
         opts = {"quality": 95, "subsampling": 0} if self.image_ext == ".jpg" else {}
-        im.save(os.path.join(self.images_dir, name), **opts)
+        with atomic_open(os.path.join(self.images_dir, name)) as f:  # a kill mid-write leaves no half image
+            Image.fromarray(np.ascontiguousarray(image)).save(f, format="JPEG" if self.image_ext == ".jpg" else "PNG",
+                                                             **opts)
 
-        (fx, fy, cx, cy), ext, fixed = valid_camera(frame.intrinsic, frame.extrinsic, (w, h))
+        (fx, fy, cx, cy), ext, fixed = valid_camera(frame.intrinsic, frame.extrinsic, frame.size)
         if fixed and not self.fixed_warned:
             warn(f"COLMAP export, frame {k}: {fixed} (a camera COLMAP can read; said once)")
             self.fixed_warned = True
-        cx, cy = cx + 0.5, cy + 0.5  # OpenCV -> COLMAP pixel coordinates
-        self.files["cameras.bin"].write(_CAMERA.pack(camera_id, PINHOLE, w, h, fx, fy, cx, cy), 1)
-        self.files["cameras.txt"].write(
-            f"{camera_id} PINHOLE {w} {h} {_g(fx)} {_g(fy)} {_g(cx)} {_g(cy)}\n".encode(), 1)
+        # onto the written image, in COLMAP pixels (top-left pixel centre at (0.5, 0.5))
+        fx, fy, cx, cy = fx / sx, fy / sy, (cx + 0.5) / sx, (cy + top + 0.5) / sy
+        if self.shared:
+            camera_id = self._share((w, h), (fx, fy, cx, cy))
+        else:
+            camera_id = image_id
+            self.files["cameras.bin"].write(_CAMERA.pack(camera_id, PINHOLE, w, h, fx, fy, cx, cy), 1)
+            self.files["cameras.txt"].write(
+                f"{camera_id} PINHOLE {w} {h} {_g(fx)} {_g(fy)} {_g(cx)} {_g(cy)}\n".encode(), 1)
 
         q, t = colmap_qvec(ext[:3, :3]), ext[:3, 3]
         n = len(frame.xyz)
         pix = np.asarray(frame.pixels, dtype=np.int64)
-        xy = np.stack([pix % w + 0.5, pix // w + 0.5], 1).astype(np.float64)
+        fw = frame.size[0]
+        xy = np.stack([(pix % fw + 0.5) / sx, (pix // fw + 0.5 + top) / sy], 1).astype(np.float64)
         ids = np.arange(self.next_point_id, self.next_point_id + n, dtype=np.uint64)
         self.next_point_id += n
 
@@ -204,7 +237,7 @@ class ColmapWriter:
 
         pts = np.empty(n, _POINT)
         pts["id"], pts["xyz"], pts["rgb"] = ids, frame.xyz, frame.rgb
-        k_used = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+        k_used = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])  # the frame's own camera, also when shared
         pts["error"] = reprojection_error(frame.xyz, ext, k_used, xy)
         pts["track_length"], pts["image_id"] = 1, image_id
         pts["point2D_idx"] = np.arange(n, dtype=np.uint32)
@@ -214,6 +247,23 @@ class ColmapWriter:
             f"{pid} {_g(p[0])} {_g(p[1])} {_g(p[2])} {c[0]} {c[1]} {c[2]} {_g(er)} {image_id} {j}\n"
             for j, (pid, p, c, er) in enumerate(zip(ids.tolist(), xyz, pts["rgb"].tolist(), pts["error"]))
         ).encode(), n)
+
+    def _share(self, size: tuple[int, int], params: tuple) -> int:
+        """The shared camera of ``size``'s images, now also holding ``params``; the camera files rewritten."""
+        cid, seen = self.shared_params.setdefault(size, (len(self.shared_params) + 1, []))
+        seen.append(params)
+        self._write_shared_cameras()
+        return cid
+
+    def _write_shared_cameras(self) -> None:
+        from ..writers import atomic_open
+
+        cams = [(cid, w, h, *np.median(np.array(seen), axis=0)) for (w, h), (cid, seen) in self.shared_params.items()]
+        with atomic_open(os.path.join(self.sparse_dir, "cameras.bin")) as f:
+            f.write(struct.pack("<Q", len(cams)) + b"".join(_CAMERA.pack(c[0], PINHOLE, *c[1:]) for c in cams))
+        with atomic_open(os.path.join(self.sparse_dir, "cameras.txt")) as f:
+            f.write(_TEXT_HEADERS["cameras.txt"].format(len(cams)).encode() + "".join(
+                f"{c[0]} PINHOLE {c[1]} {c[2]} {' '.join(_g(v) for v in c[3:])}\n" for c in cams).encode())
 
     def close(self) -> None:
         for f in self.files.values():

@@ -3,7 +3,7 @@
 One compressed ``.npz`` per frame with
 
 * ``xyz (n, 3)`` float32, ``rgb (n, 3)`` uint8, ``conf (n,)`` float32: a
-  random subset of the frame's finite world points (at most
+  random subset of the frame's finite world points outside the background masks (at most
   :data:`VIEW_POINTS_PER_FRAME`, *before* any confidence filter, so the
   viewer's threshold slider can show the low-confidence ones too);
 * ``extrinsic (3, 4)`` world-to-camera, ``intrinsic (3, 3)`` in pixels of the
@@ -42,7 +42,10 @@ def view_record(frame, points_per_frame: int = VIEW_POINTS_PER_FRAME) -> dict:
     p = np.asarray(frame.world_points, dtype=np.float32).reshape(-1, 3)
     c = np.asarray(frame.conf, dtype=np.float32).reshape(-1)
     rgb = np.asarray(frame.image).reshape(-1, 3)
-    idx = np.flatnonzero(np.isfinite(p).all(1) & np.isfinite(c))
+    ok = np.isfinite(p).all(1) & np.isfinite(c)
+    if frame.keep is not None:  # the background masks apply here too; the confidence filter does not
+        ok &= np.asarray(frame.keep, bool).reshape(-1)
+    idx = np.flatnonzero(ok)
     if len(idx) > points_per_frame:
         idx = np.sort(np.random.default_rng(frame.index).choice(idx, points_per_frame, replace=False))
     return {"xyz": p[idx], "rgb": rgb[idx], "conf": c[idx],
