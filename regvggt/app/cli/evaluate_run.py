@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import InputError, info
 from ..evaluation.datasets import open_dataset
+from ..evaluation.distributed import job
 from ..evaluation.protocol import DEFAULT_POLICIES, ROBUST_STRIDE, ablation_policies
 from ..evaluation.runner import describe, run_evaluation
 from ..inputs import Preprocessor, discover, iter_frames
@@ -36,24 +37,30 @@ def _int_list(value: str, what: str) -> list:
 def cmd_eval_run(args) -> int:
     if not 0 < args.retention <= 1:
         raise InputError(f"--retention must be in (0, 1], got {args.retention}")
+    with job(args.device) as (group, device_name):
+        return _eval_run(args, group, device_name)
+
+
+def _eval_run(args, group, device_name: str) -> int:
     stride = args.stride if args.stride is not None else (ROBUST_STRIDE if args.setting == "robust" else None)
     sequences = [s for s in args.sequences.split(",") if s] if args.sequences else None
     dataset = open_dataset(args.dataset, args.root, stride, sequences)
     lengths = _int_list(args.lengths, "--lengths") if args.lengths else (["all"] if args.setting == "robust" else None)
     config = load_config_arg(args.config)
-    device = resolve_device(args.device)
+    device = resolve_device(device_name)
     dtype = resolve_dtype(args.dtype, device)
     model = load_model(args.checkpoint, config)
     if args.policies:
         policies = [p for p in args.policies.split(";" if ":" in args.policies else ",") if p.strip()]
     else:
         policies = ablation_policies(model.config.depth) if args.setting == "ablation" else list(DEFAULT_POLICIES)
+    ranks = f" over {group.size()} ranks" if group is not None else ""
     info(f"{dataset.title}: {len(dataset.sequence_names)} sequences at stride {dataset.stride}; "
-         f"policies {', '.join(policies)}; results in {args.out}")
+         f"policies {', '.join(policies)}; results in {args.out}{ranks}")
     rows = run_evaluation(model, dataset, args.out, policies=policies, lengths=lengths, retention=args.retention,
                           device=device, dtype=dtype, image_size=args.image_size,
                           cuda_graphs=False if args.no_cuda_graphs else None, icp_threshold=args.icp_threshold,
-                          voxel_size=args.voxel_size, checkpoint=_checkpoint_label(args.checkpoint))
+                          voxel_size=args.voxel_size, checkpoint=_checkpoint_label(args.checkpoint), group=group)
     info(f"done: {describe(rows)}; tables.md, summary.csv, results.csv and plots in {args.out}")
     return 0
 

@@ -2,9 +2,11 @@
 
 Appended as each one is done (one whole line, flushed and fsynced), so an
 interrupted run keeps what it finished and a later run with the same
-``--out`` skips it. Every row carries the settings it was computed with
-(``settings``: the weights' digest, retention, dtype, image size, ... — what
-changes a number) and their hash (``fingerprint``); a store opened with other
+``--out`` skips it. Each rank of a ``torchrun`` job appends to its own file
+(``results.rank<r>.jsonl``, one writer per file); :func:`merge_results` folds
+them into ``results.jsonl``, and :func:`read_results` reads them all. Every
+row carries the settings it was computed with (``settings``: the weights'
+digest, retention, dtype, image size, ... — what changes a number) and their hash (``fingerprint``); a store opened with other
 settings than its rows' refuses to go on, so one ``--out`` never mixes them.
 """
 
@@ -13,15 +15,18 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Optional
+import re
+from typing import Iterable, Optional
 
 import torch
 
 from ..errors import InputError, warn
 
-__all__ = ["RESULTS_FILE", "ResultStore", "SettingsMismatch", "fingerprint", "result_key", "weights_digest"]
+__all__ = ["RESULTS_FILE", "ResultStore", "SettingsMismatch", "fingerprint", "merge_results", "part_file",
+           "part_paths", "read_results", "result_key", "weights_digest"]
 
 RESULTS_FILE = "results.jsonl"
+_PART = re.compile(r"results\.rank(\d+)\.jsonl")
 _SAMPLES = 4096  # elements read per tensor for the weights' digest
 _DISPLAY_ONLY = ("checkpoint",)  # shown beside the settings, not compared: a moved file is the same weights
 
@@ -82,48 +87,124 @@ def _mismatch(out: str, old: Optional[dict], new: dict) -> SettingsMismatch:
                             f"--out (or move {os.path.join(out, RESULTS_FILE)} away to start over)")
 
 
+def part_file(rank: int) -> str:
+    """The file rank ``rank`` of a job appends its rows to."""
+    return f"results.rank{rank}.jsonl"
+
+
+def part_paths(out: str) -> list[str]:
+    """The ranks' files in ``out``, by rank (also those of a job of more ranks than this one)."""
+    names = [n for n in os.listdir(out) if _PART.fullmatch(n)] if os.path.isdir(out) else []
+    return [os.path.join(out, n) for n in sorted(names, key=lambda n: int(_PART.fullmatch(n).group(1)))]
+
+
+def _read(path: str, rows: dict, quiet: bool = False) -> tuple[int, bytes]:
+    """Load the complete lines of ``path`` into ``rows`` -> (their length in bytes, the incomplete tail)."""
+    if not os.path.isfile(path):
+        return 0, b""
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.rfind(b"\n") + 1
+    for i, line in enumerate(data[:end].splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            rows[result_key(row)] = row
+        except (ValueError, KeyError, TypeError, AttributeError):
+            if not quiet:
+                warn(f"{path} line {i}: not a result row, skipped (that result will be run again)")
+    return end, data[end:]
+
+
+def _line(row: dict) -> bytes:
+    # keys in the row's own order, so a row read back (and its table columns) is the row as written
+    return (json.dumps(row) + "\n").encode("utf-8")
+
+
+def _check(out: str, rows: dict, settings: Optional[dict]) -> None:
+    if settings is None:
+        return
+    fp = fingerprint(settings)
+    for row in rows.values():
+        if row.get("fingerprint") != fp:
+            raise _mismatch(out, row.get("settings"), settings)
+
+
+def _dropped(path: str, torn: bytes) -> None:
+    warn(f"{path}: dropped an incomplete last line (a write cut short: {torn!r:.60}); that result will be run again")
+
+
+def read_results(out: str, settings: Optional[dict] = None, quiet: bool = False) -> dict[tuple, dict]:
+    """Every row in ``out``: ``results.jsonl`` then each rank's file, by key; nothing is changed.
+
+    A last line cut short (or being written by a running rank) is left out. With ``settings``, rows of
+    other settings raise :class:`SettingsMismatch`.
+    """
+    rows: dict[tuple, dict] = {}
+    for path in [os.path.join(out, RESULTS_FILE)] + part_paths(out):
+        _read(path, rows, quiet)
+    _check(out, rows, settings)
+    return rows
+
+
+def merge_results(out: str, settings: Optional[dict] = None, order: Iterable[tuple] = ()) -> list[dict]:
+    """Fold the ranks' files into ``results.jsonl`` (replaced atomically), then delete them -> every row.
+
+    The rows of ``order``'s keys (one dataset's, in the order one process computes them) come last, in that
+    order, whichever file and run they come from; the others keep theirs. Nothing changes when a row is of
+    other settings (:class:`SettingsMismatch`) or when there is no rank's file.
+    """
+    path, parts = os.path.join(out, RESULTS_FILE), part_paths(out)
+    rows: dict[tuple, dict] = {}
+    torn = [(p, _read(p, rows)[1]) for p in [path] + parts]
+    _check(out, rows, settings)
+    if not parts:
+        return list(rows.values())
+    for p, tail in torn:
+        if tail:
+            _dropped(p, tail)
+    rank = {k: i for i, k in enumerate(order)}
+    rows = {k: rows[k] for k in sorted(rows, key=lambda k: (k in rank, rank.get(k, 0)))}
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(b"".join(_line(r) for r in rows.values()))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)  # a kill from here on leaves rows in both files: the same rows, nothing lost
+    dir_fd = os.open(out, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename on disk before the ranks' files go
+    finally:
+        os.close(dir_fd)
+    for p in parts:
+        os.remove(p)
+    return list(rows.values())
+
+
 class ResultStore:
-    """``out/results.jsonl``: rows by key, all of one fingerprint; a later row of a key replaces an earlier one.
+    """``out/results.jsonl`` (or another file of ``out``, ``name``): rows by key, all of one fingerprint;
+    a later row of a key replaces an earlier one.
 
     Opening it repairs a last line cut short by an interrupted write (dropped with a warning; that result
     is run again). With ``settings``, rows of other settings raise :class:`SettingsMismatch` and nothing
     in ``out`` is changed.
     """
 
-    def __init__(self, out: str, settings: Optional[dict] = None):
-        self.path = os.path.join(out, RESULTS_FILE)
+    def __init__(self, out: str, settings: Optional[dict] = None, name: str = RESULTS_FILE):
+        self.path = os.path.join(out, name)
         # as read back from JSON (tuples as lists), so the rows it writes compare equal to those it reads
         self.settings = json.loads(json.dumps(settings, default=str)) if settings is not None else None
         self.fingerprint = fingerprint(settings) if settings is not None else None
         self.rows: dict[tuple, dict] = {}
-        complete, torn = self._read()
-        for row in self.rows.values():
-            if settings is not None and row.get("fingerprint") != self.fingerprint:
-                raise _mismatch(out, row.get("settings"), settings)
+        complete, torn = _read(self.path, self.rows)
+        _check(out, self.rows, settings)
         os.makedirs(out, exist_ok=True)
         if torn:
             with open(self.path, "r+b") as f:
                 f.truncate(complete)
                 os.fsync(f.fileno())
-            warn(f"{self.path}: dropped an incomplete last line (a write cut short: {torn!r:.60}); "
-                 "that result will be run again")
-
-    def _read(self) -> tuple[int, bytes]:
-        """Load the complete lines -> (their length in bytes, the incomplete tail)."""
-        if not os.path.isfile(self.path):
-            return 0, b""
-        with open(self.path, "rb") as f:
-            data = f.read()
-        end = data.rfind(b"\n") + 1
-        for i, line in enumerate(data[:end].splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                self.rows[result_key(row)] = row
-            except (ValueError, KeyError, TypeError, AttributeError):
-                warn(f"{self.path} line {i}: not a result row, skipped (that result will be run again)")
-        return end, data[end:]
+            _dropped(self.path, torn)
 
     def has(self, dataset: str, sequence: str, stride: int, length, policy: str) -> bool:
         return (dataset, sequence, int(stride), str(length), policy) in self.rows
@@ -132,7 +213,7 @@ class ResultStore:
         if self.settings is not None:
             row = {**row, "fingerprint": self.fingerprint, "settings": self.settings}
         self.rows[result_key(row)] = row
-        line = (json.dumps(row, sort_keys=True) + "\n").encode("utf-8")
+        line = _line(row)
         with open(self.path, "ab") as f:  # one write of the whole line, on disk before the next row starts
             f.write(line)
             f.flush()

@@ -10,17 +10,22 @@ than a length has no row at that length. A policy whose
 memory does not depend on the length (RegVGGT, FullCache) streams once, to
 the longest length asked, and every shorter length is scored on its prefix.
 A run out of GPU memory records ``oom`` for the lengths it did not reach.
-At the end the tables and plots are rewritten (:mod:`.tables`).
+At the end the tables and plots are rewritten (:mod:`.tables`). With a process group
+(``torchrun``), the ranks share the (sequence, policy) items (:mod:`.distributed`).
 """
 
 from __future__ import annotations
 
+import functools
+import os
 import time
 import warnings
-from typing import Iterable, Optional, Union
+from dataclasses import dataclass
+from typing import Callable, Iterable, Optional, Union
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from ...memory.budget import budget_caveat, budget_shortfall, equal_budget, policy_total
 from ...memory.policy import regulated_layers_for, retained_per_frame
@@ -30,7 +35,8 @@ from ..inputs import Preprocessor, load_image
 from .datasets import EvalDataset, Sequence
 from .preprocess import PREPROCESSING, dust3r_eval_resize, recon_grid
 from .protocol import DEFAULT_POLICIES, PolicySpec, least_retention, parse_policy
-from .results import ResultStore, weights_digest
+from .distributed import assign
+from .results import RESULTS_FILE, ResultStore, merge_results, part_file, part_paths, read_results, weights_digest
 from .tables import write_tables
 from .tasks import collector_for
 
@@ -94,6 +100,7 @@ def run_evaluation(
     voxel_size: float = 0.0,
     progress: bool = True,
     checkpoint: Optional[str] = None,
+    group=None,
 ) -> list[dict]:
     """Evaluate ``model`` on ``dataset`` for every policy at equal budget; results, tables and plots in ``out``.
 
@@ -106,6 +113,8 @@ def run_evaluation(
         image_size: preprocessed width (default the model's ``img_size``).
         crop, icp_threshold, voxel_size: the 3D-reconstruction protocol's settings.
         checkpoint: what the weights are called in the rows and tables (their digest is what is compared).
+        group: a ``torch.distributed`` (gloo) process group whose ranks share the items (:mod:`.distributed`):
+            each rank appends its rows to its own file, rank 0 merges them into ``results.jsonl`` at the end.
     Returns:
         The rows of this dataset in ``out/results.jsonl`` (earlier ones included).
     Raises:
@@ -125,18 +134,82 @@ def run_evaluation(
     device = torch.device(device)
     options = dict(target=target, patch=patch, crop=crop, icp_threshold=icp_threshold, voxel_size=voxel_size)
     settings = _settings(model, retention, device, dtype, options, checkpoint)
-    store = ResultStore(out, settings)
-    if store.rows:
-        info(f"{len(store.rows)} results already in {store.path} (same settings): not run again")
-    warned_tokens: set[int] = set()
+    rank, world = (dist.get_rank(group), dist.get_world_size(group)) if group is not None else (0, 1)
+    if world == 1:
+        if part_paths(out):  # the rows of a job that was cut short
+            merge_results(out, settings)
+        store = ResultStore(out, settings)
+        done = store.rows
+    else:
+        done = read_results(out, settings, quiet=True)  # every rank sees the same rows: none is written yet
+        dist.barrier(group)
+        if rank == 0:
+            merge_results(out, settings)  # so that each rank's file starts empty (rank 0 warns of what it drops)
+        dist.barrier(group)
+        store = ResultStore(out, settings, part_file(rank))
+    if done and rank == 0:
+        info(f"{len(done)} results already in {os.path.join(out, RESULTS_FILE)} (same settings): not run again")
+    plan, order = _plan(dataset, specs, lengths, done, cfg, retention, target, patch, loud=rank == 0)
+    mine = assign([it.cost for it in plan], [it.key for it in plan], world)[rank] if world > 1 else range(len(plan))
+    for i in mine:
+        _run_item(model, dataset, plan[i], store, device, dtype, cuda_graphs, options, progress and rank == 0)
+        if world > 1 and rank == 0:
+            _say_job(out, plan)
+    if world > 1:
+        dist.barrier(group)  # every rank's rows on disk
+        if rank == 0:
+            _say_job(out, plan)
+            rows = merge_results(out, settings, order=order)
+            write_tables(out, rows)
+        dist.barrier(group)  # the merged results and tables written
+        rows = list(read_results(out).values())
+    else:
+        rows = store.all()
+        write_tables(out, rows)
+    return [r for r in rows if r["dataset"] == dataset.name]
+
+
+def _say_job(out: str, plan: list) -> None:
+    have = read_results(out, quiet=True)  # every rank's rows so far
+    info(f"job: {sum(all(k in have for k in it.keys) for it in plan)}/{len(plan)} items done")
+
+
+@dataclass
+class _Item:
+    """The unit of work: one sequence through one policy, at the lengths not done yet."""
+
+    seq: Sequence
+    spec: PolicySpec
+    source: _Frames
+    frames_for: dict[str, int]  # length asked -> frames
+    groups: list[tuple[int, list]]  # (frames streamed, the lengths scored on that stream)
+    budget_of: Callable[[int], object]
+    keys: list[tuple]  # of its rows, in the order they are written
+
+    @property
+    def cost(self) -> int:
+        return sum(n for n, _ in self.groups)
+
+    @property
+    def key(self) -> tuple:
+        return (self.seq.name, self.spec.label)
+
+
+def _plan(dataset, specs, lengths, done, cfg, retention, target, patch, loud) -> tuple[list[_Item], list[tuple]]:
+    """-> every (sequence, policy) with a row to compute, in sequence then policy order (the same on every rank),
+    and the keys of all the dataset's rows in the order one process computes them from scratch (when the
+    lengths are ascending; the tables depend only on the sequence and policy order). ``loud``: say what is
+    left out (once per job, not per rank)."""
+    say = info if loud else (lambda msg: None)
+    items, order, warned_tokens = [], [], set()
     for seq in dataset.sequences():
         if len(seq) == 0:
             raise InputError(f"{dataset.name} sequence {seq.name}: no frame at stride {dataset.stride}")
         frames_for = {str(x): len(seq) if x == "all" else x for x in lengths if x == "all" or x <= len(seq)}
         short = [str(x) for x in lengths if str(x) not in frames_for]
         if short:
-            info(f"{dataset.name} {seq.name}: {len(seq)} frames: no result at length{'s' * (len(short) > 1)} "
-                 f"{', '.join(short)} (longer than the sequence)")
+            say(f"{dataset.name} {seq.name}: {len(seq)} frames: no result at length{'s' * (len(short) > 1)} "
+                f"{', '.join(short)} (longer than the sequence)")
         if not frames_for:
             continue
         seq.check(max(frames_for.values()), depth=dataset.task != "pose")
@@ -144,19 +217,24 @@ def run_evaluation(
             source = _Frames(seq, dataset.task, target, patch)
         except ValueError as e:
             raise InputError(f"{dataset.name} sequence {seq.name}: {e}") from None
+        n_tok = None
+        by_frames = sorted(frames_for, key=lambda x: (frames_for[x], [str(y) for y in lengths].index(x)))
         for spec in specs:
+            order += [(dataset.name, seq.name, int(dataset.stride), x, spec.label) for x in by_frames]
             todo = [x for x in lengths if str(x) in frames_for
-                    and not store.has(dataset.name, seq.name, dataset.stride, x, spec.label)]
+                    and (dataset.name, seq.name, int(dataset.stride), str(x), spec.label) not in done]
             if not todo:
                 continue
-            first = source.image(0)
-            n_tok = cfg.num_special_tokens + (first.shape[1] // patch) * (first.shape[2] // patch)
+            if n_tok is None:
+                first = source.image(0)
+                n_tok = cfg.num_special_tokens + (first.shape[1] // patch) * (first.shape[2] // patch)
             if spec.name != "full" and retained_per_frame(retention, n_tok) == 0 and n_tok not in warned_tokens:
                 warned_tokens.add(n_tok)
-                warn(f"retention {retention} keeps floor({retention} x {n_tok}) = 0 tokens per frame: RegVGGT holds "
-                     f"the first frame only, and so does every policy's total; retention {least_retention(n_tok)} "
-                     "or more keeps one token per frame")
-            budget_of = lambda n: equal_budget(n_tok, n, retention, cfg.depth, regulated_layers_for(cfg.depth))  # noqa
+                if loud:
+                    warn(f"retention {retention} keeps floor({retention} x {n_tok}) = 0 tokens per frame: RegVGGT "
+                         f"holds the first frame only, and so does every policy's total; retention "
+                         f"{least_retention(n_tok)} or more keeps one token per frame")
+            budget_of = functools.partial(_budget, n_tok, retention, cfg.depth)
             longest = max(frames_for[str(x)] for x in todo)
             if spec.length_independent(budget_of(longest)):
                 groups = [(longest, todo)]
@@ -165,17 +243,24 @@ def run_evaluation(
                 for x in todo:
                     by_n.setdefault(frames_for[str(x)], []).append(x)
                 groups = sorted(by_n.items())
-            for n_run, xs in groups:
-                with warnings.catch_warnings():  # the policy's own zero-retention warning: said above, once
-                    warnings.filterwarnings("ignore", message=r"RegVGGT: floor\(retention")
-                    run = _Run(model, dataset, seq, spec, source, budget_of(n_run), device, dtype, cuda_graphs,
-                               options, progress)
-                for x in xs:
-                    n = frames_for[str(x)]
-                    store.add(run.row(x, n, budget_of(n)))
-    rows = [r for r in store.all() if r["dataset"] == dataset.name]
-    write_tables(out, store.all())
-    return rows
+            keys = [(dataset.name, seq.name, int(dataset.stride), str(x), spec.label) for _, xs in groups for x in xs]
+            items.append(_Item(seq, spec, source, frames_for, groups, budget_of, keys))
+    return items, order
+
+
+def _budget(n_tok: int, retention: float, depth: int, n: int):
+    return equal_budget(n_tok, n, retention, depth, regulated_layers_for(depth))
+
+
+def _run_item(model, dataset, item: _Item, store: ResultStore, device, dtype, cuda_graphs, options, progress) -> None:
+    for n_run, xs in item.groups:
+        with warnings.catch_warnings():  # the policy's own zero-retention warning: said in the plan, once
+            warnings.filterwarnings("ignore", message=r"RegVGGT: floor\(retention")
+            run = _Run(model, dataset, item.seq, item.spec, item.source, item.budget_of(n_run), device, dtype,
+                       cuda_graphs, options, progress)
+        for x in xs:
+            n = item.frames_for[str(x)]
+            store.add(run.row(x, n, item.budget_of(n)))
 
 
 def _settings(model, retention: float, device: torch.device, dtype, options: dict,
