@@ -8,7 +8,7 @@ Environment flags:
                               (still needs a CUDA-enabled torch and nvcc)
   REGVGGT_SKIP_EXT=1          build no extension at all (pure Python)
   REGVGGT_CUDA_ARCH           e.g. "9.0" (default "8.0;9.0+PTX": A100, H100/H200, newer cards
-                              through the PTX)
+                              through the PTX; TORCH_CUDA_ARCH_LIST is not read)
 A machine without CUDA never fails the install: the extension falls back to
 CPU only, and without torch at build time to pure Python. The extension is
 built against the torch found at build time, so build without isolation
@@ -63,8 +63,8 @@ def extensions():
 
     cxx = ["-O3"]
     if with_cuda:
-        archs = os.environ.get("REGVGGT_CUDA_ARCH") or os.environ.get("TORCH_CUDA_ARCH_LIST") or DEFAULT_CUDA_ARCHS
-        os.environ["TORCH_CUDA_ARCH_LIST"] = archs
+        # TORCH_CUDA_ARCH_LIST is a machine's setting for its own JIT builds; a wheel gets the release's archs
+        os.environ["TORCH_CUDA_ARCH_LIST"] = os.environ.get("REGVGGT_CUDA_ARCH") or DEFAULT_CUDA_ARCHS
         ext = cpp_extension.CUDAExtension(
             "regvggt._C",
             cpp_sources + cu_sources,

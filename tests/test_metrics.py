@@ -220,3 +220,10 @@ def test_rpe_pairs_follow_evo():
         (i, i + 3) for i in range(7)]
     assert [tuple(map(int, p)) for p in zip(*T.rpe_pairs(4, 1))] == [(0, 1), (1, 2), (2, 3)]
     assert len(T.rpe_pairs(3, 3)[0]) == 0
+
+
+def test_voxel_grid_starts_half_a_voxel_below_the_minimum():
+    # Open3D's grid: [-0.05, 0.05) holds 0, [0.05, 0.15) holds 0.06 and 0.12 (a grid at 0 would pair 0 and 0.06)
+    pts = np.array([[0.0, 0.0, 0.0], [0.06, 0.0, 0.0], [0.12, 0.0, 0.0]])
+    out = P.voxel_downsample(pts, 0.1)
+    np.testing.assert_allclose(np.sort(out[:, 0]), [0.0, 0.09])

@@ -207,6 +207,7 @@ def test_keyboard_interrupt_is_undone(name):
 
 @pytest.mark.parametrize("name", ["evict3r", "regulated_evict3r"])
 def test_failure_during_eviction_after_the_frame_is_undone(name, monkeypatch):
+    reference(name)  # the uninterrupted stream, before the failure is installed (the cache may be cold)
     # layers 0..12 have evicted, the rest have not
     evict = fail_once(evict3r._evict, lambda mem, count, frame: mem.layer == LAYER and frame.index == FAIL_AT,
                       torch.OutOfMemoryError("injected: out of memory"))

@@ -182,6 +182,7 @@ def saliency_reference(
     scale = default_scale(q.shape[-1], softmax_scale)
     b, sq, h, _ = q.shape
     hk = k.shape[2]
+    query_index = query_index.to(q.device)  # an index may live on the CPU beside CUDA q
     rows = query_index.clamp(0, max(sq - 1, 0))
     valid = (rows == query_index)[:, None]  # (Nq, 1)
     qs = torch.where(valid[..., None], q[:, rows], 0).transpose(1, 2).to(acc)  # (B,H,Nq,D)

@@ -19,9 +19,10 @@ RANDOM_SEED = 0
 _MAX_LINES, _MAX_LINE = 12, 600  # bound on the loader's message
 
 
-def random_model(config: dict | None = None) -> StreamVGGT:
+def random_model(config: dict | None = None, sizes: str | None = None) -> StreamVGGT:
     """``--checkpoint random``: a model with random weights (seed 0), of ``config``'s sizes, else the tiny ones
-    (``StreamVGGTConfig.tiny()``, seconds per frame on a CPU). It says once that the predictions mean nothing."""
+    (``StreamVGGTConfig.tiny()``, seconds per frame on a CPU). It says once that the predictions mean nothing,
+    naming the sizes: ``sizes``, for a ``config`` the caller chose rather than ``--config``."""
     cfg = StreamVGGTConfig.tiny() if config is None else config
     with torch.random.fork_rng(devices=[]):  # the same weights every run, the caller's RNG untouched
         torch.manual_seed(RANDOM_SEED)
@@ -29,21 +30,22 @@ def random_model(config: dict | None = None) -> StreamVGGT:
             model = StreamVGGT.from_config(cfg)
         except (TypeError, ValueError) as e:
             raise InputError(f"--config: {e}") from None
-    sizes = "the tiny test sizes (StreamVGGTConfig.tiny())" if config is None else "the --config sizes"
+    if sizes is None:
+        sizes = "the tiny test sizes (StreamVGGTConfig.tiny())" if config is None else "the --config sizes"
     warn(f"--checkpoint random: randomly initialised weights of {sizes}; the predictions are meaningless "
          "(this only tries the pipeline)")
     return model
 
 
-def load_model(checkpoint: str, config: dict | None = None) -> StreamVGGT:
+def load_model(checkpoint: str, config: dict | None = None, sizes: str | None = None) -> StreamVGGT:
     """``StreamVGGT.from_pretrained(checkpoint, config=config)`` (or :func:`random_model` for ``random``);
     any failure becomes an :class:`InputError`.
 
     The loader's message keeps its line structure (one line per kind of
-    mismatch), bounded in size, and names the checkpoint.
+    mismatch), bounded in size, and names the checkpoint. ``sizes``: see :func:`random_model`.
     """
     if checkpoint == RANDOM:
-        return random_model(config)
+        return random_model(config, sizes)
     try:
         return StreamVGGT.from_pretrained(checkpoint, config=config)
     except Exception as e:  # file not found, unreadable, mismatched, hub unreachable, bad config ...

@@ -48,12 +48,16 @@ def _add_demo(sub) -> None:
 
 def _add_reconstruct(sub) -> None:
     r = sub.add_parser("reconstruct", help="cameras, depth and a point cloud from an image folder, glob or video")
-    r.add_argument("input", metavar="INPUT", help="image folder (natural sort), video file, single image, or glob "
-                                                  "(quote it: 'frames/*.jpg')")
+    r.add_argument("input", metavar="INPUT", nargs="+",
+                   help="image folder (natural sort), video file, single image, or glob (quote it: 'frames/*.jpg'); "
+                        "several, or @FILE listing one a line: one folder each under --out, and split over the "
+                        "ranks under torchrun (docs/cli.md, 'Many inputs, many GPUs')")
     r.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
                    help="local .pth/.pt/.safetensors, a hub id such as lch01/StreamVGGT, or 'random' (random "
                         "weights, tiny sizes unless --config: tries the pipeline in seconds; predictions meaningless)")
-    r.add_argument("--out", required=True, metavar="DIR", help="output folder (must not exist unless --overwrite)")
+    r.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (must not exist unless --overwrite); with several inputs, the folder of "
+                        "their folders and jobs.json")
     r.add_argument("--policy", choices=POLICIES, default="regvggt",
                    help="KV memory policy (default: %(default)s); xstream/infinite/evict3r get RegVGGT's token "
                         "budget for this sequence length")

@@ -74,6 +74,12 @@ def _check_args(args) -> None:
 
 
 def cmd_reconstruct(args) -> int:
+    specs, listed = expand_inputs(args.input)
+    if listed or len(specs) > 1:
+        from .reconstruct_many import reconstruct_many
+
+        return reconstruct_many(args, specs)
+    args.input = specs[0]
     # Everything that can be wrong with the input is checked before the (slow) model load.
     _check_args(args)
     require_pil()
@@ -82,6 +88,51 @@ def cmd_reconstruct(args) -> int:
     planned = src.planned_frames(args.stride, args.max_frames, fps=fps)
     written = written_record(args.export, not args.no_depth_png)
     check_out_dir(args.out, args.overwrite, written)
+    config, device, dtype = model_setup(args)
+    info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
+    model, cfg, width = load_checked(args, config)
+    live = None
+    if getattr(args, "live_view", None) is not None:
+        from ..viewer import LiveView
+
+        live = LiveView(args.live_view, host=args.view_host)
+    try:
+        code = reconstruct_one(args, src, planned, model, cfg, width, device, dtype, sinks=(live,) if live else ())
+        if live is not None and code == 0:
+            live.wait()  # the finished scene stays in the browser until Ctrl-C
+    finally:
+        if live is not None:
+            live.stop()
+    return code
+
+
+def expand_inputs(given) -> tuple[list[str], bool]:
+    """``INPUT ...`` with each ``@FILE`` replaced by the inputs it lists -> (inputs, whether a list was given).
+
+    A list file holds one input a line; blank lines and ``#`` comments are skipped, and a relative path
+    is taken from the list file's folder.
+    """
+    specs, listed = [], False
+    for arg in [given] if isinstance(given, str) else given:
+        if not arg.startswith("@"):
+            specs.append(arg)
+            continue
+        listed, path = True, arg[1:]
+        try:
+            with open(path, encoding="utf-8") as f:
+                lines = [ln.strip() for ln in f]
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(f"INPUT {arg}: cannot read the list file ({getattr(e, 'strerror', None) or e})") from None
+        entries = [ln for ln in lines if ln and not ln.startswith("#")]
+        if not entries:
+            raise InputError(f"INPUT {arg}: the list file names no input (one a line; # starts a comment)")
+        base = os.path.dirname(path)
+        specs += [e if os.path.isabs(e) or "://" in e else os.path.join(base, e) for e in entries]
+    return specs, listed
+
+
+def model_setup(args) -> tuple[dict | None, torch.device, torch.dtype]:
+    """``--config``, ``--image-size``, ``--device``, ``--dtype``, ``--half-heads``, checked before the model load."""
     config = load_config_arg(args.config)
     if args.checkpoint == RANDOM and config is None:
         config = RANDOM_CONFIG
@@ -95,45 +146,46 @@ def cmd_reconstruct(args) -> int:
     if args.half_heads and dtype not in (torch.bfloat16, torch.float16):
         raise InputError(f"--half-heads runs the heads in --dtype's half precision; the run is {dtype_name(dtype)} "
                          "(pass --dtype bfloat16 or float16, the default on a GPU)")
-    info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
+    return config, device, dtype
 
-    model = load_model(args.checkpoint, config)
+
+def load_checked(args, config: dict | None):
+    """The model, its config and the preprocessed width (``--image-size`` checked against the loaded sizes)."""
+    sizes = RANDOM_SIZES if args.checkpoint == RANDOM and args.config is None else None
+    model = load_model(args.checkpoint, config, sizes=sizes)
     cfg = model_config(model)
     width = args.image_size or int(cfg["img_size"])
     _check_image_size(width, cfg, say=True)
+    return model, cfg, width
+
+
+def reconstruct_one(args, src, planned: int | None, model, cfg: dict, width: int, device, dtype, sinks=(),
+                    extra: dict | None = None, progress: bool = True, hints: bool = True) -> int:
+    """Stream ``src`` into ``args.out`` (prepared here); ``extra`` goes into ``run.json``. Returns the exit code."""
+    written = written_record(args.export, not args.no_depth_png)
     prepare_out_dir(args.out, args.overwrite, written)
     run = new_run_record(args, src, planned, dtype, width, cfg, device)
     if args.intrinsics_k is not None:
         run["settings"]["intrinsics"] = {"given": args.intrinsics, "fx_fy_cx_cy": as_vector(args.intrinsics_k).tolist()}
-    live = None
-    if getattr(args, "live_view", None) is not None:
-        from ..viewer import LiveView
-
-        live = LiveView(args.live_view, host=args.view_host)
+    run.update(extra or {})
     try:
-        try:
-            outputs = RunOutputs(args.out, run, not args.no_depth_png, exports=args.export,
-                                 sinks=(live,) if live else (),
-                                 colmap={"resolution": getattr(args, "colmap_resolution", "original"),
-                                         "camera": getattr(args, "colmap_camera", "per-frame")})
-        except OSError as e:  # e.g. the disk is full, or the folder was made read-only meanwhile
-            raise InputError(f"--out {args.out}: cannot write the output files: {os_error_text(e, args.out)}") from None
-        rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs, src)
-        code = rec.stream(iter_frames(src, args.stride, args.max_frames, fps=fps),
-                          Preprocessor(width, int(cfg["patch_size"])))
-        code = rec.report(code)
-        if live is not None and code == 0:
-            live.wait()  # the finished scene stays in the browser until Ctrl-C
-    finally:
-        if live is not None:
-            live.stop()
-    return code
+        outputs = RunOutputs(args.out, run, not args.no_depth_png, exports=args.export, sinks=sinks,
+                             colmap={"resolution": getattr(args, "colmap_resolution", "original"),
+                                     "camera": getattr(args, "colmap_camera", "per-frame")})
+    except OSError as e:  # e.g. the disk is full, or the folder was made read-only meanwhile
+        raise InputError(f"--out {args.out}: cannot write the output files: {os_error_text(e, args.out)}") from None
+    rec = Reconstruction(args, model, cfg, device, dtype, planned, outputs, src, progress=progress)
+    code = rec.stream(iter_frames(src, args.stride, args.max_frames, fps=getattr(args, "fps", None)),
+                      Preprocessor(width, int(cfg["patch_size"])))
+    return rec.report(code, hints=hints)
 
 
 MAX_SIZE_FACTOR = 4  # --image-size above this many times the trained width is refused
 # --checkpoint random without --config: 252-wide frames are 18 x 14 patches + 5 = 257 tokens, so floor(0.01 x 257)
 # = 2 tokens per frame are kept (the 56-wide tiny default has 17 tokens and keeps none: flat memory lines)
 RANDOM_CONFIG = StreamVGGTConfig.tiny(img_size=252).to_dict()
+RANDOM_SIZES = (f"the tiny test sizes at {RANDOM_CONFIG['img_size']}-wide frames "
+                f"(StreamVGGTConfig.tiny(img_size={RANDOM_CONFIG['img_size']}))")
 
 
 def _check_image_size(width: int, cfg: dict, say: bool = False) -> None:
@@ -177,8 +229,10 @@ def _size_cost(width: int, cfg: dict) -> str:
 class Reconstruction:
     """One ``reconstruct`` run: the session, the per-frame loop, and the bookkeeping around it."""
 
-    def __init__(self, args, model, cfg: dict, device, dtype, planned: int | None, outputs: RunOutputs, src=None):
+    def __init__(self, args, model, cfg: dict, device, dtype, planned: int | None, outputs: RunOutputs, src=None,
+                 progress: bool = True):
         self.args, self.model, self.cfg, self.src = args, model, cfg, src
+        self.show_progress = progress
         self.device, self.dtype, self.planned = device, dtype, planned
         self.out, self.run = outputs, outputs.run
         self.session, self.progress = None, None
@@ -276,7 +330,7 @@ class Reconstruction:
                                          cuda_graphs=False if args.no_cuda_graphs else None, compile=args.compile,
                                          heads_dtype=self.dtype if args.half_heads else None,
                                          expected_frames=self.planned)
-        self.progress = Progress(self.planned, "reconstruct")
+        self.progress = Progress(self.planned, "reconstruct") if self.show_progress else _NoProgress()
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
 
@@ -371,8 +425,8 @@ class Reconstruction:
         except OSError as e:  # best effort: the run's real error (e.g. a full disk) is what the user must see
             warn(f"run.json not updated: {os_error_text(e, self.args.out)}")
 
-    def report(self, code: int) -> int:
-        """The closing message; returns the exit code."""
+    def report(self, code: int, hints: bool = True) -> int:
+        """The closing message (``hints``: with what to do with the folder); returns the exit code."""
         run, out = self.run, self.args.out
         done = run["frames_done"]
         if code == 130:
@@ -389,8 +443,19 @@ class Reconstruction:
              f"outputs in {out}")
         if run["frames_skipped"]:
             warn(f"{len(run['frames_skipped'])} unreadable image(s) were skipped (listed in run.json)")
-        info(next_steps(out, self.args.export))
+        if hints:
+            info(next_steps(out, self.args.export))
         return 0
+
+
+class _NoProgress:
+    """The per-frame progress of a rank other than 0: rank 0's job line speaks for the job."""
+
+    def update(self, status: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def next_steps(out: str, exports) -> str:

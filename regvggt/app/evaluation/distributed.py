@@ -14,6 +14,8 @@ import sys
 from datetime import timedelta
 from typing import Sequence
 
+from ..errors import InputError
+
 __all__ = ["assign", "job", "world_size"]
 
 # ranks wait at the last barrier for the slowest one, which may be hours; torchrun ends the job when a rank dies
@@ -83,9 +85,12 @@ def job(device: str):
     if rank != 0:
         sys.stderr = _RankLines(stderr, rank)
     if device in ("auto", "cuda") and torch.cuda.is_available():
+        gpus = torch.cuda.device_count()
+        if local >= gpus:
+            raise InputError(f"rank {rank} (local rank {local}) has no GPU of its own: {gpus} visible on this node; "
+                             f"start at most {gpus} processes per node (--nproc-per-node) or pass --device cpu")
         device = f"cuda:{local}"
-        if local < torch.cuda.device_count():
-            torch.cuda.set_device(local)
+        torch.cuda.set_device(local)
     dist.init_process_group("gloo", timeout=_TIMEOUT)
     try:
         yield dist.group.WORLD, device

@@ -96,7 +96,8 @@ class ReconCollector(Collector):
         gt = np.stack(self.gt[:n]).astype(np.float64) @ w2c0[:3, :3].T + w2c0[:3, 3]
         o = self.options
         r = reconstruction_metrics(np.stack(self.pred[:n]), gt, np.stack(self.valid[:n]), crop=o.get("crop", 224),
-                                   icp_threshold=o.get("icp_threshold", 0.1), voxel_size=o.get("voxel_size", 0.0))
+                                   icp_threshold=o.get("icp_threshold", 0.1), voxel_size=o.get("voxel_size", 0.0),
+                                   c2w0=c2w0)  # the reference down-samples in the world frame
         return {k: r[k] for k in ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med", "nc_acc", "nc_comp",
                                   "n_pred", "n_gt", "icp_fitness")}
 

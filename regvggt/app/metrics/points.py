@@ -281,11 +281,14 @@ def icp(
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """The mean of the points in each occupied ``voxel_size`` cube (Open3D's ``voxel_down_sample``), ``(n, 3)``."""
+    """The mean of the points in each occupied ``voxel_size`` cube (Open3D's ``voxel_down_sample``), ``(n, 3)``.
+
+    The grid starts half a voxel below the cloud's minimum, as Open3D's does (a grid laid at the minimum
+    groups the points differently)."""
     points = np.asarray(points, dtype=np.float64)
     if voxel_size <= 0 or len(points) == 0:
         return points
-    keys = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
+    keys = np.floor((points - (points.min(axis=0) - 0.5 * voxel_size)) / voxel_size).astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     sums = np.zeros((len(counts), 3))
@@ -328,18 +331,22 @@ def reconstruction_metrics(
     icp_threshold: float = 0.1,
     k_normals: int = 30,
     voxel_size: float = 0.0,
+    c2w0: np.ndarray | None = None,
 ) -> dict:
     """Accuracy, Completion, Normal Consistency of a streamed reconstruction, the CUT3R / StreamVGGT protocol.
 
     1. :func:`scale_shift_align` over every valid pixel of every frame;
     2. keep the centre ``crop x crop`` window of each frame, GT-valid and finite pixels;
-    3. (optional) voxel down-sampling of both clouds;
+    3. (optional) voxel down-sampling of both clouds, in the GT's world frame (``c2w0``, the first camera's
+       camera-to-world pose; the identity if not given) with the GT's median depth restored, as the protocol
+       does: the voxel grid is the one thing that depends on the frame;
     4. rigid ICP of the prediction onto the GT (``icp_threshold``: 0.1 m on 7-Scenes and NRGBD);
     5. k-NN normals (k = 30, Open3D's default) and :func:`point_cloud_metrics`.
 
     Args:
         pred: ``(F, H, W, 3)`` predicted points (the model's world = first camera frame).
-        gt: ``(F, H, W, 3)`` GT points in the first camera's frame; valid: ``(F, H, W)`` bool.
+        gt: ``(F, H, W, 3)`` GT points in the first camera's frame; valid: ``(F, H, W)`` bool;
+        c2w0: ``(4, 4)`` or None.
     Returns:
         :func:`point_cloud_metrics`'s dict plus ``scale``, ``icp_fitness``, ``icp_rmse``.
     """
@@ -353,6 +360,8 @@ def reconstruction_metrics(
     if len(p) < 3:
         raise ValueError(f"reconstruction_metrics: only {len(p)} valid points in the evaluated window")
     if voxel_size:
+        world = np.eye(4) if c2w0 is None else np.asarray(c2w0, dtype=np.float64)
+        p, g = (_apply(world, x + [0.0, 0.0, info["gt_shift_z"]]) for x in (p, g))
         p, g = voxel_downsample(p, voxel_size), voxel_downsample(g, voxel_size)
     res = icp(p, g, icp_threshold)
     p = _apply(res["transformation"], p)
