@@ -1,6 +1,9 @@
 """Shared test data, tolerances and the golden fixtures."""
 
 import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -109,3 +112,36 @@ def run_cli(capsys, *argv):
     out, err = capsys.readouterr()
     assert "Traceback" not in err
     return code, out, err
+
+
+def random_model(cfg, seed=0):
+    """A float64 model of sizes ``cfg`` whose every parameter matters (default init leaves tokens at 0 and
+    layer scales small)."""
+    from regvggt.model import StreamVGGT
+
+    torch.manual_seed(seed)
+    model = StreamVGGT.from_config(cfg)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("gamma"):
+                p.uniform_(0.3, 1.0)
+            elif "token" in name or name.endswith("pos_embed"):
+                p.normal_(0.0, 0.5)
+    return model.double()
+
+
+def torchrun(ranks: int, *argv, cwd=None, timeout: float = 300) -> str:
+    """``torchrun --standalone --nproc-per-node RANKS ARGV`` on CPU ranks -> its stderr; fails the test on a
+    non-zero exit, and on a timeout kills the ranks too (each rank is its own process group's member)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", TRITON_INTERPRET="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks),
+           *map(str, argv)]
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    assert proc.returncode == 0, stderr[-4000:]
+    return stderr

@@ -1,4 +1,5 @@
-"""One rank of the sharded-memory test, started by torchrun (gloo on the CPU).
+"""One rank of the sharded-memory test, started by torchrun (gloo on the CPU; ``cuda`` as a 4th argument:
+NCCL, one GPU a rank).
 
 Every rank streams the same frames twice through the tiny model in float64: once with each layer's memory
 sharded over the ranks, once unsharded. It writes what it saw to ``OUT/rank<r>.pt``: the largest difference
@@ -12,7 +13,9 @@ import torch
 import torch.distributed as dist
 
 from regvggt.memory import FullCache, RegVGGT
-from regvggt.model import StreamVGGT, StreamVGGTConfig
+from regvggt.model import StreamVGGTConfig
+
+from helpers import random_model  # the script's folder, tests/, is on sys.path
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
@@ -28,19 +31,14 @@ def origins(session):
     return [o.clone() for o in rep.origins], [o.clone() for o in rep.camera_origins]
 
 
-def main(out_dir: str, policy_name: str, frames: int) -> None:
-    dist.init_process_group("gloo")
+def main(out_dir: str, policy_name: str, frames: int, device: str = "cpu") -> None:
+    if device == "cuda":  # one GPU a rank, NCCL between them
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group("nccl" if device == "cuda" else "gloo")
     torch.set_num_threads(1)
-    torch.manual_seed(0)
-    model = StreamVGGT.from_config(StreamVGGTConfig.tiny())
-    with torch.no_grad():  # every parameter matters (default init leaves tokens at 0 and layer scales small)
-        for name, p in model.named_parameters():
-            if name.endswith("gamma"):
-                p.uniform_(0.3, 1.0)
-            elif "token" in name or name.endswith("pos_embed"):
-                p.normal_(0.0, 0.5)
-    model = model.double()
+    model = random_model(StreamVGGTConfig.tiny()).to(device)
     images = torch.rand((frames, 3, 56, 70), generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    images = images.to(device)
 
     sharded = model.stream(policy=policy(policy_name), shard_memory=True)
     single = model.stream(policy=policy(policy_name))
@@ -49,6 +47,8 @@ def main(out_dir: str, policy_name: str, frames: int) -> None:
         a, b = sharded.step(image), single.step(image)
         for k in OUTPUTS:
             worst[k] = max(worst[k], ((a[k] - b[k]).abs().max() / b[k].abs().max().clamp_min(1e-300)).item())
+    if dist.get_rank() == 0:
+        print("largest relative difference, sharded vs one process:", worst)
     result = dict(worst=worst, sharded=origins(sharded), single=origins(single),
                   tokens=sharded.memory().tokens_per_layer, single_tokens=single.memory().tokens_per_layer)
     torch.save(result, os.path.join(out_dir, f"rank{dist.get_rank()}.pt"))
@@ -56,4 +56,4 @@ def main(out_dir: str, policy_name: str, frames: int) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], int(sys.argv[3]))
+    main(*sys.argv[1:3], int(sys.argv[3]), *sys.argv[4:])

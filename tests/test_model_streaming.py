@@ -8,6 +8,8 @@ from regvggt.model import StreamVGGT, StreamVGGTConfig
 from regvggt.memory import Evict3R, FullCache, RegVGGT
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 
+from helpers import random_model
+
 # head dim 16 (global), 32 (camera): sizes the kernels support
 TINY = StreamVGGTConfig.tiny().to_dict()
 DEEP = StreamVGGTConfig.tiny(depth=24).to_dict()  # layers 10..16 exist
@@ -18,19 +20,6 @@ OUTPUTS = ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_p
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-
-
-def random_model(cfg, seed=0):
-    """A model whose every parameter matters (default init leaves tokens at 0 and layer scales small)."""
-    torch.manual_seed(seed)
-    model = StreamVGGT.from_config(cfg)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if name.endswith("gamma"):
-                p.uniform_(0.3, 1.0)
-            elif "token" in name or name.endswith("pos_embed"):
-                p.normal_(0.0, 0.5)
-    return model.double()
 
 
 def images(count, batch=None, seed=1):

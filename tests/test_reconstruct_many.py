@@ -4,16 +4,13 @@ collisions, reruns that skip what is done and redo what a dead rank left, and th
 
 import json
 import os
-import signal
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from regvggt.app.cli.reconstruct_many import folder_names
 
-from helpers import run_cli
+from helpers import run_cli, torchrun
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -195,18 +192,7 @@ def test_random_checkpoint_names_its_sizes(tmp_path, capsys):
 
 
 def _torchrun(cwd, ranks, *argv):
-    env = dict(os.environ, OMP_NUM_THREADS="1", TRITON_INTERPRET="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks),
-           "-m", "regvggt", "reconstruct", *map(str, argv)]
-    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
-    try:
-        _, stderr = proc.communicate(timeout=300)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)  # the ranks too, not only the launcher
-        raise
-    assert proc.returncode == 0, stderr[-4000:]
-    return stderr
+    return torchrun(ranks, "-m", "regvggt", "reconstruct", *argv, cwd=cwd)
 
 
 def test_torchrun_two_ranks_three_inputs_equal_one_process(tmp_path, capsys):

@@ -11,12 +11,14 @@ import functools
 import pytest
 import torch
 
-from regvggt.memory import Evict3R, FullCache, InfiniteVGGT, RegulatedEvict3R, RegVGGT, XStreamVGGT
+from regvggt.memory import FullCache, InfiniteVGGT, RegulatedEvict3R, RegVGGT, XStreamVGGT
 from regvggt.memory import policy as policy_module
 from regvggt.memory.policy import StreamState
 from regvggt.memory.baselines import evict3r
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 from regvggt.model import StreamVGGT, StreamVGGTConfig
+
+from helpers import random_model
 
 DEEP = StreamVGGTConfig.tiny(depth=24).to_dict()
 HW = (56, 70)  # 4 x 5 patches
@@ -47,15 +49,7 @@ class Injected(RuntimeError):
 
 @functools.lru_cache(maxsize=None)
 def model():
-    torch.manual_seed(0)
-    m = StreamVGGT.from_config(DEEP)
-    with torch.no_grad():  # every parameter matters (default init leaves tokens at 0 and layer scales small)
-        for name, p in m.named_parameters():
-            if name.endswith("gamma"):
-                p.uniform_(0.3, 1.0)
-            elif "token" in name or name.endswith("pos_embed"):
-                p.normal_(0.0, 0.5)
-    return m.double()
+    return random_model(DEEP)
 
 
 @functools.lru_cache(maxsize=None)

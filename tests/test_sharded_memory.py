@@ -5,10 +5,6 @@ on 2 and 3 CPU ranks: outputs to float64 rounding, and the union of the ranks' r
 unsharded stream's rows, each held by one rank (the first frame's by every rank).
 """
 
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +12,8 @@ import torch
 
 from regvggt.memory import Evict3R
 from regvggt.memory.sharded import ShardedMemory, merge_partials
+
+from helpers import torchrun
 
 WORKER = Path(__file__).resolve().parent / "sharded_worker.py"
 
@@ -61,17 +59,7 @@ def test_evicting_policy_is_refused():
 
 
 def _torchrun(tmp_path, ranks, policy, frames):
-    env = dict(os.environ, OMP_NUM_THREADS="1", TRITON_INTERPRET=os.environ.get("TRITON_INTERPRET", "1"))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks),
-           str(WORKER), str(tmp_path), policy, str(frames)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
-    try:
-        _, stderr = proc.communicate(timeout=300)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)  # the ranks too, not only the launcher
-        raise
-    assert proc.returncode == 0, stderr[-4000:]
+    torchrun(ranks, WORKER, tmp_path, policy, frames)
     return [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(ranks)]
 
 

@@ -32,7 +32,6 @@ N = 1041, H = 16, D = 64), and receives that from every other rank.
 
 from __future__ import annotations
 
-from typing import Optional
 
 import torch
 import torch.distributed as dist
