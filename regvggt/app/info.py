@@ -70,8 +70,10 @@ def _extension_lines() -> list[str]:
         return [f"extension regvggt._C: not built ({gather_append.unavailable_reason()})"]
     ext = gather_append._C
     built = ext.torch_version() if hasattr(ext, "torch_version") else "unknown"
+    running = torch.__version__.split("+")[0]
     lines = [f"extension regvggt._C: built against torch {built}, CUDA ops "
-             + ("yes" if ext.has_cuda() else "no (built without CUDA)")]
+             + ("yes" if ext.has_cuda() else "no (built without CUDA)")
+             + ("" if built in ("unknown", running) else f"; torch {running} runs it: rebuild against it")]
     if ext.has_cuda():
         archs = ext.cuda_archs() if hasattr(ext, "cuda_archs") else ""
         shown = ", ".join(f"sm_{a[:-1]}" for a in archs.split(",") if a) or "unknown"

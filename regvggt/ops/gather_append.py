@@ -19,8 +19,9 @@ try:
     from .. import _C  # noqa: F811  (the import registers the ops)
 except ImportError as exc:  # not built, or built against another torch
     _IMPORT_ERROR = (
-        f"regvggt._C is not built or failed to load ({exc}); build it with "
-        "`pip install --no-build-isolation -e .` or `python setup.py build_ext --inplace`"
+        f"regvggt._C is not built or failed to load ({exc}); it is built against the torch installed at "
+        "build time: reinstall from the source with `pip install --no-build-isolation .` (an isolated build "
+        "sees no torch), with the torch that runs it"
     )
 
 
