@@ -229,3 +229,27 @@ def test_layer_memory_origins_survive_merges_and_keeps():
     origins = mem.origins()
     assert origins.dtype == torch.int64 and origins.shape == (b, h, len(mem), 2)
     assert [[[tuple(r) for r in origins[i, j].tolist()] for j in range(h)] for i in range(b)] == want
+
+
+def test_regulated_layers_run_through_regulated_attention(monkeypatch):
+    """A regulated layer after the anchor is one ``regulated_attention`` call (one plan for both kernels),
+    and it keeps what the kernel-level composition (attention with LSE, then ``arena.regulate``) keeps."""
+    from regvggt.memory import policy as policy_module
+
+    calls = []
+    real = policy_module.regulated_attention
+    monkeypatch.setattr(policy_module, "regulated_attention", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    policy = RegVGGT(retention=0.2, regulated_layers=[1])
+    data = frames(4)
+    mems, outs = stream(policy, data, layers=3)
+    assert len(calls) == 3  # layer 1 only, frames 2..4
+    # the same memory built from the two kernels called one by one
+    arena = regvggt.KVArena(B, H, D, dtype=torch.float64, device="cpu")
+    idx = frame_info(0).query_index(2, "cpu")
+    for t, (q, k, v) in enumerate(data):
+        if t == 0:
+            arena.append(k, v)
+            continue
+        res = regvggt.flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v, return_lse=True)
+        arena.regulate(q, k, v, res.lse, saliency_queries=idx, topk=retained_per_frame(0.2, N))
+    assert torch.equal(mems[1].arena.k, arena.k) and torch.equal(mems[1].arena.v, arena.v)

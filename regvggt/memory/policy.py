@@ -30,6 +30,7 @@ import torch
 from ..ops.attention import flash_attn_with_saliency
 from ..ops.query_index import grid_query_index
 from .arena import KVArena
+from .regulated import regulated_attention
 
 # L_qs of the paper: 0-based global layers 10..16 of the 24-layer model
 DEFAULT_REGULATED_LAYERS = range(10, 17)
@@ -538,7 +539,19 @@ class RegVGGT(MemoryPolicy):
             )
         return regulating and self.is_regulated(mem.layer) and self.topk(frame) > 0
 
+    def attend(self, mem, q, k, v, frame):
+        arena = mem.arena_for(k)
+        if len(arena) and self.needs_lse(mem, frame):  # a regulated layer after the anchor: one call, one plan
+            out, chosen = regulated_attention(
+                q, k, v, arena, saliency_queries=_query_index(mem, frame, self.query_stride, q.device),
+                topk=self.topk(frame), head_specific=self.head_specific, return_chosen=True,
+            )
+            mem.record(frame.index, chosen)
+            return out
+        return super().attend(mem, q, k, v, frame)
+
     def update(self, mem, q, k, v, lse, frame):
+        """What ``attend`` does after an attention computed elsewhere (e.g. merged over shards)."""
         if frame.index == 0 and self.anchor:
             mem.arena.append(k, v)
             mem.record(0, range(k.shape[1]))

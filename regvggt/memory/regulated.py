@@ -24,7 +24,8 @@ def regulated_attention(
     softmax_scale: Optional[float] = None,
     head_specific: bool = True,
     backend: Optional[str] = None,
-) -> torch.Tensor:
+    return_chosen: bool = False,
+):
     """Attend the current frame to ``[arena ; frame]``, then admit its top-k tokens.
 
     The first frame (empty arena) attends to itself and is appended whole: the
@@ -38,8 +39,9 @@ def regulated_attention(
         arena: this layer's memory; grows by S (first frame) or ``topk`` tokens.
         saliency_queries: rows of q that score the keys (default: all rows),
             e.g. ``grid_query_index(h, w)``.
+        return_chosen: also return the kept token indices (B, Hk, topk), ascending (None for the anchor).
     Returns:
-        out (B, S, H, D); the arena (Hk heads) grows by ``topk`` rows per K/V head.
+        out (B, S, H, D), or ``(out, chosen)``; the arena (Hk heads) grows by ``topk`` rows per K/V head.
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
@@ -54,14 +56,14 @@ def regulated_attention(
     if len(arena) == 0:
         out, _ = attend(impl, q, k, v, None, None, scale, False)
         arena._append(k, v)
-        return out
+        return (out, None) if return_chosen else out
     checks.check_topk(topk, k.shape[1])
     if saliency_queries is None:
         saliency_queries = arena._all_rows(q.shape[1], q.device)
     index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
     out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False)
-    arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
-    return out
+    chosen = arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+    return (out, chosen) if return_chosen else out
 
 
 # a checked step -> (backend, scale)
