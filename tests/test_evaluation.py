@@ -1,4 +1,7 @@
-"""The evaluation: dataset readers on small replicas of each layout, the protocol's alignments, the runner."""
+"""The evaluation: dataset readers on small replicas of each layout, the protocol's alignments, the runner.
+
+The replicas are ``regvggt.app.evaluation.replica``'s; its names are re-exported here for the other tests.
+"""
 
 import json
 import os
@@ -11,129 +14,18 @@ import regvggt
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.evaluation import open_dataset, parse_policy, run_evaluation, summarize
+from regvggt.app.evaluation.replica import (  # noqa: F401 (test_eval_reference imports some from here)
+    RH, RW, H, W, make_7scenes, make_bonn, make_nrgbd, make_scannet, make_tum)
+from regvggt.app.evaluation.replica import poses as _poses
+from regvggt.app.evaluation.replica import scene_depth as _scene_depth
+from regvggt.app.evaluation.replica import write_depth_png as _depth_png  # noqa: F401
+from regvggt.app.evaluation.replica import write_rgb as _rgb  # noqa: F401
 from regvggt.app.metrics import depth as D
 from regvggt.app.metrics import points as P
-from regvggt.app.metrics.trajectory import quat_to_rotmat, rotmat_to_quat
+from regvggt.app.metrics.trajectory import quat_to_rotmat
 from regvggt.model.config import StreamVGGTConfig
 
 Image = pytest.importorskip("PIL.Image")
-
-W, H = 70, 56  # replica frames: preprocessed to 56x42 for the tiny model (17 tokens)
-RW, RH = 640, 480  # 7-Scenes / NRGBD replicas: the size their fixed intrinsics are for
-K = np.array([[60.0, 0, 34.5], [0, 60.0, 27.5], [0, 0, 1]])
-
-
-# --------------------------------------------------------------------------- #
-# Replicas of the published layouts
-# --------------------------------------------------------------------------- #
-
-def _rgb(path, seed, w=W, h=H):
-    arr = np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    Image.fromarray(arr).save(path)
-
-
-def _depth_png(path, metres, scale):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    Image.fromarray(np.round(metres * scale).astype(np.uint16)).save(path)
-
-
-def _poses(n, seed=0):
-    """n camera-to-world poses moving along a gentle arc."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n):
-        c2w = np.eye(4)
-        c2w[:3, :3] = quat_to_rotmat([0.0, np.sin(0.02 * i), 0.0, np.cos(0.02 * i)])
-        c2w[:3, 3] = [0.05 * i, 0.01 * np.sin(i), 0.002 * i] + 1e-4 * rng.standard_normal(3)
-        out.append(c2w)
-    return out
-
-
-def _tum_line(t, c2w):
-    q = rotmat_to_quat(c2w[:3, :3])
-    return f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*c2w[:3, 3], *q)) + "\n"
-
-
-def make_tum(root, names=("rgbd_dataset_freiburg3_walking_xyz",), n=8):
-    for s, name in enumerate(names):
-        base = os.path.join(root, name)
-        poses = _poses(n + 2, s)
-        with open(_mk(base, "rgb.txt"), "w") as f:
-            f.write("# color images\n# file: 'x.bag'\n# timestamp filename\n")
-            for i in range(n):
-                f.write(f"{100 + 0.1 * i:.6f} rgb/{100 + 0.1 * i:.6f}.png\n")
-                _rgb(os.path.join(base, "rgb", f"{100 + 0.1 * i:.6f}.png"), 10 * s + i)
-        with open(os.path.join(base, "groundtruth.txt"), "w") as f:
-            f.write("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n")
-            f.write(_tum_line(99.5, poses[-1]))  # no image near it: not associated
-            for i in range(n):
-                f.write(_tum_line(100 + 0.1 * i + 0.004, poses[i]))
-    return root
-
-
-def _mk(base, name):
-    os.makedirs(base, exist_ok=True)
-    return os.path.join(base, name)
-
-
-def make_scannet(root, scene="scene0707_00", n=14):
-    base = os.path.join(root, scene)
-    for i, c2w in enumerate(_poses(n)):
-        _rgb(os.path.join(base, "color", f"{i}.jpg"), i)
-        _depth_png(os.path.join(base, "depth", f"{i}.png"), np.full((H, W), 2.0), 1000)
-        os.makedirs(os.path.join(base, "pose"), exist_ok=True)
-        np.savetxt(os.path.join(base, "pose", f"{i}.txt"), c2w)
-    os.makedirs(os.path.join(base, "intrinsic"), exist_ok=True)
-    np.savetxt(os.path.join(base, "intrinsic", "intrinsic_color.txt"), np.eye(4))
-    return root
-
-
-def _scene_depth(i, w=W, h=H):
-    """A tilted plane with a bump: depth (h, w) in metres, one invalid corner."""
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64) * (W / w)
-    d = 1.5 + 0.01 * u + 0.005 * v + 0.2 * np.exp(-((u - 35) ** 2 + (v - 28) ** 2) / 60) + 0.01 * i
-    d[:5, :5] = 0.0
-    return d
-
-
-def make_7scenes(root, n=8):
-    for scene, seqs in (("chess", (1, 2)), ("fire", (1,))):
-        with open(_mk(os.path.join(root, scene), "TestSplit.txt"), "w") as f:
-            f.write("".join(f"sequence{s}\n" for s in seqs[:1]))
-        for s in seqs:
-            base = os.path.join(root, scene, f"seq-{s:02d}")
-            for i, c2w in enumerate(_poses(n, s)):
-                _rgb(os.path.join(base, f"frame-{i:06d}.color.png"), 100 * s + i, RW, RH)
-                _depth_png(os.path.join(base, f"frame-{i:06d}.depth.proj.png"), _scene_depth(i, RW, RH), 1000)
-                np.savetxt(os.path.join(base, f"frame-{i:06d}.pose.txt"), c2w)
-    return root
-
-
-def make_nrgbd(root, scene="breakfast_room", n=8, nan_at=3):
-    base = os.path.join(root, scene)
-    lines = []
-    for i, c2w in enumerate(_poses(n)):
-        _rgb(os.path.join(base, "images", f"img{i}.png"), i, RW, RH)
-        _depth_png(os.path.join(base, "depth", f"depth{i}.png"), _scene_depth(i, RW, RH), 1000)
-        gl = c2w.copy()
-        gl[:, 1:3] *= -1
-        lines += ["nan nan nan nan\n"] * 4 if i == nan_at else [" ".join(f"{v:.9f}" for v in r) + "\n" for r in gl]
-    with open(os.path.join(base, "poses.txt"), "w") as f:
-        f.writelines(lines)
-    return root
-
-
-def make_bonn(root, seqs=("balloon2", "crowd2", "crowd3", "person_tracking2", "synchronous"), n=34):
-    for s, name in enumerate(seqs):
-        base = os.path.join(root, f"rgbd_bonn_{name}")
-        for i in range(n):
-            t = f"{1548266469.0 + 0.03 * i:.6f}"
-            _rgb(os.path.join(base, "rgb", f"{t}.png"), 50 * s + i)
-            _depth_png(os.path.join(base, "depth", f"{t}.png"), _scene_depth(i), 5000)
-        with open(os.path.join(base, "groundtruth.txt"), "w") as f:
-            f.writelines(_tum_line(1548266469.0 + 0.03 * i, p) for i, p in enumerate(_poses(n)))
-    return root
 
 
 # --------------------------------------------------------------------------- #

@@ -12,8 +12,8 @@ import time
 import pytest
 
 from regvggt.app.evaluation.distributed import assign
+from regvggt.app.evaluation.replica import make_tum
 from regvggt.app.evaluation.results import SettingsMismatch, merge_results, part_paths, read_results
-from test_evaluation import make_tum
 
 pytest.importorskip("PIL.Image")
 

@@ -13,9 +13,9 @@ from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.evaluation import open_dataset, run_evaluation, write_tables
 from regvggt.app.evaluation.protocol import least_retention
+from regvggt.app.evaluation.replica import make_scannet, make_tum
 from regvggt.memory.policy import retained_per_frame
 from regvggt.model.config import StreamVGGTConfig
-from test_evaluation import make_scannet, make_tum
 
 pytest.importorskip("PIL.Image")
 

@@ -1,4 +1,4 @@
-"""``regvggt eval run`` (the paper's evaluation over a dataset on disk) and ``regvggt eval saliency-rank``."""
+"""``regvggt eval run`` (the paper's evaluation over a dataset on disk), ``saliency-rank`` and ``make-replica``."""
 
 from __future__ import annotations
 
@@ -72,11 +72,49 @@ def _checkpoint_label(checkpoint: str) -> str:
     return os.path.abspath(checkpoint) if os.path.exists(checkpoint) else checkpoint
 
 
-def _table_frames(frames: np.ndarray, reference: int) -> list[int]:
-    """The frames of the Markdown table: the reference, then 1, 2, 5, 10, 20, 50, ... frames later."""
-    steps = [0] + [m * 10 ** e for e in range(6) for m in (1, 2, 5)]
-    have = set(int(f) for f in frames)
-    return [reference + s for s in steps if reference + s in have]
+def _index_list(value: str | None, flag: str, count: int) -> list[int] | None:
+    """``--layers`` / ``--heads``: 0-based ``a,b,c-d``; None keeps the default."""
+    if value is None:
+        return None
+    out = []
+    for part in value.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            out += list(range(int(lo), int(hi or lo) + 1))
+        except ValueError:
+            raise InputError(f"{flag}: 0-based indices or ranges such as 10-16, got {value!r}") from None
+    bad = [i for i in out if not 0 <= i < count]
+    if not out or bad or len(set(out)) != len(out):
+        raise InputError(f"{flag} must be distinct indices 0..{count - 1} (0-based), got {value!r}")
+    return out
+
+
+def _query_stride(value: str) -> int | None:
+    """``--query-stride``: None for every query of the frame, else the sampled grid's stride."""
+    if value == "all":
+        return None
+    try:
+        stride = int(value)
+    except ValueError:
+        stride = 0
+    if stride < 1:
+        raise InputError(f"--query-stride: 'all' or a positive stride, got {value!r}")
+    return stride
+
+
+def _span(ids, base: int = 0) -> str:
+    """``10–16`` for a run of indices, else ``1, 3, 7``; ``base`` 1 gives the paper's numbers."""
+    ids = [i + base for i in ids]
+    if len(ids) > 2 and ids == list(range(ids[0], ids[-1] + 1)):
+        return f"{ids[0]}–{ids[-1]}"
+    return ", ".join(map(str, ids))
+
+
+def _table_offsets(offsets, requested) -> list[int]:
+    """The Markdown table's offsets: those asked for, else 1, 2, 5, 10, 20, 50, ... frames later."""
+    have = set(int(o) for o in offsets)
+    steps = requested if requested is not None else [m * 10 ** e for e in range(6) for m in (1, 2, 5)]
+    return [s for s in steps if s in have]
 
 
 def cmd_eval_saliency_rank(args) -> int:
@@ -87,50 +125,90 @@ def cmd_eval_saliency_rank(args) -> int:
 
     if args.reference_frame < 1:
         raise InputError(f"--reference-frame must be >= 1, got {args.reference_frame}")
+    offsets = None if args.offsets == "all" else _int_list(args.offsets, "--offsets")
+    if offsets is not None and "all" in offsets:
+        raise InputError(f"--offsets: 'all' or a list of frame offsets, got {args.offsets!r}")
+    offsets = offsets if offsets is None else sorted(set(offsets))
+    stride = _query_stride(args.query_stride)
     src = discover(args.input)
     config = load_config_arg(args.config)
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     model = load_model(args.checkpoint, config)
     cfg = model.config
-    if not 0 <= args.layer < cfg.depth:
-        raise InputError(f"--layer must be a global layer 0..{cfg.depth - 1}, got {args.layer}")
-    if not 0 <= args.head < cfg.num_heads:
-        raise InputError(f"--head must be 0..{cfg.num_heads - 1}, got {args.head}")
-    policy = FullCache() if args.policy == "full" else make_regvggt(args.retention, cfg.depth, args.query_stride)
+    layers = _index_list(args.layers, "--layers", cfg.depth)
+    heads = _index_list(args.heads, "--heads", cfg.num_heads)
+    # the policy selects with its sampled grid (RegVGGT's 2 unless a stride is given); 'all' is the trace's
+    policy = FullCache() if args.policy == "full" else make_regvggt(args.retention, cfg.depth, stride)
     pre = Preprocessor(args.image_size or cfg.img_size, cfg.patch_size)
     images = (pre(raw.image, raw.name) for raw in iter_frames(src, args.stride, args.max_frames)
               if raw.image is not None)
     try:
-        trace = saliency_trace(model, images, args.layer, args.head, args.reference_frame, args.query_stride,
-                               policy=policy, device=device, dtype=dtype)
+        trace = saliency_trace(model, images, layers, heads, args.reference_frame, stride, policy=policy,
+                               device=device, dtype=dtype, offsets=offsets)
     except ValueError as e:
         raise InputError(str(e)) from None
+    ref = args.reference_frame
+    missing = [o for o in offsets or () if o not in set(trace.offsets.tolist())]
+    if len(trace.frames) == 1:
+        raise InputError(f"--offsets: the input ends at frame {trace.streamed}, before frame {ref}'s first offset "
+                         f"(+{(offsets or [1])[0]}); give more frames, or smaller --offsets or --reference-frame")
+    if missing:
+        info(f"--offsets: the input ends at frame {trace.streamed}, before frame {ref} "
+             f"+{', +'.join(map(str, missing))}")
     os.makedirs(args.out, exist_ok=True)
+    rows = trace.rows()
     with open(os.path.join(args.out, "saliency_rank.csv"), "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=["frame", "spearman"])
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
-        w.writerows(trace.rows())
+        w.writerows(rows)
     np.save(os.path.join(args.out, "saliency.npy"), trace.saliency)
-    rho = dict(zip(trace.frames.tolist(), trace.spearman.tolist()))
-    shown = _table_frames(trace.frames, args.reference_frame)
-    lines = [f"# Saliency rank of frame {args.reference_frame}'s tokens, layer {args.layer}, head {args.head}", "",
-             f"Spearman correlation with frame {args.reference_frame}'s ranking (query stride {args.query_stride}, "
-             f"policy {args.policy}).", "", "| frame | " + " | ".join(map(str, shown)) + " |",
-             "|---|" + "---|" * len(shown), "| Spearman | " + " | ".join(f"{rho[f]:.3f}" for f in shown) + " |", ""]
+    names = (f"layers {_span(trace.layers, 1)}, heads {_span(trace.heads, 1)} as the paper numbers them "
+             f"(0-based here: layers {_span(trace.layers)}, heads {_span(trace.heads)}; layer i is the paper's "
+             "layer i+1, head h its head h+1)")
+    queries = "every query of the frame" if stride is None else f"the sampled queries of stride {stride}"
+    shown = _table_offsets(trace.offsets[1:], offsets)
+    col = {int(o): i for i, o in enumerate(trace.offsets)}
+    per_layer = trace.layer_spearman()
+    mean = trace.mean_spearman()
+    lines = [f"# Saliency rank of frame {ref}'s tokens in later frames", "",
+             f"Spearman correlation with frame {ref}'s ranking, {queries}, policy {args.policy}; {names}. "
+             "A row is a layer's mean over the heads; the last, the mean over layers and heads.", "",
+             "| paper layer (0-based) | " + " | ".join(f"+{o}" for o in shown) + " |", "|---|" + "---|" * len(shown)]
+    lines += [f"| {layer + 1} ({layer}) | " + " | ".join(f"{per_layer[col[o], a]:.3f}" for o in shown) + " |"
+              for a, layer in enumerate(trace.layers)]
+    lines += ["| mean | " + " | ".join(f"{mean[col[o]]:.3f}" for o in shown) + " |", ""]
     with open(os.path.join(args.out, "saliency_rank.md"), "w", encoding="utf-8") as f:
         f.write("\n".join(lines))
     plt = require_matplotlib()
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(trace.frames, trace.spearman, marker="o", ms=2, lw=1.2)
-    ax.set_xlabel("frame")
-    ax.set_ylabel(f"Spearman vs frame {args.reference_frame}")
+    for a, layer in enumerate(trace.layers):
+        ax.plot(trace.offsets, per_layer[:, a], marker="o", ms=2, lw=0.8, alpha=0.6, label=f"layer {layer + 1}")
+    ax.plot(trace.offsets, mean, marker="o", ms=3, lw=2, color="k", label="mean")
+    ax.set_xlabel(f"frames after frame {ref}")
+    ax.set_ylabel(f"Spearman vs frame {ref}")
     ax.set_ylim(-1.05, 1.05)
     ax.grid(alpha=0.3)
-    ax.set_title(f"layer {args.layer}, head {args.head}", fontsize=10)
+    ax.legend(fontsize=7, ncol=2, title="paper's numbering", title_fontsize=7)
+    ax.set_title(f"paper layers {_span(trace.layers, 1)}, heads {_span(trace.heads, 1)}", fontsize=10)
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "saliency_rank.png"), dpi=110)
     plt.close(fig)
-    info(f"frames {trace.frames[0]}..{trace.frames[-1]}: Spearman {trace.spearman[-1]:.3f} at the last; "
+    info(f"{names}: mean Spearman {mean[-1]:.3f} at frame {trace.frames[-1]} (+{trace.offsets[-1]}); "
          f"saliency_rank.csv/md/png and saliency.npy in {args.out}")
+    return 0
+
+
+def cmd_eval_make_replica(args) -> int:
+    from ..evaluation.replica import make_replica
+
+    if os.path.isdir(args.dir) and os.listdir(args.dir):
+        raise InputError(f"DIR {args.dir} is not empty: a replica goes into a new or empty folder")
+    try:
+        make_replica(args.dataset, args.dir, args.frames)
+    except ValueError as e:
+        raise InputError(f"--frames: {e}") from None
+    info(f"a synthetic {args.dataset} replica in {args.dir} (random images: the numbers mean nothing); try "
+         f"regvggt eval run {args.dataset} {args.dir} --checkpoint random --lengths all --retention 0.2 "
+         f"--out results/{args.dataset}-replica")
     return 0

@@ -41,7 +41,7 @@ def _main(argv: list[str] | None) -> int:
         parser.print_help(sys.stderr)
         return 2
     if args.command == "eval" and args.what is None:
-        print("regvggt: error: eval needs one of: trajectory, depth, points, run, saliency-rank", file=sys.stderr)
+        print("regvggt: error: eval needs one of: trajectory, depth, points, run, saliency-rank, make-replica", file=sys.stderr)
         return 2
     args._argv = argv
     try:

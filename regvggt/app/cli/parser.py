@@ -7,7 +7,7 @@ import argparse
 from .bench import BENCHES, cmd_bench
 from .demo import cmd_demo
 from .evaluate import cmd_eval_depth, cmd_eval_points, cmd_eval_trajectory
-from .evaluate_run import cmd_eval_run, cmd_eval_saliency_rank
+from .evaluate_run import cmd_eval_make_replica, cmd_eval_run, cmd_eval_saliency_rank
 from .info import cmd_info
 from .model import POLICIES
 from .reconstruct import cmd_reconstruct
@@ -175,6 +175,7 @@ def _add_eval(sub) -> None:
     pt.set_defaults(func=cmd_eval_points)
     _add_eval_run(esub)
     _add_eval_saliency_rank(esub)
+    _add_eval_make_replica(esub)
 
 
 def _add_eval_run(esub) -> None:
@@ -214,16 +215,28 @@ def _add_eval_run(esub) -> None:
 
 
 def _add_eval_saliency_rank(esub) -> None:
-    s = esub.add_parser("saliency-rank", help="trace a frame's token saliency through later frames in one layer "
-                                              "and head; Spearman rank correlation with that frame's ranking")
+    from ..evaluation.saliency_trace import PAPER_OFFSETS, PAPER_REFERENCE_FRAME
+
+    s = esub.add_parser("saliency-rank", help="trace a frame's token saliency through later frames; Spearman rank "
+                                              "correlation with that frame's ranking (the paper's Observation 1)")
     s.add_argument("input", metavar="INPUT", help="image folder, video file or glob, as for reconstruct")
     s.add_argument("--checkpoint", required=True, metavar="PATH_OR_HUB_ID",
                    help="local .pth/.pt/.safetensors, a hub id such as lch01/StreamVGGT, or 'random'")
-    s.add_argument("--layer", type=int, required=True, help="0-based global layer (the paper's regulated: 10..16)")
-    s.add_argument("--head", type=int, required=True, help="0-based head")
     s.add_argument("--out", required=True, metavar="DIR", help="folder for saliency_rank.csv/md/png, saliency.npy")
-    s.add_argument("--reference-frame", type=int, default=10, help="1-based frame whose tokens are traced (default: 10)")
-    s.add_argument("--query-stride", type=int, default=2, help="sampled-query grid (default: 2, RegVGGT's)")
+    s.add_argument("--layers", "--layer", default=None, metavar="LIST",
+                   help="0-based global layers, e.g. 10-16 or 12 (layer i is the paper's layer i+1; default: the "
+                        "paper's L_qs, its layers 11-17 of 24 = 10-16 here; another depth: the same fraction)")
+    s.add_argument("--heads", "--head", default=None, metavar="LIST",
+                   help="0-based heads, e.g. 0-15 or 3 (head h is the paper's head h+1; default: all, the "
+                        "paper's 1-16)")
+    s.add_argument("--offsets", default=",".join(map(str, PAPER_OFFSETS)), metavar="LIST",
+                   help="frames after the reference frame to score at, or 'all' for every later frame "
+                        "(default: %(default)s, the paper's table; the stream stops after the last)")
+    s.add_argument("--reference-frame", type=int, default=PAPER_REFERENCE_FRAME,
+                   help="1-based frame whose tokens are traced (default: %(default)s, the paper's)")
+    s.add_argument("--query-stride", default="all", metavar="all|S",
+                   help="queries that score: all (default, every token of the frame, as the paper's table) or "
+                        "the patch grid of stride S (RegVGGT's own: 2)")
     s.add_argument("--policy", choices=("full", "regvggt"), default="full",
                    help="memory the stream runs with (default: full, StreamVGGT's own context)")
     s.add_argument("--retention", type=float, default=0.01, help="γ of --policy regvggt (default: %(default)s)")
@@ -234,6 +247,19 @@ def _add_eval_saliency_rank(esub) -> None:
     s.add_argument("--image-size", type=int, default=None, help="preprocessed width (default: the model's, 518)")
     s.add_argument("--config", default=None, metavar="JSON", help="model sizes (JSON file or object)")
     s.set_defaults(func=cmd_eval_saliency_rank)
+
+
+def _add_eval_make_replica(esub) -> None:
+    from ..evaluation.replica import REPLICAS
+
+    m = esub.add_parser("make-replica", help="write a tiny synthetic dataset in a dataset's on-disk layout, to try "
+                                             "'regvggt eval run' without the data (docs/evaluation.md)")
+    m.add_argument("dataset", metavar="DATASET", choices=tuple(REPLICAS), help="one of: " + ", ".join(REPLICAS))
+    m.add_argument("dir", metavar="DIR", help="a new or empty folder")
+    m.add_argument("--frames", type=int, default=None,
+                   help="frames a sequence (default: " + ", ".join(f"{d} {n}" for d, (_, n, _) in REPLICAS.items())
+                        + ")")
+    m.set_defaults(func=cmd_eval_make_replica)
 
 
 def _add_bench(sub) -> None:

@@ -6,6 +6,7 @@
 * ``runner``         -- :func:`run_evaluation`: every sequence x length x policy, resumable
 * ``results``        -- ``results.jsonl``; ``tables`` -- CSV, Markdown and PNG from it
 * ``saliency_trace`` -- :func:`saliency_trace`: a frame's token saliency followed through later frames
+* ``replica``        -- tiny synthetic datasets in each layout (``regvggt eval make-replica``)
 """
 
 from .datasets import DATASETS, EvalDataset, Sequence, open_dataset
