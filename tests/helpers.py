@@ -1,11 +1,13 @@
 """Shared test data, tolerances and the golden fixtures."""
 
+import json
 import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -102,6 +104,31 @@ def assert_matches_golden(pred: dict, ref: dict, name: str, frame: int) -> None:
     bound = GOLDEN_RTOL * theirs.abs() + 1e-12 * theirs.abs().max()
     worst = (err / theirs.abs().max()).max().item()
     assert bool((err <= bound).all()), f"frame {frame} {name}: max error {worst:.3e} relative to max |ref|"
+
+
+def write_images(folder, n=2, size=(70, 56), seed=0, names=None, prefix="frame_", low=0, high=255, paint=None) -> str:
+    """``n`` random RGB PNGs of ``size`` (w, h) in ``folder`` (made if missing) -> its path. ``names`` replaces
+    ``<prefix><i>.png``; pixels in [low, high); ``paint(array)`` edits each frame before it is saved."""
+    from PIL import Image
+
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for name in names or [f"{prefix}{i}.png" for i in range(n)]:
+        pixels = rng.integers(low, high, (size[1], size[0], 3), dtype=np.uint8)
+        if paint is not None:
+            paint(pixels)
+        Image.fromarray(pixels).save(os.path.join(folder, name))
+    return str(folder)
+
+
+def reconstruct(capsys, ckpt, inp, out, *extra):
+    """``regvggt reconstruct INP`` on the CPU with the tiny checkpoint ``ckpt`` (conftest's) -> (code, out, err)."""
+    return run_cli(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
+                   "--device", "cpu", *extra)
+
+
+def read_run_json(out) -> dict:
+    return json.loads((Path(out) / "run.json").read_text())
 
 
 def run_cli(capsys, *argv):

@@ -1,5 +1,6 @@
 """The ``regvggt`` command, in-process, on a tiny model and a checkpoint the tests write themselves."""
 
+import functools
 import json
 import os
 import subprocess
@@ -18,31 +19,17 @@ from regvggt.app.metrics import trajectory
 from regvggt.app.ply import read_ply, write_ply
 from regvggt.model import StreamVGGTConfig
 
+from helpers import read_run_json as _run_json
+from helpers import reconstruct as _reconstruct
 from helpers import run_cli as _run
+from helpers import write_images
+
+_images = functools.partial(write_images, n=3)
 
 Image = pytest.importorskip("PIL.Image")
 
 TINY = StreamVGGTConfig.tiny().to_dict()  # width 64, 4 global layers, 56-pixel frames
 N_TINY = 1 + 4 + (42 // 14) * (56 // 14)  # 70x56 frames -> 56x42 -> 3x4 patches + 5 special tokens = 17
-
-
-def _images(folder, n=3, size=(70, 56), seed=0, names=None):
-    os.makedirs(folder, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    names = names or [f"frame_{i}.png" for i in range(n)]
-    for name in names:
-        arr = rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
-        Image.fromarray(arr).save(os.path.join(folder, name))
-    return str(folder)
-
-
-def _reconstruct(capsys, ckpt, inp, out, *extra):
-    return _run(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
-                "--device", "cpu", *extra)
-
-
-def _run_json(out):
-    return json.loads((out / "run.json").read_text())
 
 
 # --------------------------------------------------------------------------- #

@@ -13,7 +13,10 @@ import pytest
 from regvggt.app import inputs, viewer, writers
 from regvggt.app.cli import outputs
 
+from helpers import read_run_json as _run_json
+from helpers import reconstruct as _reconstruct
 from helpers import run_cli
+from helpers import write_images as _images
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -21,23 +24,6 @@ Image = pytest.importorskip("PIL.Image")
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread(one_thread):
     yield
-
-
-def _images(folder, n=2, size=(70, 56), names=None, seed=0):
-    os.makedirs(folder, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    for name in names or [f"frame_{i}.png" for i in range(n)]:
-        Image.fromarray(rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)).save(os.path.join(folder, name))
-    return str(folder)
-
-
-def _reconstruct(capsys, ckpt, inp, out, *extra):
-    return run_cli(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
-                   "--device", "cpu", *extra)
-
-
-def _run_json(out):
-    return json.loads((out / "run.json").read_text())
 
 
 def _errors(err):

@@ -1,6 +1,7 @@
 """The COLMAP export at the input frames' own resolution (``--colmap-resolution``) and with a shared camera
 (``--colmap-camera``): cameras mapped exactly through the preprocessing's resize and crop, read back by pycolmap."""
 
+import functools
 import json
 import os
 
@@ -13,7 +14,9 @@ from regvggt.app.inputs import Preprocessor
 from regvggt.app.intrinsics import to_original, unproject_depth
 from regvggt.app.metrics.trajectory import quat_to_rotmat
 
-from helpers import run_cli
+from helpers import run_cli, write_images
+
+_images = functools.partial(write_images, prefix="f")
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -122,14 +125,6 @@ def test_shared_camera_is_the_median_per_image_size(tmp_path):
     text = pycolmap.Reconstruction()
     text.read_text(sparse)
     np.testing.assert_allclose(text.cameras[1].params, rec.cameras[1].params, rtol=1e-12)
-
-
-def _images(folder, n=2, size=(70, 56)):
-    os.makedirs(folder)
-    rng = np.random.default_rng(0)
-    for i in range(n):
-        Image.fromarray(rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)).save(folder / f"f{i}.png")
-    return str(folder)
 
 
 def test_reconstruct_colmap_defaults_to_the_original_frames(tmp_path, capsys, ckpt):

@@ -1,8 +1,8 @@
 """``--export predictions`` (VGGT-named per-frame .npy arrays), ``--points depth|pointmap``, the background masks,
 ``--checkpoint random``'s visible regulation, and the closing hints of ``reconstruct``."""
 
+import functools
 import json
-import os
 
 import numpy as np
 import pytest
@@ -11,25 +11,12 @@ from regvggt.app.export.predictions import ARRAYS, GrowingNpy, load_predictions
 from regvggt.app.intrinsics import unproject_depth
 from regvggt.app.ply import background_mask, read_ply
 
-from helpers import run_cli
+from helpers import reconstruct as _reconstruct
+from helpers import run_cli, write_images
+
+_images = functools.partial(write_images, n=3, prefix="f", low=30, high=220)
 
 Image = pytest.importorskip("PIL.Image")
-
-
-def _images(folder, n=3, size=(70, 56), paint=None):
-    os.makedirs(folder, exist_ok=True)
-    rng = np.random.default_rng(0)
-    for i in range(n):
-        a = rng.integers(30, 220, (size[1], size[0], 3), dtype=np.uint8)
-        if paint is not None:
-            paint(a)
-        Image.fromarray(a).save(os.path.join(folder, f"f{i}.png"))
-    return str(folder)
-
-
-def _reconstruct(capsys, ckpt, inp, out, *extra):
-    return run_cli(capsys, "reconstruct", inp, "--checkpoint", ckpt[0], "--config", ckpt[1], "--out", out,
-                   "--device", "cpu", *extra)
 
 
 def test_growing_npy_is_valid_after_every_frame(tmp_path):

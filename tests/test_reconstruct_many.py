@@ -2,6 +2,7 @@
 collisions, reruns that skip what is done and redo what a dead rank left, and the split over ``torchrun`` ranks
 (the same files as one process)."""
 
+import functools
 import json
 import os
 
@@ -10,7 +11,9 @@ import pytest
 
 from regvggt.app.cli.reconstruct_many import folder_names
 
-from helpers import run_cli, torchrun
+from helpers import run_cli, torchrun, write_images
+
+_images = functools.partial(write_images, prefix="f")
 
 Image = pytest.importorskip("PIL.Image")
 
@@ -18,14 +21,6 @@ Image = pytest.importorskip("PIL.Image")
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread(one_thread):
     yield
-
-
-def _images(folder, n, seed=0):
-    os.makedirs(folder, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    for i in range(n):
-        Image.fromarray(rng.integers(0, 255, (56, 70, 3), dtype=np.uint8)).save(os.path.join(folder, f"f{i}.png"))
-    return str(folder)
 
 
 def _video(path, n):
