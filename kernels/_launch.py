@@ -15,6 +15,8 @@ always take Triton's own path; the interpreter's one launch at a time.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from triton import knobs
 
@@ -82,10 +84,9 @@ class KernelLauncher:
         Triton specializes on but pointer alignment (dtypes, scalar values' classes and divisibility,
         constexprs, launch options); the variant is then looked up without scanning the scalars."""
         if not fast_launch_enabled() or _hooked():
-            if INTERPRET:  # one interpreted launch at a time, tickets clean after an interrupted one
-                with interpreted_launch():
-                    return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
-            return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
+            # the interpreter: one launch at a time, tickets clean after an interrupted one
+            with interpreted_launch() if INTERPRET else contextlib.nullcontext():
+                return self.kernel[grid](*args, *constexprs, num_warps=num_warps, num_stages=num_stages)
         device = torch.cuda.current_device()
         if signature is not None:
             pointers = 0
