@@ -158,3 +158,15 @@ def test_gqa_regulation_ranks_each_kv_heads_summed_saliency(head_specific):
         gathered = k.transpose(1, 2).gather(2, chosen[..., None].expand(-1, -1, -1, 16))
         torch.testing.assert_close(arena.k[:, :, 9:], gathered)
         assert len(arena) == 12
+
+
+def test_truncate_forgets_the_last_rows():
+    arena = regvggt.KVArena(1, 2, 8, dtype=torch.float64, device="cpu")
+    k, v = torch.randn(1, 5, 2, 8, dtype=torch.float64), torch.randn(1, 5, 2, 8, dtype=torch.float64)
+    arena.append(k, v)
+    arena.truncate(3)
+    assert len(arena) == 3 and torch.equal(arena.k, k[:, :3].transpose(1, 2))
+    for bad in (-1, 4):
+        with pytest.raises(ValueError, match="cannot truncate"):
+            arena.truncate(bad)
+    assert len(arena) == 3

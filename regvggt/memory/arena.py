@@ -132,6 +132,12 @@ class KVArena:
         """Forget every row (storage is kept)."""
         self._length = 0
 
+    def truncate(self, length: int) -> None:
+        """Forget the rows past ``length`` (storage is kept): undoes appends made since it was that long."""
+        if not 0 <= length <= self._length:
+            raise ValueError(f"cannot truncate an arena of {self._length} rows to {length}")
+        self._length = length
+
     def __repr__(self) -> str:
         return (
             f"KVArena(batch={self.batch}, nheads={self.nheads}, headdim={self.headdim}, dtype={self.dtype}, "

@@ -235,7 +235,7 @@ class LayerMemory:
         tables are replaced, never written in place, so the old ones stay valid as they are.
         """
         arena = self.arena
-        self._saved = (arena, 0 if arena is None else arena._length, self._records, len(self._records),
+        self._saved = (arena, len(self), self._records, len(self._records),
                        self._frames, self._tokens, dict(self.rows) if self.rows else None, self.expected_rows)
         self._undo = []
 
@@ -251,19 +251,12 @@ class LayerMemory:
                 raise RuntimeError(f"layer {self.layer}: an eviction was interrupted while it rewrote the memory")
             for entry in reversed(self._undo):
                 _unkeep(arena, *entry)
-            _truncate(arena, length)
+            arena.truncate(length)
         self.arena = arena
         del records[count:]  # ``record`` appends to this list; ``_merge`` only replaces it
         self._records, self._frames, self._tokens, self.expected_rows = records, frames, tokens, expected
         self.rows = rows or {}
         self.commit()
-
-
-def _truncate(arena: KVArena, length: int) -> None:
-    """Forget the rows past ``length`` (the arena's valid prefix is its ``_length`` rows)."""
-    if not 0 <= length <= len(arena):
-        raise RuntimeError(f"cannot truncate an arena of {len(arena)} rows to {length}")
-    arena._length = length
 
 
 def _dropped_rows(arena: KVArena, index: torch.Tensor):
@@ -278,7 +271,7 @@ def _dropped_rows(arena: KVArena, index: torch.Tensor):
 
 def _unkeep(arena: KVArena, kept: torch.Tensor, rows: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> None:
     """Undo a ``keep``: kept (B, H, n) rows it kept, now first; rows, k, v: what it dropped."""
-    _truncate(arena, kept.shape[-1])  # rows appended since that keep go first
+    arena.truncate(kept.shape[-1])  # rows appended since that keep go first
     b, h, n, d = arena.k.shape
     whole = []
     for now, gone in ((arena.k, k), (arena.v, v)):
