@@ -12,7 +12,7 @@ import regvggt
 from regvggt.app.cli.main import main
 from regvggt.app.errors import InputError
 from regvggt.app.evaluation import open_dataset, run_evaluation, write_tables
-from regvggt.app.evaluation.protocol import least_retention
+from regvggt.memory.policy import least_retention
 from regvggt.app.evaluation.replica import make_scannet, make_tum
 from regvggt.memory.policy import retained_per_frame
 from regvggt.model.config import StreamVGGTConfig

@@ -6,7 +6,7 @@ import torch
 
 from ...memory import FullCache, RegVGGT
 from ...memory.budget import budget_caveat, budget_shortfall, equal_budget, policy_at_equal_budget
-from ...memory.policy import regulated_layers_for, retained_per_frame
+from ...memory.policy import least_retention, regulated_layers_for, retained_per_frame
 from ...model import CheckpointMismatchError, StreamVGGT, StreamVGGTConfig
 from ..errors import InputError, info, warn
 from ..runtime import OFFICIAL_DEPTH, make_regvggt
@@ -118,12 +118,5 @@ def policy_notes(policy, num_tokens: int, depth: int) -> None:
     info(f"RegVGGT regulates {layers}{scaled}; the others keep the first frame only")
     if retained_per_frame(policy.retention, num_tokens) == 0:
         warn(f"floor(retention x N) = floor({policy.retention} x {num_tokens}) = 0 tokens per frame: RegVGGT "
-             f"keeps only the first frame; --retention {_at_least(num_tokens)} or more keeps one token per frame")
+             f"keeps only the first frame; --retention {least_retention(num_tokens):g} or more keeps one token per frame")
 
-
-def _at_least(num_tokens: int) -> str:
-    """The smallest retention of 4 significant digits that keeps one of ``num_tokens`` tokens."""
-    r = float(f"{1 / num_tokens:.4g}")
-    while retained_per_frame(r, num_tokens) < 1:
-        r = float(f"{r + 10 ** (int(f'{r:e}'.split('e')[1]) - 3):.4g}")
-    return f"{r:g}"

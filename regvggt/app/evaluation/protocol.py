@@ -13,12 +13,10 @@ variants at the same total).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from decimal import ROUND_CEILING, Context, Decimal
 
 from ...memory.budget import POLICY_NAMES, EqualBudget, policy_at_equal_budget
 
-__all__ = ["PolicySpec", "parse_policy", "DEFAULT_POLICIES", "ablation_policies", "SETTINGS", "ROBUST_STRIDE",
-           "least_retention"]
+__all__ = ["PolicySpec", "parse_policy", "DEFAULT_POLICIES", "ablation_policies", "SETTINGS", "ROBUST_STRIDE"]
 
 DEFAULT_POLICIES = ("regvggt", "xstream", "infinite", "evict3r", "full")
 ROBUST_STRIDE = 100
@@ -103,10 +101,3 @@ def ablation_policies(num_layers: int) -> list[str]:
         specs += ["regvggt:layers=0-9", "regvggt:layers=17-23"]
     return specs + ["regvggt:heads=shared", "regvggt:stride=1", "regvggt:stride=3", "regvggt:stride=4"]
 
-
-def least_retention(num_tokens: int) -> float:
-    """The smallest retention of 4 significant digits that keeps a token of ``num_tokens`` per frame.
-
-    1/N rounded *up* (1/17 = 0.0588235... -> 0.05883; rounding to nearest gives 0.05882, which keeps none).
-    """
-    return float(Context(prec=4, rounding=ROUND_CEILING).divide(Decimal(1), Decimal(int(num_tokens))))

@@ -28,13 +28,13 @@ import torch
 import torch.distributed as dist
 
 from ...memory.budget import budget_caveat, budget_shortfall, equal_budget, policy_total
-from ...memory.policy import regulated_layers_for, retained_per_frame
+from ...memory.policy import least_retention, regulated_layers_for, retained_per_frame
 from ..cli.progress import Progress
 from ..errors import InputError, info, warn
 from ..inputs import Preprocessor, load_image
 from .datasets import EvalDataset, Sequence
 from .preprocess import PREPROCESSING, dust3r_eval_resize, recon_grid
-from .protocol import DEFAULT_POLICIES, PolicySpec, least_retention, parse_policy
+from .protocol import DEFAULT_POLICIES, PolicySpec, parse_policy
 from .distributed import assign
 from .results import RESULTS_FILE, ResultStore, merge_results, part_file, part_paths, read_results, weights_digest
 from .tables import write_tables
