@@ -21,6 +21,7 @@ from typing import Iterable, Optional
 import torch
 
 from ..errors import InputError, warn
+from ..writers import atomic_open
 
 __all__ = ["RESULTS_FILE", "ResultStore", "SettingsMismatch", "fingerprint", "merge_results", "part_file",
            "part_paths", "read_results", "result_key", "weights_digest"]
@@ -166,12 +167,8 @@ def merge_results(out: str, settings: Optional[dict] = None, order: Iterable[tup
             _dropped(p, tail)
     rank = {k: i for i, k in enumerate(order)}
     rows = {k: rows[k] for k in sorted(rows, key=lambda k: (k in rank, rank.get(k, 0)))}
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
+    with atomic_open(path, "wb", fsync=True) as f:  # a kill from here on leaves the same rows in both files
         f.write(b"".join(_line(r) for r in rows.values()))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)  # a kill from here on leaves rows in both files: the same rows, nothing lost
     dir_fd = os.open(out, os.O_RDONLY)
     try:
         os.fsync(dir_fd)  # the rename on disk before the ranks' files go
