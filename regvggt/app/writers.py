@@ -257,6 +257,16 @@ def read_csv(path: str) -> list:
         return list(csv.DictReader(f))
 
 
+def read_json(path: str) -> dict | None:
+    """The JSON object in ``path``; None when it is missing, unreadable or not an object."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            obj = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
 def write_json_atomic(path: str, obj: dict) -> None:
     """Write JSON via a temp file and ``os.replace`` so a reader never sees half a file."""
     with atomic_open(path, "w", fsync=True, encoding="utf-8") as f:

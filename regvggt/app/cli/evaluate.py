@@ -12,7 +12,7 @@ from ..metrics.depth import depth_metrics
 from ..metrics.points import align_point_clouds, point_cloud_metrics
 from ..metrics.trajectory import read_tum, trajectory_metrics
 from ..ply import read_ply
-from ..writers import TumWriter, load_depth_stack
+from ..writers import TumWriter, load_depth_stack, read_json
 
 
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
@@ -119,12 +119,8 @@ def _complete_frames(depth_dir: str) -> int | None:
     path = os.path.join(os.path.dirname(os.path.abspath(depth_dir)), "run.json")
     if os.path.basename(os.path.normpath(depth_dir)) != "depth" or not os.path.isfile(path):
         return None
-    try:
-        with open(path, encoding="utf-8") as f:
-            run = json.load(f)
-    except (OSError, ValueError):
-        return None
-    if not (isinstance(run, dict) and run.get("command") == "reconstruct" and isinstance(run.get("frames_done"), int)):
+    run = read_json(path)
+    if not (run and run.get("command") == "reconstruct" and isinstance(run.get("frames_done"), int)):
         return None
     return run["frames_done"]
 

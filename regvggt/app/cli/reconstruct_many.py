@@ -22,7 +22,7 @@ from ..errors import InputError, info, require_pil, warn
 from ..evaluation.distributed import assign, job
 from ..inputs import discover, is_live_spec
 from ..runtime import dtype_name
-from ..writers import write_json_atomic
+from ..writers import read_json, write_json_atomic
 from .outputs import TOOL, check_out_dir, now, written_record
 from .reconstruct import _check_args, load_checked, model_setup, reconstruct_one
 
@@ -68,15 +68,6 @@ def settings_key(args, config: dict | None, dtype) -> dict:
     return json.loads(json.dumps(key))
 
 
-def _read_json(path: str) -> dict | None:
-    try:
-        with open(path, encoding="utf-8") as f:
-            obj = json.load(f)
-    except (OSError, ValueError):
-        return None
-    return obj if isinstance(obj, dict) else None
-
-
 def _check_job_dir(out: str, overwrite: bool) -> None:
     """``--out`` of a job: new, empty, or an earlier job's (its ``jobs.json``); anything else needs ``--overwrite``,
     and then only the inputs' folders are written into, each as ``--overwrite`` allows for one run."""
@@ -88,7 +79,7 @@ def _check_job_dir(out: str, overwrite: bool) -> None:
         return
     path = os.path.join(out, JOBS)
     if os.path.lexists(path):
-        prev = _read_json(path)
+        prev = read_json(path)
         if not (prev and prev.get("tool") == TOOL and isinstance(prev.get("inputs"), list)):
             raise InputError(f"--out {out}: {path} is not a jobs.json of regvggt reconstruct; choose another --out")
     elif os.listdir(out) and not overwrite:
@@ -99,7 +90,7 @@ def _check_job_dir(out: str, overwrite: bool) -> None:
 def _state(folder: str, job_key: dict, overwrite: bool, written: dict) -> tuple[bool, bool]:
     """``(skip, overwrite)`` for one input's folder: skipped when completed with ``job_key``; an unfinished
     run of regvggt there is redone in place (its own files replaced); a completed other one needs ``--overwrite``."""
-    prev = _read_json(os.path.join(folder, "run.json"))
+    prev = read_json(os.path.join(folder, "run.json"))
     ours = prev is not None and prev.get("tool") == TOOL
     if ours and prev.get("status") == "completed":
         was = prev.get("job") or {}
@@ -152,7 +143,7 @@ def job_record(args, plan: dict) -> dict:
     """``jobs.json``: where each input went and its status, read from its folder's ``run.json``."""
     rows = []
     for it in plan["items"]:
-        run = _read_json(os.path.join(args.out, it["out"], "run.json")) or {}
+        run = read_json(os.path.join(args.out, it["out"], "run.json")) or {}
         if it["skip"]:
             status = "completed"
         elif (run.get("job") or {}).get("id") == plan["id"]:
