@@ -58,8 +58,9 @@ def written_record(exports=DEFAULT_EXPORTS, depth_png: bool = True) -> dict:
     return {"files": files, "frames": frames, "folders": folders}
 
 
-def check_out_dir(out: str, overwrite: bool, written: dict | None = None) -> None:
-    """Refuse an ``--out`` that cannot become this run's folder, creating and removing nothing.
+def check_out_dir(out: str, overwrite: bool, written: dict | None = None) -> tuple[list, list]:
+    """Refuse an ``--out`` that cannot become this run's folder, creating and removing nothing ->
+    ``(files, folders)`` that ``--overwrite`` will remove (:func:`_removal_plan`; empty for a new folder).
 
     Refused: an empty name; a file; an existing, non-empty folder without
     ``--overwrite``; with it, a folder where this run would replace or mix
@@ -80,11 +81,10 @@ def check_out_dir(out: str, overwrite: bool, written: dict | None = None) -> Non
             raise InputError(f"output folder {out} already exists and is not empty (it holds {_names(entries)}); "
                              "pass --overwrite to replace the outputs of an earlier regvggt run there, or choose "
                              "another --out")
-        if entries:
-            _removal_plan(out, written or written_record())
+        plan = _removal_plan(out, written or written_record()) if entries else ([], [])
         where = out
     else:
-        where = os.path.dirname(os.path.abspath(out))
+        plan, where = ([], []), os.path.dirname(os.path.abspath(out))
         while not os.path.exists(where):  # the nearest existing folder above, where makedirs would start
             where = os.path.dirname(where)
         if not os.path.isdir(where):
@@ -93,6 +93,7 @@ def check_out_dir(out: str, overwrite: bool, written: dict | None = None) -> Non
         raise InputError(f"--out {out}: {where} is on a read-only file system")
     if not os.access(where, os.W_OK | os.X_OK):
         raise InputError(f"--out {out}: no permission to write in {where}")
+    return plan
 
 
 def _names(names: list, at_most: int = 5) -> str:
@@ -184,17 +185,14 @@ def prepare_out_dir(out: str, overwrite: bool, written: dict | None = None) -> N
     Only what that run's ``run.json`` lists as written is removed
     (:func:`written_record`); folders only when nothing else is left in them.
     """
-    written = written or written_record()
-    check_out_dir(out, overwrite, written)
+    files, folders = check_out_dir(out, overwrite, written)
     try:
-        if os.path.isdir(out) and os.listdir(out):
-            files, folders = _removal_plan(out, written)
-            for rel in files:
-                os.remove(os.path.join(out, rel))
-            for rel in folders:
-                d = os.path.join(out, rel)
-                if os.path.isdir(d) and not os.listdir(d):
-                    os.rmdir(d)
+        for rel in files:
+            os.remove(os.path.join(out, rel))
+        for rel in folders:
+            d = os.path.join(out, rel)
+            if os.path.isdir(d) and not os.listdir(d):
+                os.rmdir(d)
         os.makedirs(os.path.join(out, "depth"), exist_ok=True)
     except OSError as e:  # e.g. read-only file system, no permission, disk full
         raise InputError(f"--out {out}: cannot create the output folder: {os_error_text(e, out)}") from None
