@@ -1,10 +1,15 @@
 // The Python module regvggt._C. Importing it runs the TORCH_LIBRARY registrations
 // of every op in csrc/ (torch.ops.regvggt.*); the module itself only reports how
-// it was built, so that `regvggt info` can say why a wheel does not fit the torch or GPU it runs on.
+// it was built, so that `regvggt info` can say why a wheel does not fit the torch or GPU it runs on, and
+// holds the host-side fast paths of the public calls (kernel_program.cpp).
 #include <pybind11/pybind11.h>
 #include <torch/version.h>
 
 #include <string>
+
+namespace regvggt {
+void register_kernel_program(pybind11::module& m);  // kernel_program.cpp: tensor_key, KernelProgram
+}
 
 #ifdef REGVGGT_WITH_CUDA
 std::string cuda_arch_list();  // module_cuda.cu: the compute capabilities nvcc compiled for
@@ -12,6 +17,7 @@ std::string cuda_arch_list();  // module_cuda.cu: the compute capabilities nvcc 
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "regvggt C++/CUDA ops, registered as torch.ops.regvggt.*";
+  regvggt::register_kernel_program(m);
   m.def("has_cuda", [] {
 #ifdef REGVGGT_WITH_CUDA
     return true;

@@ -11,11 +11,16 @@ and later launches call it directly.
 
 The interpreter, launch hooks (profilers set them) and ``set_fast_launch(False)``
 always take Triton's own path; the interpreter's one launch at a time.
+
+``recording()`` collects what each launch of the calling thread ran (compiled kernel, grid,
+every argument), for ``regvggt.ops.plans`` to replay from C++.
 """
 
 from __future__ import annotations
 
 import contextlib
+import threading
+from typing import NamedTuple
 
 import torch
 from triton import knobs
@@ -37,6 +42,40 @@ def _hooked() -> bool:
 
 
 _fast_launch = True
+_recorder = threading.local()
+
+
+class LaunchRecord(NamedTuple):
+    """One launch: Triton's ``CompiledKernel`` (None in the interpreter), the grid, and every
+    parameter's value in the kernel's order (runtime ones, then constexprs)."""
+
+    compiled: object
+    grid: tuple
+    args: tuple
+
+
+def not_recordable() -> None:
+    """Tell an active recording that this call does GPU work outside ``KernelLauncher`` launches
+    (a direct ``kernel[grid]``, a torch op writing an output): it cannot be replayed from the record."""
+    launches = getattr(_recorder, "launches", None)
+    if launches is not None:
+        launches.append(None)
+
+
+@contextlib.contextmanager
+def recording():
+    """``with recording() as launches:`` -> the ``LaunchRecord`` of every launch this thread makes inside
+    (None for work ``not_recordable`` reported)."""
+    launches: list[LaunchRecord] = []
+    previous = getattr(_recorder, "launches", None)
+    _recorder.launches = launches
+    try:
+        yield launches
+    finally:
+        _recorder.launches = previous
+
+
+_setting_listeners: list = []  # called when fast launches are switched (plans replayed natively drop them)
 
 
 def set_fast_launch(enabled: bool) -> bool:
@@ -45,6 +84,8 @@ def set_fast_launch(enabled: bool) -> bool:
     Returns the previous setting."""
     global _fast_launch
     previous, _fast_launch = _fast_launch, bool(enabled)
+    for listener in _setting_listeners:
+        listener()
     return previous
 
 
@@ -83,6 +124,13 @@ class KernelLauncher:
         """``signature`` (optional): a hashable value the caller guarantees to determine everything
         Triton specializes on but pointer alignment (dtypes, scalar values' classes and divisibility,
         constexprs, launch options); the variant is then looked up without scanning the scalars."""
+        compiled = self._launch(grid, args, constexprs, num_warps, num_stages, signature)
+        launches = getattr(_recorder, "launches", None)
+        if launches is not None:
+            launches.append(LaunchRecord(compiled, grid, (*args, *constexprs)))
+        return compiled
+
+    def _launch(self, grid, args, constexprs, num_warps, num_stages, signature):
         if not fast_launch_enabled() or _hooked():
             # the interpreter: one launch at a time, tickets clean after an interrupted one
             with interpreted_launch() if INTERPRET else contextlib.nullcontext():

@@ -46,7 +46,7 @@ from ._common import (
     unit_last_stride,
     zeroed_tickets,
 )
-from ._launch import KernelLauncher
+from ._launch import KernelLauncher, not_recordable
 from .attention_decode import launch_decode
 from .tuning import AttentionPlan, attention_plan, choose_splits, decode_splits  # noqa: F401  (public here too)
 
@@ -440,6 +440,7 @@ def attention_with_lse(
         k_cache, v_cache = unit_last_stride(k_cache), unit_last_stride(v_cache)
     B, Sq, H, D = q.shape
     if q.numel() == 0:
+        not_recordable()
         return (torch.zeros((B, Sq, H, D), dtype=q.dtype, device=q.device),
                 torch.full((B, H, Sq), float("-inf"), dtype=torch.float32, device=q.device))
     scale = float(softmax_scale)

@@ -35,6 +35,7 @@ import triton.language as tl
 
 from . import tuning
 from ._common import LN2_C, LOG2E, capability, cdiv, dot_acc, interpreting, num_sms, on_device
+from ._launch import not_recordable
 from .tuning import long_grid  # the routing predicate, public here too
 
 try:  # the launch-time allocator of in-kernel descriptors' scratch, Triton >= 3.3
@@ -193,6 +194,7 @@ def attention_ws(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, softmax_s
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     row_strides = [_row_table(x)[1][0] for x in (q, k, v)]
+    not_recordable()  # launched by Triton itself (in-kernel descriptors need its allocator)
     with on_device(q.device), _scratch_allocator():  # Triton launches (and allocates) on the current device
         _attn_ws_kernel[(cdiv(Sq, bm), B * H)](
             q, k, v, out, lse,

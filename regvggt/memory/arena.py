@@ -9,19 +9,21 @@ anchor tokens appended first stay first: rows are never reordered or evicted.
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import torch
 
 from .. import settings
 from ..ops import checks
-from ..ops.dispatch import call_features, select_backend
+from ..ops.dispatch import call_features, calls_backend_directly, select_backend
+from ..ops.plans import NativeReplay, PlanCache, tensor_key
 from ..ops.reference import default_scale
 from ..ops.regulate import regulate_into
 
 
-# a checked regulate call -> (backend, scale)
-_CHECKED = checks.CheckedCalls()
+# a regulate call's key -> its plan
+_REGULATE_PLANS = PlanCache()
 _ALL_ROWS: dict = {}
 
 
@@ -200,29 +202,55 @@ class KVArena:
         Returns:
             (B, Hk, topk) int64 token indices, ascending, now at rows [len-topk, len).
         """
-        try:
-            signature = (
-                self.batch, self.nheads, self.headdim, self.dtype, self.device, q.shape, q.dtype, q.device,
-                k.shape, k.dtype, k.device, v.shape, v.dtype, v.device, lse.shape, lse.dtype, lse.device,
-                type(topk), topk, softmax_scale, backend, settings.backend,
-            ) if not torch.compiler.is_compiling() else None
-        except AttributeError:
-            signature = None
-        impl, scale = _CHECKED.get(signature, lambda: self._check_regulate(q, k, v, lse, topk, softmax_scale, backend))
-        if saliency_queries is None:
-            saliency_queries = self._all_rows(q.shape[1], q.device)
-        index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
-        return self._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+        if torch.compiler.is_compiling():
+            key = None
+        else:
+            try:
+                key = (tensor_key(q, k, v, lse), self.batch, self.nheads, self.headdim, self.dtype, self.device, topk,
+                       topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
+            except TypeError:
+                key = None
+        plan = _REGULATE_PLANS.get(key) if key is not None else None
+        if plan is None:
+            plan = _REGULATE_PLANS.lookup(
+                key, lambda: self._plan_regulate(q, k, v, lse, topk, softmax_scale, head_specific, backend))
+        return plan(self, q, k, v, lse, saliency_queries)
 
-    def _check_regulate(self, q, k, v, lse, topk, softmax_scale, backend) -> tuple[str, float]:
-        """Every argument check of ``regulate`` -> (backend, scale)."""
+    def _plan_regulate(self, q, k, v, lse, topk, softmax_scale, head_specific, backend):
+        """Every argument check of ``regulate`` -> the plan: (arena, q, k, v, lse, queries) -> chosen (B,Hk,topk)."""
         checks.check_qkv(q, k, v)
         self.check_fits(k, v)
         checks.check_lse(lse, q)
         checks.check_topk(topk, k.shape[1])
         impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
                               features=call_features(False, q.shape[2] != k.shape[2])).name
-        return impl, default_scale(q.shape[-1], softmax_scale)
+        scale = default_scale(q.shape[-1], softmax_scale)
+        seqlen_q, device, head_specific = q.shape[1], q.device, bool(head_specific)
+        if not (impl == "triton" and head_specific and device.type == "cuda" and calls_backend_directly(q, k, v, lse)):
+            def run(arena, q, k, v, lse, queries):
+                index = arena._query_rows(queries, seqlen_q, device)
+                return arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+
+            return run
+        from ..kernels.regulate import regulate_buffers
+
+        replays = PlanCache(limit=64)  # by arena storage shape: its capacity sets the strides
+
+        def run(arena, q, k, v, lse, queries):
+            index = arena._query_rows(queries, seqlen_q, device)
+            arena._make_room(topk)
+            replay = replays.lookup(arena._k.shape, lambda: NativeReplay(
+                functools.partial(_triton_regulate, topk, scale), num_inputs=9, integers=("start",)))
+            (chosen,) = replay.run(q, k, v, lse, index, arena._k, arena._v, *regulate_buffers(k), arena._length)
+            arena._length += topk
+            return chosen
+
+        return run
+
+    def _query_rows(self, queries, seqlen_q: int, device) -> torch.Tensor:
+        """The checked int64 saliency rows: ``queries``, or every row of q by default."""
+        return checks.check_query_index(self._all_rows(seqlen_q, device) if queries is None else queries,
+                                        seqlen_q, device)
 
     @staticmethod
     def _all_rows(n: int, device) -> torch.Tensor:
@@ -240,3 +268,11 @@ class KVArena:
                                bool(head_specific))
         self._length += topk
         return chosen
+
+
+def _triton_regulate(topk: int, scale: float, q, k, v, lse, index, arena_k, arena_v, saliency, tickets, start):
+    """A regulate plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (chosen,)."""
+    from ..kernels.regulate import regulate
+
+    return (regulate(q, k, v, lse, index, topk, arena_k, arena_v, start, softmax_scale=scale,
+                     buffers=(saliency, tickets)),)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import torch
@@ -9,7 +10,8 @@ import torch
 from .. import settings
 from ..ops import checks
 from ..ops.attention import attend
-from ..ops.dispatch import call_features, select_backend
+from ..ops.dispatch import call_features, calls_backend_directly, select_backend
+from ..ops.plans import NativeReplay, PlanCache, tensor_key
 from ..ops.reference import default_scale
 from .arena import KVArena
 
@@ -45,34 +47,68 @@ def regulated_attention(
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
-    try:
-        signature = (
-            arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, q.shape, q.dtype, q.device,
-            k.shape, k.dtype, k.device, v.shape, v.dtype, v.device, softmax_scale, backend, settings.backend,
-        ) if not torch.compiler.is_compiling() else None
-    except AttributeError:
-        signature = None
-    impl, scale = _CHECKED.get(signature, lambda: _check_step(q, k, v, arena, softmax_scale, backend))
-    if len(arena) == 0:
-        out, _ = attend(impl, q, k, v, None, None, scale, False)
-        arena._append(k, v)
-        return (out, None) if return_chosen else out
-    checks.check_topk(topk, k.shape[1])
-    if saliency_queries is None:
-        saliency_queries = arena._all_rows(q.shape[1], q.device)
-    index = checks.check_query_index(saliency_queries, q.shape[1], q.device)
-    out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False)
-    chosen = arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+    if torch.compiler.is_compiling():
+        key = None
+    else:
+        try:
+            key = (tensor_key(q, k, v), arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, topk,
+                   topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
+        except TypeError:
+            key = None
+    plan = _PLANS.get(key) if key is not None else None
+    if plan is None:
+        plan = _PLANS.lookup(key, lambda: _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend))
+    out, chosen = plan(arena, q, k, v, saliency_queries)
     return (out, chosen) if return_chosen else out
 
 
-# a checked step -> (backend, scale)
-_CHECKED = checks.CheckedCalls()
+# a step's key -> its plan: (arena, q, k, v, queries) -> (out, chosen or None)
+_PLANS = PlanCache()
 
 
-def _check_step(q, k, v, arena, softmax_scale, backend) -> tuple[str, float]:
+def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
+    """Every argument check of ``regulated_attention`` -> the plan that runs such steps."""
     checks.check_qkv(q, k, v)
     arena.check_fits(k, v)
     impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1],
                           features=call_features(False, q.shape[2] != k.shape[2])).name
-    return impl, default_scale(q.shape[-1], softmax_scale)
+    scale = default_scale(q.shape[-1], softmax_scale)
+    seqlen_q, device, head_specific = q.shape[1], q.device, bool(head_specific)
+    direct = calls_backend_directly(q, k, v)
+    native = impl == "triton" and head_specific and device.type == "cuda" and direct
+    if native:
+        from ..kernels.regulate import regulate_buffers
+    # by (arena storage shape, memory length): the capacity sets the strides, the length kernel 1's launch
+    replays = PlanCache(limit=64)
+
+    def run(arena, q, k, v, queries):
+        if len(arena) == 0:  # the anchor: attends to itself, appended whole
+            out, _ = attend(impl, q, k, v, None, None, scale, False, direct=direct)
+            arena._append(k, v)
+            return out, None
+        checks.check_topk(topk, k.shape[1])
+        index = arena._query_rows(queries, seqlen_q, device)
+        if not native:
+            out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False, direct=direct)
+            return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
+        length = arena._length
+        arena._make_room(topk)
+        replay = replays.lookup((arena._k.shape, length), lambda: NativeReplay(
+            functools.partial(_triton_step, topk, scale, length), num_inputs=8))
+        out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v, *regulate_buffers(k))
+        arena._length += topk
+        return out, chosen
+
+    return run
+
+
+def _triton_step(topk: int, scale: float, length: int, q, k, v, index, arena_k, arena_v, saliency, tickets):
+    """A step's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, chosen):
+    kernel 1 over [arena rows [0, length) ; frame], kernel 2 into rows [length, length + topk)."""
+    from ..kernels.attention import attention_with_lse
+    from ..kernels.regulate import regulate
+
+    out, lse = attention_with_lse(q, k, v, arena_k[:, :, :length], arena_v[:, :, :length], softmax_scale=scale)
+    chosen = regulate(q, k, v, lse, index, topk, arena_k, arena_v, length, softmax_scale=scale,
+                      buffers=(saliency, tickets))
+    return out, lse, chosen

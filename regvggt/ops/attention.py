@@ -13,6 +13,7 @@ inference, the backend's implementation directly.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional
 
 import torch
@@ -20,6 +21,7 @@ import torch
 from .. import settings
 from . import checks
 from .dispatch import call_features, calls_backend_directly, select_backend
+from .plans import NativeReplay, PlanCache, tensor_key
 from .reference import attention_backward_reference, attention_reference, default_scale, stats_dtype
 from .saliency import saliency_of
 
@@ -171,44 +173,31 @@ def flash_attn_with_saliency(
         v_cache; saliency is not. NaN in, NaN out (``reference.py`` says where); a query
         that sees no key gets out 0 and lse -inf.
     """
-    want_saliency = saliency_queries is not None
-    direct = calls_backend_directly(q, k, v, k_cache, v_cache)  # also False under torch.compile
-    try:
-        signature = (
-            q.shape, q.dtype, q.device, k.shape, k.dtype, k.device, v.shape, v.dtype, v.device,
-            None if k_cache is None else (k_cache.shape, k_cache.dtype, k_cache.device),
-            None if v_cache is None else (v_cache.shape, v_cache.dtype, v_cache.device),
-            None if alibi_slopes is None else (alibi_slopes.shape, alibi_slopes.dtype, alibi_slopes.device),
-            cache_layout, dropout_p, softmax_scale, causal, window_size, softcap, want_saliency, backend,
-            settings.backend,
-        ) if direct or not torch.compiler.is_compiling() else None
-    except AttributeError:
-        signature = None
-    plan = _CHECKED.get(signature, lambda: _check_call(
-        q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache, cache_layout,
-        want_saliency, backend))
-    impl, scale, causal, window_size, softcap, cache_mode = plan
-    if cache_mode is None:
-        k_cache = v_cache = None
-    elif cache_mode == "blhd":
-        k_cache, v_cache = k_cache.transpose(1, 2), v_cache.transpose(1, 2)
-    index = checks.check_query_index(saliency_queries, q.shape[1], q.device) if want_saliency else None
-    out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, causal, window_size, softcap, alibi_slopes,
-                      direct=direct)
-    if index is None and not return_lse and not return_attn_probs:
-        return out
-    sal = None if index is None else saliency_of(impl, q, k, lse.detach() if lse.requires_grad else lse, index, scale,
-                                                 direct=direct)
-    return AttentionResult(out, lse if return_lse or return_attn_probs else None, sal)
+    if torch.compiler.is_compiling():  # traced once per graph: the checks run, nothing is cached
+        key = None
+    else:
+        try:
+            key = (tensor_key(q, k, v, k_cache, v_cache, alibi_slopes), dropout_p, softmax_scale,
+                   softmax_scale.__class__, causal, window_size, tuple(map(type, window_size)), softcap,
+                   softcap.__class__, cache_layout, saliency_queries is None, return_lse, return_attn_probs, backend,
+                   settings.backend)
+        except TypeError:  # a non-tensor or an unhashable option: the checks say what is wrong
+            key = None
+    plan = _PLANS.get(key) if key is not None else None
+    if plan is None:
+        plan = _PLANS.lookup(key, lambda: _plan_call(
+            q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache,
+            cache_layout, saliency_queries is not None, return_lse or return_attn_probs, backend))
+    return plan(q, k, v, k_cache, v_cache, alibi_slopes, saliency_queries)
 
 
-# a checked call -> (backend, scale, causal, window, softcap, cache layout or None)
-_CHECKED = checks.CheckedCalls()
+# a call's key (``flash_attn_with_saliency``) -> its plan: (q, k, v, k_cache, v_cache, alibi, queries) -> the result
+_PLANS = PlanCache()
 
 
-def _check_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache,
-                cache_layout, want_saliency, backend):
-    """Every argument check of ``flash_attn_with_saliency`` -> its plan (see ``_CHECKED``)."""
+def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache,
+               cache_layout, want_saliency, want_stats, backend):
+    """Every argument check of ``flash_attn_with_saliency``, then the plan that runs such calls."""
     checks.check_qkv(q, k, v)
     k_cache, _ = checks.check_cache(k_cache, v_cache, k, cache_layout)
     if dropout_p != 0.0:
@@ -219,11 +208,60 @@ def _check_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap,
     if softcap < 0.0:
         raise ValueError(f"softcap must be >= 0 (0 disables it), got {softcap}")
     scale = default_scale(q.shape[-1], softmax_scale)
-    features = call_features(bool(causal), k.shape[2] != q.shape[2], window_size, softcap, alibi_slopes is not None)
+    causal = bool(causal)
+    features = call_features(causal, k.shape[2] != q.shape[2], window_size, softcap, alibi_slopes is not None)
     if want_saliency and set(features) - {"gqa"}:
         raise ValueError(
             f"saliency_queries needs plain attention (no causal, window_size, softcap or alibi_slopes), "
             f"got {', '.join(f for f in features if f != 'gqa')}: saliency is defined over the unmasked frame"
         )
     impl = select_backend(q.device, q.dtype, backend, headdim=q.shape[-1], features=features).name
-    return impl, scale, bool(causal), window_size, softcap, None if k_cache is None else cache_layout
+    cache_mode = None if k_cache is None else cache_layout
+    seqlen_q, device = q.shape[1], q.device
+    direct = calls_backend_directly(q, k, v, k_cache, v_cache)  # also False under torch.compile
+
+    def result(out, lse, sal=None):
+        return out if sal is None and not want_stats else AttentionResult(out, lse if want_stats else None, sal)
+
+    if direct and impl == "triton" and device.type == "cuda":
+        launches = NativeReplay(functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode),
+                                num_inputs=7)
+
+        def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
+            index = checks.check_query_index(queries, seqlen_q, device) if want_saliency else None
+            return result(*launches.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
+
+        return run
+
+    def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
+        k_cache, v_cache = _memory_view(cache_mode, k_cache, v_cache)
+        index = checks.check_query_index(queries, seqlen_q, device) if want_saliency else None
+        out, lse = attend(impl, q, k, v, k_cache, v_cache, scale, causal, window_size, softcap, alibi_slopes,
+                          direct=direct)
+        sal = None if index is None else saliency_of(impl, q, k, lse.detach() if lse.requires_grad else lse, index,
+                                                     scale, direct=direct)
+        return result(out, lse, sal)
+
+    return run
+
+
+def _memory_view(cache_mode, k_cache, v_cache):
+    """The memory as the kernels take it, (B,Hk,L,D) views, or (None, None)."""
+    if cache_mode is None:
+        return None, None
+    if cache_mode == "blhd":
+        return k_cache.transpose(1, 2), v_cache.transpose(1, 2)
+    return k_cache, v_cache
+
+
+def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index):
+    """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, saliency or None)."""
+    from ..kernels.attention import attention_with_lse
+    from ..kernels.regulate import saliency
+
+    k_cache, v_cache = _memory_view(cache_mode, k_cache, v_cache)
+    out, lse = attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
+                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
+    if index is None:
+        return out, lse
+    return out, lse, saliency(q, k, lse, index, softmax_scale=scale)

@@ -16,37 +16,6 @@ import torch
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
-class CheckedCalls:
-    """The outcome of a call's argument checks, per call signature.
-
-    A call whose signature (shapes, dtypes, devices, options: everything the checks read)
-    matches one that passed skips them: they cost more host time than a kernel launch.
-    Values (not shapes) that need checking, such as query indices, are checked per call.
-    Callers build the signature inline (a function call per tensor would cost more than
-    the lookup saves), inside ``try`` since bad input may not even have a ``.shape``.
-    """
-
-    def __init__(self, limit: int = 4096):
-        self._results: dict = {}
-        self._limit = limit
-
-    def get(self, signature, check):
-        """``check()`` -> the result to remember for ``signature``, or raises the argument's error.
-        ``signature`` None (bad input, or under torch.compile) always runs the checks."""
-        if signature is None:
-            return check()
-        try:
-            result = self._results.get(signature)
-        except TypeError:  # unhashable options: the checks say what is wrong
-            return check()
-        if result is None:
-            result = check()
-            if len(self._results) >= self._limit:
-                self._results.clear()
-            self._results[signature] = result
-        return result
-
-
 def describe(t: torch.Tensor) -> str:
     return f"shape {tuple(t.shape)}, dtype {t.dtype}, device {t.device}"
 
