@@ -56,7 +56,8 @@ py::bytes tensor_key(const py::args& args) {
       aligned = t.has_storage() && (reinterpret_cast<uintptr_t>(t.const_data_ptr()) & 15) == 0;
     } catch (const c10::Error&) {  // no data (e.g. meta tensors): never launched natively
     }
-    key.push_back(static_cast<char>(1 | THPVariable_CheckExact(obj) << 1 | t.requires_grad() << 2 | aligned << 3 |
+    const bool exact = Py_TYPE(obj) == reinterpret_cast<PyTypeObject*>(THPVariableClass);  // not Parameter
+    key.push_back(static_cast<char>(1 | exact << 1 | t.requires_grad() << 2 | aligned << 3 |
                                     t.is_neg() << 4 | t.is_conj() << 5));
     key.push_back(static_cast<char>(t.scalar_type()));
     key.push_back(static_cast<char>(t.device().type()));

@@ -245,6 +245,7 @@ class KVArena:
             arena._length += topk
             return chosen
 
+        run.replays = replays  # for tests and benchmarks: whether the plan runs natively
         return run
 
     def _query_rows(self, queries, seqlen_q: int, device) -> torch.Tensor:

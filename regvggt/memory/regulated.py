@@ -99,6 +99,7 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
         arena._length += topk
         return out, chosen
 
+    run.replays = replays  # for tests and benchmarks: whether the plan runs natively
     return run
 
 

@@ -231,6 +231,7 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
             index = checks.check_query_index(queries, seqlen_q, device) if want_saliency else None
             return result(*launches.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
 
+        run.replay = launches  # for tests and benchmarks: whether the plan runs natively
         return run
 
     def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
