@@ -117,9 +117,16 @@ def main():
                                                          softmax_scale=scale)),
         ("layer 1041x2082", "api regulated_attention", api_step),
     ]
+    try:  # flash-attn's own call, where it is installed
+        from flash_attn import flash_attn_func
+    except ImportError:
+        print("flash-attn is not installed here: its flash_attn_func is not timed")
+    else:
+        cases.insert(4, ("1041x1041", "flash-attn flash_attn_func", lambda: flash_attn_func(q, k, v)))
     rows = [(shape, impl, *measure(fn)) for shape, impl, fn in cases]
     previous = _launch.set_fast_launch(False)
-    rows.append(("1041x2082", "kernel, Triton's launch path", *measure(cases[6][2])))
+    rows.append(("1041x2082", "kernel, Triton's launch path",
+                 *measure(lambda: attention_with_lse(q, k, v, kc, vc, softmax_scale=scale))))
     _launch.set_fast_launch(previous)
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, triton {triton.__version__}")
     print(f"{'shape':<16} {'impl':<32} {'host us':>8} {'back-to-back us':>16} {'gpu us':>8}")
@@ -135,8 +142,9 @@ def main():
             w.writerow(["card", "case", "impl", "host_us", "back_to_back_us", "gpu_us"])
             for r in rows:
                 w.writerow([torch.cuda.get_device_name(), *r[:2], *(f"{x:.2f}" for x in r[2:])])
-    profile(cases[5][2], "api memory + lse + saliency")
-    profile(cases[6][2], "kernel attention_with_lse 1041x2082")
+    by_impl = {(shape, impl): fn for shape, impl, fn in cases}
+    profile(by_impl[("1041x2082", "api memory + lse + saliency")], "api memory + lse + saliency")
+    profile(by_impl[("1041x2082", "kernel attention_with_lse")], "kernel attention_with_lse 1041x2082")
     profile(api_regulate, "api arena.regulate")
     return 0
 

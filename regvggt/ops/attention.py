@@ -199,7 +199,7 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
                cache_layout, want_saliency, want_stats, backend):
     """Every argument check of ``flash_attn_with_saliency``, then the plan that runs such calls."""
     checks.check_qkv(q, k, v)
-    k_cache, _ = checks.check_cache(k_cache, v_cache, k, cache_layout)
+    k_cache, v_cache = checks.check_cache(k_cache, v_cache, k, cache_layout)
     if dropout_p != 0.0:
         raise ValueError(f"dropout_p must be 0.0 (no dropout), got {dropout_p}")
     window_size = checks.check_window(window_size)
@@ -224,12 +224,17 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
         return out if sal is None and not want_stats else AttentionResult(out, lse if want_stats else None, sal)
 
     if direct and impl == "triton" and device.type == "cuda":
+        from ..kernels.attention import attention_buffers
+
         launches = NativeReplay(functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode),
-                                num_inputs=7)
+                                num_inputs=10)
+        workspace = attention_buffers(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
+                                      window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
 
         def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
             index = checks.check_query_index(queries, seqlen_q, device) if want_saliency else None
-            return result(*launches.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
+            buffers = NO_BUFFERS if workspace is None else workspace()
+            return result(*launches.run(q, k, v, k_cache, v_cache, alibi_slopes, index, *buffers))
 
         run.replay = launches  # for tests and benchmarks: whether the plan runs natively
         return run
@@ -255,14 +260,20 @@ def _memory_view(cache_mode, k_cache, v_cache):
     return k_cache, v_cache
 
 
-def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index):
-    """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, saliency or None)."""
+NO_BUFFERS = (None, None, None)  # a launch without split scratch
+
+
+def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index,
+                     o_part, l_part, tickets):
+    """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse[, saliency]).
+    ``o_part, l_part, tickets``: the split scratch (``attention_buffers``) or None."""
     from ..kernels.attention import attention_with_lse
     from ..kernels.regulate import saliency
 
     k_cache, v_cache = _memory_view(cache_mode, k_cache, v_cache)
     out, lse = attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
-                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
+                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes,
+                                  buffers=None if o_part is None else (o_part, l_part, tickets))
     if index is None:
         return out, lse
     return out, lse, saliency(q, k, lse, index, softmax_scale=scale)
