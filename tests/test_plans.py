@@ -343,7 +343,7 @@ def test_native_regulated_layers_equal_the_python_path():
     for _ in range(3):  # every step's plan goes native on its second use
         got = stream()
     replays = _only_plan(regulated._PLANS).replays
-    assert any(isinstance(r.run, _C.KernelProgram) for r in replays._plans.values())
+    assert any(isinstance(replay.run, _C.KernelProgram) for replay, _ in replays._plans.values())
     for (out_e, chosen_e), (out_g, chosen_g) in zip(expect[0], got[0]):
         assert torch.equal(out_e, out_g)
         assert (chosen_e is None and chosen_g is None) or torch.equal(chosen_e, chosen_g)
