@@ -78,6 +78,8 @@ def _extension_lines() -> list[str]:
         archs = ext.cuda_archs() if hasattr(ext, "cuda_archs") else ""
         shown = ", ".join(f"sm_{a[:-1]}" for a in archs.split(",") if a) or "unknown"
         lines.append(f"  compiled for {shown}" + ("" if torch.cuda.is_available() else "; no GPU visible"))
+        lines.append("  native launches (repeated public calls replayed with cuLaunchKernel): "
+                     + ("yes" if hasattr(ext, "KernelProgram") else "no (an older build: reinstall)"))
     for name, keys in extension_ops().items():
         lines.append(f"  op regvggt::{name}: {', '.join(keys)}")
     return lines
