@@ -304,7 +304,7 @@ def test_native_calls_equal_the_python_path(case):
                    "alibi": {"alibi_slopes": torch.rand(4, device="cuda")}}.get(case, {}))
     first = regvggt.flash_attn_with_saliency(q, k, v, **kwargs)  # the Python path
     regvggt.flash_attn_with_saliency(q, k, v, **kwargs)  # recorded
-    assert isinstance(_only_plan(api._PLANS).replay.run, _C.KernelProgram)
+    assert all(isinstance(r.run, _C.KernelProgram) for r in _only_plan(api._PLANS).replays._plans.values())
     native = regvggt.flash_attn_with_saliency(q, k, v, **kwargs)
     for a, b in zip(first, native):
         assert (a is None) == (b is None)
@@ -392,3 +392,25 @@ def test_native_call_inside_a_cuda_graph():
     fresh = call()
     assert torch.equal(captured.out, fresh.out) and torch.equal(captured.lse, fresh.lse)
     assert not torch.equal(captured.out, expect.out)
+
+
+@needs_native
+def test_native_saliency_follows_the_query_index():
+    """The index is not part of a call's key: another size or layout gets its own replay."""
+    q, k, v = qkv(sq=97, sk=97, h=4, d=64, dtype=torch.bfloat16, device="cuda")
+    first = torch.arange(0, 97, 5, device="cuda")
+    for _ in range(3):
+        regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=first)
+    for index in (torch.arange(0, 97, 2, device="cuda")[::2], torch.arange(3, device="cuda"), first):
+        got = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=index).saliency
+        expect = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=index, backend="reference").saliency
+        torch.testing.assert_close(got, expect.float(), atol=2e-2, rtol=2e-2)
+    arena = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda")
+    reference = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda")
+    for index in (first, first, first, torch.arange(0, 97, 3, device="cuda"), torch.arange(2, device="cuda")):
+        got = regvggt.regulated_attention(q, k, v, arena, saliency_queries=index, topk=4, return_chosen=True)
+        expect = regvggt.regulated_attention(q, k, v, reference, saliency_queries=index, topk=4, return_chosen=True,
+                                             backend="reference")
+        torch.testing.assert_close(got[0].float(), expect[0].float(), atol=2e-2, rtol=2e-2)
+        if got[1] is not None:
+            assert torch.equal(got[1], expect[1])

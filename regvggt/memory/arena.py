@@ -234,12 +234,13 @@ class KVArena:
             return run
         from ..kernels.regulate import regulate_buffers
 
-        replays = PlanCache(limit=64)  # by arena storage shape: its capacity sets the strides
+        # by arena storage shape (its capacity sets the strides) and the query index's size and layout
+        replays = PlanCache(limit=64)
 
         def run(arena, q, k, v, lse, queries):
             index = arena._query_rows(queries, seqlen_q, device)
             arena._make_room(topk)
-            replay = replays.lookup(arena._k.shape, lambda: NativeReplay(
+            replay = replays.lookup((arena._k.shape, tensor_key(index)), lambda: NativeReplay(
                 functools.partial(_triton_regulate, topk, scale), num_inputs=9, integers=("start",)))
             (chosen,) = replay.run(q, k, v, lse, index, arena._k, arena._v, *regulate_buffers(k), arena._length)
             arena._length += topk

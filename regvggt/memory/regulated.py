@@ -84,7 +84,8 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             memory = arena._k[:, :, :length], arena._v[:, :, :length]
             return (NativeReplay(functools.partial(_triton_step, topk, scale, length), num_inputs=11),
                     attention_buffers(q, k, v, *memory, softmax_scale=scale))
-    # by (arena storage shape, memory length): the capacity sets the strides, the length kernel 1's launch
+    # by (arena storage shape, memory length, query index): the capacity sets the strides, the length
+    # kernel 1's launch, the index's size and layout kernel 2's
     replays = PlanCache(limit=64)
 
     def run(arena, q, k, v, queries):
@@ -99,7 +100,8 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
         length = arena._length
         arena._make_room(topk)
-        replay, workspace = replays.lookup((arena._k.shape, length), lambda: new_replay(arena, length))
+        replay, workspace = replays.lookup((arena._k.shape, length, tensor_key(index)),
+                                           lambda: new_replay(arena, length))
         buffers = NO_BUFFERS if workspace is None else workspace()
         out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v, *regulate_buffers(k), *buffers)
         arena._length += topk

@@ -226,17 +226,22 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
     if direct and impl == "triton" and device.type == "cuda":
         from ..kernels.attention import attention_buffers
 
-        launches = NativeReplay(functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode),
-                                num_inputs=10)
+        launches = functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode)
         workspace = attention_buffers(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
                                       window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
+        replays = PlanCache(limit=64)  # by the query index's size and layout: the plan's key leaves them open
 
         def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
-            index = checks.check_query_index(queries, seqlen_q, device) if want_saliency else None
+            if want_saliency:
+                index = checks.check_query_index(queries, seqlen_q, device)
+                replay = replays.lookup(tensor_key(index), lambda: NativeReplay(launches, num_inputs=10))
+            else:
+                index = None
+                replay = replays.lookup((), lambda: NativeReplay(launches, num_inputs=10))
             buffers = NO_BUFFERS if workspace is None else workspace()
-            return result(*launches.run(q, k, v, k_cache, v_cache, alibi_slopes, index, *buffers))
+            return result(*replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index, *buffers))
 
-        run.replay = launches  # for tests and benchmarks: whether the plan runs natively
+        run.replays = replays  # for tests and benchmarks: whether the plan runs natively
         return run
 
     def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
