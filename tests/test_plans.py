@@ -396,21 +396,27 @@ def test_native_call_inside_a_cuda_graph():
 
 @needs_native
 def test_native_saliency_follows_the_query_index():
-    """The index is not part of a call's key: another size or layout gets its own replay."""
+    """The index is not part of a call's key: another size or layout gets its own replay, and every
+    result equals Triton's own launch path bit for bit."""
+    from regvggt.kernels import _launch
+
     q, k, v = qkv(sq=97, sk=97, h=4, d=64, dtype=torch.bfloat16, device="cuda")
     first = torch.arange(0, 97, 5, device="cuda")
-    for _ in range(3):
-        regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=first)
-    for index in (torch.arange(0, 97, 2, device="cuda")[::2], torch.arange(3, device="cuda"), first):
-        got = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=index).saliency
-        expect = regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=index, backend="reference").saliency
-        torch.testing.assert_close(got, expect.float(), atol=2e-2, rtol=2e-2)
-    arena = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda")
-    reference = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda")
-    for index in (first, first, first, torch.arange(0, 97, 3, device="cuda"), torch.arange(2, device="cuda")):
-        got = regvggt.regulated_attention(q, k, v, arena, saliency_queries=index, topk=4, return_chosen=True)
-        expect = regvggt.regulated_attention(q, k, v, reference, saliency_queries=index, topk=4, return_chosen=True,
-                                             backend="reference")
-        torch.testing.assert_close(got[0].float(), expect[0].float(), atol=2e-2, rtol=2e-2)
-        if got[1] is not None:
-            assert torch.equal(got[1], expect[1])
+    indices = [first, first, first, torch.arange(0, 97, 2, device="cuda")[::2], torch.arange(3, device="cuda"), first]
+
+    def run():
+        sal = [regvggt.flash_attn_with_saliency(q, k, v, saliency_queries=i).saliency for i in indices]
+        arena = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda")
+        steps = [regvggt.regulated_attention(q, k, v, arena, saliency_queries=i, topk=4, return_chosen=True)
+                 for i in indices]
+        return sal, steps
+
+    previous = _launch.set_fast_launch(False)
+    try:
+        expect = run()
+    finally:
+        _launch.set_fast_launch(previous)
+    got = run()
+    assert all(torch.equal(a, b) for a, b in zip(expect[0], got[0]))
+    for (out_e, chosen_e), (out_g, chosen_g) in zip(expect[1], got[1]):
+        assert torch.equal(out_e, out_g) and (chosen_e is None or torch.equal(chosen_e, chosen_g))
