@@ -80,7 +80,7 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
         from ..kernels.attention import attention_buffers
         from ..kernels.regulate import regulate_buffers
 
-        def new_replay(arena, length):
+        def new_replay(q, k, v, arena, length):  # this call's tensors: a plan holds none of its first call's
             memory = arena._k[:, :, :length], arena._v[:, :, :length]
             return (NativeReplay(functools.partial(_triton_step, topk, scale, length), num_inputs=11),
                     attention_buffers(q, k, v, *memory, softmax_scale=scale))
@@ -101,7 +101,7 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
         length = arena._length
         arena._make_room(topk)
         replay, workspace = replays.lookup((arena._k.shape, length, tensor_key(index)),
-                                           lambda: new_replay(arena, length))
+                                           lambda: new_replay(q, k, v, arena, length))
         buffers = NO_BUFFERS if workspace is None else workspace()
         out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v, *regulate_buffers(k), *buffers)
         arena._length += topk
