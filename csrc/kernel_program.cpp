@@ -5,17 +5,19 @@
 //   16-byte alignment) -- the cheap, exact lookup key of a call's plan.
 // * KernelProgram (CUDA builds): a recorded sequence of compiled-Triton-kernel launches replayed
 //   with cuLaunchKernel. Python records one call's launches (function handle, grid, block,
-//   shared memory, every kernel parameter) and says which parameters are the call's tensors
-//   or integers; a later call with the same key allocates the outputs, fills those parameters
-//   and launches on the current stream: no Python between the call and the GPU.
+//   shared memory, every kernel parameter) and says which parameters are the call's tensors,
+//   its integers or working memory; a later call with the same key allocates the outputs, fills
+//   those parameters and launches on the current stream: no Python between the call and the GPU.
 #include <Python.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 #include <torch/csrc/autograd/python_variable.h>
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <map>
 #include <string>
 #include <tuple>
 #include <vector>
@@ -96,6 +98,21 @@ const Driver& driver() {
 
 constexpr size_t kMaxParams = 128;
 
+// Working memory of the launches (split partials, kernel 2's saliency row, atomic tickets), one buffer
+// per (device, stream, slot) shared by every program, as kernels/_common.py shares its own: launches
+// ordered on one stream never overlap. Zeroed slots hold tickets, which every kernel re-zeroes after
+// use. Only touched with the GIL held (from KernelProgram::run).
+void* scratch_pointer(int device, CUstream stream, int slot, int64_t nbytes, bool zeroed) {
+  static std::map<std::tuple<int, uintptr_t, int>, at::Tensor> buffers;
+  at::Tensor& buffer = buffers[{device, reinterpret_cast<uintptr_t>(stream), slot}];
+  if (!buffer.defined() || buffer.numel() < nbytes) {
+    const auto options = at::TensorOptions().dtype(at::kByte).device(at::kCUDA, device);
+    const int64_t size = std::max<int64_t>(nbytes, 1024);
+    buffer = zeroed ? at::zeros({size}, options) : at::empty({size}, options);
+  }
+  return buffer.data_ptr();
+}
+
 struct Launch {
   CUfunction function;
   unsigned grid[3];
@@ -104,6 +121,7 @@ struct Launch {
   std::vector<uint64_t> cells;                           // one 8-byte cell per kernel parameter, scalars filled in
   std::vector<std::pair<int, int>> pointers;             // (parameter, slot): the slot's data pointer
   std::vector<std::tuple<int, int, bool>> integers;      // (parameter, integer argument, 64-bit)
+  std::vector<std::tuple<int, int, int64_t, bool>> scratch;  // (parameter, slot, bytes, zeroed)
 };
 
 class KernelProgram {
@@ -121,7 +139,8 @@ class KernelProgram {
 
   void add_launch(uint64_t function, std::tuple<unsigned, unsigned, unsigned> grid, unsigned threads,
                   unsigned shared_bytes, std::vector<uint64_t> cells, std::vector<std::pair<int, int>> pointers,
-                  std::vector<std::tuple<int, int, bool>> integers) {
+                  std::vector<std::tuple<int, int, bool>> integers,
+                  std::vector<std::tuple<int, int, int64_t, bool>> scratch) {
     TORCH_CHECK(cells.size() <= kMaxParams, "too many kernel parameters: ", cells.size());
     const int slots = static_cast<int>(num_inputs_ + outputs_.size());
     for (const auto& p : pointers) {
@@ -133,13 +152,18 @@ class KernelProgram {
                       std::get<1>(i) < num_integers_,
                   "integer parameter out of range");
     }
+    for (const auto& w : scratch) {
+      TORCH_CHECK(std::get<0>(w) >= 0 && std::get<0>(w) < static_cast<int>(cells.size()) && std::get<2>(w) >= 0,
+                  "scratch parameter out of range");
+    }
     launches_.push_back(Launch{reinterpret_cast<CUfunction>(function),
                                {std::get<0>(grid), std::get<1>(grid), std::get<2>(grid)},
                                threads,
                                shared_bytes,
                                std::move(cells),
                                std::move(pointers),
-                               std::move(integers)});
+                               std::move(integers),
+                               std::move(scratch)});
   }
 
   // (*inputs, *integers) -> tuple of the outputs. The caller's plan key guarantees the inputs'
@@ -179,6 +203,9 @@ class KernelProgram {
       std::memcpy(cells, l.cells.data(), l.cells.size() * sizeof(uint64_t));
       for (const auto& p : l.pointers) {
         cells[p.first] = reinterpret_cast<uint64_t>(slots[p.second]);
+      }
+      for (const auto& [param, slot, nbytes, zeroed] : l.scratch) {
+        cells[param] = reinterpret_cast<uint64_t>(scratch_pointer(device_.index(), stream, slot, nbytes, zeroed));
       }
       for (const auto& [param, index, wide] : l.integers) {
         const int64_t value = integers[index];
@@ -233,7 +260,7 @@ void register_kernel_program(py::module& m) {
       .def(py::init<int64_t, int64_t, const std::vector<at::Tensor>&>(), py::arg("num_inputs"),
            py::arg("num_integers"), py::arg("examples"))
       .def("add_launch", &KernelProgram::add_launch, py::arg("function"), py::arg("grid"), py::arg("threads"),
-           py::arg("shared_bytes"), py::arg("cells"), py::arg("pointers"), py::arg("integers"))
+           py::arg("shared_bytes"), py::arg("cells"), py::arg("pointers"), py::arg("integers"), py::arg("scratch"))
       .def("__call__", &KernelProgram::run)
       .def_property_readonly("num_launches", &KernelProgram::num_launches);
 #endif

@@ -166,6 +166,19 @@ def scratch(device: torch.device, slot: str, shape: tuple, dtype: torch.dtype, s
     return view
 
 
+def scratch_slot(t: torch.Tensor):
+    """-> (slot, zeroed) when ``t`` starts one of the per-stream buffers above (``scratch``'s slot, or
+    "tickets"), else None: how a recorded launch names its working memory (``regvggt.ops.plans``)."""
+    address = t.data_ptr()
+    for (_, slot), buf in list(_SCRATCH.items()):
+        if buf.data_ptr() == address:
+            return slot, False
+    for buf in list(_TICKETS.values()):
+        if buf.data_ptr() == address:
+            return "tickets", True
+    return None
+
+
 def memory_args(k_cache, v_cache, k, v):
     """-> (k_cache, v_cache, has_cache, L, the six (B, H, L) strides of both) for a kernel 1 launch.
     Without a memory the current K/V stand in: never dereferenced, any pointer of the dtype will do."""

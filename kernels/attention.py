@@ -378,9 +378,6 @@ def _prepared(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap,
     return prep
 
 
-_DEFAULT_OVERRIDES = tuple((name, None) for name in ("num_splits", "block_m", "block_n", "num_warps", "num_stages"))
-
-
 def _split_buffers(prep: _Prepared, device) -> tuple:
     """The current stream's split partials and tickets of a launch: (o_part, l_part, tickets)."""
     stream = stream_key(device)
@@ -388,11 +385,10 @@ def _split_buffers(prep: _Prepared, device) -> tuple:
 
 
 def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
-                      alibi_slopes=None, buffers=None, **overrides):
+                      alibi_slopes=None, **overrides):
     """q (B,Sq,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
     already includes log2(e). -> out (B,Sq,H,D) q.dtype, lse (B,H,Sq) fp32.
-    A repeated signature allocates its outputs and launches (``_prepared``); ``buffers``: the
-    split scratch (``attention_buffers``), when the caller has it."""
+    A repeated signature allocates its outputs and launches (``_prepared``)."""
     prep = _prepared(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes,
                      tuple(overrides.items()))
     B, Sq, H, D = q.shape
@@ -401,7 +397,7 @@ def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if prep.split:
-        o_part, l_part, tickets = buffers or _split_buffers(prep, q.device)
+        o_part, l_part, tickets = _split_buffers(prep, q.device)
     else:
         o_part, l_part, tickets = out, lse, lse  # not written
     slopes = lse if alibi_slopes is None else alibi_slopes
@@ -433,7 +429,6 @@ def attention_with_lse(
     block_n: int | None = None,
     num_warps: int | None = None,
     num_stages: int | None = None,
-    buffers: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Attention of ``q`` over ``[k_cache ; k]`` with its log-sum-exp.
 
@@ -447,7 +442,7 @@ def attention_with_lse(
     ``num_splits``: KV splits, ``n`` for every query tile or ``(main, tail)`` for the
     full query tiles and the last one; None picks them from the SM count and the KV
     work. ``block_m``/``block_n``/``num_warps``/``num_stages`` override the per-head-dim
-    defaults (for tuning). ``buffers``: ``attention_buffers(...)()`` of the call, when the caller has it.
+    defaults (for tuning).
     """
     q, k, v = unit_last_stride(q), unit_last_stride(k), unit_last_stride(v)
     if k_cache is not None:
@@ -467,30 +462,10 @@ def attention_with_lse(
     if default_tiles and num_splits is None and plain and attention_ws.preferred(q, k, v, k_cache, causal):
         return attention_ws.attention_ws(q, k, v, softmax_scale=scale)
     return _launch_attention(
-        q, k, v, k_cache, v_cache, scale * LOG2E, causal, window_size, softcap, alibi_slopes, buffers,
+        q, k, v, k_cache, v_cache, scale * LOG2E, causal, window_size, softcap, alibi_slopes,
         num_splits=num_splits, block_m=block_m, block_n=block_n,
         num_warps=num_warps, num_stages=num_stages,
     )
 
 
-def attention_buffers(q, k, v, k_cache=None, v_cache=None, *, softmax_scale: float, causal: bool = False,
-                      window_size: tuple[int, int] = (-1, -1), softcap: float = 0.0, alibi_slopes=None):
-    """The working memory ``attention_with_lse`` launches with for calls of this signature (default
-    tiles): None when the general kernel's launch needs none (or another kernel runs), else a function
-    returning the current stream's ``buffers`` (split partials and tickets) for such a call."""
-    B, Sq, H, D = q.shape
-    plain = window_size == (-1, -1) and softcap == 0.0 and alibi_slopes is None
-    if (q.numel() == 0 or float(softmax_scale) < 0.0 or (Sq == 1 and plain) or q.stride(-1) != 1
-            or k.stride(-1) != 1 or v.stride(-1) != 1
-            or (plain and attention_ws.preferred(q, k, v, k_cache, causal))):
-        return None
-    prep = _prepared(q, k, v, k_cache, v_cache, float(softmax_scale) * LOG2E, causal, window_size, softcap,
-                     alibi_slopes, _DEFAULT_OVERRIDES)
-    if not prep.split:
-        return None
-    device = q.device
-    return lambda: _split_buffers(prep, device)
-
-
-__all__ = ["AttentionPlan", "attention_buffers", "attention_plan", "attention_with_lse", "choose_splits",
-           "decode_splits"]
+__all__ = ["AttentionPlan", "attention_plan", "attention_with_lse", "choose_splits", "decode_splits"]

@@ -269,6 +269,8 @@ class _Prepared(NamedTuple):
     constexprs: tuple
     num_warps: int
     num_stages: int
+    saliency_shape: tuple
+    tickets: int
 
 
 _PREPARED: dict = {}  # launch signature -> _Prepared (its inputs passed the checks)
@@ -300,11 +302,12 @@ def _prepare(q, k, v, lse, query_index, arena_k, arena_v, topk, softmax_scale, r
         D, head_dim, block_m, block_n, q.dtype == torch.float32, interp and q.dtype == torch.bfloat16, regulate,
         tail, Sk <= tail, max(next_power_of_2(topk), 16) if topk <= max_picks else 0, _GATHER_BLOCK,
     )
-    return _Prepared((B * HK, cdiv(Sk, block_n)), head, tail_scalars, constexprs, num_warps, num_stages)
+    return _Prepared((B * HK, cdiv(Sk, block_n)), head, tail_scalars, constexprs, num_warps, num_stages,
+                     (B, HK, Sk), B * HK)
 
 
 def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start, softmax_scale, config=None,
-            check=None, buffers=None):
+            check=None):
     """Saliency into ``sal`` (B,HK,Sk) when ``index`` is None; else the whole regulate into index/arena.
     The signature's checks (``check``) and launch settings are worked out on its first call only."""
     regulate = index is not None
@@ -324,8 +327,10 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
             _PREPARED.clear()
         _PREPARED[signature] = prep
     if regulate:
-        sal, tickets = buffers or regulate_buffers(k)
-        tensors = (q, k, v, lse, query_index, sal, tickets, index, arena_k, arena_v)
+        stream = stream_key(q.device)
+        sal = scratch(q.device, "saliency", prep.saliency_shape, torch.float32, stream)
+        tensors = (q, k, v, lse, query_index, sal, zeroed_tickets(q.device, prep.tickets, stream), index, arena_k,
+                   arena_v)
     else:
         tensors = (q, k, sal, lse, query_index, sal, sal, sal, sal, sal)  # sal stands in for what is not read
     _launch_regulate(prep.grid, (*tensors, *prep.head, start, *prep.tail), prep.constexprs,
@@ -333,15 +338,6 @@ def _launch(q, k, v, lse, query_index, sal, index, arena_k, arena_v, topk, start
 
 
 _launch_regulate = KernelLauncher(_regulate_kernel, num_tensors=10)
-
-
-def regulate_buffers(k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The current stream's working memory of a regulate launch for k (B,Sk,HK,D): the saliency
-    row (B,HK,Sk) fp32 and the zeroed tickets (``regulate``'s ``buffers``)."""
-    B, Sk, HK, _ = k.shape
-    stream = stream_key(k.device)
-    return (scratch(k.device, "saliency", (B, HK, Sk), torch.float32, stream),
-            zeroed_tickets(k.device, B * HK, stream))
 
 
 def _check_common(q, k, lse, query_index):
@@ -396,7 +392,7 @@ def saliency(q, k, lse, query_index, *, softmax_scale: float, _config: dict | No
 
 
 def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int, *,
-             softmax_scale: float, _config: dict | None = None, buffers=None) -> torch.Tensor:
+             softmax_scale: float, _config: dict | None = None) -> torch.Tensor:
     """Saliency -> per-(b, K/V head) top-k -> write k/v rows into arena_k/arena_v (B,HK,C,D) at rows [start, start+topk).
 
     q (B,Sq,H,D), k/v (B,Sk,HK,D), lse float32 (B,H,Sq), query_index int64 (Nq,),
@@ -405,7 +401,6 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
     Ties break toward the lower token index; NaN saliency ranks above every number. Rows of
     query_index outside [0, Sq) are left out of the saliency. ``_config`` (block_n, block_m, num_warps, num_stages,
     tail_block, max_picks) is for benchmarks and tests. The shape checks run on a signature's first call.
-    ``buffers``: ``regulate_buffers(k)``, when the caller has them.
     """
     B, HK = k.shape[0], k.shape[2]
     if start < 0 or topk > min(arena_k.shape[2], arena_v.shape[2]) - start:  # no sum: a NumPy int64 would wrap
@@ -417,8 +412,8 @@ def regulate(q, k, v, lse, query_index, topk: int, arena_k, arena_v, start: int,
         return index
     q, k, v, query_index = unit_last_stride(q), unit_last_stride(k), unit_last_stride(v), query_index.contiguous()
     _launch(q, k, v, lse, query_index, None, index, arena_k, arena_v, topk, start, softmax_scale, _config,
-            check=lambda: _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v), buffers=buffers)
+            check=lambda: _check_regulate(q, k, v, lse, query_index, topk, arena_k, arena_v))
     return index
 
 
-__all__ = ["SALIENCY_SETTINGS", "default_tiles", "regulate", "regulate_buffers", "saliency"]
+__all__ = ["SALIENCY_SETTINGS", "default_tiles", "regulate", "saliency"]

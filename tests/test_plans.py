@@ -200,11 +200,25 @@ def test_program_maps_tensors_and_packs_scalars(fake_program):
     launches = [record(x.t(), out, 7, 2**40, 0.5, 123, 1, 64)]  # x.t(): a view of the input
     program = plans.build_program(launches, (x, None), (out,), {"start": 0})
     assert program.num_inputs == 2 and program.num_integers == 1 and program.examples == [out]
-    ((function, grid, threads, shared, cells, pointers, integers),) = program.launches
+    ((function, grid, threads, shared, cells, pointers, integers, scratch),) = program.launches
     assert (function, grid, threads, shared) == (0xF00, (3, 2, 1), 128, 2048)
     assert pointers == [(0, 0), (1, 2)]  # X -> input 0, OUT -> the output (slot 2, after the two inputs)
     assert cells == [0, 0, 7, 2**40, 0x3F000000, 0, 0, 0]  # constexprs dropped; two scratch pointers appended
-    assert integers == [(5, 0, False)]
+    assert integers == [(5, 0, False)] and scratch == []
+
+
+def test_program_takes_the_kernels_working_memory_as_its_own(fake_program):
+    pytest.importorskip("triton")
+    from regvggt.kernels import _common
+
+    x = torch.randn(4, 8)
+    partials = _common.scratch(x.device, "partial_out", (3, 5), torch.float32)
+    tickets = _common.zeroed_tickets(x.device, 6)
+    launches = [record(partials, tickets, 7, 1, 0.5, 0, 1, 64)]
+    program = plans.build_program(launches, (x,), (torch.empty(2),), {})
+    ((*_, pointers, _, scratch),) = program.launches
+    ids = plans._SCRATCH_IDS
+    assert pointers == [] and scratch == [(0, ids["partial_out"], 3 * 5 * 4, False), (1, ids["tickets"], tickets.numel() * 4, True)]
 
 
 @pytest.mark.parametrize("case", ["ambiguous", "foreign", "not-recordable", "output-view", "integer-specialized",
@@ -343,7 +357,7 @@ def test_native_regulated_layers_equal_the_python_path():
     for _ in range(3):  # every step's plan goes native on its second use
         got = stream()
     replays = _only_plan(regulated._PLANS).replays
-    assert any(isinstance(replay.run, _C.KernelProgram) for replay, _ in replays._plans.values())
+    assert any(isinstance(replay.run, _C.KernelProgram) for replay in replays._plans.values())
     for (out_e, chosen_e), (out_g, chosen_g) in zip(expect[0], got[0]):
         assert torch.equal(out_e, out_g)
         assert (chosen_e is None and chosen_g is None) or torch.equal(chosen_e, chosen_g)

@@ -232,8 +232,6 @@ class KVArena:
                 return arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
 
             return run
-        from ..kernels.regulate import regulate_buffers
-
         # by arena storage shape (its capacity sets the strides) and the query index's size and layout
         replays = PlanCache(limit=64)
 
@@ -241,8 +239,8 @@ class KVArena:
             index = arena._query_rows(queries, seqlen_q, device)
             arena._make_room(topk)
             replay = replays.lookup((arena._k.shape, tensor_key(index)), lambda: NativeReplay(
-                functools.partial(_triton_regulate, topk, scale), num_inputs=9, integers=("start",)))
-            (chosen,) = replay.run(q, k, v, lse, index, arena._k, arena._v, *regulate_buffers(k), arena._length)
+                functools.partial(_triton_regulate, topk, scale), num_inputs=7, integers=("start",)))
+            (chosen,) = replay.run(q, k, v, lse, index, arena._k, arena._v, arena._length)
             arena._length += topk
             return chosen
 
@@ -272,9 +270,8 @@ class KVArena:
         return chosen
 
 
-def _triton_regulate(topk: int, scale: float, q, k, v, lse, index, arena_k, arena_v, saliency, tickets, start):
+def _triton_regulate(topk: int, scale: float, q, k, v, lse, index, arena_k, arena_v, start):
     """A regulate plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (chosen,)."""
     from ..kernels.regulate import regulate
 
-    return (regulate(q, k, v, lse, index, topk, arena_k, arena_v, start, softmax_scale=scale,
-                     buffers=(saliency, tickets)),)
+    return (regulate(q, k, v, lse, index, topk, arena_k, arena_v, start, softmax_scale=scale),)

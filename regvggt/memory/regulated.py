@@ -9,7 +9,7 @@ import torch
 
 from .. import settings
 from ..ops import checks
-from ..ops.attention import NO_BUFFERS, attend
+from ..ops.attention import attend
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
 from ..ops.plans import NativeReplay, PlanCache, tensor_key
 from ..ops.reference import default_scale
@@ -76,14 +76,6 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     seqlen_q, device, head_specific = q.shape[1], q.device, bool(head_specific)
     direct = calls_backend_directly(q, k, v)
     native = impl == "triton" and head_specific and device.type == "cuda" and direct
-    if native:
-        from ..kernels.attention import attention_buffers
-        from ..kernels.regulate import regulate_buffers
-
-        def new_replay(q, k, v, arena, length):  # this call's tensors: a plan holds none of its first call's
-            memory = arena._k[:, :, :length], arena._v[:, :, :length]
-            return (NativeReplay(functools.partial(_triton_step, topk, scale, length), num_inputs=11),
-                    attention_buffers(q, k, v, *memory, softmax_scale=scale))
     # by (arena storage shape, memory length, query index): the capacity sets the strides, the length
     # kernel 1's launch, the index's size and layout kernel 2's
     replays = PlanCache(limit=64)
@@ -100,10 +92,9 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
         length = arena._length
         arena._make_room(topk)
-        replay, workspace = replays.lookup((arena._k.shape, length, tensor_key(index)),
-                                           lambda: new_replay(q, k, v, arena, length))
-        buffers = NO_BUFFERS if workspace is None else workspace()
-        out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v, *regulate_buffers(k), *buffers)
+        replay = replays.lookup((arena._k.shape, length, tensor_key(index)), lambda: NativeReplay(
+            functools.partial(_triton_step, topk, scale, length), num_inputs=6))
+        out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v)
         arena._length += topk
         return out, chosen
 
@@ -111,16 +102,12 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     return run
 
 
-def _triton_step(topk: int, scale: float, length: int, q, k, v, index, arena_k, arena_v, saliency, tickets,
-                 o_part, l_part, split_tickets):
+def _triton_step(topk: int, scale: float, length: int, q, k, v, index, arena_k, arena_v):
     """A step's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, chosen):
-    kernel 1 over [arena rows [0, length) ; frame] (split scratch ``o_part, l_part, split_tickets`` or
-    None), kernel 2 into rows [length, length + topk)."""
+    kernel 1 over [arena rows [0, length) ; frame], kernel 2 into rows [length, length + topk)."""
     from ..kernels.attention import attention_with_lse
     from ..kernels.regulate import regulate
 
-    out, lse = attention_with_lse(q, k, v, arena_k[:, :, :length], arena_v[:, :, :length], softmax_scale=scale,
-                                  buffers=None if o_part is None else (o_part, l_part, split_tickets))
-    chosen = regulate(q, k, v, lse, index, topk, arena_k, arena_v, length, softmax_scale=scale,
-                      buffers=(saliency, tickets))
+    out, lse = attention_with_lse(q, k, v, arena_k[:, :, :length], arena_v[:, :, :length], softmax_scale=scale)
+    chosen = regulate(q, k, v, lse, index, topk, arena_k, arena_v, length, softmax_scale=scale)
     return out, lse, chosen

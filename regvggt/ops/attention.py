@@ -224,22 +224,17 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
         return out if sal is None and not want_stats else AttentionResult(out, lse if want_stats else None, sal)
 
     if direct and impl == "triton" and device.type == "cuda":
-        from ..kernels.attention import attention_buffers
-
         launches = functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode)
-        workspace = attention_buffers(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
-                                      window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
         replays = PlanCache(limit=64)  # by the query index's size and layout: the plan's key leaves them open
 
         def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
             if want_saliency:
                 index = checks.check_query_index(queries, seqlen_q, device)
-                replay = replays.lookup(tensor_key(index), lambda: NativeReplay(launches, num_inputs=10))
+                replay = replays.lookup(tensor_key(index), lambda: NativeReplay(launches, num_inputs=7))
             else:
                 index = None
-                replay = replays.lookup((), lambda: NativeReplay(launches, num_inputs=10))
-            buffers = NO_BUFFERS if workspace is None else workspace()
-            return result(*replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index, *buffers))
+                replay = replays.lookup((), lambda: NativeReplay(launches, num_inputs=7))
+            return result(*replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
 
         run.replays = replays  # for tests and benchmarks: whether the plan runs natively
         return run
@@ -265,20 +260,14 @@ def _memory_view(cache_mode, k_cache, v_cache):
     return k_cache, v_cache
 
 
-NO_BUFFERS = (None, None, None)  # a launch without split scratch
-
-
-def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index,
-                     o_part, l_part, tickets):
-    """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse[, saliency]).
-    ``o_part, l_part, tickets``: the split scratch (``attention_buffers``) or None."""
+def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index):
+    """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse[, saliency])."""
     from ..kernels.attention import attention_with_lse
     from ..kernels.regulate import saliency
 
     k_cache, v_cache = _memory_view(cache_mode, k_cache, v_cache)
     out, lse = attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
-                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes,
-                                  buffers=None if o_part is None else (o_part, l_part, tickets))
+                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
     if index is None:
         return out, lse
     return out, lse, saliency(q, k, lse, index, softmax_scale=scale)

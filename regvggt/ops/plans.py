@@ -113,7 +113,7 @@ class NativeReplay:
     The first call runs ``fn``; the second runs it under recording and builds a
     ``KernelProgram`` from what it launched; later calls run the program. A recording that
     does not replay exactly (a launch the C++ side does not support, a kernel argument that is
-    none of the inputs or outputs) keeps ``fn``.
+    none of the inputs, outputs or per-stream working memory) keeps ``fn``.
     """
 
     def __init__(self, fn, num_inputs: int, integers: tuple[str, ...] = ()):
@@ -185,7 +185,9 @@ def build_program(launches, inputs, outputs, integers: dict):
 
 
 def _launch_of(record, slots, by_pointer, integers):
-    """One recorded launch -> ``KernelProgram.add_launch``'s arguments, or None if it cannot be replayed."""
+    """One recorded launch -> ``KernelProgram.add_launch``'s arguments, or None if it cannot be replayed.
+    Working memory the Python launch took from ``kernels._common`` (split partials, tickets) becomes
+    the program's own per-stream buffer of that slot (same size, zeroed where tickets live)."""
     compiled, grid, args = record
     meta = getattr(compiled, "metadata", None)
     if (compiled is None or compiled.function is None or meta is None or getattr(meta, "num_ctas", 1) != 1
@@ -196,7 +198,7 @@ def _launch_of(record, slots, by_pointer, integers):
     signature = compiled.src.signature
     if len(signature) != len(args):
         return None
-    cells, pointers, ints = [], [], []
+    cells, pointers, ints, scratch = [], [], [], []
     for (name, ty), value in zip(signature.items(), args):
         if name in integers:  # a per-call value: the kernel must take it as a plain i32/i64
             if ty not in ("i32", "i64"):
@@ -212,12 +214,19 @@ def _launch_of(record, slots, by_pointer, integers):
             if not isinstance(value, torch.Tensor):
                 return None
             slot = next((i for i, t in enumerate(slots) if t is value), None)
-            if slot is None:  # a view of one input (a transpose): the unique tensor at its address
-                owners = by_pointer.get(value.data_ptr(), ())
-                if len(owners) != 1:
-                    return None
+            owners = by_pointer.get(value.data_ptr(), ())
+            if slot is None and len(owners) == 1:  # a view of one input (a transpose): the tensor at its address
                 slot = owners[0]
-            pointers.append((len(cells), slot))
+            if slot is None and not owners:  # the kernels' per-stream working memory: the program's own
+                work = _scratch_slot(value)
+                if work is None:
+                    return None
+                scratch.append((len(cells), _SCRATCH_IDS.setdefault(work[0], len(_SCRATCH_IDS)),
+                                value.numel() * value.element_size(), work[1]))
+            elif slot is None:
+                return None
+            else:
+                pointers.append((len(cells), slot))
             cells.append(0)
         else:
             cell = _scalar_cell(ty, value)
@@ -227,4 +236,13 @@ def _launch_of(record, slots, by_pointer, integers):
     cells += [0, 0]  # Triton's global and profile scratch pointers (neither used: sizes checked above)
     g = (*grid, 1, 1)[:3]
     return (compiled.function, (int(g[0]), int(g[1]), int(g[2])), 32 * meta.num_warps, meta.shared, cells,
-            pointers, ints)
+            pointers, ints, scratch)
+
+
+_SCRATCH_IDS: dict = {}  # working-memory slot name -> the program's slot number
+
+
+def _scratch_slot(t):
+    from ..kernels._common import scratch_slot
+
+    return scratch_slot(t)
