@@ -218,7 +218,8 @@ def test_program_takes_the_kernels_working_memory_as_its_own(fake_program):
     program = plans.build_program(launches, (x,), (torch.empty(2),), {})
     ((*_, pointers, _, scratch),) = program.launches
     ids = plans._SCRATCH_IDS
-    assert pointers == [] and scratch == [(0, ids["partial_out"], 3 * 5 * 4, False), (1, ids["tickets"], tickets.numel() * 4, True)]
+    assert pointers == []
+    assert scratch == [(0, ids["partial_out"], 3 * 5 * 4, False), (1, ids["tickets"], tickets.numel() * 4, True)]
 
 
 @pytest.mark.parametrize("case", ["ambiguous", "foreign", "not-recordable", "output-view", "integer-specialized",
