@@ -359,45 +359,36 @@ def _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, 
     return _Prepared(grid, scalars, constexprs, nw, ns, split, partial_shape, BH * m_tiles, launch_key)
 
 
-def _prepared(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes, overrides) -> _Prepared:
-    """What the shapes, strides and options fix (tiles, splits, grid, scalar arguments, the compiled
-    variant), computed once per signature."""
+def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
+                      alibi_slopes=None, **overrides):
+    """q (B,Sq,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
+    already includes log2(e). -> out (B,Sq,H,D) q.dtype, lse (B,H,Sq) fp32.
+
+    What the shapes, strides and options fix (tiles, splits, grid, scalar arguments, the compiled
+    variant) is computed once per signature: a repeated call allocates its outputs and launches."""
     has_cache = k_cache is not None and k_cache.shape[2] > 0
     signature = (
         q.shape, q.stride(), k.shape, k.stride(), v.stride(), q.dtype, q.device,
         (k_cache.shape, k_cache.stride(), v_cache.stride()) if has_cache else None,
         qk_scale, bool(causal), window_size, softcap, None if alibi_slopes is None else alibi_slopes.shape,
-        overrides,
+        tuple(overrides.items()),
     )
     prep = _PREPARED.get(signature)
     if prep is None:
-        prep = _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes, overrides)
+        prep = _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes,
+                        tuple(overrides.items()))
         if len(_PREPARED) >= _MAX_PREPARED:
             _PREPARED.clear()
         _PREPARED[signature] = prep
-    return prep
-
-
-def _split_buffers(prep: _Prepared, device) -> tuple:
-    """The current stream's split partials and tickets of a launch: (o_part, l_part, tickets)."""
-    stream = stream_key(device)
-    return (*new_partials(*prep.partial_shape, device, stream), zeroed_tickets(device, prep.tickets, stream))
-
-
-def _launch_attention(q, k, v, k_cache, v_cache, qk_scale, causal, window_size=(-1, -1), softcap=0.0,
-                      alibi_slopes=None, **overrides):
-    """q (B,Sq,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
-    already includes log2(e). -> out (B,Sq,H,D) q.dtype, lse (B,H,Sq) fp32.
-    A repeated signature allocates its outputs and launches (``_prepared``)."""
-    prep = _prepared(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes,
-                     tuple(overrides.items()))
     B, Sq, H, D = q.shape
-    if k_cache is None or k_cache.shape[2] == 0:  # the current K/V stand in: never dereferenced
+    if not has_cache:  # the current K/V stand in: never dereferenced
         k_cache, v_cache = k, v
     out = torch.empty((B, Sq, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, Sq), dtype=torch.float32, device=q.device)
     if prep.split:
-        o_part, l_part, tickets = _split_buffers(prep, q.device)
+        stream = stream_key(q.device)
+        o_part, l_part = new_partials(*prep.partial_shape, q.device, stream)
+        tickets = zeroed_tickets(q.device, prep.tickets, stream)
     else:
         o_part, l_part, tickets = out, lse, lse  # not written
     slopes = lse if alibi_slopes is None else alibi_slopes
