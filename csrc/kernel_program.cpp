@@ -132,6 +132,10 @@ class KernelProgram {
     TORCH_CHECK(!examples.empty(), "a program returns at least one output");
     device_ = examples[0].device();
     TORCH_CHECK(device_.is_cuda(), "KernelProgram outputs live on a CUDA device");
+    TORCH_CHECK(num_inputs >= 0 && num_integers >= 0 &&
+                    num_inputs + static_cast<int64_t>(examples.size()) <= static_cast<int64_t>(kMaxParams) &&
+                    num_integers <= static_cast<int64_t>(kMaxParams),
+                "KernelProgram takes at most ", kMaxParams, " tensors and ", kMaxParams, " integers");
     for (const auto& e : examples) {
       outputs_.emplace_back(e.sizes().vec(), e.options());
     }
@@ -171,9 +175,7 @@ class KernelProgram {
   py::tuple run(const py::args& args) const {
     TORCH_CHECK(static_cast<int64_t>(args.size()) == num_inputs_ + num_integers_, "KernelProgram takes ",
                 num_inputs_, " tensors and ", num_integers_, " integers, got ", args.size(), " arguments");
-    void* slots[kMaxParams];
-    TORCH_CHECK(num_inputs_ + static_cast<int64_t>(outputs_.size()) <= static_cast<int64_t>(kMaxParams),
-                "too many tensors");
+    void* slots[kMaxParams];  // inputs, then outputs: bounded by the constructor
     for (int64_t i = 0; i < num_inputs_; ++i) {
       PyObject* obj = args[i].ptr();
       if (obj == Py_None) {
@@ -236,8 +238,6 @@ class KernelProgram {
     return result;
   }
 
-  int64_t num_launches() const { return static_cast<int64_t>(launches_.size()); }
-
  private:
   int64_t num_inputs_;
   int64_t num_integers_;
@@ -261,8 +261,7 @@ void register_kernel_program(py::module& m) {
            py::arg("num_integers"), py::arg("examples"))
       .def("add_launch", &KernelProgram::add_launch, py::arg("function"), py::arg("grid"), py::arg("threads"),
            py::arg("shared_bytes"), py::arg("cells"), py::arg("pointers"), py::arg("integers"), py::arg("scratch"))
-      .def("__call__", &KernelProgram::run)
-      .def_property_readonly("num_launches", &KernelProgram::num_launches);
+      .def("__call__", &KernelProgram::run);
 #endif
 }
 

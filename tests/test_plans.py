@@ -319,7 +319,9 @@ def test_native_calls_equal_the_python_path(case):
                    "alibi": {"alibi_slopes": torch.rand(4, device="cuda")}}.get(case, {}))
     first = regvggt.flash_attn_with_saliency(q, k, v, **kwargs)  # the Python path
     regvggt.flash_attn_with_saliency(q, k, v, **kwargs)  # recorded
-    assert all(isinstance(r.run, _C.KernelProgram) for r in _only_plan(api._PLANS).replays._plans.values())
+    plan = _only_plan(api._PLANS)
+    used = list(plan.replays._plans.values()) if "saliency_queries" in kwargs else [plan.plain]
+    assert used and all(isinstance(r.run, _C.KernelProgram) for r in used)
     native = regvggt.flash_attn_with_saliency(q, k, v, **kwargs)
     for a, b in zip(first, native):
         assert (a is None) == (b is None)

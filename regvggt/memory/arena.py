@@ -210,8 +210,8 @@ class KVArena:
                        topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
             except TypeError:
                 key = None
-        plan = _REGULATE_PLANS.get(key) if key is not None else None
-        if plan is None:
+        plan = _REGULATE_PLANS.get(key)
+        if plan is None:  # a lookup that builds: its closure is made on a miss only
             plan = _REGULATE_PLANS.lookup(
                 key, lambda: self._plan_regulate(q, k, v, lse, topk, softmax_scale, head_specific, backend))
         return plan(self, q, k, v, lse, saliency_queries)

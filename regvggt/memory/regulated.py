@@ -13,7 +13,7 @@ from ..ops.attention import attend
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
 from ..ops.plans import NativeReplay, PlanCache, tensor_key
 from ..ops.reference import default_scale
-from .arena import KVArena
+from .arena import KVArena, _triton_regulate
 
 
 def regulated_attention(
@@ -55,8 +55,8 @@ def regulated_attention(
                    topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
         except TypeError:
             key = None
-    plan = _PLANS.get(key) if key is not None else None
-    if plan is None:
+    plan = _PLANS.get(key)
+    if plan is None:  # a lookup that builds: its closure is made on a miss only
         plan = _PLANS.lookup(key, lambda: _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend))
     out, chosen = plan(arena, q, k, v, saliency_queries)
     return (out, chosen) if return_chosen else out
@@ -106,8 +106,7 @@ def _triton_step(topk: int, scale: float, length: int, q, k, v, index, arena_k, 
     """A step's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, chosen):
     kernel 1 over [arena rows [0, length) ; frame], kernel 2 into rows [length, length + topk)."""
     from ..kernels.attention import attention_with_lse
-    from ..kernels.regulate import regulate
 
     out, lse = attention_with_lse(q, k, v, arena_k[:, :, :length], arena_v[:, :, :length], softmax_scale=scale)
-    chosen = regulate(q, k, v, lse, index, topk, arena_k, arena_v, length, softmax_scale=scale)
+    (chosen,) = _triton_regulate(topk, scale, q, k, v, lse, index, arena_k, arena_v, length)
     return out, lse, chosen

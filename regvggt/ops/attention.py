@@ -183,8 +183,8 @@ def flash_attn_with_saliency(
                    settings.backend)
         except TypeError:  # a non-tensor or an unhashable option: the checks say what is wrong
             key = None
-    plan = _PLANS.get(key) if key is not None else None
-    if plan is None:
+    plan = _PLANS.get(key)
+    if plan is None:  # a lookup that builds: its closure is made on a miss only
         plan = _PLANS.lookup(key, lambda: _plan_call(
             q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, alibi_slopes, k_cache, v_cache,
             cache_layout, saliency_queries is not None, return_lse or return_attn_probs, backend))
@@ -225,18 +225,19 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
 
     if direct and impl == "triton" and device.type == "cuda":
         launches = functools.partial(_triton_launches, scale, causal, window_size, softcap, cache_mode)
-        replays = PlanCache(limit=64)  # by the query index's size and layout: the plan's key leaves them open
+        plain = NativeReplay(launches, num_inputs=7)
+        replays = PlanCache(limit=64)  # with saliency: by the query index's size and layout, which the key leaves open
 
         def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
             if want_saliency:
                 index = checks.check_query_index(queries, seqlen_q, device)
                 replay = replays.lookup(tensor_key(index), lambda: NativeReplay(launches, num_inputs=7))
             else:
-                index = None
-                replay = replays.lookup((), lambda: NativeReplay(launches, num_inputs=7))
+                index, replay = None, plain
             return result(*replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
 
-        run.replays = replays  # for tests and benchmarks: whether the plan runs natively
+        run.plain, run.replays = plain, replays  # for tests and benchmarks: whether the plan runs natively
+
         return run
 
     def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
@@ -262,12 +263,8 @@ def _memory_view(cache_mode, k_cache, v_cache):
 
 def _triton_launches(scale, causal, window_size, softcap, cache_mode, q, k, v, k_cache, v_cache, alibi_slopes, index):
     """A plan's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse[, saliency])."""
-    from ..kernels.attention import attention_with_lse
-    from ..kernels.regulate import saliency
-
     k_cache, v_cache = _memory_view(cache_mode, k_cache, v_cache)
-    out, lse = attention_with_lse(q, k, v, k_cache, v_cache, softmax_scale=scale, causal=causal,
-                                  window_size=window_size, softcap=softcap, alibi_slopes=alibi_slopes)
+    out, lse = _triton_attention(q, k, v, k_cache, v_cache, scale, causal, window_size, softcap, alibi_slopes)
     if index is None:
         return out, lse
-    return out, lse, saliency(q, k, lse, index, softmax_scale=scale)
+    return out, lse, saliency_of("triton", q, k, lse, index, scale, direct=True)

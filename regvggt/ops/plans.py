@@ -51,7 +51,7 @@ class PlanCache:
         _CACHES.add(self)
 
     def get(self, key):
-        """The plan stored for ``key``, or None (also for an unhashable key)."""
+        """The plan stored for ``key``, or None (also for a None or unhashable key: never stored)."""
         try:
             return self._plans.get(key)
         except TypeError:
@@ -188,6 +188,8 @@ def _launch_of(record, slots, by_pointer, integers):
     """One recorded launch -> ``KernelProgram.add_launch``'s arguments, or None if it cannot be replayed.
     Working memory the Python launch took from ``kernels._common`` (split partials, tickets) becomes
     the program's own per-stream buffer of that slot (same size, zeroed where tickets live)."""
+    from ..kernels._common import scratch_slot
+
     compiled, grid, args = record
     meta = getattr(compiled, "metadata", None)
     if (compiled is None or compiled.function is None or meta is None or getattr(meta, "num_ctas", 1) != 1
@@ -218,7 +220,7 @@ def _launch_of(record, slots, by_pointer, integers):
             if slot is None and len(owners) == 1:  # a view of one input (a transpose): the tensor at its address
                 slot = owners[0]
             if slot is None and not owners:  # the kernels' per-stream working memory: the program's own
-                work = _scratch_slot(value)
+                work = scratch_slot(value)
                 if work is None:
                     return None
                 scratch.append((len(cells), _SCRATCH_IDS.setdefault(work[0], len(_SCRATCH_IDS)),
@@ -240,9 +242,3 @@ def _launch_of(record, slots, by_pointer, integers):
 
 
 _SCRATCH_IDS: dict = {}  # working-memory slot name -> the program's slot number
-
-
-def _scratch_slot(t):
-    from ..kernels._common import scratch_slot
-
-    return scratch_slot(t)
