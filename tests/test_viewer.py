@@ -301,6 +301,11 @@ def test_browser_draws_the_scene_and_follows_the_controls(tmp_path, viewer):
         browser.call("Page.navigate", url=viewer.url_of(server, "127.0.0.1"))
         text = browser.wait_for_text("confidence percentile")
         assert "4 frames" in text and "frame" in text and "show cameras" in text
+        # viser counts a client from its first camera message and runs sync connect callbacks on a thread
+        # pool: the page can show the GUI before the callback has run
+        deadline = time.monotonic() + 10.0
+        while not clients and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert len(clients) == 1
         all_points = _magenta(_settled(browser))
         assert all_points > 2000, all_points
