@@ -2,7 +2,7 @@
 
 Shapes (bf16, H = 16): a StreamVGGT frame (Nq = 1041) over
 its own tokens, over the anchor frame (L_qa layers) and over a regulated memory at
-t = 1000 (L_qs layers), plus a long square attention at B = 4.
+t = 1000 and t = 10,000 (L_qs layers), plus a long square attention at B = 4.
 
 Every implementation returns the LSE. Baselines get the memory and the current frame
 already concatenated (outside the timed region), in their (B, H, S, D) layout; ours
@@ -40,6 +40,7 @@ SHAPES = {
     "1041x1041": (1, 1041, 1041, 0, 16, 64),
     "1041x2082": (1, 1041, 1041, 1041, 16, 64),
     "1041x12072": (1, 1041, 1041, 11031, 16, 64),
+    "1041x102072": (1, 1041, 1041, 101031, 16, 64),  # a regulated layer's memory at frame 10,000
     "B4-8192x8192-D64": (4, 8192, 8192, 0, 16, 64),
     "B4-8192x8192-D128": (4, 8192, 8192, 0, 16, 128),
 }
