@@ -1,8 +1,8 @@
 // Host-side fast paths of the public calls (regvggt/ops/plans.py):
 //
-// * tensor_key(*tensors): one bytes object holding everything a call's checks and launches
-//   depend on for each tensor (sizes, strides, dtype, device, requires_grad, exact torch.Tensor,
-//   16-byte alignment) -- the cheap, exact lookup key of a call's plan.
+// * call_key(*values): one bytes object holding everything a call's checks and launches depend
+//   on: for each tensor its sizes, strides, dtype, device, requires_grad, exact torch.Tensor and
+//   16-byte alignment, for each option its type and value -- the cheap, exact key of a call's plan.
 // * KernelProgram (CUDA builds): a recorded sequence of compiled-Triton-kernel launches replayed
 //   with cuLaunchKernel. Python records one call's launches (function handle, grid, block,
 //   shared memory, every kernel parameter) and says which parameters are the call's tensors,
@@ -11,6 +11,8 @@
 #include <Python.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
+#include <torch/csrc/Device.h>
+#include <torch/csrc/Dtype.h>
 #include <torch/csrc/autograd/python_variable.h>
 #include <torch/extension.h>
 
@@ -23,6 +25,7 @@
 #include <vector>
 
 #ifdef REGVGGT_WITH_CUDA
+#include <ATen/cuda/EmptyTensor.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <cuda.h>
@@ -38,35 +41,87 @@ void append_int(std::string& key, int64_t value) {
   key.append(reinterpret_cast<const char*>(&value), sizeof(value));
 }
 
-// None -> one 0 byte; a tensor -> flags, dtype, device, ndim, sizes, strides. Anything else raises
-// TypeError (the caller's checks then say what is wrong with it).
-py::bytes tensor_key(const py::args& args) {
+// Type tags of call_key's plain values: 1 vs 1.0 vs True (equal in Python) get different keys.
+enum Tag : char { kNone = 0, kTensor = 1, kFalse, kTrue, kInt, kFloat, kStr, kTuple, kDtype, kDevice };
+
+void append_tensor(std::string& key, PyObject* obj) {
+  const at::Tensor& t = THPVariable_Unpack(obj);
+  bool aligned = false;
+  try {
+    aligned = t.has_storage() && (reinterpret_cast<uintptr_t>(t.const_data_ptr()) & 15) == 0;
+  } catch (const c10::Error&) {  // no data (e.g. meta tensors): never launched natively
+  }
+  const bool exact = Py_TYPE(obj) == reinterpret_cast<PyTypeObject*>(THPVariableClass);  // not Parameter
+  key.push_back(kTensor);
+  key.push_back(static_cast<char>(exact | t.requires_grad() << 1 | aligned << 2 | t.is_neg() << 3 |
+                                  t.is_conj() << 4));
+  key.push_back(static_cast<char>(t.scalar_type()));
+  key.push_back(static_cast<char>(t.device().type()));
+  key.push_back(static_cast<char>(t.device().index()));
+  key.push_back(static_cast<char>(t.dim()));
+  for (int64_t s : t.sizes()) append_int(key, s);
+  for (int64_t s : t.strides()) append_int(key, s);
+}
+
+// Appends one value; false for one it cannot encode exactly (another type, an int past 64 bits).
+bool append_value(std::string& key, PyObject* obj) {
+  if (obj == Py_None) {
+    key.push_back(kNone);
+  } else if (THPVariable_Check(obj)) {
+    append_tensor(key, obj);
+  } else if (obj == Py_True || obj == Py_False) {
+    key.push_back(obj == Py_True ? kTrue : kFalse);
+  } else if (PyLong_CheckExact(obj)) {
+    int overflow = 0;
+    const long long value = PyLong_AsLongLongAndOverflow(obj, &overflow);
+    if (overflow != 0) return false;
+    key.push_back(kInt);
+    append_int(key, value);
+  } else if (PyFloat_CheckExact(obj)) {
+    const double value = PyFloat_AS_DOUBLE(obj);
+    key.push_back(kFloat);
+    key.append(reinterpret_cast<const char*>(&value), sizeof(value));
+  } else if (PyUnicode_CheckExact(obj)) {
+    Py_ssize_t size = 0;
+    const char* text = PyUnicode_AsUTF8AndSize(obj, &size);
+    if (text == nullptr) {
+      PyErr_Clear();
+      return false;
+    }
+    key.push_back(kStr);
+    append_int(key, size);
+    key.append(text, size);
+  } else if (PyTuple_CheckExact(obj)) {
+    key.push_back(kTuple);
+    append_int(key, PyTuple_GET_SIZE(obj));
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(obj); ++i) {
+      if (!append_value(key, PyTuple_GET_ITEM(obj, i))) return false;
+    }
+  } else if (THPDtype_Check(obj)) {
+    key.push_back(kDtype);
+    key.push_back(static_cast<char>(reinterpret_cast<THPDtype*>(obj)->scalar_type));
+  } else if (THPDevice_Check(obj)) {
+    const c10::Device& device = reinterpret_cast<THPDevice*>(obj)->device;
+    key.push_back(kDevice);
+    key.push_back(static_cast<char>(device.type()));
+    key.push_back(static_cast<char>(device.index()));
+  } else {
+    return false;
+  }
+  return true;
+}
+
+// The values of a call -> one bytes object: a tensor's flags, dtype, device, ndim, sizes and strides
+// (not its values), a plain value's type and value. TypeError for any other value (the caller's
+// checks then say what is wrong with it, or it goes without a plan).
+py::bytes call_key(const py::args& args) {
   std::string key;
-  key.reserve(args.size() * 96);
+  key.reserve(args.size() * 48);
   for (const auto& arg : args) {
-    PyObject* obj = arg.ptr();
-    if (obj == Py_None) {
-      key.push_back(0);
-      continue;
+    if (!append_value(key, arg.ptr())) {
+      throw py::type_error("call_key takes tensors, None, bool, int, float, str, torch.dtype, torch.device "
+                           "and tuples of them");
     }
-    if (!THPVariable_Check(obj)) {
-      throw py::type_error("tensor_key takes tensors or None");
-    }
-    const at::Tensor& t = THPVariable_Unpack(obj);
-    bool aligned = false;
-    try {
-      aligned = t.has_storage() && (reinterpret_cast<uintptr_t>(t.const_data_ptr()) & 15) == 0;
-    } catch (const c10::Error&) {  // no data (e.g. meta tensors): never launched natively
-    }
-    const bool exact = Py_TYPE(obj) == reinterpret_cast<PyTypeObject*>(THPVariableClass);  // not Parameter
-    key.push_back(static_cast<char>(1 | exact << 1 | t.requires_grad() << 2 | aligned << 3 |
-                                    t.is_neg() << 4 | t.is_conj() << 5));
-    key.push_back(static_cast<char>(t.scalar_type()));
-    key.push_back(static_cast<char>(t.device().type()));
-    key.push_back(static_cast<char>(t.device().index()));
-    key.push_back(static_cast<char>(t.dim()));
-    for (int64_t s : t.sizes()) append_int(key, s);
-    for (int64_t s : t.strides()) append_int(key, s);
   }
   return py::bytes(key);
 }
@@ -137,7 +192,7 @@ class KernelProgram {
                     num_integers <= static_cast<int64_t>(kMaxParams),
                 "KernelProgram takes at most ", kMaxParams, " tensors and ", kMaxParams, " integers");
     for (const auto& e : examples) {
-      outputs_.emplace_back(e.sizes().vec(), e.options());
+      outputs_.emplace_back(e.sizes().vec(), e.scalar_type());
     }
   }
 
@@ -194,7 +249,8 @@ class KernelProgram {
     std::vector<at::Tensor> outs;
     outs.reserve(outputs_.size());
     for (size_t o = 0; o < outputs_.size(); ++o) {
-      outs.push_back(at::empty(outputs_[o].first, outputs_[o].second));
+      // the caching allocator directly: at::empty's dispatch costs as much again on the host
+      outs.emplace_back(at::detail::empty_cuda(outputs_[o].first, outputs_[o].second, device_, std::nullopt));
       slots[num_inputs_ + o] = outs.back().data_ptr();
     }
     const CUstream stream = c10::cuda::getCurrentCUDAStream(device_.index()).stream();
@@ -242,7 +298,7 @@ class KernelProgram {
   int64_t num_inputs_;
   int64_t num_integers_;
   c10::Device device_{c10::kCUDA};
-  std::vector<std::pair<std::vector<int64_t>, at::TensorOptions>> outputs_;
+  std::vector<std::pair<std::vector<int64_t>, at::ScalarType>> outputs_;
   std::vector<Launch> launches_;
 };
 
@@ -251,9 +307,10 @@ class KernelProgram {
 }  // namespace
 
 void register_kernel_program(py::module& m) {
-  m.def("tensor_key", &tensor_key,
-        "(*tensors or None) -> bytes: sizes, strides, dtype, device, requires_grad, exact type and 16-byte "
-        "alignment of each, the lookup key of a call's plan");
+  m.def("call_key", &call_key,
+        "(*values) -> bytes: of each tensor its sizes, strides, dtype, device, requires_grad, exact type and "
+        "16-byte alignment, of each None, bool, int, float, str, dtype, device or tuple its type and value: "
+        "the lookup key of a call's plan");
 #ifdef REGVGGT_WITH_CUDA
   py::class_<KernelProgram>(m, "KernelProgram",
                             "recorded compiled-Triton-kernel launches, replayed with cuLaunchKernel")

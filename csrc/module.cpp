@@ -8,7 +8,7 @@
 #include <string>
 
 namespace regvggt {
-void register_kernel_program(pybind11::module& m);  // kernel_program.cpp: tensor_key, KernelProgram
+void register_kernel_program(pybind11::module& m);  // kernel_program.cpp: call_key, KernelProgram
 }
 
 #ifdef REGVGGT_WITH_CUDA

@@ -5,6 +5,7 @@ translation against a stand-in program). GPU: a plan that went native gives bit-
 to the Python launch path, inside a CUDA graph too.
 """
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,7 +15,7 @@ from regvggt.ops import plans
 from regvggt.ops.gather_append import _C
 from conftest import DEVICE
 
-KEYS = [plans._python_tensor_key] + ([_C.tensor_key] if hasattr(_C, "tensor_key") else [])
+KEYS = [plans._python_call_key] + ([_C.call_key] if hasattr(_C, "call_key") else [])
 
 
 @pytest.fixture(autouse=True)
@@ -27,10 +28,10 @@ def fresh_plans():
 # --------------------------------------------------------------------------- keys and the cache
 
 
-@pytest.mark.parametrize("tensor_key", KEYS, ids=lambda f: f.__module__ or "C")
-def test_tensor_key_tells_apart_what_a_plan_depends_on(tensor_key):
+@pytest.mark.parametrize("call_key", KEYS, ids=lambda f: f.__module__ or "C")
+def test_call_key_tells_apart_what_a_plan_depends_on(call_key):
     x = torch.randn(2, 8, 4, 16)
-    assert tensor_key(x, None) == tensor_key(torch.randn(2, 8, 4, 16), None)  # values are not part of it
+    assert call_key(x, None) == call_key(torch.randn(2, 8, 4, 16), None)  # values are not part of it
     others = [
         x.transpose(1, 2).contiguous().transpose(1, 2),  # same shape, other strides
         x.double(),
@@ -39,18 +40,31 @@ def test_tensor_key_tells_apart_what_a_plan_depends_on(tensor_key):
         torch.empty(2, 8, 4, 16, device="meta"),
         x[:, :4],
     ]
-    keys = {tensor_key(x, None)} | {tensor_key(t, None) for t in others}
+    keys = {call_key(x, None)} | {call_key(t, None) for t in others}
     assert len(keys) == 1 + len(others)
-    assert tensor_key(x, None) != tensor_key(None, x) != tensor_key(x, x)
+    assert call_key(x, None) != call_key(None, x) != call_key(x, x)
     with pytest.raises(TypeError):
-        tensor_key(x, x.numpy())
+        call_key(x, x.numpy())
 
 
-@pytest.mark.skipif(not hasattr(_C, "tensor_key"), reason="extension not built")
+@pytest.mark.parametrize("call_key", KEYS, ids=lambda f: f.__module__ or "C")
+def test_call_key_holds_each_option_by_type_and_value(call_key):
+    options = [None, False, True, 0, 1, -1, 2**62, 0.0, 1.0, -0.5, "bhld", "blhd", "", (-1, -1), (-1, 0), (-1,),
+               (1.0, -1), (), torch.float16, torch.bfloat16, torch.device("cpu"), torch.device("meta")]
+    keys = [call_key(option) for option in options]
+    assert len(set(keys)) == len(options)  # 1, 1.0 and True are equal in Python, not here
+    assert keys == [call_key(option) for option in options]
+    assert call_key(1, (2, 3)) != call_key((1, 2), 3) and call_key("a", "b") != call_key("ab", "")
+    for unsupported in ([1, 2], {"a": 1}, (1, [2]), object(), 3 + 0j):
+        with pytest.raises(TypeError):
+            call_key(unsupported)
+
+
+@pytest.mark.skipif(not hasattr(_C, "call_key"), reason="extension not built")
 def test_native_key_holds_the_alignment():
     buf = torch.zeros(2 * 8 * 4 * 16 + 1)
     aligned, shifted = buf[:-1].view(2, 8, 4, 16), buf[1:].view(2, 8, 4, 16)
-    assert _C.tensor_key(aligned) != _C.tensor_key(shifted)
+    assert _C.call_key(aligned) != _C.call_key(shifted)
 
 
 def test_plan_cache_builds_once_per_key_and_stays_bounded():
@@ -111,6 +125,16 @@ def test_one_plan_per_signature(monkeypatch):
     assert len(builds) == 6
     out = call(q, k, v, backend="reference")
     assert out.requires_grad and len(builds) == 6
+
+
+def test_an_option_of_another_type_runs_without_a_plan(monkeypatch):
+    builds = _counting(monkeypatch, api, "_plan_call")
+    q, k, v = qkv()
+    expected = regvggt.flash_attn_with_saliency(q, k, v, backend="reference", softmax_scale=0.25)
+    for _ in range(2):  # a float subclass: no key, so checked and planned afresh each call, and stored nowhere
+        out = regvggt.flash_attn_with_saliency(q, k, v, backend="reference", softmax_scale=np.float64(0.25))
+        torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    assert len(builds) == 3 and len(api._PLANS) == 1
 
 
 @pytest.mark.parametrize("good, bad, error", [

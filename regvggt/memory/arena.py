@@ -17,7 +17,7 @@ import torch
 from .. import settings
 from ..ops import checks
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
-from ..ops.plans import NativeReplay, PlanCache, tensor_key
+from ..ops.plans import NativeReplay, PlanCache, call_key
 from ..ops.reference import default_scale
 from ..ops.regulate import regulate_into
 
@@ -206,8 +206,8 @@ class KVArena:
             key = None
         else:
             try:
-                key = (tensor_key(q, k, v, lse), self.batch, self.nheads, self.headdim, self.dtype, self.device, topk,
-                       topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
+                key = call_key(q, k, v, lse, self.batch, self.nheads, self.headdim, self.dtype, self.device, topk,
+                               softmax_scale, head_specific, backend, settings.backend)
             except TypeError:
                 key = None
         plan = _REGULATE_PLANS.get(key)
@@ -232,13 +232,14 @@ class KVArena:
                 return arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
 
             return run
-        # by arena storage shape (its capacity sets the strides) and the query index's size and layout
+        # by arena storage (its capacity sets the strides) and the query index's size and layout
         replays = PlanCache(limit=64)
+        all_rows = self._all_rows(seqlen_q, device)
 
         def run(arena, q, k, v, lse, queries):
-            index = arena._query_rows(queries, seqlen_q, device)
+            index = all_rows if queries is None else checks.check_query_index(queries, seqlen_q, device)
             arena._make_room(topk)
-            replay = replays.lookup((arena._k.shape, tensor_key(index)), lambda: NativeReplay(
+            replay = replays.lookup(call_key(arena._k, arena._v, index), lambda: NativeReplay(
                 functools.partial(_triton_regulate, topk, scale), num_inputs=7, integers=("start",)))
             (chosen,) = replay.run(q, k, v, lse, index, arena._k, arena._v, arena._length)
             arena._length += topk

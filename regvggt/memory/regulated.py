@@ -11,7 +11,7 @@ from .. import settings
 from ..ops import checks
 from ..ops.attention import attend
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
-from ..ops.plans import NativeReplay, PlanCache, tensor_key
+from ..ops.plans import NativeReplay, PlanCache, call_key
 from ..ops.reference import default_scale
 from .arena import KVArena, _triton_regulate
 
@@ -51,8 +51,8 @@ def regulated_attention(
         key = None
     else:
         try:
-            key = (tensor_key(q, k, v), arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, topk,
-                   topk.__class__, softmax_scale, softmax_scale.__class__, head_specific, backend, settings.backend)
+            key = call_key(q, k, v, arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, topk,
+                           softmax_scale, head_specific, backend, settings.backend)
         except TypeError:
             key = None
     plan = _PLANS.get(key)
@@ -79,6 +79,7 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     # by (arena storage shape, memory length, query index): the capacity sets the strides, the length
     # kernel 1's launch, the index's size and layout kernel 2's
     replays = PlanCache(limit=64)
+    all_rows = arena._all_rows(seqlen_q, device)
 
     def run(arena, q, k, v, queries):
         if len(arena) == 0:  # the anchor: attends to itself, appended whole
@@ -86,13 +87,13 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             arena._append(k, v)
             return out, None
         checks.check_topk(topk, k.shape[1])
-        index = arena._query_rows(queries, seqlen_q, device)
+        index = all_rows if queries is None else checks.check_query_index(queries, seqlen_q, device)
         if not native:
             out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False, direct=direct)
             return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
         length = arena._length
         arena._make_room(topk)
-        replay = replays.lookup((arena._k.shape, length, tensor_key(index)), lambda: NativeReplay(
+        replay = replays.lookup(call_key(length, arena._k, arena._v, index), lambda: NativeReplay(
             functools.partial(_triton_step, topk, scale, length), num_inputs=6))
         out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v)
         arena._length += topk

@@ -21,7 +21,7 @@ import torch
 from .. import settings
 from . import checks
 from .dispatch import call_features, calls_backend_directly, select_backend
-from .plans import NativeReplay, PlanCache, tensor_key
+from .plans import NativeReplay, PlanCache, call_key
 from .reference import attention_backward_reference, attention_reference, default_scale, stats_dtype
 from .saliency import saliency_of
 
@@ -177,11 +177,10 @@ def flash_attn_with_saliency(
         key = None
     else:
         try:
-            key = (tensor_key(q, k, v, k_cache, v_cache, alibi_slopes), dropout_p, softmax_scale,
-                   softmax_scale.__class__, causal, window_size, tuple(map(type, window_size)), softcap,
-                   softcap.__class__, cache_layout, saliency_queries is None, return_lse, return_attn_probs, backend,
-                   settings.backend)
-        except TypeError:  # a non-tensor or an unhashable option: the checks say what is wrong
+            key = call_key(q, k, v, k_cache, v_cache, alibi_slopes, dropout_p, softmax_scale, causal, window_size,
+                           softcap, cache_layout, saliency_queries is None, return_lse, return_attn_probs, backend,
+                           settings.backend)
+        except TypeError:  # a value of another type: the checks say what is wrong, or it runs without a plan
             key = None
     plan = _PLANS.get(key)
     if plan is None:  # a lookup that builds: its closure is made on a miss only
@@ -228,13 +227,19 @@ def _plan_call(q, k, v, dropout_p, softmax_scale, causal, window_size, softcap, 
         plain = NativeReplay(launches, num_inputs=7)
         replays = PlanCache(limit=64)  # with saliency: by the query index's size and layout, which the key leaves open
 
-        def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
-            if want_saliency:
+        # one closure per result form: the call that returns ``out`` alone runs one Python frame
+        if want_saliency:
+            def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
                 index = checks.check_query_index(queries, seqlen_q, device)
-                replay = replays.lookup(tensor_key(index), lambda: NativeReplay(launches, num_inputs=7))
-            else:
-                index, replay = None, plain
-            return result(*replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index))
+                replay = replays.lookup(call_key(index), lambda: NativeReplay(launches, num_inputs=7))
+                out, lse, sal = replay.run(q, k, v, k_cache, v_cache, alibi_slopes, index)
+                return AttentionResult(out, lse if want_stats else None, sal)
+        elif want_stats:
+            def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
+                return AttentionResult(*plain.run(q, k, v, k_cache, v_cache, alibi_slopes, None), None)
+        else:
+            def run(q, k, v, k_cache, v_cache, alibi_slopes, queries):
+                return plain.run(q, k, v, k_cache, v_cache, alibi_slopes, None)[0]
 
         run.plain, run.replays = plain, replays  # for tests and benchmarks: whether the plan runs natively
 

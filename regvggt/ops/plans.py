@@ -1,9 +1,9 @@
 """Plans per call signature: what a public call checks and decides once, looked up by one key.
 
 A call's checks, its backend choice and the set-up of its launches cost more host time
-than the GPU needs for a 1041-token frame. So each public call builds a key from
-``tensor_key`` of its tensors (sizes, strides, dtype, device, requires_grad, exact type,
-16-byte alignment) and its options; the first call with a new key runs every check and
+than the GPU needs for a 1041-token frame. So each public call builds one key with
+``call_key`` from its tensors (sizes, strides, dtype, device, requires_grad, exact type,
+16-byte alignment) and its options (type and value); the first call with a new key runs every check and
 builds a *plan* (a callable holding the chosen backend, the resolved options and the
 launches), later calls with the same key look the plan up and run it. A call that fails
 its checks stores nothing, so a bad input raises every time.
@@ -27,18 +27,30 @@ from .gather_append import _C
 _NATIVE_PROGRAM = getattr(_C, "KernelProgram", None)
 
 
-def _python_tensor_key(*tensors) -> tuple:
-    """``tensor_key`` without the extension: the same facts (alignment aside: no native launches here)."""
-    for t in tensors:
-        if t is not None and not isinstance(t, torch.Tensor):
-            raise TypeError("tensor_key takes tensors or None")
-    return tuple(None if t is None else (t.shape, t.stride(), t.dtype, t.device, t.requires_grad,
-                                         t.__class__, t.is_neg(), t.is_conj()) for t in tensors)
+_PLAIN_TYPES = (type(None), bool, int, float, str, torch.dtype, torch.device)
 
 
-# (*tensors or None) -> a hashable value equal for two calls iff their tensors agree in sizes, strides,
-# dtype, device, requires_grad, exact type (and, with the extension, 16-byte alignment); TypeError for a non-tensor.
-tensor_key = getattr(_C, "tensor_key", None) or _python_tensor_key
+def _python_call_key(*values) -> tuple:
+    """``call_key`` without the extension: the same facts (alignment aside: no native launches here)."""
+    return tuple(_python_value_key(value) for value in values)
+
+
+def _python_value_key(value):
+    if isinstance(value, torch.Tensor):
+        return (value.shape, value.stride(), value.dtype, value.device, value.requires_grad, value.__class__,
+                value.is_neg(), value.is_conj())
+    if value.__class__ is tuple:
+        return (tuple, *map(_python_value_key, value))
+    if value.__class__ in _PLAIN_TYPES:
+        return value.__class__, value
+    raise TypeError("call_key takes tensors, None, bool, int, float, str, torch.dtype, torch.device "
+                    "and tuples of them")
+
+
+# (*values) -> a hashable value equal for two calls iff their tensors agree in sizes, strides, dtype, device,
+# requires_grad, exact type (and, with the extension, 16-byte alignment), and their other values in type and
+# value; TypeError for a value of any other type (such a call goes without a plan).
+call_key = getattr(_C, "call_key", None) or _python_call_key
 
 
 class PlanCache:
