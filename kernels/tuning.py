@@ -38,6 +38,13 @@ CONFIGS_16BIT = {
 # on an H200: 166 vs 235 us at 1041 x 12072). Used up to D = 64.
 CONFIG_SHORT_GRID = (64, 64, 4, 3)
 SHORT_GRID_MAX_HEAD_DIM = 64
+# The same short grids over a long memory (a regulated layer after ~600 frames): 128-row
+# tiles over 8 warps read each K/V tile once per 128 queries instead of 64, half the K/V
+# traffic, and two such CTAs share an SM. With KV splits for two CTAs per SM they run even
+# with the 64-row tiles at 8,192-12,072 keys and faster beyond (GPU time on an H100 at 1041
+# queries: 375 vs 406 us at 32,072 keys, 1124-1191 vs 1332 at 102,072).
+CONFIG_LONG_MEMORY = (128, 64, 8, 3)
+LONG_MEMORY_MIN_KEYS = 8192
 
 
 def short_grid(programs: int, device: torch.device) -> bool:
@@ -65,17 +72,25 @@ def padded_head_dim(headdim: int) -> int:
     return max(16, 1 << (headdim - 1).bit_length())
 
 
-def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int,
+def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int, context: int,
                     dtype: torch.dtype, device: torch.device) -> tuple[int, int, int, int]:
-    """The default (BLOCK_M, BLOCK_N, num_warps, num_stages) of kernel 1's general launch."""
+    """The default (BLOCK_M, BLOCK_N, num_warps, num_stages) of kernel 1's general launch
+    (``context``: the keys a query sees, memory and current frame)."""
     if device.type != "cuda" or interpreting():
         return CONFIG_INTERPRET
     if dtype == torch.float32:
         return CONFIGS_FP32[headdim]
     config = CONFIGS_16BIT[headdim]
     if headdim <= SHORT_GRID_MAX_HEAD_DIM and short_grid(cdiv(seqlen_q, config[0]) * batch * nheads, device):
-        return CONFIG_SHORT_GRID
+        return CONFIG_LONG_MEMORY if context >= LONG_MEMORY_MIN_KEYS else CONFIG_SHORT_GRID
     return config
+
+
+def resident_ctas(config: tuple[int, int, int, int]) -> int:
+    """CTAs per SM the split model counts for a 16-bit config: two of the long-memory tiles
+    (the splits measured best for them are those of two slots per SM), one for the others,
+    whose split choices were measured under that model."""
+    return 2 if config == CONFIG_LONG_MEMORY else 1
 
 
 # --------------------------------------------------------------------------- kernel 1 splits
@@ -120,7 +135,7 @@ def even_split(kv_tiles: int, splits: int) -> tuple[int, int]:
 @functools.lru_cache(maxsize=4096)
 def choose_splits(
     m_tiles: int, batch_heads: int, kv_tiles: int, seqlen_q: int, *,
-    num_sms: int, block_m: int, block_n: int, head_dim: int, elem_bits: int = 16,
+    num_sms: int, block_m: int, block_n: int, head_dim: int, elem_bits: int = 16, ctas_per_sm: int = 1,
 ) -> tuple[int, int]:
     """KV splits ``(main, tail)`` for the full query tiles and for the last one.
 
@@ -129,11 +144,14 @@ def choose_splits(
     and a merge. The last query tile is usually mostly padding (1041 = 8*128 + 17), so
     splitting only it fills the spare SMs with short items at a tiny merge cost.
     Minimizes a greedy-scheduling time model plus merge traffic; (1, 1) when the grid
-    already spans several waves.
+    already spans several waves. ``ctas_per_sm`` CTAs sharing an SM count as that many
+    slots, each at that fraction of the SM's rate.
     """
     if m_tiles * batch_heads >= SPLIT_MAX_WAVES * num_sms or kv_tiles < 2 * MIN_TILES_PER_SPLIT:
         return 1, 1
-    t_tile = 4.0 * block_m * block_n * head_dim / TILE_FLOPS_PER_S_PER_SM[16 if elem_bits <= 16 else 32]
+    slots = num_sms * ctas_per_sm
+    rate = TILE_FLOPS_PER_S_PER_SM[16 if elem_bits <= 16 else 32] / ctas_per_sm
+    t_tile = 4.0 * block_m * block_n * head_dim / rate
     tail_rows = seqlen_q - (m_tiles - 1) * block_m
     row_bytes = 2.0 * 4.0 * (head_dim + 1)  # fp32 partial row + lse, written and read
     best, best_t = (1, 1), math.inf
@@ -147,7 +165,7 @@ def choose_splits(
                 continue
             t = t_tile * _lpt_finish(
                 (m_tiles - 1) * batch_heads * s_main, per_main + ITEM_OVERHEAD_TILES,
-                batch_heads * s_tail, per_tail + ITEM_OVERHEAD_TILES, num_sms,
+                batch_heads * s_tail, per_tail + ITEM_OVERHEAD_TILES, slots,
             )
             if s_tail > 1:
                 partial_rows = batch_heads * ((seqlen_q - tail_rows) * s_main * (s_main > 1) + tail_rows * s_tail)
@@ -182,7 +200,7 @@ def attention_plan(
 ) -> AttentionPlan:
     """The launch :func:`attention_with_lse` makes for these sizes (overrides as there)."""
     device = torch.device(device)
-    bm, bn, nw, ns = attention_tiles(batch, seqlen_q, nheads, headdim, dtype, device)
+    bm, bn, nw, ns = attention_tiles(batch, seqlen_q, nheads, headdim, cache_len + seqlen_k, dtype, device)
     bm, bn = block_m or bm, block_n or bn
     nw, ns = num_warps or nw, num_stages or ns
 
@@ -192,6 +210,7 @@ def attention_plan(
         s_main, s_tail = choose_splits(
             m_tiles, batch * nheads, kv_tiles, seqlen_q, num_sms=num_sms(device),
             block_m=bm, block_n=bn, head_dim=headdim, elem_bits=torch.finfo(dtype).bits,
+            ctas_per_sm=resident_ctas((bm, bn, nw, ns)),
         )
     elif isinstance(num_splits, int):
         s_main = s_tail = num_splits

@@ -260,11 +260,31 @@ def test_split_heuristic():
     # Decode-like: one query tile per head, a long memory: split to fill the SMs.
     s_main, s_tail = choose(1, 16, 1564, 16, **kw)
     assert 16 * s_tail <= 132 * 2 and s_tail >= 4
+    # Two CTAs per SM: the 8 full query tiles x 16 heads split in two fill the 264 slots.
+    s_main, s_tail = choose(9, 16, 1596, 1041, **kw, ctas_per_sm=2)
+    assert s_main == 2 and s_tail >= 8
+    assert choose(9, 16, 1596, 1041, **kw) != (s_main, s_tail)
+
+
+def test_long_memory_tiles(monkeypatch):
+    monkeypatch.setattr(tuning, "interpreting", lambda: False)
+    monkeypatch.setattr(tuning, "num_sms", lambda device: 132)
+    tuning.attention_plan.cache_clear()  # plans made under the patches stay out of other tests
+    monkeypatch.setattr(tuning, "attention_plan", tuning.attention_plan.__wrapped__)
+    cuda, bf16 = torch.device("cuda"), torch.bfloat16
+    # a StreamVGGT frame's short grid: 64-row tiles over a short context, 128-row ones over a long memory
+    assert tuning.attention_tiles(1, 1041, 16, 64, 2082, bf16, cuda) == tuning.CONFIG_SHORT_GRID
+    assert tuning.attention_tiles(1, 1041, 16, 64, tuning.LONG_MEMORY_MIN_KEYS, bf16, cuda) == tuning.CONFIG_LONG_MEMORY
+    assert tuning.attention_tiles(1, 1041, 16, 128, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[128]
+    assert tuning.attention_tiles(4, 8192, 16, 64, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[64]  # many waves
+    assert tuning.attention_tiles(1, 1041, 16, 64, 102072, torch.float32, cuda) == tuning.CONFIGS_FP32[64]
+    plan = tuning.attention_plan(1, 1041, 16, 64, 1041, 101031, bf16, cuda)
+    assert plan[:4] == tuning.CONFIG_LONG_MEMORY and plan.splits_main == 2
 
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("L", [0, 1041, 11031])
+@pytest.mark.parametrize("L", [0, 1041, 11031, 31031])  # 11031 on: the long-memory tiles
 def test_streamvggt_shapes_gpu(L):
     # Production block sizes and the automatic split choice on the real shapes.
     q, k, v, kc, vc = _make(1, 1041, 1041, L, 16, 64, torch.bfloat16, seed=7)
