@@ -64,11 +64,10 @@ void append_tensor(std::string& key, PyObject* obj) {
 }
 
 // Appends one value; false for one it cannot encode exactly (another type, an int past 64 bits).
+// The plain types go first: THPVariable_Check is an isinstance() walk for anything but a tensor.
 bool append_value(std::string& key, PyObject* obj) {
   if (obj == Py_None) {
     key.push_back(kNone);
-  } else if (THPVariable_Check(obj)) {
-    append_tensor(key, obj);
   } else if (obj == Py_True || obj == Py_False) {
     key.push_back(obj == Py_True ? kTrue : kFalse);
   } else if (PyLong_CheckExact(obj)) {
@@ -105,6 +104,8 @@ bool append_value(std::string& key, PyObject* obj) {
     key.push_back(kDevice);
     key.push_back(static_cast<char>(device.type()));
     key.push_back(static_cast<char>(device.index()));
+  } else if (THPVariable_Check(obj)) {
+    append_tensor(key, obj);
   } else {
     return false;
   }
