@@ -1,5 +1,6 @@
 """Host time of what users call, beside cuDNN and SDPA: the public API, the internal launchers,
-``arena.regulate`` and one ``regulated_attention`` step, at StreamVGGT shapes (bf16, B=1, H=16, D=64,
+``arena.regulate`` and one ``regulated_attention`` step (at one memory length, and along a stream whose
+memory grows 10 rows a call from the anchor frame), at StreamVGGT shapes (bf16, B=1, H=16, D=64,
 1041 queries), plus cProfiles of the public call's launch path.
 
 Columns (medians of 5 rounds):
@@ -100,6 +101,14 @@ def main():
         regvggt.regulated_attention(q, k, v, step_arena, saliency_queries=idx, topk=10)
         step_arena._length = n  # the next call sees the same memory
 
+    stream_arena = regvggt.KVArena(1, h, d, dtype=dt, device=dev, capacity=1 << 16)
+
+    def api_stream_step():  # a stream's regulated layer: 10 more memory rows every call, each length new
+        if len(stream_arena) == 0 or len(stream_arena) + 10 > stream_arena.capacity:
+            stream_arena.clear()
+            stream_arena.append(k, v)
+        regvggt.regulated_attention(q, k, v, stream_arena, saliency_queries=idx, topk=10)
+
     cases = [
         ("1041x1041", "api flash_attn_with_saliency", lambda: regvggt.flash_attn_with_saliency(q, k, v)),
         ("1041x1041", "kernel attention_with_lse", lambda: attention_with_lse(q, k, v, softmax_scale=scale)),
@@ -116,6 +125,7 @@ def main():
         ("regulate", "kernel regulate", lambda: regulate(q, k, v, lse, idx, 10, arena_k, arena_v, 2082,
                                                          softmax_scale=scale)),
         ("layer 1041x2082", "api regulated_attention", api_step),
+        ("layer, stream", "api regulated_attention, memory +10", api_stream_step),
     ]
     try:  # flash-attn's own call, where it is installed
         from flash_attn import flash_attn_func

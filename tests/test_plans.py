@@ -246,8 +246,19 @@ def test_program_takes_the_kernels_working_memory_as_its_own(fake_program):
     assert scratch == [(0, ids["partial_out"], 3 * 5 * 4, False), (1, ids["tickets"], tickets.numel() * 4, True)]
 
 
+def test_one_integer_argument_feeds_parameters_of_several_kernels(fake_program):
+    x, out = torch.randn(4, 8), torch.empty(8, 4)
+    other = {"X": "*fp32", "length": "i32", "tiles": "i32"}
+    launches = [record(x, out, 7, 1, 0.5, 123, 1, 64), record(x, 40, 3, signature=other)]
+    integers = plans.NativeReplay(None, 1, integers=(("start", "length"), "tiles")).integers
+    assert integers == {"start": 0, "length": 0, "tiles": 1}
+    program = plans.build_program(launches, (x,), (out,), integers)
+    assert program.num_integers == 2
+    assert [launch[6] for launch in program.launches] == [[(5, 0, False)], [(1, 0, False), (2, 1, False)]]
+
+
 @pytest.mark.parametrize("case", ["ambiguous", "foreign", "not-recordable", "output-view", "integer-specialized",
-                                  "scratch", "no-launch"])
+                                  "integer-absent", "scratch", "no-launch"])
 def test_program_refuses_what_it_cannot_replay(fake_program, case):
     x, out = torch.randn(4, 8), torch.empty(8, 4)
     inputs, outputs, integers = (x, None), (out,), {}
@@ -263,6 +274,8 @@ def test_program_refuses_what_it_cannot_replay(fake_program, case):
         outputs = (torch.empty(16, 4)[:8],)
     elif case == "integer-specialized":  # Triton made the per-call value a constant: it cannot change
         integers = {"ONE": 0}
+    elif case == "integer-absent":  # no launch takes it: the recorded value would be replayed for every call
+        integers = {"start": 0, "length": 0}
     elif case == "scratch":
         compiled = launches[0].compiled
         compiled.metadata = type("M", (FakeMeta,), {"global_scratch_size": 128})()
@@ -385,6 +398,34 @@ def test_native_regulated_layers_equal_the_python_path():
         got = stream()
     replays = _only_plan(regulated._PLANS).replays
     assert any(isinstance(replay.run, _C.KernelProgram) for replay in replays._plans.values())
+    for (out_e, chosen_e), (out_g, chosen_g) in zip(expect[0], got[0]):
+        assert torch.equal(out_e, out_g)
+        assert (chosen_e is None and chosen_g is None) or torch.equal(chosen_e, chosen_g)
+    assert torch.equal(expect[1], got[1]) and torch.equal(expect[2], got[2])
+
+
+@needs_native
+def test_a_stream_runs_natively_at_lengths_it_has_not_seen(monkeypatch):
+    from regvggt.kernels import _launch
+    from regvggt.memory import regulated
+
+    frames = [qkv(sq=130, sk=130, h=4, d=64, dtype=torch.bfloat16, device="cuda") for _ in range(24)]
+
+    def stream():
+        arena = regvggt.KVArena(1, 4, 64, dtype=torch.bfloat16, device="cuda", capacity=130 + 7 * 23)
+        outs = [regvggt.regulated_attention(q, k, v, arena, topk=7, return_chosen=True) for q, k, v in frames]
+        return outs, arena.k.clone(), arena.v.clone()
+
+    previous = _launch.set_fast_launch(False)
+    try:
+        expect = stream()
+    finally:
+        _launch.set_fast_launch(previous)
+    regulated._PLANS.clear()
+    python_steps = _counting(monkeypatch, regulated, "_triton_step")
+    got = stream()  # one pass: every step after the anchor has a memory length of its own
+    replays = _only_plan(regulated._PLANS).replays
+    assert len(python_steps) <= 2 * len(replays) < len(frames) - 1  # the rest ran a program
     for (out_e, chosen_e), (out_g, chosen_g) in zip(expect[0], got[0]):
         assert torch.equal(out_e, out_g)
         assert (chosen_e is None and chosen_g is None) or torch.equal(chosen_e, chosen_g)

@@ -75,11 +75,18 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     scale = default_scale(q.shape[-1], softmax_scale)
     seqlen_q, device, head_specific = q.shape[1], q.device, bool(head_specific)
     direct = calls_backend_directly(q, k, v)
-    native = impl == "triton" and head_specific and device.type == "cuda" and direct
-    # by (arena storage shape, memory length, query index): the capacity sets the strides, the length
-    # kernel 1's launch, the index's size and layout kernel 2's
+    # (one query per frame takes kernel 1's decode launch, whose splits the step's key leaves open)
+    native = impl == "triton" and head_specific and device.type == "cuda" and direct and seqlen_q > 1
+    # by (kernel 1's tiles and splits, arena storage, query index): the capacity sets the strides, the
+    # index's size and layout kernel 2's launch. The memory length is no part of it: the programs take
+    # it, and the KV tiles per split it gives, as integer arguments, so a stream's steps share one.
     replays = PlanCache(limit=64)
     all_rows = arena._all_rows(seqlen_q, device)
+    if native:
+        from ..kernels.attention import attention_plan
+        from ..kernels.tuning import padded_head_dim
+
+        shape = (q.shape[0], seqlen_q, q.shape[2], padded_head_dim(q.shape[3]), k.shape[1])
 
     def run(arena, q, k, v, queries):
         if len(arena) == 0:  # the anchor: attends to itself, appended whole
@@ -93,9 +100,11 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
         length = arena._length
         arena._make_room(topk)
-        replay = replays.lookup(call_key(length, arena._k, arena._v, index), lambda: NativeReplay(
-            functools.partial(_triton_step, topk, scale, length), num_inputs=6))
-        out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v)
+        launch = attention_plan(*shape, length, q.dtype, device)
+        replay = replays.lookup(
+            call_key(*launch[:5], launch.splits_tail, arena._k, arena._v, index),
+            lambda: NativeReplay(functools.partial(_triton_step, topk, scale), num_inputs=6, integers=_STEP_INTEGERS))
+        out, _, chosen = replay.run(q, k, v, index, arena._k, arena._v, length, launch.tiles_main, launch.tiles_tail)
         arena._length += topk
         return out, chosen
 
@@ -103,9 +112,15 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     return run
 
 
-def _triton_step(topk: int, scale: float, length: int, q, k, v, index, arena_k, arena_v):
+# the kernel parameters a step's program takes per call: the memory length (kernel 1's L, kernel 2's
+# first row), then kernel 1's KV tiles per split of the full query tiles and of the last one
+_STEP_INTEGERS = (("L", "start"), "tiles_main", "tiles_tail")
+
+
+def _triton_step(topk: int, scale: float, q, k, v, index, arena_k, arena_v, length: int, *tiles_per_split):
     """A step's GPU work on the Triton backend (replayed natively, ``NativeReplay``) -> (out, lse, chosen):
-    kernel 1 over [arena rows [0, length) ; frame], kernel 2 into rows [length, length + topk)."""
+    kernel 1 over [arena rows [0, length) ; frame], kernel 2 into rows [length, length + topk).
+    ``tiles_per_split`` (kernel 1's, for the program's integer arguments) follow from the length."""
     from ..kernels.attention import attention_with_lse
 
     out, lse = attention_with_lse(q, k, v, arena_k[:, :, :length], arena_v[:, :, :length], softmax_scale=scale)

@@ -120,18 +120,21 @@ class NativeReplay:
     """``replay.run(*inputs, *integers)`` -> tuple of outputs, as ``fn`` computes them.
 
     ``fn`` must do its GPU work only through the kernels' ``KernelLauncher`` launches and return
-    tensors it allocated; ``integers`` names the kernel parameters that take the trailing integer
-    arguments (values that change between calls of one key, e.g. the arena row ``start``).
+    tensors it allocated; ``integers`` names, per trailing integer argument, the kernel
+    parameters that take it (a name, or a tuple of names of parameters of several kernels):
+    values that change between calls of one key, e.g. the arena row ``start``.
     The first call runs ``fn``; the second runs it under recording and builds a
     ``KernelProgram`` from what it launched; later calls run the program. A recording that
     does not replay exactly (a launch the C++ side does not support, a kernel argument that is
-    none of the inputs, outputs or per-stream working memory) keeps ``fn``.
+    none of the inputs, outputs or per-stream working memory, a named parameter no launch has)
+    keeps ``fn``.
     """
 
-    def __init__(self, fn, num_inputs: int, integers: tuple[str, ...] = ()):
+    def __init__(self, fn, num_inputs: int, integers: tuple[str | tuple[str, ...], ...] = ()):
         self.fn = fn
         self.num_inputs = num_inputs
-        self.integers = integers
+        self.integers = {name: i for i, names in enumerate(integers)
+                         for name in ((names,) if isinstance(names, str) else names)}
         self.run = self._first
 
     def _first(self, *args):
@@ -148,7 +151,7 @@ class NativeReplay:
 
         with _launch.recording() as launches:
             outputs = self.fn(*args)
-        program = build_program(launches, inputs, outputs, dict(zip(self.integers, range(len(self.integers)))))
+        program = build_program(launches, inputs, outputs, self.integers)
         self.run = self.fn if program is None else program
         return outputs
 
@@ -176,9 +179,13 @@ def _is_fresh(t) -> bool:
 def build_program(launches, inputs, outputs, integers: dict):
     """Recorded launches (``kernels._launch.recording``) of a call with ``inputs`` that returned
     ``outputs`` -> a ``KernelProgram`` replaying them for other tensors of the same key, or None.
-    ``integers``: kernel parameter name -> index of the integer argument it takes."""
+    ``integers``: kernel parameter name -> index of the integer argument it takes; a name that no
+    launch has gives None (the recorded value would be replayed for every call)."""
     if (not launches or None in launches or not isinstance(outputs, tuple)
             or not all(_is_fresh(t) for t in outputs)):
+        return None
+    named = {name for compiled, _, _ in launches for name in getattr(getattr(compiled, "src", None), "signature", ())}
+    if not named.issuperset(integers):
         return None
     slots = [*inputs, *outputs]
     by_pointer: dict = {}
@@ -187,7 +194,7 @@ def build_program(launches, inputs, outputs, integers: dict):
             by_pointer.setdefault(t.data_ptr(), []).append(i)
     if any(len(by_pointer[t.data_ptr()]) > 1 for t in outputs):
         return None
-    program = _NATIVE_PROGRAM(len(inputs), len(integers), list(outputs))
+    program = _NATIVE_PROGRAM(len(inputs), len(set(integers.values())), list(outputs))
     for record in launches:
         launch = _launch_of(record, slots, by_pointer, integers)
         if launch is None:
