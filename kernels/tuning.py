@@ -154,14 +154,13 @@ def choose_splits(
     t_tile = 4.0 * block_m * block_n * head_dim / rate
     tail_rows = seqlen_q - (m_tiles - 1) * block_m
     row_bytes = 2.0 * 4.0 * (head_dim + 1)  # fp32 partial row + lse, written and read
+    # (splits, tiles per split) of the candidates that leave no split empty or short, in their order
+    splits = [(want, per) for want, (s, per) in ((want, even_split(kv_tiles, want)) for want in SPLIT_CANDIDATES)
+              if s == want and (want == 1 or per >= MIN_TILES_PER_SPLIT)]
     best, best_t = (1, 1), math.inf
-    for want_main in SPLIT_CANDIDATES:
-        s_main, per_main = even_split(kv_tiles, want_main)
-        if s_main != want_main or (s_main > 1 and per_main < MIN_TILES_PER_SPLIT):
-            continue
-        for want_tail in SPLIT_CANDIDATES:
-            s_tail, per_tail = even_split(kv_tiles, want_tail)
-            if s_tail != want_tail or s_tail < s_main or (s_tail > 1 and per_tail < MIN_TILES_PER_SPLIT):
+    for s_main, per_main in splits:
+        for s_tail, per_tail in splits:
+            if s_tail < s_main:
                 continue
             t = t_tile * _lpt_finish(
                 (m_tiles - 1) * batch_heads * s_main, per_main + ITEM_OVERHEAD_TILES,
