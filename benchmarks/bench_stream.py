@@ -7,7 +7,10 @@ timing every ``session.step`` with CUDA events (synchronized per frame) and
 recording ``torch.cuda.max_memory_allocated`` (peak since the policy
 started: weights + KV memory + activations) and the KV bytes the session
 holds. It prints a table at frames 10, 100, 1000 (and every ``--report``
-frame) and writes one CSV row per frame.
+frame) and writes one CSV row per frame. Each row also holds the work the memory adds to
+that frame (attention TFLOP over the global layers' memory, GB read from the camera
+caches); per policy, the latency's growth from frame 10 to the last frames is printed
+beside that work's roofline time at this card's measured matmul rate and copy bandwidth.
 
     python benchmarks/bench_stream.py [--frames 1000] [--csv benchmarks/out/stream.csv]
         [--policies regvggt,full,regvggt-eager,xstream,infinite,evict3r] [--dtype bf16] [--max-seconds 240]
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import gc
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -45,7 +49,33 @@ for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), 
     POLICIES[_name] = (f"{_label} (equal budget)", _name, {})
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 FIELDS = ["policy", "frame", "latency_ms", "max_allocated_mib", "allocated_mib", "kv_mib", "kv_used_mib",
-          "other_mib", "kv_tokens_max_layer", "status"]
+          "other_mib", "kv_tokens_max_layer", "memory_tflop", "camera_read_gb", "status"]
+WINDOW = 10  # frames per latency median: at frame 10 on, and the last ones
+
+
+def memory_work(config: StreamVGGTConfig, rep, batch: int, tokens_per_frame: int) -> tuple[float, float]:
+    """The work a frame's memory adds, from what the stream holds -> (TFLOP, GB): the global
+    layers' attention of the frame's queries over their memory (4 x B x N x H x D per memory
+    token and layer: QK^T and PV), and the camera trunk's reads of its caches (each block's
+    K and V once per refinement iteration)."""
+    head_dim = config.embed_dim // config.num_heads
+    flop = sum(4.0 * batch * tokens_per_frame * config.num_heads * head_dim * t for t in rep.tokens_per_layer)
+    return flop / 1e12, rep.camera_used_bytes * config.camera_iterations / 1e9
+
+
+def card_rates(device: torch.device) -> tuple[float, float] | None:
+    """(bf16 matmul TFLOP/s at 8192^3, copy GB/s counting read and write over 1 GiB), measured on
+    this card: the floor of the memory's work. None off a GPU."""
+    if device.type != "cuda":
+        return None
+    import triton.testing
+
+    a, b = (torch.randn(8192, 8192, device=device, dtype=torch.bfloat16) for _ in range(2))
+    matmul_ms = triton.testing.do_bench(lambda: a @ b, warmup=25, rep=200)
+    src = torch.empty(2**30, dtype=torch.uint8, device=device)
+    dst = torch.empty_like(src)
+    copy_ms = triton.testing.do_bench(lambda: dst.copy_(src), warmup=25, rep=200)
+    return 2 * 8192**3 / matmul_ms / 1e9, 2 * 2**30 / copy_ms / 1e6
 
 
 def bench_device(script: str, tiny: bool):
@@ -86,7 +116,26 @@ class Timer:
         return False
 
 
-def run_policy(key, model, args, device, writer, writer_file, marks):
+def growth_against_floor(label, latencies, work, rates) -> None:
+    """Print how much the frame's latency grew from frame 10 to the last frames, beside the
+    roofline time of the work the memory added over the same frames (medians of WINDOW frames)."""
+    if len(latencies) < 9 + 2 * WINDOW:
+        return
+    early, late = slice(9, 9 + WINDOW), slice(-WINDOW, None)
+
+    def added(values):
+        return statistics.median(values[late]) - statistics.median(values[early])
+
+    grown, tflop, gb = added(latencies), added([w[0] for w in work]), added([w[1] for w in work])
+    text = (f"  {label}: latency {grown:+.2f} ms from frames 10-{9 + WINDOW} to the last {WINDOW}; the memory "
+            f"added {tflop:.4g} TFLOP of attention and {gb:.4g} GB of camera-cache reads per frame")
+    if rates is not None and tflop + gb > 0:
+        floor = (tflop / rates[0] + gb / rates[1]) * 1e3
+        text += f": a floor of {floor:.2f} ms at the rates measured here, {grown / floor:.2f}x it"
+    print(text)
+
+
+def run_policy(key, model, args, device, writer, writer_file, marks, rates=None):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
     label, make, stream_kw = POLICIES[key]
     gc.collect()
@@ -102,6 +151,9 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
     session = model.stream(policy=policy, device=device, dtype=args.dtype_t, expected_frames=args.frames, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
     rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
+    cfg = model.config
+    tokens_per_frame = cfg.num_special_tokens + (args.height // cfg.patch_size) * (args.width // cfg.patch_size)
+    latencies, work = [], []
     for frame in range(1, args.frames + 1):
         image = torch.rand(args.batch, 3, args.height, args.width, device=device, generator=gen)
         try:
@@ -115,6 +167,8 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
             break
         rep = session.memory()
         allocated = torch.cuda.memory_allocated(device) / MIB if device.type == "cuda" else None
+        work.append(memory_work(cfg, rep, args.batch, tokens_per_frame))
+        latencies.append(t.ms)
         row = dict(
             policy=label,
             frame=frame,
@@ -126,6 +180,8 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
             # leak check: everything allocated beyond the memory's own buffers (weights, graphs' pool, caches)
             other_mib=round(allocated - rep.bytes / MIB, 1) if allocated is not None else "",
             kv_tokens_max_layer=max(rep.tokens_per_layer),
+            memory_tflop=round(work[-1][0], 6),
+            camera_read_gb=round(work[-1][1], 6),
             status="ok",
         )
         if frame == min(10, args.frames):
@@ -142,6 +198,7 @@ def run_policy(key, model, args, device, writer, writer_file, marks):
             writer.writerow(dict(policy=label, frame=frame, status=f"stopped_after_{limit}s"))
             print(f"  {label}: stopped at frame {frame} (--max-seconds {limit})")
             break
+    growth_against_floor(label, latencies, work, rates)
     if device.type == "cuda" and baseline_other is not None:
         drift = last["other_mib"] - baseline_other
         print(f"  {label}: leak check: memory beyond the arenas {baseline_other} MiB at frame {min(10, args.frames)}, "
@@ -212,6 +269,9 @@ def main(argv=None) -> int:
     print(f"bench_stream: {gpu}, {params / 1e6:.0f}M parameters, {args.width}x{args.height}, "
           f"{args.frames} frames, B={args.batch}, dtype {args.dtype_t}, torch {torch.__version__}")
 
+    rates = card_rates(device)
+    if rates is not None:
+        print(f"this card: bf16 matmul {rates[0]:.0f} TFLOP/s (8192^3), copy {rates[1]:.0f} GB/s (read + write)")
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -220,7 +280,7 @@ def main(argv=None) -> int:
         writer.writeheader()
         for key in keys:
             print(f"{POLICIES[key][0]}:")
-            results[key] = run_policy(key, model, args, device, writer, fh, marks)
+            results[key] = run_policy(key, model, args, device, writer, fh, marks, rates)
             fh.flush()
     print_table(results, marks)
     print(f"\nper-frame rows: {out}")

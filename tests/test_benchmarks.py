@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from regvggt.model import MemoryReport
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -28,7 +30,26 @@ def test_stream_benchmark_writes_rows_with_the_leak_check_and_a_plot(tmp_path, c
     reg = [r for r in rows if r["policy"] == "RegVGGT()"]
     assert [int(r["frame"]) for r in reg] == list(range(1, 13))
     assert int(reg[-1]["kv_tokens_max_layer"]) == 25  # N = 25 tokens: floor(0.01 * 25) = 0 admitted per frame
+    full = [r for r in rows if r["policy"] == "FullCache()"]
+    work = [float(r["memory_tflop"]) for r in full]
+    assert work == sorted(work) and work[-1] > work[0] > 0  # every frame's tokens stay
+    assert float(reg[-1]["memory_tflop"]) == float(reg[1]["memory_tflop"])
     assert _script("plot_stream").main([str(out)]) == 0 and out.with_suffix(".png").stat().st_size > 0
+
+
+def test_stream_benchmark_sets_latency_growth_beside_the_memorys_floor(capsys):
+    bench = _script("bench_stream")
+    config = bench.StreamVGGTConfig()  # full size: 16 heads of 64, 4 refinement iterations
+    rep = MemoryReport(tokens_per_layer=[101_031] * 7 + [1041] * 17, camera_used_bytes=10**9)
+    tflop, gb = bench.memory_work(config, rep, batch=1, tokens_per_frame=1041)
+    assert tflop == pytest.approx(4 * 1041 * 16 * 64 * (7 * 101_031 + 17 * 1041) / 1e12) and gb == 4.0
+    latencies = [10.0] * 20 + [15.0] * 10
+    work = [(0.0, 0.0)] * 20 + [(1.0, 2.0)] * 10
+    bench.growth_against_floor("P", latencies, work, rates=(500.0, 1000.0))
+    out = capsys.readouterr().out  # 1 TFLOP at 500 TFLOP/s + 2 GB at 1000 GB/s: a 4 ms floor under 5 ms of growth
+    assert "+5.00 ms" in out and "a floor of 4.00 ms" in out and "1.25x it" in out
+    bench.growth_against_floor("P", latencies[:25], work[:25], rates=(500.0, 1000.0))
+    assert capsys.readouterr().out == ""  # too few frames for both windows
 
 
 def test_stream_benchmark_runs_the_baselines_at_equal_budget(tmp_path, capsys):
