@@ -42,7 +42,8 @@ SHORT_GRID_MAX_HEAD_DIM = 64
 # tiles over 8 warps read each K/V tile once per 128 queries instead of 64, half the K/V
 # traffic, and two such CTAs share an SM. With KV splits for two CTAs per SM they run even
 # with the 64-row tiles at 8,192-12,072 keys and faster beyond (GPU time on an H100 at 1041
-# queries: 375 vs 406 us at 32,072 keys, 1124-1191 vs 1332 at 102,072).
+# queries: 375 vs 406 us at 32,072 keys, 1124-1191 vs 1332 at 102,072). Fewer queries than
+# one such tile keep the 64-row tiles, which pad less.
 CONFIG_LONG_MEMORY = (128, 64, 8, 3)
 LONG_MEMORY_MIN_KEYS = 8192
 
@@ -82,7 +83,8 @@ def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int, contex
         return CONFIGS_FP32[headdim]
     config = CONFIGS_16BIT[headdim]
     if headdim <= SHORT_GRID_MAX_HEAD_DIM and short_grid(cdiv(seqlen_q, config[0]) * batch * nheads, device):
-        return CONFIG_LONG_MEMORY if context >= LONG_MEMORY_MIN_KEYS else CONFIG_SHORT_GRID
+        long_memory = context >= LONG_MEMORY_MIN_KEYS and seqlen_q >= CONFIG_LONG_MEMORY[0]  # measured at 1041
+        return CONFIG_LONG_MEMORY if long_memory else CONFIG_SHORT_GRID
     return config
 
 

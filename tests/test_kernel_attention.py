@@ -275,6 +275,7 @@ def test_long_memory_tiles(monkeypatch):
     # a StreamVGGT frame's short grid: 64-row tiles over a short context, 128-row ones over a long memory
     assert tuning.attention_tiles(1, 1041, 16, 64, 2082, bf16, cuda) == tuning.CONFIG_SHORT_GRID
     assert tuning.attention_tiles(1, 1041, 16, 64, tuning.LONG_MEMORY_MIN_KEYS, bf16, cuda) == tuning.CONFIG_LONG_MEMORY
+    assert tuning.attention_tiles(1, 16, 16, 64, 131072, bf16, cuda) == tuning.CONFIG_SHORT_GRID  # a few queries
     assert tuning.attention_tiles(1, 1041, 16, 128, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[128]
     assert tuning.attention_tiles(4, 8192, 16, 64, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[64]  # many waves
     assert tuning.attention_tiles(1, 1041, 16, 64, 102072, torch.float32, cuda) == tuning.CONFIGS_FP32[64]
