@@ -90,8 +90,8 @@ def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int, contex
 
 def resident_ctas(config: tuple[int, int, int, int]) -> int:
     """CTAs per SM the split model counts for a 16-bit config: two of the long-memory tiles
-    (the splits measured best for them are those of two slots per SM), one for the others,
-    whose split choices were measured under that model."""
+    (128 registers x 256 threads each, half the register file: ptxas for sm_90a), one for the
+    others, whose split choices were measured under that model."""
     return 2 if config == CONFIG_LONG_MEMORY else 1
 
 
