@@ -322,6 +322,14 @@ _PREPARED: dict = {}  # launch signature -> _Prepared
 _MAX_PREPARED = 4096
 
 
+def launch_plan(q: torch.Tensor, k: torch.Tensor, cache_len: int, overrides=()) -> AttentionPlan:
+    """The tiles and splits of the general launch of q (B,Sq,H,D) over ``cache_len`` memory rows and
+    k's Sk current keys (``overrides``: ``attention_with_lse``'s tile and split arguments)."""
+    B, Sq, H, D = q.shape
+    return attention_plan(B, Sq, H, tuning.padded_head_dim(D), k.shape[1], cache_len, q.dtype, q.device,
+                          **dict(overrides))
+
+
 def _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, alibi_slopes, overrides):
     B, Sq, H, D = q.shape
     Sk, HK = k.shape[1], k.shape[2]
@@ -331,8 +339,7 @@ def _prepare(q, k, v, k_cache, v_cache, qk_scale, causal, window_size, softcap, 
     left, right = window_size
     if causal:  # flash-attn: causal is the window (left, 0)
         right = 0
-    bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = attention_plan(
-        B, Sq, H, head_dim, Sk, L, q.dtype, q.device, **dict(overrides))
+    bm, bn, nw, ns, s_main, per_main, s_tail, per_tail = launch_plan(q, k, L, overrides)
     m_tiles = cdiv(Sq, bm)
     split = s_main > 1 or s_tail > 1
     merge_lo = 0 if s_main > 1 else (m_tiles - 1) * bm if split else Sq  # rows >= merge_lo are merged
@@ -459,4 +466,4 @@ def attention_with_lse(
     )
 
 
-__all__ = ["AttentionPlan", "attention_plan", "attention_with_lse", "choose_splits", "decode_splits"]
+__all__ = ["AttentionPlan", "attention_plan", "attention_with_lse", "choose_splits", "decode_splits", "launch_plan"]

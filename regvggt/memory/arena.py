@@ -234,10 +234,9 @@ class KVArena:
             return run
         # by arena storage (its capacity sets the strides) and the query index's size and layout
         replays = PlanCache(limit=64)
-        all_rows = self._all_rows(seqlen_q, device)
 
         def run(arena, q, k, v, lse, queries):
-            index = all_rows if queries is None else checks.check_query_index(queries, seqlen_q, device)
+            index = arena._query_rows(queries, seqlen_q, device)
             arena._make_room(topk)
             replay = replays.lookup(call_key(arena._k, arena._v, index), lambda: NativeReplay(
                 functools.partial(_triton_regulate, topk, scale), num_inputs=7, integers=("start",)))
@@ -249,9 +248,11 @@ class KVArena:
         return run
 
     def _query_rows(self, queries, seqlen_q: int, device) -> torch.Tensor:
-        """The checked int64 saliency rows: ``queries``, or every row of q by default."""
-        return checks.check_query_index(self._all_rows(seqlen_q, device) if queries is None else queries,
-                                        seqlen_q, device)
+        """The checked int64 saliency rows: ``queries``, or every row of q by default (an arange
+        made here, valid by construction: nothing to check)."""
+        if queries is None:
+            return self._all_rows(seqlen_q, device)
+        return checks.check_query_index(queries, seqlen_q, device)
 
     @staticmethod
     def _all_rows(n: int, device) -> torch.Tensor:

@@ -81,12 +81,8 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
     # index's size and layout kernel 2's launch. The memory length is no part of it: the programs take
     # it, and the KV tiles per split it gives, as integer arguments, so a stream's steps share one.
     replays = PlanCache(limit=64)
-    all_rows = arena._all_rows(seqlen_q, device)
     if native:
-        from ..kernels.attention import attention_plan
-        from ..kernels.tuning import padded_head_dim
-
-        shape = (q.shape[0], seqlen_q, q.shape[2], padded_head_dim(q.shape[3]), k.shape[1])
+        from ..kernels.attention import launch_plan
 
     def run(arena, q, k, v, queries):
         if len(arena) == 0:  # the anchor: attends to itself, appended whole
@@ -94,13 +90,13 @@ def _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend):
             arena._append(k, v)
             return out, None
         checks.check_topk(topk, k.shape[1])
-        index = all_rows if queries is None else checks.check_query_index(queries, seqlen_q, device)
+        index = arena._query_rows(queries, seqlen_q, device)
         if not native:
             out, lse = attend(impl, q, k, v, arena.k, arena.v, scale, False, direct=direct)
             return out, arena._regulate(impl, q, k, v, lse, index, topk, scale, head_specific)
         length = arena._length
         arena._make_room(topk)
-        launch = attention_plan(*shape, length, q.dtype, device)
+        launch = launch_plan(q, k, length)
         replay = replays.lookup(
             call_key(*launch[:5], launch.splits_tail, arena._k, arena._v, index),
             lambda: NativeReplay(functools.partial(_triton_step, topk, scale), num_inputs=6, integers=_STEP_INTEGERS))
