@@ -142,17 +142,15 @@ def run_policy(key, model, args, device, writer, writer_file, marks, rates=None)
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
+    cfg = model.config
+    tokens_per_frame = cfg.num_special_tokens + (args.height // cfg.patch_size) * (args.width // cfg.patch_size)
     if isinstance(make, str):  # a baseline: its knob from RegVGGT's total over this stream
-        cfg = model.config
-        n = cfg.num_special_tokens + (args.height // cfg.patch_size) * (args.width // cfg.patch_size)
-        policy = policy_at_equal_budget(make, equal_budget(n, args.frames, num_layers=cfg.depth))
+        policy = policy_at_equal_budget(make, equal_budget(tokens_per_frame, args.frames, num_layers=cfg.depth))
     else:
         policy = make()
     session = model.stream(policy=policy, device=device, dtype=args.dtype_t, expected_frames=args.frames, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
     rows, oom_at, began, baseline_other, last = {}, None, time.perf_counter(), None, None
-    cfg = model.config
-    tokens_per_frame = cfg.num_special_tokens + (args.height // cfg.patch_size) * (args.width // cfg.patch_size)
     latencies, work = [], []
     for frame in range(1, args.frames + 1):
         image = torch.rand(args.batch, 3, args.height, args.width, device=device, generator=gen)
