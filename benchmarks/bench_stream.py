@@ -197,6 +197,10 @@ def run_policy(key, model, args, device, writer, writer_file, marks, rates=None)
             print(f"  {label}: stopped at frame {frame} (--max-seconds {limit})")
             break
     growth_against_floor(label, latencies, work, rates)
+    if len(latencies) > WINDOW:
+        steady = statistics.median(latencies[WINDOW:])
+        print(f"  {label}: {steady:.2f} ms per step after frame {WINDOW}: {args.batch * 1e3 / steady:.1f} frames "
+              f"per second over B = {args.batch} stream{'s' if args.batch > 1 else ''}")
     if device.type == "cuda" and baseline_other is not None:
         drift = last["other_mib"] - baseline_other
         print(f"  {label}: leak check: memory beyond the arenas {baseline_other} MiB at frame {min(10, args.frames)}, "

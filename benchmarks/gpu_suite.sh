@@ -13,10 +13,13 @@
 #   precision        check_precision: the bf16 fast path against float32
 #   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
 #   stream           bench_stream over the full-size model (+ plot_stream's PNG); STREAM_BATCH streams at once
+#   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
+#   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
 #   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
-# Knobs: SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
+# Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
+# regvggt,regvggt-compile) picks start's settings. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
 # ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
@@ -82,6 +85,18 @@ stream() {
     | tee -a "$LOG/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
 }
+streams() {  # one CSV per B: streams_b<B>.csv
+  local b
+  for b in ${STREAM_BATCHES:-1 4 8}; do
+    python benchmarks/bench_stream.py --frames "${BATCH_FRAMES:-60}" --policies "${BATCH_POLICIES:-regvggt}" \
+      --report 1000 --batch "$b" --csv "$LOG/streams_b$b.csv" 2>&1 | quiet | tee -a "$LOG/bench_streams.txt" \
+      | grep -E "^bench_stream|frames per second|out of memory"
+  done
+}
+start() {
+  python benchmarks/bench_start.py --policies "${START_POLICIES:-regvggt,regvggt-compile}" --csv "$LOG/start.csv" \
+    2>&1 | quiet | tee "$LOG/bench_start.txt"
+}
 official() {  # the official StreamVGGT (its src/ at $OFFICIAL_SRC, an ignored copy), for the stream's baseline
   local src=${OFFICIAL_SRC:-benchmarks/out/official/src}
   [ -d "$src" ] || { echo "no official source at $src (set OFFICIAL_SRC)"; return; }
@@ -95,7 +110,7 @@ pack() {  # after every step
 # The short table: the headline rows of every step that ran, in the schema of benchmarks/results/<card>.csv.
 summary() {
   python - "$LOG" <<'PY'
-import csv, datetime, re, sys
+import csv, datetime, re, statistics, sys
 from pathlib import Path
 
 log = Path(sys.argv[1])
@@ -148,6 +163,22 @@ for policy in dict.fromkeys(r["policy"] for r in stream):
         if r["policy"] == policy and not r.get("latency_ms") and r.get("status"):
             metric = "oom_frame" if r["status"] == "out_of_memory" else "stopped_frame"
             add("stream", "end", policy, metric, r["frame"], "frame", r["status"], show=True)
+for path in sorted(log.glob("streams_b*.csv"), key=lambda p: int(p.stem[len("streams_b"):])):
+    batch = int(path.stem[len("streams_b"):])
+    rows_b = read(path.name)
+    for policy in dict.fromkeys(r["policy"] for r in rows_b):
+        steady = [float(r["latency_ms"]) for r in rows_b if r["policy"] == policy and r.get("latency_ms")][10:]
+        if steady:  # bench_stream's own steady window: the frames after the tenth
+            ms = statistics.median(steady)
+            add("streams", f"B={batch}", policy, "step_ms", f"{ms:.2f}", "ms", "median after frame 10")
+            add("streams", f"B={batch}", policy, "fps", f"{batch * 1e3 / ms:.1f}", "frames/s",
+                "frames per second over the B streams", show=True)
+for r in read("start.csv"):
+    if r["status"] == "ok":
+        for metric in ("to_first_frame_s", "to_steady_s", "frame1_s"):
+            add("start", r["start"], r["policy"], metric, r[metric], "s", show=metric != "frame1_s")
+    else:
+        add("start", r["start"], r["policy"], "status", r["status"], "", show=True)
 for r in read("official.csv"):
     if int(r["frame"]) in (2, 10, 40):
         add("stream", f"frame={r['frame']}", "official StreamVGGT", "latency_ms", r["latency_ms"], "ms", show=True)

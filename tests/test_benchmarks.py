@@ -2,6 +2,8 @@
 
 import csv
 import importlib.util
+import json
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -68,3 +70,46 @@ def test_precision_and_profile_scripts_run(capsys):
     assert _script("profile_stream").main(["--tiny", "--warm", "1", "--frames", "1", "--timed", "2"]) == 0
     out = capsys.readouterr().out
     assert "global_blocks" in out and "frame wall time" in out
+
+
+def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the child processes' tiny tensors
+    bench, out = _script("bench_start"), tmp_path / "start.csv"
+    assert bench.main(["--tiny", "--policies", "regvggt", "--frames", "4", "--csv", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [(r["policy"], r["start"], r["status"]) for r in rows] == [("RegVGGT()", "cold", "ok"),
+                                                                      ("RegVGGT()", "warm", "ok")]
+    for r in rows:
+        t = {name: float(r[name]) for name in bench.FIELDS[2:-1]}
+        assert all(value > 0 for value in t.values())
+        assert t["to_steady_s"] > t["to_first_frame_s"] > t["import_s"] + t["build_s"] + t["frame1_s"]
+
+
+def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_process(tmp_path, monkeypatch):
+    bench, out = _script("bench_start"), tmp_path / "start.csv"
+    folders = []
+
+    def fake_run(cmd, env, **kwargs):  # a child that leaves a compiled kernel in its cache
+        policy = cmd[cmd.index("--child") + 1]
+        caches = [Path(env[name]) for name in bench.CACHES]
+        first = not any(path.exists() for path in caches)  # the cold process finds nothing
+        folders.append((policy, caches[0].parent, first))
+        for path in caches:
+            path.mkdir(parents=True, exist_ok=True)
+            (path / "kernel").write_text("compiled")
+        if policy == "regvggt-compile":
+            return subprocess.CompletedProcess(cmd, 1, stdout="", stderr="Traceback ...\nRuntimeError: no compiler")
+        times = dict.fromkeys(bench.FIELDS[2:-1], 1.0)
+        return subprocess.CompletedProcess(cmd, 0, stdout=bench.RESULT + json.dumps(times) + "\n", stderr="")
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    assert bench.main(["--tiny", "--policies", "regvggt,regvggt-compile", "--csv", str(out)]) == 0
+    assert [(p, first) for p, _, first in folders] == [("regvggt", True), ("regvggt", False),
+                                                       ("regvggt-compile", True), ("regvggt-compile", False)]
+    assert folders[0][1] == folders[1][1] != folders[2][1] == folders[3][1]
+    assert not any(folder.exists() for _, folder, _ in folders)  # its own folders, removed after
+    rows = list(csv.DictReader(out.open()))
+    failed = "failed (exit 1): RuntimeError: no compiler"
+    assert [r["status"] for r in rows] == ["ok", "ok", failed, failed]
+    with pytest.raises(SystemExit):  # an equal-budget baseline needs a stream length: not a start setting
+        bench.main(["--tiny", "--policies", "xstream", "--csv", str(out)])

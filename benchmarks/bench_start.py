@@ -1,0 +1,143 @@
+"""Start-up benchmark: how long a fresh process takes to its first frames, with empty caches and warm ones.
+
+Per policy setting (``bench_stream.py``'s keys: ``regvggt`` is what ``reconstruct`` runs with no
+flags, ``regvggt-compile`` adds ``--compile``), two fresh Python processes in turn each build the
+full-size model (random weights) and stream random 518x392 frames. Both use one set of cache folders
+that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
+process is the cold start and the second the warm one. Each reports, in seconds: ``import_s``
+(torch and regvggt), ``build_s`` (the model on the device), ``frame1_s`` (the eager first frame: its
+kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
+frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
+end of frame 2, after which frames run at speed). Frames are timed on the host, synchronized.
+
+    python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10]
+        [--csv benchmarks/out/start.csv]
+    python benchmarks/bench_start.py --tiny   # a tiny model on any device: checks the script
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
+          "to_steady_s", "status"]
+RESULT = "bench_start result: "  # the child's one line of JSON on stdout
+CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
+
+
+def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
+    """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms)."""
+    t0 = time.perf_counter()
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_stream import POLICIES, bench_device, build_model
+
+    imported = time.perf_counter()
+    device, (height, width) = bench_device("bench_start", tiny)
+    model = build_model(tiny, device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
+    built = time.perf_counter()
+    _, make, stream_kw = POLICIES[policy_key]
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
+    gen = torch.Generator(device=device).manual_seed(0)
+    ends, seconds = [], []
+    for _ in range(frames):
+        image = torch.rand(1, 3, height, width, device=device, generator=gen)
+        begin = time.perf_counter()
+        session.step(image)
+        sync()
+        seconds.append(time.perf_counter() - begin)
+        ends.append(time.time())
+    return dict(import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
+                steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
+                to_steady_s=ends[1] - spawned)
+
+
+def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float) -> dict:
+    """Spawn one process with the cache folders under ``caches`` -> its times, or a status saying why none."""
+    env = dict(os.environ, **{name: str(caches / sub) for name, sub in CACHES.items()})
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", policy_key, "--frames", str(frames)]
+    cmd += ["--tiny"] if tiny else []
+    spawned = time.time()
+    try:
+        done = subprocess.run(cmd + ["--spawned", repr(spawned)], env=env, capture_output=True, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return dict(status=f"timed_out_after_{timeout:g}s")
+    lines = [line for line in done.stdout.splitlines() if line.startswith(RESULT)]
+    if done.returncode != 0 or not lines:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["no output"]
+        return dict(status=f"failed (exit {done.returncode}): {tail[0][:200]}")
+    return dict(json.loads(lines[-1][len(RESULT):]), status="ok")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policies", default="regvggt,regvggt-compile",
+                    help="comma list of bench_stream.py's policy keys (default: regvggt,regvggt-compile)")
+    ap.add_argument("--frames", type=int, default=10, help="frames per process, at least 4 (default 10)")
+    ap.add_argument("--csv", default="benchmarks/out/start.csv")
+    ap.add_argument("--timeout", type=float, default=300.0, help="seconds one process may take (default 300)")
+    ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
+    ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
+    ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
+    args = ap.parse_args(argv)
+    if args.frames < 4:
+        ap.error(f"--frames must be at least 4 (frame 1, the capture, and steady frames), got {args.frames}")
+    if args.child:
+        spawned = time.time() if args.spawned is None else args.spawned
+        print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned)))
+        return 0
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import torch
+    from bench_stream import POLICIES, bench_device
+
+    keys = [k.strip() for k in args.policies.split(",") if k.strip()]
+    settings = [k for k, (_, make, _) in POLICIES.items() if callable(make)]  # not the equal-budget baselines
+    unknown = [k for k in keys if k not in settings]
+    if unknown:
+        ap.error(f"--policies: unknown {unknown}; choose from {settings}")
+    if bench_device("bench_start", args.tiny) is None:
+        return 0
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
+    print(f"bench_start: {gpu}, torch {torch.__version__}, {args.frames} frames per process"
+          + (" (tiny model)" if args.tiny else ""))
+    out = Path(args.csv)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=FIELDS)
+        writer.writeheader()
+        for key in keys:
+            with tempfile.TemporaryDirectory(prefix="regvggt-start-") as caches:  # ours: removed after
+                for start in ("cold", "warm"):
+                    times = run_start(key, args.frames, args.tiny, Path(caches), args.timeout)
+                    row = dict(policy=POLICIES[key][0], start=start,
+                               **{k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()})
+                    writer.writerow(row)
+                    fh.flush()
+                    if times["status"] != "ok":
+                        print(f"  {row['policy']} {start}: {times['status']}")
+                        continue
+                    print(f"  {row['policy']:<22} {start}: first frame {row['to_first_frame_s']:.1f} s after "
+                          f"spawn (import {row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 "
+                          f"{row['frame1_s']:.1f}), at speed after {row['to_steady_s']:.1f} s (capture "
+                          f"{row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame")
+    print(f"rows: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
