@@ -41,6 +41,7 @@ POLICIES = {
     "regvggt-eager": ("RegVGGT() eager", regvggt.RegVGGT, {"cuda_graphs": False}),
     "regvggt-compile": ("RegVGGT() compiled", regvggt.RegVGGT, {"compile": True}),
     "regvggt-compile-eager": ("RegVGGT() compiled eager", regvggt.RegVGGT, {"compile": True, "cuda_graphs": False}),
+    "regvggt-bf16-heads": ("RegVGGT() bf16 heads", regvggt.RegVGGT, {"heads_dtype": torch.bfloat16}),
     "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
                                    {"compile": True, "heads_dtype": torch.bfloat16}),
 }

@@ -19,11 +19,18 @@
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
-# regvggt,regvggt-compile) picks start's settings. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
+# regvggt,regvggt-compile) picks start's settings. SWEEP=1 times alternative launch settings of both kernels
+# (SWEEP=regulate: kernel 2's only);
 # ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
 #     bash benchmarks/gpu_suite.sh
+# and the frame by default and with each option beside the official model, B streams, the start-up and kernel 1
+# at long memory (one call each where a call is capped at 10 minutes):
+#   STEPS="official stream" STREAM_FRAMES=1000 STREAM_SECONDS=60 \
+#     STREAM_POLICIES=regvggt,regvggt-bf16-heads,regvggt-compile,regvggt-compile-bf16-heads bash benchmarks/gpu_suite.sh
+#   STEPS="streams start" bash benchmarks/gpu_suite.sh
+#   STEPS=bench_attention ATTN_SHAPES="1041x2082 1041x12072 1041x102072" bash benchmarks/gpu_suite.sh
 #
 # Logs and raw outputs never go into the tracked tree: they go to $SUITE_DIR (default benchmarks/out/suite,
 # which .gitignore lists). When $OUT is set (a device tool that copies back a few files from it) they go to
