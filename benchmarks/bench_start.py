@@ -32,6 +32,16 @@ FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "ste
           "to_steady_s", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
+SCRIPT = Path(__file__).resolve()
+
+
+def _bench_stream():
+    """bench_stream.py beside this script (benchmarks/ is no package): its settings and model."""
+    if str(SCRIPT.parent) not in sys.path:
+        sys.path.insert(0, str(SCRIPT.parent))
+    import bench_stream
+
+    return bench_stream
 
 
 def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
@@ -39,27 +49,26 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
     t0 = time.perf_counter()
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_stream import POLICIES, bench_device, build_model
-
+    bench_stream = _bench_stream()
     imported = time.perf_counter()
-    device, (height, width) = bench_device("bench_start", tiny)
-    model = build_model(tiny, device)
+    device, (height, width) = bench_stream.bench_device("bench_start", tiny)
+    model = bench_stream.build_model(tiny, device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
     built = time.perf_counter()
-    _, make, stream_kw = POLICIES[policy_key]
+    _, make, stream_kw = bench_stream.POLICIES[policy_key]
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
     gen = torch.Generator(device=device).manual_seed(0)
-    ends, seconds = [], []
-    for _ in range(frames):
+    ends, seconds = [], []  # ends: the clock (shared with the parent) at the end of frames 1 and 2
+    for frame in range(frames):
         image = torch.rand(1, 3, height, width, device=device, generator=gen)
         begin = time.perf_counter()
         session.step(image)
         sync()
         seconds.append(time.perf_counter() - begin)
-        ends.append(time.time())
+        if frame < 2:
+            ends.append(time.time())
     return dict(import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned)
@@ -68,7 +77,7 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
 def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float) -> dict:
     """Spawn one process with the cache folders under ``caches`` -> its times, or a status saying why none."""
     env = dict(os.environ, **{name: str(caches / sub) for name, sub in CACHES.items()})
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", policy_key, "--frames", str(frames)]
+    cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames)]
     cmd += ["--tiny"] if tiny else []
     spawned = time.time()
     try:
@@ -101,16 +110,16 @@ def main(argv=None) -> int:
         print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned)))
         return 0
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import torch
-    from bench_stream import POLICIES, bench_device
 
+    bench_stream = _bench_stream()
     keys = [k.strip() for k in args.policies.split(",") if k.strip()]
-    settings = [k for k, (_, make, _) in POLICIES.items() if callable(make)]  # not the equal-budget baselines
+    # the settings of RegVGGT(), not the equal-budget baselines (their knob needs a stream length)
+    settings = [k for k, (_, make, _) in bench_stream.POLICIES.items() if callable(make)]
     unknown = [k for k in keys if k not in settings]
     if unknown:
         ap.error(f"--policies: unknown {unknown}; choose from {settings}")
-    if bench_device("bench_start", args.tiny) is None:
+    if bench_stream.bench_device("bench_start", args.tiny) is None:
         return 0
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
     print(f"bench_start: {gpu}, torch {torch.__version__}, {args.frames} frames per process"
@@ -124,7 +133,7 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory(prefix="regvggt-start-") as caches:  # ours: removed after
                 for start in ("cold", "warm"):
                     times = run_start(key, args.frames, args.tiny, Path(caches), args.timeout)
-                    row = dict(policy=POLICIES[key][0], start=start,
+                    row = dict(policy=bench_stream.POLICIES[key][0], start=start,
                                **{k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()})
                     writer.writerow(row)
                     fh.flush()

@@ -170,8 +170,7 @@ for policy in dict.fromkeys(r["policy"] for r in stream):
         if r["policy"] == policy and not r.get("latency_ms") and r.get("status"):
             metric = "oom_frame" if r["status"] == "out_of_memory" else "stopped_frame"
             add("stream", "end", policy, metric, r["frame"], "frame", r["status"], show=True)
-for path in sorted(log.glob("streams_b*.csv"), key=lambda p: int(p.stem[len("streams_b"):])):
-    batch = int(path.stem[len("streams_b"):])
+for batch, path in sorted((int(p.stem[len("streams_b"):]), p) for p in log.glob("streams_b*.csv")):
     rows_b = read(path.name)
     for policy in dict.fromkeys(r["policy"] for r in rows_b):
         steady = [float(r["latency_ms"]) for r in rows_b if r["policy"] == policy and r.get("latency_ms")][10:]
