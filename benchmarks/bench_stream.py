@@ -20,6 +20,7 @@ beside that work's roofline time at this card's measured matmul rate and copy ba
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import gc
 import statistics
@@ -31,7 +32,7 @@ import torch
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
-from regvggt.model import StreamVGGT, StreamVGGTConfig
+from regvggt.model import StreamVGGT, StreamVGGTConfig, layers
 
 MIB = 2**20
 # key: (label, policy factory, extra stream() arguments)
@@ -44,6 +45,8 @@ POLICIES = {
     "regvggt-bf16-heads": ("RegVGGT() bf16 heads", regvggt.RegVGGT, {"heads_dtype": torch.bfloat16}),
     "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
                                    {"compile": True, "heads_dtype": torch.bfloat16}),
+    # the default before the blocks' fused kernels: their norms, RoPE and residual adds as eager PyTorch ops
+    "regvggt-eager-blocks": ("RegVGGT() eager-op blocks", regvggt.RegVGGT, {"eager_blocks": True}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -136,9 +139,27 @@ def growth_against_floor(label, latencies, work, rates) -> None:
     print(text)
 
 
+@contextlib.contextmanager
+def eager_blocks(enabled: bool = True):
+    """Within it (when ``enabled``) the model's blocks skip their fused kernels (``layers.fused_kernels``)."""
+    fused = layers.fused_kernels
+    if enabled:
+        layers.fused_kernels = lambda x: False
+    try:
+        yield
+    finally:
+        layers.fused_kernels = fused
+
+
 def run_policy(key, model, args, device, writer, writer_file, marks, rates=None):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
     label, make, stream_kw = POLICIES[key]
+    stream_kw = dict(stream_kw)
+    with eager_blocks(stream_kw.pop("eager_blocks", False)):
+        return _run_policy(key, label, make, stream_kw, model, args, device, writer, writer_file, marks, rates)
+
+
+def _run_policy(key, label, make, stream_kw, model, args, device, writer, writer_file, marks, rates):
     gc.collect()
     if device.type == "cuda":
         torch.cuda.empty_cache()

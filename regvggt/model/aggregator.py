@@ -16,7 +16,7 @@ from torch import nn
 
 from .config import StreamVGGTConfig
 from .dinov2 import DinoV2
-from .layers import AttentionSteps, Block, RotaryEmbedding2D, run_steps
+from .layers import AttentionSteps, Block, Rope2D, RotaryEmbedding2D, run_steps
 
 # ImageNet statistics: the aggregator takes [0, 1] RGB and normalizes inside.
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -73,8 +73,7 @@ class Aggregator(nn.Module):
         if key not in self._rope_tables:
             pos = patch_positions(h, w, self.patch_start_idx, device)
             self._rope_tables[key] = self.rope.tables(pos, self.cfg.head_dim, dtype)
-        cos, sin = self._rope_tables[key]
-        return lambda x: RotaryEmbedding2D.apply(x, cos.to(x.dtype), sin.to(x.dtype))
+        return Rope2D(*self._rope_tables[key])
 
     def special_tokens(self, batch: int, first_frame: bool) -> torch.Tensor:
         """(B, 1 + registers, C): camera and register tokens of the right slot."""

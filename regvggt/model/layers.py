@@ -15,6 +15,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..ops.dispatch import select_backend
+from ..ops.layer_norm import add_layer_norm
+from ..ops.qk_norm_rope import qk_norm_rope
+from ..ops.reference import rope_2d_reference
+
 # attend(q, k, v) -> out, all (B, N, H, D): where a block's attention actually happens.
 AttendFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # rope(x) -> x rotated, (B, N, H, D).
@@ -99,9 +104,33 @@ class RotaryEmbedding2D:
     @staticmethod
     def apply(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
         """x (B,N,H,D) -> x*cos + rotate_half_per_axis(x)*sin."""
-        a, b, c, d = x.chunk(4, dim=-1)  # y-half = (a, b), x-half = (c, d)
-        rotated = torch.cat((-b, a, -d, c), dim=-1)
-        return x * cos + rotated * sin
+        return rope_2d_reference(x, cos, sin)
+
+
+class Rope2D:
+    """One frame size's 2D RoPE: ``rope(x)`` rotates x (B,N,H,D); the blocks' fused q/k kernel reads the tables.
+
+    cos, sin: (N, 1, D) from ``RotaryEmbedding2D.tables``.
+    """
+
+    def __init__(self, cos: torch.Tensor, sin: torch.Tensor):
+        self.cos, self.sin = cos, sin
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return RotaryEmbedding2D.apply(x, self.cos.to(x.dtype), self.sin.to(x.dtype))
+
+
+def fused_kernels(x: torch.Tensor) -> bool:
+    """Whether a block runs its norms, RoPE and residual adds as the fused kernels (``regvggt.ops``): where the
+    Triton backend takes x, outside ``torch.compile`` (which fuses the eager formulas itself)."""
+    return not torch.compiler.is_compiling() and select_backend(x.device, x.dtype).name == "triton"
+
+
+def matmul_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype a Linear fed x computes in: autocast's for float32 x, else x's."""
+    if x.dtype == torch.float32 and torch.is_autocast_enabled(x.device.type):
+        return torch.get_autocast_dtype(x.device.type)
+    return x.dtype
 
 
 class Attention(nn.Module):
@@ -123,9 +152,15 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def project_qkv(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
-        """x (B,N,C) -> q, k, v (B,N,H,D), q/k normed and rotated."""
+        """x (B,N,C) -> q, k, v (B,N,H,D), q/k normed and rotated (q/k in v's dtype where one kernel does it)."""
         b, n, _ = x.shape
-        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).unbind(2)
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim)
+        if isinstance(self.q_norm, nn.LayerNorm) and isinstance(rope, Rope2D) and fused_kernels(qkv):
+            v = qkv[:, :, 2]
+            q, k = qk_norm_rope(qkv, self.q_norm.weight, self.q_norm.bias, self.k_norm.weight, self.k_norm.bias,
+                                rope.cos[:, 0], rope.sin[:, 0], self.q_norm.eps, out_dtype=v.dtype)
+            return q, k, v
+        q, k, v = qkv.unbind(2)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = rope(q), rope(k)
@@ -161,18 +196,25 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, init_values)
 
     def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope=rope, attend=attend))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        return self.post_attention(x, (attend or sdpa)(*self.pre_attention(x, rope)))
 
     def pre_attention(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
         """x (B,N,C) -> q, k, v (B,N,H,D) in one dtype, q/k normed and rotated."""
-        q, k, v = self.attn.project_qkv(self.norm1(x), rope)
+        if fused_kernels(x):  # the norm written directly in the qkv projection's dtype
+            h = add_layer_norm(x, self.norm1.weight, self.norm1.bias, self.norm1.eps, out_dtype=matmul_dtype(x))[1]
+        else:
+            h = self.norm1(x)
+        q, k, v = self.attn.project_qkv(h, rope)
         # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision;
         # attention (and any KV memory) takes one dtype, v's, as autocast's SDPA would.
         return q.to(v.dtype), k.to(v.dtype), v
 
     def post_attention(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
         """x (B,N,C), attention output (B,N,H,D) -> the block's output (B,N,C)."""
+        if fused_kernels(x):  # LayerScale, residual add and norm2 in one kernel; the second LayerScale add in one
+            x, h = add_layer_norm(x, self.norm2.weight, self.norm2.bias, self.norm2.eps,
+                                  residual=self.attn.project_out(out), gamma=self.ls1.gamma, out_dtype=matmul_dtype(x))
+            return torch.addcmul(x, self.mlp(h), self.ls2.gamma)
         x = x + self.ls1(self.attn.project_out(out))
         return x + self.ls2(self.mlp(self.norm2(x)))
 

@@ -255,3 +255,59 @@ def regulate_reference(
     index = select_reference(saliency_reference(q, k, lse, query_index, softmax_scale), topk, head_specific)
     gather_append_reference(k, v, index, arena_k, arena_v, start)
     return index
+
+
+def add_layer_norm_reference(
+    x: torch.Tensor,
+    weight: torch.Tensor | None,
+    bias: torch.Tensor | None,
+    eps: float,
+    residual: torch.Tensor | None = None,
+    gamma: torch.Tensor | None = None,
+    out_dtype: torch.dtype | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A block's residual add and LayerNorm: x (..., C) [+ residual (..., C) * gamma (C,)] -> (sum, normed).
+
+    ``sum`` is x without a residual, else ``x + residual * gamma`` in PyTorch's promoted dtype;
+    ``normed`` = LayerNorm over C of ``sum`` in float32 (float64 for float64), in ``out_dtype``
+    (default x's): what autocast's float32 LayerNorm and the next Linear's cast compute.
+    """
+    total = x if residual is None else x + residual * gamma
+    stats = stats_dtype(total.dtype)
+    normed = torch.nn.functional.layer_norm(
+        total.to(stats), (x.shape[-1],), None if weight is None else weight.to(stats),
+        None if bias is None else bias.to(stats), eps)
+    return total, normed.to(out_dtype or x.dtype)
+
+
+def rope_2d_reference(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """The aggregator's 2D RoPE: x (B,N,H,D), cos/sin broadcastable to it -> ``x * cos + rot(x) * sin``, where
+    rot turns the quarters (a, b, c, d) of D into (-b, a, -d, c): rotate-half within each half (y, then x)."""
+    a, b, c, d = x.chunk(4, dim=-1)
+    return x * cos + torch.cat((-b, a, -d, c), dim=-1) * sin
+
+
+def qk_norm_rope_reference(
+    qkv: torch.Tensor,
+    q_weight: torch.Tensor,
+    q_bias: torch.Tensor,
+    k_weight: torch.Tensor,
+    k_bias: torch.Tensor,
+    cos: torch.Tensor,
+    sin: torch.Tensor,
+    eps: float,
+    out_dtype: torch.dtype | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-head LayerNorm of q and k, then 2D RoPE: qkv (B,N,3,H,D), weights (D,), cos/sin (N,D) -> q, k (B,N,H,D).
+
+    float32 arithmetic (float64 for float64), the result in ``out_dtype`` (default qkv's): what
+    autocast's float32 LayerNorm, the rotation in float32 and the cast to v's dtype compute.
+    """
+    stats = stats_dtype(qkv.dtype)
+    rot_cos, rot_sin = cos[:, None].to(stats), sin[:, None].to(stats)
+
+    def one(t, weight, bias):
+        t = torch.nn.functional.layer_norm(t.to(stats), (t.shape[-1],), weight.to(stats), bias.to(stats), eps)
+        return rope_2d_reference(t, rot_cos, rot_sin).to(out_dtype or qkv.dtype)
+
+    return one(qkv[:, :, 0], q_weight, q_bias), one(qkv[:, :, 1], k_weight, k_bias)

@@ -1,0 +1,184 @@
+"""The blocks' fused kernels (residual add + LayerNorm; q/k LayerNorm + 2D RoPE) against regvggt.ops.reference,
+and the model's blocks with them against the blocks without.
+
+On a machine without CUDA the Triton kernels run under TRITON_INTERPRET=1 on CPU tensors.
+"""
+
+import pytest
+import torch
+
+from regvggt import settings
+from regvggt.model.layers import Block, Rope2D, RotaryEmbedding2D, fused_kernels
+from regvggt.ops.layer_norm import add_layer_norm
+from regvggt.ops.qk_norm_rope import qk_norm_rope
+from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference
+
+pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
+
+DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+# fp32 arithmetic in both; a half-precision output may round the other way at a tie-near value (one ulp),
+# and the interpreter's casts truncate
+TOL = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.bfloat16: dict(rtol=1.6e-2, atol=1.6e-2),
+       torch.float16: dict(rtol=2e-3, atol=2e-3)}
+
+
+def randn(*shape, dtype=torch.float32):
+    return torch.randn(*shape, device=DEVICE).to(dtype)
+
+
+@pytest.mark.parametrize("cols", [96, 1000, 1024])
+@pytest.mark.parametrize("with_residual", [False, True], ids=["norm", "add+norm"])
+@pytest.mark.parametrize("x_dtype,res_dtype,out_dtype", [
+    (torch.float32, torch.bfloat16, torch.bfloat16),  # the autocast block: float32 stream, bf16 branch and matmul
+    (torch.float32, torch.float32, torch.float32),
+    (torch.bfloat16, torch.bfloat16, torch.bfloat16),
+    (torch.float16, torch.float16, torch.float32),
+], ids=["fp32-bf16", "fp32", "bf16", "fp16-to-fp32"])
+def test_add_layer_norm_matches_the_reference(cols, with_residual, x_dtype, res_dtype, out_dtype):
+    x = randn(2, 7, cols, dtype=x_dtype) * 3 + 1
+    weight, bias, gamma = randn(cols), randn(cols), randn(cols)
+    extra = dict(residual=randn(2, 7, cols, dtype=res_dtype), gamma=gamma) if with_residual else {}
+    total, normed = add_layer_norm(x, weight, bias, 1e-6, out_dtype=out_dtype, backend="triton", **extra)
+    want_total, want_normed = add_layer_norm_reference(x, weight, bias, 1e-6, out_dtype=out_dtype, **extra)
+    assert total.dtype == want_total.dtype and normed.dtype == out_dtype and normed.shape == x.shape
+    torch.testing.assert_close(total, want_total, **TOL[torch.float32] if total.dtype == torch.float32 else TOL[x_dtype])
+    torch.testing.assert_close(normed, want_normed, **TOL[out_dtype])
+    if not with_residual:
+        assert total is x
+
+
+def test_add_layer_norm_without_affine_and_on_strided_rows():
+    x = randn(5, 2, 64).transpose(0, 1)  # rows not contiguous
+    residual, gamma = randn(5, 2, 64).transpose(0, 1), randn(64)
+    got = add_layer_norm(x, None, None, 1e-5, residual=residual, gamma=gamma, backend="triton")
+    want = add_layer_norm_reference(x, None, None, 1e-5, residual=residual, gamma=gamma)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, **TOL[torch.float32])
+
+
+def test_add_layer_norm_nan_in_is_nan_out_per_row():
+    x, residual = randn(4, 32), randn(4, 32)
+    x[1, 3] = float("nan")
+    residual[2, 0] = float("nan")
+    total, normed = add_layer_norm(x, randn(32), randn(32), 1e-5, residual=residual, gamma=randn(32), backend="triton")
+    assert normed[1].isnan().all() and normed[2].isnan().all()
+    assert torch.isfinite(normed[[0, 3]]).all() and torch.isfinite(total[[0, 3]]).all()
+
+
+def test_add_layer_norm_rejects_bad_arguments():
+    x = randn(3, 8)
+    with pytest.raises(ValueError, match="weight must have shape"):
+        add_layer_norm(x, randn(7), None, 1e-5)
+    with pytest.raises(ValueError, match="residual and gamma go together"):
+        add_layer_norm(x, None, None, 1e-5, residual=randn(3, 8))
+    with pytest.raises(ValueError, match="residual must have x's shape"):
+        add_layer_norm(x, None, None, 1e-5, residual=randn(3, 4), gamma=randn(8))
+
+
+def qkv_projection(b, n, h, d, dtype):
+    """A Linear's output (B, N, 3*H*D) seen as (B, N, 3, H, D): the strides the blocks hand over."""
+    return randn(b, n, 3 * h * d, dtype=dtype).reshape(b, n, 3, h, d)
+
+
+def rope_tables(n, d):
+    positions = torch.randint(0, 9, (n, 2), device=DEVICE)
+    cos, sin = RotaryEmbedding2D(100.0).tables(positions, d, torch.float32)
+    return cos[:, 0], sin[:, 0]
+
+
+@pytest.mark.parametrize("heads,head_dim", [(4, 16), (3, 24), (16, 64), (2, 128)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
+def test_qk_norm_rope_matches_the_reference(heads, head_dim, dtype):
+    qkv = qkv_projection(2, 9, heads, head_dim, dtype) * 2 + 0.5
+    weights = [randn(head_dim) for _ in range(4)]
+    cos, sin = rope_tables(9, head_dim)
+    q, k = qk_norm_rope(qkv, *weights, cos, sin, 1e-5, backend="triton")
+    want_q, want_k = qk_norm_rope_reference(qkv, *weights, cos, sin, 1e-5)
+    assert q.is_contiguous() and k.is_contiguous() and q.dtype == dtype and q.shape == (2, 9, heads, head_dim)
+    torch.testing.assert_close(q, want_q, **TOL[dtype])
+    torch.testing.assert_close(k, want_k, **TOL[dtype])
+
+
+def test_qk_norm_rope_writes_the_attention_dtype_and_keeps_nan_in_its_head():
+    qkv = qkv_projection(1, 5, 2, 16, torch.float32)
+    qkv[0, 2, 0, 1, 3] = float("nan")  # q of token 2, head 1
+    weights = [randn(16) for _ in range(4)]
+    cos, sin = rope_tables(5, 16)
+    q, k = qk_norm_rope(qkv, *weights, cos, sin, 1e-5, out_dtype=torch.bfloat16, backend="triton")
+    assert q.dtype == k.dtype == torch.bfloat16
+    assert q[0, 2, 1].isnan().all() and torch.isfinite(q[0, 2, 0]).all() and torch.isfinite(k).all()
+    want_q, _ = qk_norm_rope_reference(qkv, *weights, cos, sin, 1e-5, out_dtype=torch.bfloat16)
+    torch.testing.assert_close(q, want_q, **TOL[torch.bfloat16], equal_nan=True)
+
+
+def test_qk_norm_rope_rejects_bad_arguments():
+    qkv, weights = qkv_projection(1, 5, 2, 16, torch.float32), [randn(16) for _ in range(4)]
+    cos, sin = rope_tables(5, 16)
+    with pytest.raises(ValueError, match=r"\(B, N, 3, H, D\)"):
+        qk_norm_rope(qkv[:, :, :2], *weights, cos, sin, 1e-5)
+    with pytest.raises(ValueError, match="cos must have shape"):
+        qk_norm_rope(qkv, *weights, cos[:4], sin, 1e-5)
+    with pytest.raises(ValueError, match="k_bias must have shape"):
+        qk_norm_rope(qkv, *weights[:3], randn(8), cos, sin, 1e-5)
+
+
+@pytest.fixture
+def triton_blocks(monkeypatch):
+    """The blocks take the Triton backend, as they do on a GPU by default."""
+    monkeypatch.setattr(settings, "backend", "triton")
+
+
+def _block(qk_norm):
+    torch.manual_seed(3)
+    block = Block(64, 4, qk_norm=qk_norm, init_values=0.5).to(DEVICE)
+    with torch.no_grad():
+        for p in block.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    return block
+
+
+@pytest.mark.parametrize("qk_norm", [True, False], ids=["qk-norm+rope", "plain"])
+def test_a_block_with_fused_kernels_gives_the_eager_block(qk_norm, monkeypatch):
+    block, x = _block(qk_norm), randn(2, 10, 64)
+    positions = torch.randint(0, 5, (10, 2), device=DEVICE)
+    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(positions, 16, torch.float32))
+    with torch.no_grad():
+        monkeypatch.setattr(settings, "backend", "reference")
+        assert not fused_kernels(x)
+        want = block(x, rope=rope)
+        want_q, want_k, _ = block.pre_attention(x, rope)
+        monkeypatch.setattr(settings, "backend", "triton")
+        assert fused_kernels(x)
+        got = block(x, rope=rope)
+        got_q, got_k, _ = block.pre_attention(x, rope)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got_q, want_q, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got_k, want_k, rtol=1e-5, atol=1e-5)
+
+
+def test_a_block_under_autocast_hands_attention_one_dtype(triton_blocks):
+    block, x = _block(True), randn(1, 10, 64)
+    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(torch.randint(0, 5, (10, 2), device=DEVICE), 16, torch.float32))
+    with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16):
+        q, k, v = block.pre_attention(x, rope)
+        out = block.post_attention(x, v.clone())
+    assert q.dtype == k.dtype == v.dtype == torch.bfloat16
+    assert out.dtype == torch.float32  # the residual stream stays float32, as eager autocast keeps it
+
+
+def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
+    from helpers import random_model
+
+    from regvggt.memory import RegVGGT
+    from regvggt.model import StreamVGGTConfig
+
+    frames = torch.rand(3, 1, 3, 28, 42, generator=torch.Generator().manual_seed(1)).to(DEVICE)
+    preds = {}
+    for backend in ("reference", "triton"):
+        monkeypatch.setattr(settings, "backend", backend)
+        model = random_model(StreamVGGTConfig.tiny().to_dict(), seed=4).float().to(DEVICE)
+        session = model.stream(policy=RegVGGT(retention=0.2, regulated_layers="all"), cuda_graphs=False)
+        preds[backend] = [session.step(img) for img in frames]
+    for t, (want, got) in enumerate(zip(preds["reference"], preds["triton"])):
+        for name in ("pose_enc", "depth", "world_points"):
+            torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4, msg=f"frame {t}: {name}")
