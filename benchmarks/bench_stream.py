@@ -32,7 +32,7 @@ import torch
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
-from regvggt.model import StreamVGGT, StreamVGGTConfig, layers
+from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, layers
 
 MIB = 2**20
 # key: (label, policy factory, extra stream() arguments)
@@ -45,8 +45,8 @@ POLICIES = {
     "regvggt-bf16-heads": ("RegVGGT() bf16 heads", regvggt.RegVGGT, {"heads_dtype": torch.bfloat16}),
     "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
                                    {"compile": True, "heads_dtype": torch.bfloat16}),
-    # the default before the blocks' fused kernels: their norms, RoPE and residual adds as eager PyTorch ops
-    "regvggt-eager-blocks": ("RegVGGT() eager-op blocks", regvggt.RegVGGT, {"eager_blocks": True}),
+    # the default before the fused blocks: their norms, RoPE and residual adds as eager ops, the DPT heads NCHW
+    "regvggt-unfused": ("RegVGGT() unfused", regvggt.RegVGGT, {"unfused": True}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -140,22 +140,23 @@ def growth_against_floor(label, latencies, work, rates) -> None:
 
 
 @contextlib.contextmanager
-def eager_blocks(enabled: bool = True):
-    """Within it (when ``enabled``) the model's blocks skip their fused kernels (``layers.fused_kernels``)."""
-    fused = layers.fused_kernels
+def unfused(enabled: bool = True):
+    """Within it (when ``enabled``) the model runs as before its fused pieces: the blocks without their fused
+    kernels (``layers.fused_kernels``), the DPT heads in NCHW (``dpt_head.channels_last``)."""
+    saved = layers.fused_kernels, dpt_head.channels_last
     if enabled:
-        layers.fused_kernels = lambda x: False
+        layers.fused_kernels = dpt_head.channels_last = lambda x: False
     try:
         yield
     finally:
-        layers.fused_kernels = fused
+        layers.fused_kernels, dpt_head.channels_last = saved
 
 
 def run_policy(key, model, args, device, writer, writer_file, marks, rates=None):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
     label, make, stream_kw = POLICIES[key]
     stream_kw = dict(stream_kw)
-    with eager_blocks(stream_kw.pop("eager_blocks", False)):
+    with unfused(stream_kw.pop("unfused", False)):
         return _run_policy(key, label, make, stream_kw, model, args, device, writer, writer_file, marks, rates)
 
 

@@ -1,7 +1,7 @@
 """What a streamed frame's GPU time is made of: its kernels by kind, with and without ``compile``.
 
     python benchmarks/profile_kernels.py [--warm 12] [--frames 5] [--compile] [--no-cuda-graphs] [--bf16-heads] [--batch B]
-        [--eager-blocks] [--top 25]
+        [--unfused] [--top 25]
 
 Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights, 518x392, bf16), then
 records ``--frames`` more under ``torch.profiler`` (kernels inside replayed CUDA graphs included) and
@@ -21,7 +21,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import regvggt
-from bench_stream import eager_blocks  # beside this script
+from bench_stream import unfused  # beside this script
 from regvggt.model import StreamVGGTConfig
 
 KINDS = [  # (kind, pattern on the kernel name), first match wins
@@ -54,14 +54,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cuda-graphs", action="store_true")
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--bf16-heads", action="store_true", help="heads and camera cache in bf16 (heads_dtype)")
-    ap.add_argument("--eager-blocks", action="store_true",
-                    help="the blocks' norms, RoPE and residual adds as eager PyTorch ops (no fused kernels)")
+    ap.add_argument("--unfused", action="store_true",
+                    help="as before the fused pieces: the blocks' norms, RoPE and residual adds as eager ops, DPT in NCHW")
     ap.add_argument("--top", type=int, default=25)
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("profile_kernels: needs a CUDA GPU. Nothing to do.")
         return 0
-    with eager_blocks(args.eager_blocks):
+    with unfused(args.unfused):
         return profile_frames(args)
 
 
@@ -95,7 +95,7 @@ def profile_frames(args) -> int:
     total = sum(per_name.values())
     launches = sum(count.values()) / args.frames
     label = (f"compile={args.compile} cuda_graphs={not args.no_cuda_graphs} B={args.batch} bf16_heads={args.bf16_heads}"
-             f" eager_blocks={args.eager_blocks}")
+             f" unfused={args.unfused}")
     print(f"profile_kernels: {torch.cuda.get_device_name(device)}, {label}: frame wall {wall_ms:.2f} ms, "
           f"kernels {total:.2f} ms in {launches:.0f} launches")
     for kind, ms in sorted(per_kind.items(), key=lambda kv: -kv[1]):

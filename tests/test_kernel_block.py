@@ -182,3 +182,4 @@ def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     for t, (want, got) in enumerate(zip(preds["reference"], preds["triton"])):
         for name in ("pose_enc", "depth", "world_points"):
             torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4, msg=f"frame {t}: {name}")
+

@@ -351,3 +351,21 @@ def test_origins_have_every_stream_of_a_batch(tiny):
     for origins in session.memory().origins:
         assert origins.shape == (3, TINY["num_heads"], 2 * N, 2)
         assert origins[2, -1, -1].tolist() == [1, N - 1]
+
+
+def test_the_dpt_head_in_channels_last_gives_the_checkpoint_layout(monkeypatch):
+    """On a GPU the DPT head runs NHWC (``dpt_head.channels_last``); the values are the NCHW head's."""
+    from regvggt.model import dpt_head
+
+    torch.manual_seed(5)
+    head = dpt_head.DPTHead(64, patch_size=2, output_dim=4, features=16, out_channels=(8, 16, 32, 32)).double()
+    levels = [torch.randn(2, 4 * 6, 64, dtype=torch.float64) for _ in range(4)]
+    results = {}
+    for nhwc in (False, True):
+        monkeypatch.setattr(dpt_head, "channels_last", lambda t, nhwc=nhwc: nhwc)
+        results[nhwc] = head(levels, (8, 12))
+        fmt = torch.channels_last if nhwc else torch.contiguous_format
+        assert head.scratch.output_conv1.weight.is_contiguous(memory_format=fmt)
+    for got, want in zip(results[True], results[False]):
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)

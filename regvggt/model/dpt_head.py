@@ -56,6 +56,13 @@ def uv_embedding(channels: int, h: int, w: int, image_w: int, image_h: int, dtyp
 _UV_EMBEDDINGS: dict = {}
 
 
+def channels_last(t: torch.Tensor) -> bool:
+    """Whether the head runs on ``t``'s device in channels-last layout: on a GPU, where cuDNN's convolutions are
+    NHWC and an NCHW input costs a layout conversion before and after each (and bilinear upsampling has an NHWC
+    kernel); elsewhere the layout of the checkpoint's code."""
+    return t.is_cuda
+
+
 class ResidualConvUnit(nn.Module):
     """relu -> conv3x3 -> relu -> conv3x3, plus the skip.
 
@@ -156,18 +163,32 @@ class DPTHead(nn.Module):
         sizes = [(p.out_channels, h, w) for p in self.projects]
         sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
         like = levels[0]
-        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes]
+        memory_format = torch.channels_last if channels_last(like) else torch.contiguous_format
+        self._weights_to(memory_format)
+        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device).contiguous(memory_format=memory_format)
+                      for c, sh, sw in sizes]
         dense = self.__dict__.get("_compiled_dense", self.dense)
         return dense(levels, embeddings)
+
+    def _weights_to(self, memory_format: torch.memory_format) -> None:
+        """Every convolution weight in ``memory_format`` (same values): converted once (and again after a cast
+        or a restore of the weights) rather than by each convolution call."""
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and not m.weight.is_contiguous(memory_format=memory_format):
+                m.weight.data = m.weight.data.contiguous(memory_format=memory_format)
 
     def dense(self, levels: Sequence[torch.Tensor], embeddings: Sequence[torch.Tensor]):
         """``forward`` given the five uv embeddings (``uv_embedding``): the fixed-shape work, compiled whole
         by ``regvggt.model.compile``."""
         h, w = embeddings[0].shape[-2:]
+        nhwc = channels_last(levels[0])
         feats = []
         for i, tokens in enumerate(levels):
             x = self.norm(tokens)  # (B, h*w, dim_in)
-            x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
+            if nhwc:  # (B, C, h, w) over the tokens' own memory, channels last
+                x = x.reshape(x.shape[0], h, w, x.shape[-1]).permute(0, 3, 1, 2)
+            else:
+                x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
             feats.append(self.resize_layers[i](self.projects[i](x) + embeddings[i]))
         x = self._fuse(feats)
         x = F.interpolate(x, size=embeddings[4].shape[-2:], mode="bilinear", align_corners=True)
