@@ -1,9 +1,9 @@
 """``torch.compile`` of a frame's fixed-shape pieces: the blocks, the heads, the pieces around attention.
 
-A streamed frame spends most of its GPU time in ~3,000 small memory-bound
-kernels (LayerNorms, casts, RoPE, LayerScale and residual adds, bias and
-GELU) between the matrix products. Inductor fuses each run of them into one
-kernel. The pieces compiled are exactly those ``PieceGraphs`` replays, so the
+Between its matrix products a streamed frame runs many small memory-bound
+kernels (the blocks' norms, RoPE and residual adds, fused by default into a
+few Triton kernels; GELU, the heads' elementwise work). Inductor fuses each
+run of them into one kernel, the blocks' eager formulas included. The pieces compiled are exactly those ``PieceGraphs`` replays, so the
 two compose: compiled kernels, captured once per stream as CUDA graphs.
 Attention over the growing memory stays outside (the memory policy's).
 

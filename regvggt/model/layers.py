@@ -5,6 +5,12 @@ global blocks can hand their q/k/v straight to the kernel API (flash-attn
 layout). Module and parameter names follow the official checkpoint
 (``norm1, attn.qkv, attn.q_norm, attn.k_norm, attn.proj, ls1.gamma, norm2,
 mlp.fc1, mlp.fc2, ls2.gamma``).
+
+Where the Triton backend runs (a GPU) and ``torch.compile`` is not tracing, a
+block's memory-bound work between its matrix products is two fused kernels
+(``regvggt.ops.add_layer_norm`` for each norm with the residual add before it,
+``regvggt.ops.qk_norm_rope`` for q and k) and one ``addcmul``; elsewhere it is
+the eager formulas, which define the result.
 """
 
 from __future__ import annotations
