@@ -1,5 +1,5 @@
-"""The blocks' fused kernels (residual add + LayerNorm; q/k LayerNorm + 2D RoPE) against regvggt.ops.reference,
-and the model's blocks with them against the blocks without.
+"""The model's fused kernels (residual add + LayerNorm; q/k LayerNorm + 2D RoPE; the DPT heads' bilinear
+upsampling + add) against regvggt.ops.reference, and the model's blocks with them against the blocks without.
 
 On a machine without CUDA the Triton kernels run under TRITON_INTERPRET=1 on CPU tensors.
 """
@@ -11,7 +11,8 @@ from regvggt import settings
 from regvggt.model.layers import Block, Rope2D, RotaryEmbedding2D, fused_kernels
 from regvggt.ops.layer_norm import add_layer_norm
 from regvggt.ops.qk_norm_rope import qk_norm_rope
-from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference
+from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference, upsample_bilinear_add_reference
+from regvggt.ops.upsample import upsample_bilinear_add
 
 pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
 
@@ -170,12 +171,14 @@ def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     from helpers import random_model
 
     from regvggt.memory import RegVGGT
-    from regvggt.model import StreamVGGTConfig
+    from regvggt.model import StreamVGGTConfig, dpt_head
 
     frames = torch.rand(3, 1, 3, 28, 42, generator=torch.Generator().manual_seed(1)).to(DEVICE)
     preds = {}
     for backend in ("reference", "triton"):
         monkeypatch.setattr(settings, "backend", backend)
+        # the DPT heads in channels-last, as on a GPU: their upsampling then runs the kernel
+        monkeypatch.setattr(dpt_head, "channels_last", lambda t, nhwc=backend == "triton": nhwc)
         model = random_model(StreamVGGTConfig.tiny().to_dict(), seed=4).float().to(DEVICE)
         session = model.stream(policy=RegVGGT(retention=0.2, regulated_layers="all"), cuda_graphs=False)
         preds[backend] = [session.step(img) for img in frames]
@@ -183,3 +186,44 @@ def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
         for name in ("pose_enc", "depth", "world_points"):
             torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4, msg=f"frame {t}: {name}")
 
+
+
+def channels_last(t):
+    return t.contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.parametrize("shape,size", [
+    ((2, 16, 5, 7), (10, 14)),  # x2, as the refinement stages
+    ((1, 24, 4, 6), (7, 11)),  # a non-integer factor, as the output stage (224x296 -> 392x518)
+    ((1, 8, 1, 3), (4, 5)),  # a one-pixel input dimension
+    ((2, 300, 3, 3), (1, 3)),  # a one-pixel output dimension; channels not a power of two
+])
+@pytest.mark.parametrize("with_add", [False, True], ids=["upsample", "upsample+add"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_upsample_bilinear_add_matches_the_reference(shape, size, with_add, dtype):
+    x = channels_last(randn(*shape, dtype=dtype))
+    add = channels_last(randn(1, shape[1], *size, dtype=dtype)) if with_add else None
+    got = upsample_bilinear_add(x, size, add, backend="triton")
+    want = upsample_bilinear_add_reference(x, size, add)
+    assert got.shape == want.shape and got.dtype == dtype and got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, **TOL[dtype])
+
+
+def test_upsample_bilinear_add_per_batch_add_nan_and_fallbacks():
+    x = channels_last(randn(2, 8, 3, 4))
+    add = channels_last(randn(2, 8, 6, 8))
+    x[1, 2, 0, 0] = float("nan")  # reaches only the output pixels that read input pixel (0, 0)
+    got = upsample_bilinear_add(x, (6, 8), add, backend="triton")
+    want = upsample_bilinear_add_reference(x, (6, 8), add)
+    torch.testing.assert_close(got, want, **TOL[torch.float32], equal_nan=True)
+    assert got[1, 2].isnan().any() and not got[1, 2].isnan().all() and not got[0].isnan().any()
+    # NCHW input: not the kernel's layout, so the reference (named triton: an error saying why)
+    nchw = x.contiguous()
+    torch.testing.assert_close(upsample_bilinear_add(nchw, (6, 8)), upsample_bilinear_add_reference(nchw, (6, 8)),
+                               equal_nan=True)
+    with pytest.raises(ValueError, match="channels-last"):
+        upsample_bilinear_add(nchw, (6, 8), backend="triton")
+    with pytest.raises(ValueError, match="add must be"):
+        upsample_bilinear_add(x, (6, 8), add[:, :4])
+    with pytest.raises(ValueError, match="size must be"):
+        upsample_bilinear_add(x, (0, 8))

@@ -13,6 +13,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..ops.upsample import upsample_bilinear_add
+from .layers import fused_kernels
+
 
 def inverse_log(y: torch.Tensor) -> torch.Tensor:
     """sign(y) * (exp(|y|) - 1)."""
@@ -56,6 +59,15 @@ def uv_embedding(channels: int, h: int, w: int, image_w: int, image_h: int, dtyp
 _UV_EMBEDDINGS: dict = {}
 
 
+def upsample(x: torch.Tensor, size, add: torch.Tensor | None = None) -> torch.Tensor:
+    """Bilinear upsampling with aligned corners [+ add]: one kernel over channels-last maps where the blocks'
+    fused kernels run (``layers.fused_kernels``), else PyTorch's ops."""
+    if fused_kernels(x):
+        return upsample_bilinear_add(x, size, add)
+    x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+    return x if add is None else x + add
+
+
 def channels_last(t: torch.Tensor) -> bool:
     """Whether the head runs on ``t``'s device in channels-last layout: on a GPU, where cuDNN's convolutions are
     NHWC and an NCHW input costs a layout conversion before and after each (and bilinear upsampling has an NHWC
@@ -97,8 +109,7 @@ class FeatureFusionBlock(nn.Module):
         x = self.resConfUnit2(x)
         if size is None:
             size = (x.shape[-2] * 2, x.shape[-1] * 2)
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
-        return self.out_conv(x)
+        return self.out_conv(upsample(x, size))
 
 
 class DPTHead(nn.Module):
@@ -191,8 +202,8 @@ class DPTHead(nn.Module):
                 x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
             feats.append(self.resize_layers[i](self.projects[i](x) + embeddings[i]))
         x = self._fuse(feats)
-        x = F.interpolate(x, size=embeddings[4].shape[-2:], mode="bilinear", align_corners=True)
-        x = self.scratch.output_conv2(x + embeddings[4]).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
+        x = upsample(x, embeddings[4].shape[-2:], embeddings[4])
+        x = self.scratch.output_conv2(x).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
         values, conf = x[..., :-1], x[..., -1]
         values = torch.exp(values) if self.activation == "exp" else inverse_log(values)
         return values, 1 + conf.exp()

@@ -9,8 +9,9 @@ mlp.fc1, mlp.fc2, ls2.gamma``).
 Where the Triton backend runs (a GPU) and ``torch.compile`` is not tracing, a
 block's memory-bound work between its matrix products is two fused kernels
 (``regvggt.ops.add_layer_norm`` for each norm with the residual add before it,
-``regvggt.ops.qk_norm_rope`` for q and k) and one ``addcmul``; elsewhere it is
-the eager formulas, which define the result.
+``regvggt.ops.qk_norm_rope`` for q and k) and one ``addcmul``, and a frame
+block's attention is kernel 1; elsewhere it is the eager formulas and PyTorch's
+SDPA, which define the result.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..ops.attention import flash_attn_with_saliency
 from ..ops.dispatch import select_backend
 from ..ops.layer_norm import add_layer_norm
 from ..ops.qk_norm_rope import qk_norm_rope
@@ -50,7 +52,10 @@ def run_steps(steps: AttentionSteps, attend: Callable[..., torch.Tensor]):
 
 
 def sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Unmasked softmax attention, q (B,Sq,H,D), k/v (B,Sk,H,D) -> (B,Sq,H,D)."""
+    """Unmasked softmax attention, q (B,Sq,H,D), k/v (B,Sk,H,D) -> (B,Sq,H,D): kernel 1 where the blocks' fused
+    kernels run (``fused_kernels``), else PyTorch's SDPA."""
+    if q.dtype == k.dtype == v.dtype and fused_kernels(q):
+        return flash_attn_with_saliency(q, k, v)
     out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
     return out.transpose(1, 2)
 

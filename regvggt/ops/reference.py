@@ -311,3 +311,10 @@ def qk_norm_rope_reference(
         return rope_2d_reference(t, rot_cos, rot_sin).to(out_dtype or qkv.dtype)
 
     return one(qkv[:, :, 0], q_weight, q_bias), one(qkv[:, :, 1], k_weight, k_bias)
+
+
+def upsample_bilinear_add_reference(x: torch.Tensor, size: tuple[int, int],
+                                    add: torch.Tensor | None = None) -> torch.Tensor:
+    """Bilinear upsampling with aligned corners, then an add: x (B,C,H,W) -> (B,C,*size) [+ add (1 or B,C,*size)]."""
+    out = torch.nn.functional.interpolate(x, size=tuple(size), mode="bilinear", align_corners=True)
+    return out if add is None else out + add
