@@ -28,7 +28,8 @@
 # and the frame by default and with each option beside the official model, B streams, the start-up and kernel 1
 # at long memory (one call each where a call is capped at 10 minutes):
 #   STEPS="official stream" STREAM_FRAMES=1000 STREAM_SECONDS=60 \
-#     STREAM_POLICIES=regvggt,regvggt-bf16-heads,regvggt-compile,regvggt-compile-bf16-heads bash benchmarks/gpu_suite.sh
+#     STREAM_POLICIES=regvggt,regvggt-unfused,regvggt-bf16-heads,regvggt-compile,regvggt-compile-bf16-heads \
+#     bash benchmarks/gpu_suite.sh
 #   STEPS="streams start" bash benchmarks/gpu_suite.sh
 #   STEPS=bench_attention ATTN_SHAPES="1041x2082 1041x12072 1041x102072" bash benchmarks/gpu_suite.sh
 #
