@@ -157,6 +157,16 @@ def test_a_block_with_fused_kernels_gives_the_eager_block(qk_norm, monkeypatch):
     torch.testing.assert_close(got_k, want_k, rtol=1e-5, atol=1e-5)
 
 
+def test_a_block_with_autograd_keeps_the_differentiable_formulas(triton_blocks):
+    block, x = _block(True), randn(1, 10, 64).requires_grad_()
+    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(torch.randint(0, 5, (10, 2), device=DEVICE), 16, torch.float32))
+    assert not fused_kernels(x)  # grad mode: the kernels have no backward
+    block(x, rope=rope).square().sum().backward()
+    assert x.grad is not None and block.norm1.weight.grad is not None and block.attn.q_norm.weight.grad is not None
+    with torch.no_grad():
+        assert fused_kernels(x)
+
+
 def test_a_block_under_autocast_hands_attention_one_dtype(triton_blocks):
     block, x = _block(True), randn(1, 10, 64)
     rope = Rope2D(*RotaryEmbedding2D(100.0).tables(torch.randint(0, 5, (10, 2), device=DEVICE), 16, torch.float32))

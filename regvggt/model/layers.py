@@ -133,8 +133,10 @@ class Rope2D:
 
 def fused_kernels(x: torch.Tensor) -> bool:
     """Whether a block runs its norms, RoPE and residual adds as the fused kernels (``regvggt.ops``): where the
-    Triton backend takes x, outside ``torch.compile`` (which fuses the eager formulas itself)."""
-    return not torch.compiler.is_compiling() and select_backend(x.device, x.dtype).name == "triton"
+    Triton backend takes x, without autograd (the kernels have no backward; a training step gets the eager
+    formulas) and outside ``torch.compile`` (which fuses the eager formulas itself)."""
+    return (not torch.is_grad_enabled() and not torch.compiler.is_compiling()
+            and select_backend(x.device, x.dtype).name == "triton")
 
 
 def matmul_dtype(x: torch.Tensor) -> torch.dtype:
