@@ -12,6 +12,7 @@ upper one clamped to the edge.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import triton
 import triton.language as tl
@@ -69,7 +70,7 @@ _launch = KernelLauncher(_upsample_add_kernel, num_tensors=3)
 
 def _scale(src: int, dst: int) -> float:
     """PyTorch's aligned-corners scale, (in - 1) / (out - 1) in float32 (0 for a one-pixel output)."""
-    return float(torch.tensor(src - 1, dtype=torch.float32) / (dst - 1)) if dst > 1 else 0.0
+    return float(np.float32(src - 1) / np.float32(dst - 1)) if dst > 1 else 0.0
 
 
 def upsample_bilinear_add(x, size, add=None):

@@ -81,10 +81,15 @@ def qkv_projection(b, n, h, d, dtype):
     return randn(b, n, 3 * h * d, dtype=dtype).reshape(b, n, 3, h, d)
 
 
+def rope_2d(n, d, max_position=8):
+    """The aggregator's RoPE over n tokens at random grid positions: a Rope2D, tables (n, 1, d)."""
+    positions = torch.randint(0, max_position + 1, (n, 2), device=DEVICE)
+    return Rope2D(*RotaryEmbedding2D(100.0).tables(positions, d, torch.float32))
+
+
 def rope_tables(n, d):
-    positions = torch.randint(0, 9, (n, 2), device=DEVICE)
-    cos, sin = RotaryEmbedding2D(100.0).tables(positions, d, torch.float32)
-    return cos[:, 0], sin[:, 0]
+    rope = rope_2d(n, d)
+    return rope.cos[:, 0], rope.sin[:, 0]
 
 
 @pytest.mark.parametrize("heads,head_dim", [(4, 16), (3, 24), (16, 64), (2, 128)])
@@ -141,8 +146,7 @@ def _block(qk_norm):
 @pytest.mark.parametrize("qk_norm", [True, False], ids=["qk-norm+rope", "plain"])
 def test_a_block_with_fused_kernels_gives_the_eager_block(qk_norm, monkeypatch):
     block, x = _block(qk_norm), randn(2, 10, 64)
-    positions = torch.randint(0, 5, (10, 2), device=DEVICE)
-    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(positions, 16, torch.float32))
+    rope = rope_2d(10, 16, max_position=4)
     with torch.no_grad():
         monkeypatch.setattr(settings, "backend", "reference")
         assert not fused_kernels(x)
@@ -159,7 +163,7 @@ def test_a_block_with_fused_kernels_gives_the_eager_block(qk_norm, monkeypatch):
 
 def test_a_block_with_autograd_keeps_the_differentiable_formulas(triton_blocks):
     block, x = _block(True), randn(1, 10, 64).requires_grad_()
-    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(torch.randint(0, 5, (10, 2), device=DEVICE), 16, torch.float32))
+    rope = rope_2d(10, 16, max_position=4)
     assert not fused_kernels(x)  # grad mode: the kernels have no backward
     block(x, rope=rope).square().sum().backward()
     assert x.grad is not None and block.norm1.weight.grad is not None and block.attn.q_norm.weight.grad is not None
@@ -169,7 +173,7 @@ def test_a_block_with_autograd_keeps_the_differentiable_formulas(triton_blocks):
 
 def test_a_block_under_autocast_hands_attention_one_dtype(triton_blocks):
     block, x = _block(True), randn(1, 10, 64)
-    rope = Rope2D(*RotaryEmbedding2D(100.0).tables(torch.randint(0, 5, (10, 2), device=DEVICE), 16, torch.float32))
+    rope = rope_2d(10, 16, max_position=4)
     with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16):
         q, k, v = block.pre_attention(x, rope)
         out = block.post_attention(x, v.clone())

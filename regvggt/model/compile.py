@@ -3,8 +3,9 @@
 Between its matrix products a streamed frame runs many small memory-bound
 kernels (the blocks' norms, RoPE and residual adds, fused by default into a
 few Triton kernels; GELU, the heads' elementwise work). Inductor fuses each
-run of them into one kernel, the blocks' eager formulas included. The pieces compiled are exactly those ``PieceGraphs`` replays, so the
-two compose: compiled kernels, captured once per stream as CUDA graphs.
+run of them into one kernel, the blocks' eager formulas included. The pieces
+compiled are exactly those ``PieceGraphs`` replays, so the two compose:
+compiled kernels, captured once per stream as CUDA graphs.
 Attention over the growing memory stays outside (the memory policy's).
 
 Shapes are static (``dynamic=False``): a stream has one resolution, so each

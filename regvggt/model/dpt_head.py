@@ -42,17 +42,19 @@ def sincos_1d(dim: int, pos: torch.Tensor, omega_0: float = 100.0) -> torch.Tens
 
 def uv_embedding(channels: int, h: int, w: int, image_w: int, image_h: int, dtype, device,
                  ratio: float = 0.1) -> torch.Tensor:
-    """(1, channels, h, w): ratio * sin-cos embedding of the uv grid (x half, then y half).
+    """(1, channels, h, w), channels-last: ratio * sin-cos embedding of the uv grid (x half, then y half).
 
     It depends on sizes only, so each is computed once (in float64, as the checkpoint's code does,
-    ~1 ms at full resolution) and kept: a stream asks for the same five every frame.
+    ~1 ms at full resolution) and kept: a stream asks for the same five every frame. Channels-last is
+    the layout it is built in (a permuted (h, w, C) grid), which the GPU's upsample kernel takes.
     """
     key = (channels, h, w, image_w, image_h, ratio, dtype, str(device))
     emb = _UV_EMBEDDINGS.get(key)
     if emb is None:
         grid = uv_grid(w, h, image_w / image_h, dtype, device).reshape(-1, 2)
         emb = torch.cat((sincos_1d(channels // 2, grid[:, 0]), sincos_1d(channels // 2, grid[:, 1])), dim=-1)
-        emb = _UV_EMBEDDINGS[key] = (emb.reshape(h, w, channels) * ratio).permute(2, 0, 1)[None].to(dtype)
+        emb = (emb.reshape(h, w, channels) * ratio).permute(2, 0, 1)[None].to(dtype)
+        emb = _UV_EMBEDDINGS[key] = emb.contiguous(memory_format=torch.channels_last)
     return emb
 
 
@@ -174,10 +176,8 @@ class DPTHead(nn.Module):
         sizes = [(p.out_channels, h, w) for p in self.projects]
         sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
         like = levels[0]
-        memory_format = torch.channels_last if channels_last(like) else torch.contiguous_format
-        self._weights_to(memory_format)
-        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device).contiguous(memory_format=memory_format)
-                      for c, sh, sw in sizes]
+        self._weights_to(torch.channels_last if channels_last(like) else torch.contiguous_format)
+        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes]
         dense = self.__dict__.get("_compiled_dense", self.dense)
         return dense(levels, embeddings)
 
