@@ -218,6 +218,11 @@ def test_mixed_image_sizes(tmp_path, capsys, ckpt):
 
 
 def test_undecodable_video(tmp_path, capsys, ckpt):
+    # Random bytes can probe as a container (e.g. subtitles only): every such case is still "cannot decode video"
+    for seed in range(3):
+        (tmp_path / "broken.mp4").write_bytes(np.random.default_rng(seed).bytes(4096))
+        code, _, err = _reconstruct(capsys, ckpt, tmp_path / "broken.mp4", tmp_path / "out")
+        assert code == 2 and "regvggt: error: cannot decode video" in err and "broken.mp4" in err, err
     (tmp_path / "broken.mp4").write_bytes(os.urandom(4096))
     code, _, err = _reconstruct(capsys, ckpt, tmp_path / "broken.mp4", tmp_path / "out")
     assert code == 2 and "regvggt: error: cannot decode video" in err and "broken.mp4" in err

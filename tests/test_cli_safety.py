@@ -326,7 +326,8 @@ def test_video_without_a_video_stream_or_corrupt(tmp_path, capsys, ckpt):
     code, _, err = _reconstruct(capsys, ckpt, path, tmp_path / "out")
     assert code == 2
     (line,) = _errors(err)
-    assert "has no video stream" in line and "pip install" not in line
+    assert "cannot decode video" in line and "no video stream" in line and "audio streams only" in line
+    assert "pip install" not in line
     (tmp_path / "junk.mp4").write_bytes(np.random.default_rng(0).bytes(4096))
     code, _, err = _reconstruct(capsys, ckpt, tmp_path / "junk.mp4", tmp_path / "out")
     assert code == 2

@@ -112,7 +112,7 @@ def _decode_error(path: str, errors: list) -> InputError:
         return InputError(f"cannot decode video {path}: {NO_DECODER}")
     said = "; ".join(f"{b}: {type(e).__name__}: {one_line(e)}" for b, e in real)
     if any(isinstance(e, NoVideoStream) for _, e in real):
-        return InputError(f"{path} has no video stream (an audio-only file?) ({said})")
+        return InputError(f"cannot decode video {path}: it has no video stream ({said})")
     return InputError(f"cannot decode video {path}: the file is corrupt, truncated or not a video ({said})")
 
 
