@@ -163,11 +163,15 @@ def test_background_iterator_bound_overlap_errors_and_close():
     bg.close()
     assert not bg.thread.is_alive()
 
-    # producer and consumer overlap: 10 items of 50 ms each side take ~0.55 s, not 1 s
-    t0 = time.perf_counter()
-    for _ in video.BackgroundIterator(slow(10, 0.05), maxsize=2, poll=0.02):
-        time.sleep(0.05)
-    assert time.perf_counter() - t0 < 0.9
+    # producer and consumer overlap: while the consumer holds item 0, the producer goes on to fill the queue
+    produced.clear()
+    bg = video.BackgroundIterator(slow(10, 0.0), maxsize=2, poll=0.02)
+    assert next(bg) == 0
+    deadline = time.monotonic() + 10  # generous: a loaded machine only delays it, a blocked producer never gets there
+    while len(produced) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(produced) >= 3
+    assert list(bg) == list(range(1, 10))
 
     def broken():
         yield 1
