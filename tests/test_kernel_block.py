@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from regvggt import settings
-from regvggt.model.layers import Block, Rope2D, RotaryEmbedding2D, fused_kernels
+from regvggt.model.layers import Block, Residual, Rope2D, RotaryEmbedding2D, fused_kernels, summed
 from regvggt.ops.layer_norm import add_layer_norm
 from regvggt.ops.qk_norm_rope import qk_norm_rope
 from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference, upsample_bilinear_add_reference
@@ -151,14 +151,44 @@ def test_a_block_with_fused_kernels_gives_the_eager_block(qk_norm, monkeypatch):
         monkeypatch.setattr(settings, "backend", "reference")
         assert not fused_kernels(x)
         want = block(x, rope=rope)
-        want_q, want_k, _ = block.pre_attention(x, rope)
+        _, want_q, want_k, _ = block.pre_attention(x, rope)
         monkeypatch.setattr(settings, "backend", "triton")
         assert fused_kernels(x)
         got = block(x, rope=rope)
-        got_q, got_k, _ = block.pre_attention(x, rope)
+        _, got_q, got_k, _ = block.pre_attention(x, rope)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got_q, want_q, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got_k, want_k, rtol=1e-5, atol=1e-5)
+
+
+def test_blocks_that_hand_on_their_last_residual_add_give_the_eager_blocks(monkeypatch):
+    blocks = [_block(True) for _ in range(3)]
+    for i, blk in enumerate(blocks):  # three different blocks
+        with torch.no_grad():
+            blk.ls2.gamma.mul_(i + 1)
+    x, rope = randn(2, 10, 64), rope_2d(10, 16, max_position=4)
+
+    def chain(defer):
+        h = x
+        for i, blk in enumerate(blocks):
+            h = blk(h, rope=rope, defer=defer and i + 1 < len(blocks))
+        return h
+
+    with torch.no_grad():
+        monkeypatch.setattr(settings, "backend", "reference")
+        want = chain(defer=True)  # nothing to defer to without the kernels
+        assert isinstance(blocks[0](x, rope=rope, defer=True), torch.Tensor)
+        monkeypatch.setattr(settings, "backend", "triton")
+        handed_on = blocks[0](x, rope=rope, defer=True)
+        assert isinstance(handed_on, Residual) and handed_on.gamma is blocks[0].ls2.gamma
+        torch.testing.assert_close(summed(handed_on), blocks[0](x, rope=rope), rtol=0, atol=0)
+        got = chain(defer=True)
+        assert isinstance(got, torch.Tensor)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        # a Residual reaching a block that cannot run the kernels is summed there
+        monkeypatch.setattr(settings, "backend", "reference")
+        torch.testing.assert_close(blocks[1](handed_on, rope=rope), blocks[1](summed(handed_on), rope=rope),
+                                   rtol=0, atol=0)
 
 
 def test_a_block_with_autograd_keeps_the_differentiable_formulas(triton_blocks):
@@ -175,7 +205,7 @@ def test_a_block_under_autocast_hands_attention_one_dtype(triton_blocks):
     block, x = _block(True), randn(1, 10, 64)
     rope = rope_2d(10, 16, max_position=4)
     with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16):
-        q, k, v = block.pre_attention(x, rope)
+        x, q, k, v = block.pre_attention(x, rope)
         out = block.post_attention(x, v.clone())
     assert q.dtype == k.dtype == v.dtype == torch.bfloat16
     assert out.dtype == torch.float32  # the residual stream stays float32, as eager autocast keeps it

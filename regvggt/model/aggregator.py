@@ -121,9 +121,12 @@ class Aggregator(nn.Module):
         for layer in range(self.cfg.depth):
             if rope is None:
                 rope = self._rope_for(h, w, x.dtype, x.device)
-            x = self.frame_blocks[layer](x, rope=rope)
+            kept = layer in keep
+            # a block's last residual add goes to the next block's norm unless the caller reads its output
+            x = self.frame_blocks[layer](x, rope=rope, defer=not kept)
             frame_out = x
-            x = yield from self.global_blocks[layer].steps(x, rope=rope, tag=("global", layer))
-            if layer in keep:
+            x = yield from self.global_blocks[layer].steps(
+                x, rope=rope, tag=("global", layer), defer=not kept and layer + 1 < self.cfg.depth)
+            if kept:
                 out[layer] = torch.cat((frame_out, x), dim=-1)
         return out

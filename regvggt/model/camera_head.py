@@ -55,7 +55,7 @@ class CameraHead(nn.Module):
             shift, scale, gate = self.poseLN_modulation(cond).chunk(3, dim=-1)
             x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for i, blk in enumerate(self.trunk):
-                x = yield from blk.steps(x, tag=("camera", i, iteration))
+                x = yield from blk.steps(x, tag=("camera", i, iteration), defer=i + 1 < len(self.trunk))
             delta = self.pose_branch(self.trunk_norm(x))
             raw = delta if raw is None else raw + delta
             pose = activate_pose(raw)

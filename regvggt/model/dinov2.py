@@ -88,6 +88,6 @@ class DinoV2(nn.Module):
         x = x + self.position_embedding(h, w, height == width, x.dtype)
         if self.register_tokens is not None:
             x = torch.cat((x[:, :1], self.register_tokens.expand(b, -1, -1), x[:, 1:]), dim=1)
-        for blk in self.blocks:
-            x = blk(x)
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, defer=i + 1 < len(self.blocks))
         return self.norm(x)[:, 1 + self.num_register_tokens :]

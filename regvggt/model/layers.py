@@ -9,14 +9,16 @@ mlp.fc1, mlp.fc2, ls2.gamma``).
 Where the Triton backend runs (a GPU) and ``torch.compile`` is not tracing, a
 block's memory-bound work between its matrix products is two fused kernels
 (``regvggt.ops.add_layer_norm`` for each norm with the residual add before it,
-``regvggt.ops.qk_norm_rope`` for q and k) and one ``addcmul``, and a frame
-block's attention is kernel 1; elsewhere it is the eager formulas and PyTorch's
-SDPA, which define the result.
+``regvggt.ops.qk_norm_rope`` for q and k), and a frame block's attention is
+kernel 1. A block followed by another hands its last residual add on as a
+``Residual`` for the next block's first norm to take in its kernel (one
+``addcmul`` where no block follows). Elsewhere it is the eager formulas and
+PyTorch's SDPA, which define the result.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, Generator, Optional
+from typing import Any, Callable, Generator, NamedTuple, Optional, Union
 
 import torch
 import torch.nn.functional as F
@@ -139,6 +141,37 @@ def fused_kernels(x: torch.Tensor) -> bool:
             and select_backend(x.device, x.dtype).name == "triton")
 
 
+class Residual(NamedTuple):
+    """``x + delta * gamma`` with the sum not yet taken: a block's last residual add (LayerScale included), left
+    for the next block's first norm to add in its kernel instead of in a launch of its own.
+
+    x, delta: (B,N,C); gamma: (C,). Made only where the fused kernels run (``Block.post_attention(defer=True)``).
+    """
+
+    x: torch.Tensor
+    delta: torch.Tensor
+    gamma: torch.Tensor
+
+    def total(self) -> torch.Tensor:
+        return torch.addcmul(self.x, self.delta, self.gamma)
+
+
+Tokens = Union[torch.Tensor, Residual]  # (B,N,C), summed or not
+
+
+def summed(x: Tokens) -> torch.Tensor:
+    """x as a tensor: a ``Residual``'s sum taken."""
+    return x.total() if isinstance(x, Residual) else x
+
+
+def add_layer_norm_of(x: Tokens, norm: nn.LayerNorm, out_dtype: Optional[torch.dtype] = None):
+    """(x summed, norm(x) in ``out_dtype``) with the fused kernel: a ``Residual``'s add taken in the same pass."""
+    if isinstance(x, Residual):
+        return add_layer_norm(x.x, norm.weight, norm.bias, norm.eps, residual=x.delta, gamma=x.gamma,
+                              out_dtype=out_dtype)
+    return add_layer_norm(x, norm.weight, norm.bias, norm.eps, out_dtype=out_dtype)
+
+
 def matmul_dtype(x: torch.Tensor) -> torch.dtype:
     """The dtype a Linear fed x computes in: autocast's for float32 x, else x's."""
     if x.dtype == torch.float32 and torch.is_autocast_enabled(x.device.type):
@@ -208,32 +241,40 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.ls2 = LayerScale(dim, init_values)
 
-    def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
-        return self.post_attention(x, (attend or sdpa)(*self.pre_attention(x, rope)))
+    def forward(self, x: Tokens, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None,
+                defer: bool = False) -> Tokens:
+        """x (B,N,C) or a ``Residual`` -> the block's output (B,N,C); with ``defer`` it may come back as a
+        ``Residual`` (where the fused kernels run), for a next block or ``summed``."""
+        x, q, k, v = self.pre_attention(x, rope)
+        return self.post_attention(x, (attend or sdpa)(q, k, v), defer)
 
-    def pre_attention(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
-        """x (B,N,C) -> q, k, v (B,N,H,D) in one dtype, q/k normed and rotated."""
-        if fused_kernels(x):  # the norm written directly in the qkv projection's dtype
-            h = add_layer_norm(x, self.norm1.weight, self.norm1.bias, self.norm1.eps, out_dtype=matmul_dtype(x))[1]
+    def pre_attention(self, x: Tokens, rope: Optional[RopeFn] = None):
+        """x (B,N,C) or a ``Residual`` -> (x summed, q, k, v (B,N,H,D) in one dtype, q/k normed and rotated)."""
+        stream = x.x if isinstance(x, Residual) else x
+        if fused_kernels(stream):  # the norm (and the add) in one kernel, in the qkv projection's dtype
+            x, h = add_layer_norm_of(x, self.norm1, matmul_dtype(stream))
         else:
+            x = summed(x)
             h = self.norm1(x)
         q, k, v = self.attn.project_qkv(h, rope)
         # Under autocast q/k leave their LayerNorm in float32 and v its Linear in half precision;
         # attention (and any KV memory) takes one dtype, v's, as autocast's SDPA would.
-        return q.to(v.dtype), k.to(v.dtype), v
+        return x, q.to(v.dtype), k.to(v.dtype), v
 
-    def post_attention(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """x (B,N,C), attention output (B,N,H,D) -> the block's output (B,N,C)."""
-        if fused_kernels(x):  # LayerScale, residual add and norm2 in one kernel; the second LayerScale add in one
+    def post_attention(self, x: torch.Tensor, out: torch.Tensor, defer: bool = False) -> Tokens:
+        """x (B,N,C), attention output (B,N,H,D) -> the block's output (B,N,C), a ``Residual`` if ``defer``
+        where the fused kernels run."""
+        if fused_kernels(x):  # LayerScale, residual add and norm2 in one kernel
             x, h = add_layer_norm(x, self.norm2.weight, self.norm2.bias, self.norm2.eps,
                                   residual=self.attn.project_out(out), gamma=self.ls1.gamma, out_dtype=matmul_dtype(x))
-            return torch.addcmul(x, self.mlp(h), self.ls2.gamma)
+            rest = Residual(x, self.mlp(h), self.ls2.gamma)
+            return rest if defer else rest.total()
         x = x + self.ls1(self.attn.project_out(out))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
-    def steps(self, x: torch.Tensor, rope: Optional[RopeFn] = None, tag: Any = None) -> AttentionSteps:
+    def steps(self, x: Tokens, rope: Optional[RopeFn] = None, tag: Any = None, defer: bool = False) -> AttentionSteps:
         """``forward`` as a generator: yields ``(tag, q, k, v)``, is sent the attention output; returns x."""
         pre, post = self.__dict__.get("_compiled_pieces", (self.pre_attention, self.post_attention))
-        q, k, v = pre(x, rope)
+        x, q, k, v = pre(x, rope)
         out = yield tag, q, k, v
-        return post(x, out)
+        return post(x, out, defer)
