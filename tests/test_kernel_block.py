@@ -211,6 +211,29 @@ def test_a_block_under_autocast_hands_attention_one_dtype(triton_blocks):
     assert out.dtype == torch.float32  # the residual stream stays float32, as eager autocast keeps it
 
 
+@pytest.mark.parametrize("heads_autocast", [False, True], ids=["float32", "bf16-autocast"])
+def test_a_dpt_head_with_the_fused_norm_gives_the_eager_head(heads_autocast, monkeypatch):
+    from regvggt.model import dpt_head
+
+    torch.manual_seed(5)
+    head = dpt_head.DPTHead(64, patch_size=2, output_dim=4, features=16, out_channels=(8, 16, 32, 32)).to(DEVICE)
+    with torch.no_grad():
+        head.norm.weight.uniform_(0.5, 1.5)
+        head.norm.bias.normal_()
+    # the aggregator's levels, read past their special tokens: strided rows
+    levels = [randn(2, 5 + 4 * 6, 64)[:, 5:] * 3 + 1 for _ in range(4)]
+    monkeypatch.setattr(dpt_head, "channels_last", lambda t: True)
+    results = {}
+    for backend in ("reference", "triton"):
+        monkeypatch.setattr(settings, "backend", backend)
+        with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=heads_autocast):
+            results[backend] = head(levels, (8, 12))
+    tol = TOL[torch.bfloat16] if heads_autocast else dict(rtol=1e-5, atol=1e-5)
+    for got, want in zip(results["triton"], results["reference"]):
+        assert got.dtype == want.dtype
+        torch.testing.assert_close(got, want, **tol)
+
+
 def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     from helpers import random_model
 

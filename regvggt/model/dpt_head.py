@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..ops.upsample import upsample_bilinear_add
-from .layers import fused_kernels
+from .layers import add_layer_norm_of, fused_kernels, matmul_dtype
 
 
 def inverse_log(y: torch.Tensor) -> torch.Tensor:
@@ -194,8 +194,12 @@ class DPTHead(nn.Module):
         h, w = embeddings[0].shape[-2:]
         nhwc = channels_last(levels[0])
         feats = []
+        fused = fused_kernels(levels[0])
         for i, tokens in enumerate(levels):
-            x = self.norm(tokens)  # (B, h*w, dim_in)
+            if fused:  # strided rows read in place, written in the projection's dtype
+                x = add_layer_norm_of(tokens, self.norm, matmul_dtype(tokens))[1]
+            else:
+                x = self.norm(tokens)  # (B, h*w, dim_in)
             if nhwc:  # (B, C, h, w) over the tokens' own memory, channels last
                 x = x.reshape(x.shape[0], h, w, x.shape[-1]).permute(0, 3, 1, 2)
             else:
