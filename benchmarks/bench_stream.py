@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import gc
 import statistics
 import sys
@@ -29,6 +30,7 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
@@ -46,7 +48,11 @@ POLICIES = {
     "regvggt-compile-bf16-heads": ("RegVGGT() compiled bf16 heads", regvggt.RegVGGT,
                                    {"compile": True, "heads_dtype": torch.bfloat16}),
     # the default before the fused blocks: their norms, RoPE and residual adds as eager ops, the DPT heads NCHW
-    "regvggt-unfused": ("RegVGGT() unfused", regvggt.RegVGGT, {"unfused": True}),
+    "regvggt-unfused": ("RegVGGT() unfused", regvggt.RegVGGT, {"without": ("fused",)}),
+    # the default less one of its fused pieces (``without``), to time each against the default in one call
+    "regvggt-sdpa-frame": ("RegVGGT() SDPA frame attention", regvggt.RegVGGT, {"without": ("frame-kernel",)}),
+    "regvggt-torch-upsample": ("RegVGGT() PyTorch upsampling", regvggt.RegVGGT, {"without": ("upsample-kernel",)}),
+    "regvggt-no-handoff": ("RegVGGT() addcmul per block", regvggt.RegVGGT, {"without": ("residual-handoff",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -139,24 +145,55 @@ def growth_against_floor(label, latencies, work, rates) -> None:
     print(text)
 
 
+def _sdpa_formula(q, k, v):
+    """The frame blocks' attention as before kernel 1 took it: PyTorch's SDPA (cuDNN on Hopper)."""
+    return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
+
+
+def _post_attention_without_handoff(self, x, out, defer=False):
+    return _POST_ATTENTION(self, x, out, False)
+
+
+_POST_ATTENTION = layers.Block.post_attention
+# piece -> the (module, attribute, replacement) that takes it out of the default
+PIECES = {
+    # every fused kernel (blocks, DPT norm and upsampling) and the DPT heads NCHW: the default before them
+    "fused": [(layers, "fused_kernels", lambda x: False), (dpt_head, "fused_kernels", lambda x: False),
+              (dpt_head, "channels_last", lambda x: False)],
+    "frame-kernel": [(layers, "sdpa", _sdpa_formula)],
+    "upsample-kernel": [(dpt_head, "upsample_bilinear_add",
+                         functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
+    "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
+}
+
+
 @contextlib.contextmanager
-def unfused(enabled: bool = True):
-    """Within it (when ``enabled``) the model runs as before its fused pieces: the blocks without their fused
-    kernels (``layers.fused_kernels``), the DPT heads in NCHW (``dpt_head.channels_last``)."""
-    saved = layers.fused_kernels, dpt_head.channels_last
-    if enabled:
-        layers.fused_kernels = dpt_head.channels_last = lambda x: False
+def without(pieces=()):
+    """Within it the model runs without the fused ``pieces`` (keys of ``PIECES``), each as before it."""
+    unknown = set(pieces) - set(PIECES)
+    if unknown:
+        raise ValueError(f"unknown pieces {sorted(unknown)}; known: {sorted(PIECES)}")
+    patches = [patch for piece in pieces for patch in PIECES[piece]]
+    saved = [(owner, name, getattr(owner, name)) for owner, name, _ in patches]
+    for owner, name, replacement in patches:
+        setattr(owner, name, replacement)
     try:
         yield
     finally:
-        layers.fused_kernels, dpt_head.channels_last = saved
+        for owner, name, value in reversed(saved):
+            setattr(owner, name, value)
+
+
+def unfused(enabled: bool = True):
+    """``without(("fused",))`` when ``enabled``: the model as before its fused pieces."""
+    return without(("fused",) if enabled else ())
 
 
 def run_policy(key, model, args, device, writer, writer_file, marks, rates=None):
     """Stream one policy; -> {frame: row} at the marked frames, and the frame it ran out of memory at (or None)."""
     label, make, stream_kw = POLICIES[key]
     stream_kw = dict(stream_kw)
-    with unfused(stream_kw.pop("unfused", False)):
+    with without(stream_kw.pop("without", ())):
         return _run_policy(key, label, make, stream_kw, model, args, device, writer, writer_file, marks, rates)
 
 

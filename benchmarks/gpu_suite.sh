@@ -30,6 +30,10 @@
 #   STEPS="official stream" STREAM_FRAMES=1000 STREAM_SECONDS=60 \
 #     STREAM_POLICIES=regvggt,regvggt-unfused,regvggt-bf16-heads,regvggt-compile,regvggt-compile-bf16-heads \
 #     bash benchmarks/gpu_suite.sh
+# and each fused piece of the default against the default (the default less that piece), one call:
+#   STEPS=stream STREAM_FRAMES=40 STREAM_SECONDS=30 \
+#     STREAM_POLICIES=regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused \
+#     bash benchmarks/gpu_suite.sh
 #   STEPS="streams start" bash benchmarks/gpu_suite.sh
 #   STEPS=bench_attention ATTN_SHAPES="1041x2082 1041x12072 1041x102072" bash benchmarks/gpu_suite.sh
 #

@@ -1,7 +1,7 @@
 """What a streamed frame's GPU time is made of: its kernels by kind, with and without ``compile``.
 
     python benchmarks/profile_kernels.py [--warm 12] [--frames 5] [--compile] [--no-cuda-graphs] [--bf16-heads] [--batch B]
-        [--unfused] [--top 25]
+        [--unfused] [--without frame-kernel|upsample-kernel|residual-handoff ...] [--top 25]
 
 Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights, 518x392, bf16), then
 records ``--frames`` more under ``torch.profiler`` (kernels inside replayed CUDA graphs included) and
@@ -21,7 +21,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import regvggt
-from bench_stream import unfused  # beside this script
+from bench_stream import PIECES, without  # beside this script
 from regvggt.model import StreamVGGTConfig
 
 KINDS = [  # (kind, pattern on the kernel name), first match wins
@@ -56,12 +56,14 @@ def main(argv=None) -> int:
     ap.add_argument("--bf16-heads", action="store_true", help="heads and camera cache in bf16 (heads_dtype)")
     ap.add_argument("--unfused", action="store_true",
                     help="as before the fused pieces: the blocks' norms, RoPE and residual adds as eager ops, DPT in NCHW")
+    ap.add_argument("--without", action="append", default=[], choices=sorted(PIECES),
+                    help="take one fused piece out of the default (repeatable; bench_stream.PIECES)")
     ap.add_argument("--top", type=int, default=25)
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("profile_kernels: needs a CUDA GPU. Nothing to do.")
         return 0
-    with unfused(args.unfused):
+    with without(("fused",) * args.unfused + tuple(args.without)):
         return profile_frames(args)
 
 
@@ -95,7 +97,7 @@ def profile_frames(args) -> int:
     total = sum(per_name.values())
     launches = sum(count.values()) / args.frames
     label = (f"compile={args.compile} cuda_graphs={not args.no_cuda_graphs} B={args.batch} bf16_heads={args.bf16_heads}"
-             f" unfused={args.unfused}")
+             f" unfused={args.unfused} without={','.join(args.without) or '-'}")
     print(f"profile_kernels: {torch.cuda.get_device_name(device)}, {label}: frame wall {wall_ms:.2f} ms, "
           f"kernels {total:.2f} ms in {launches:.0f} launches")
     for kind, ms in sorted(per_kind.items(), key=lambda kv: -kv[1]):

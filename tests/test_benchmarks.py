@@ -64,6 +64,52 @@ def test_stream_benchmark_runs_the_baselines_at_equal_budget(tmp_path, capsys):
     assert all(r["status"] == "ok" for r in rows) and len(rows) == 12
 
 
+def test_each_fused_piece_can_be_taken_out_of_the_default_and_comes_back(monkeypatch):
+    import torch
+
+    from regvggt import settings
+    from regvggt.model import dpt_head, layers
+
+    bench = _script("bench_stream")
+    monkeypatch.setattr(settings, "backend", "triton")  # the fused pieces run (the interpreter on a CPU)
+    block = layers.Block(32, 2)
+    x = torch.randn(1, 6, 32)
+    frame_attention, upsample, post = layers.sdpa, dpt_head.upsample_bilinear_add, layers.Block.post_attention
+    calls = []
+    monkeypatch.setattr(layers, "flash_attn_with_saliency", lambda *a: calls.append(a) or a[0])
+
+    def runs(piece):
+        calls.clear()
+        with torch.no_grad(), bench.without((piece,)):
+            handed_on = block(x, defer=True)
+            fused = layers.fused_kernels(x), dpt_head.fused_kernels(x), dpt_head.channels_last(x)
+            upsample_reference = dpt_head.upsample_bilinear_add is not upsample
+            assert dpt_head.upsample_bilinear_add(x[None], (4, 8)).shape == (1, 1, 4, 8)
+        return dict(kernel_1=bool(calls), handoff=isinstance(handed_on, layers.Residual), fused=fused,
+                    upsample_reference=upsample_reference)
+
+    everything = dict(kernel_1=True, handoff=True, fused=(True, True, False), upsample_reference=False)
+    with torch.no_grad(), bench.without(()):
+        assert isinstance(block(x, defer=True), layers.Residual) and bool(calls)
+    assert runs("frame-kernel") == dict(everything, kernel_1=False)
+    assert runs("residual-handoff") == dict(everything, handoff=False)
+    assert runs("upsample-kernel") == dict(everything, upsample_reference=True)
+    assert runs("fused") == dict(everything, kernel_1=False, handoff=False, fused=(False, False, False))
+    # every patch undone
+    assert (layers.sdpa, dpt_head.upsample_bilinear_add, layers.Block.post_attention) == (frame_attention, upsample, post)
+    with pytest.raises(ValueError, match="unknown pieces"):
+        with bench.without(("no-such-piece",)):
+            pass
+
+
+def test_stream_benchmark_runs_the_default_less_each_piece(tmp_path, capsys):
+    out = tmp_path / "stream.csv"
+    keys = "regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused"
+    assert _script("bench_stream").main(["--tiny", "--frames", "2", "--policies", keys, "--csv", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 8 and all(r["status"] == "ok" for r in rows)
+
+
 def test_precision_and_profile_scripts_run(capsys):
     assert _script("check_precision").main(["--tiny", "--frames", "2"]) == 0
     assert "world_points" in capsys.readouterr().out
