@@ -13,6 +13,8 @@
 #   precision        check_precision: the bf16 fast path against float32
 #   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
 #   stream           bench_stream over the full-size model (+ plot_stream's PNG); STREAM_BATCH streams at once
+#   pieces           the default frame beside the default less each fused piece (PIECES_FRAMES, default 40),
+#                    then profile_kernels of the default
 #   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
 #   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
 #   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
@@ -30,10 +32,8 @@
 #   STEPS="official stream" STREAM_FRAMES=1000 STREAM_SECONDS=60 \
 #     STREAM_POLICIES=regvggt,regvggt-unfused,regvggt-bf16-heads,regvggt-compile,regvggt-compile-bf16-heads \
 #     bash benchmarks/gpu_suite.sh
-# and each fused piece of the default against the default (the default less that piece), one call:
-#   STEPS=stream STREAM_FRAMES=40 STREAM_SECONDS=30 \
-#     STREAM_POLICIES=regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused \
-#     bash benchmarks/gpu_suite.sh
+# and each fused piece of the default against the default less that piece, with the kernel tests, one call:
+#   STEPS="quicktests pieces precision" bash benchmarks/gpu_suite.sh
 #   STEPS="streams start" bash benchmarks/gpu_suite.sh
 #   STEPS=bench_attention ATTN_SHAPES="1041x2082 1041x12072 1041x102072" bash benchmarks/gpu_suite.sh
 #
@@ -97,6 +97,12 @@ stream() {
     | tee -a "$LOG/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
 }
+pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
+  python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
+    --policies regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused 2>&1 | quiet \
+    | tee "$LOG/bench_pieces.txt" | tail -14
+  python benchmarks/profile_kernels.py 2>&1 | quiet | tee "$LOG/profile_kernels.txt" | head -16
+}
 streams() {  # one CSV per B: streams_b<B>.csv
   local b
   for b in ${STREAM_BATCHES:-1 4 8}; do
@@ -158,7 +164,7 @@ for r in read("regulate.csv"):
     case = "1041x2082" if r["impl"] in ("cudnn_attention_lse", "regvggt_attention_lse") else "266q-1041k-H16-top10"
     add("regulate", case, r["impl"], "gpu_us", r.get("graph_median_us", ""), "us", show=head)
     add("regulate", case, r["impl"], "e2e_us", r["median_us"], "us", show=head)
-stream = read("stream.csv")
+stream = read("stream.csv") + read("pieces.csv")
 for policy in dict.fromkeys(r["policy"] for r in stream):
     ran = [r for r in stream if r["policy"] == policy and r.get("latency_ms")]
     marks = {int(r["frame"]) for r in ran if int(r["frame"]) in (10, 100, 1000, 10000)}
