@@ -8,7 +8,9 @@ process is the cold start and the second the warm one. Each reports, in seconds:
 (torch and regvggt), ``build_s`` (the model on the device), ``frame1_s`` (the eager first frame: its
 kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
-end of frame 2, after which frames run at speed). Frames are timed on the host, synchronized.
+end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
+and count of the Triton JIT's compiles (or loads from its disk cache, when warm). Frames are timed on
+the host, synchronized.
 
     python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10]
         [--csv benchmarks/out/start.csv]
@@ -29,7 +31,7 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -44,12 +46,35 @@ def _bench_stream():
     return bench_stream
 
 
+def time_triton_compiles() -> dict:
+    """Count the Triton JIT's compiles from now on, through its hooks: -> a dict whose ``seconds`` (from the
+    hook before each compile to the one after: compiling, or loading from the disk cache) and ``kernels``
+    grow. Inductor's kernels (``compile=True``) do not go through these hooks."""
+    stats = {"seconds": 0.0, "kernels": 0}
+    try:
+        from triton import knobs
+    except ImportError:
+        return stats
+    started = []
+
+    def before(**_):
+        started.append(time.perf_counter())
+
+    def after(**_):
+        stats["seconds"] += time.perf_counter() - started.pop()
+        stats["kernels"] += 1
+
+    knobs.runtime.jit_cache_hook, knobs.runtime.jit_post_compile_hook = before, after
+    return stats
+
+
 def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
     """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms)."""
     t0 = time.perf_counter()
     import torch
 
     bench_stream = _bench_stream()
+    compiles = time_triton_compiles()
     imported = time.perf_counter()
     device, (height, width) = bench_stream.bench_device("bench_start", tiny)
     model = bench_stream.build_model(tiny, device)
@@ -57,21 +82,24 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
     sync()
     built = time.perf_counter()
     _, make, stream_kw = bench_stream.POLICIES[policy_key]
+    stream_kw = dict(stream_kw)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
-    session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
-    gen = torch.Generator(device=device).manual_seed(0)
-    ends, seconds = [], []  # ends: the clock (shared with the parent) at the end of frames 1 and 2
-    for frame in range(frames):
-        image = torch.rand(1, 3, height, width, device=device, generator=gen)
-        begin = time.perf_counter()
-        session.step(image)
-        sync()
-        seconds.append(time.perf_counter() - begin)
-        if frame < 2:
-            ends.append(time.time())
+    with bench_stream.without(stream_kw.pop("without", ())):
+        session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
+        gen = torch.Generator(device=device).manual_seed(0)
+        ends, seconds = [], []  # ends: the clock (shared with the parent) at the end of frames 1 and 2
+        for frame in range(frames):
+            image = torch.rand(1, 3, height, width, device=device, generator=gen)
+            begin = time.perf_counter()
+            session.step(image)
+            sync()
+            seconds.append(time.perf_counter() - begin)
+            if frame < 2:
+                ends.append(time.time())
     return dict(import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
-                to_steady_s=ends[1] - spawned)
+                to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
+                triton_kernels=compiles["kernels"])
 
 
 def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float) -> dict:
@@ -143,7 +171,8 @@ def main(argv=None) -> int:
                     print(f"  {row['policy']:<22} {start}: first frame {row['to_first_frame_s']:.1f} s after "
                           f"spawn (import {row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 "
                           f"{row['frame1_s']:.1f}), at speed after {row['to_steady_s']:.1f} s (capture "
-                          f"{row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame")
+                          f"{row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; Triton: "
+                          f"{row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s")
     print(f"rows: {out}")
     return 0
 

@@ -125,10 +125,25 @@ def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     rows = list(csv.DictReader(out.open()))
     assert [(r["policy"], r["start"], r["status"]) for r in rows] == [("RegVGGT()", "cold", "ok"),
                                                                       ("RegVGGT()", "warm", "ok")]
+    times = bench.FIELDS[2:bench.FIELDS.index("triton_compile_s")]
     for r in rows:
-        t = {name: float(r[name]) for name in bench.FIELDS[2:-1]}
+        t = {name: float(r[name]) for name in times}
         assert all(value > 0 for value in t.values())
         assert t["to_steady_s"] > t["to_first_frame_s"] > t["import_s"] + t["build_s"] + t["frame1_s"]
+        assert (float(r["triton_compile_s"]), int(r["triton_kernels"])) == (0.0, 0)  # the CPU reference: no Triton
+
+
+def test_start_benchmark_counts_the_triton_jits_compiles_through_its_hooks(monkeypatch):
+    knobs = pytest.importorskip("triton").knobs
+    monkeypatch.setattr(knobs.runtime, "jit_cache_hook", None)  # restored after the test
+    monkeypatch.setattr(knobs.runtime, "jit_post_compile_hook", None)
+    stats = _script("bench_start").time_triton_compiles()
+    for _ in range(3):  # what the JIT calls around each compile: the hook before (None: go on) and after
+        assert knobs.runtime.jit_cache_hook(key="k", repr="r", fn=None, compile={}, is_manual_warmup=False,
+                                            already_compiled=False) is None
+        knobs.runtime.jit_post_compile_hook(key="k", repr="r", fn=None, compile={}, is_manual_warmup=False,
+                                            already_compiled=False)
+    assert stats["kernels"] == 3 and stats["seconds"] >= 0
 
 
 def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_process(tmp_path, monkeypatch):
