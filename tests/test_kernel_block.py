@@ -12,7 +12,7 @@ from regvggt.model.layers import Block, Residual, Rope2D, RotaryEmbedding2D, fus
 from regvggt.ops.layer_norm import add_layer_norm
 from regvggt.ops.qk_norm_rope import qk_norm_rope
 from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference, upsample_bilinear_add_reference
-from regvggt.ops.upsample import upsample_bilinear_add
+from regvggt.ops.upsample import GridAdd, upsample_bilinear_add
 
 pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
 
@@ -274,6 +274,39 @@ def test_upsample_bilinear_add_matches_the_reference(shape, size, with_add, dtyp
     want = upsample_bilinear_add_reference(x, size, add)
     assert got.shape == want.shape and got.dtype == dtype and got.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(got, want, **TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("split", [4, 6])  # the uv embedding's even halves, and uneven ones
+def test_upsample_bilinear_add_of_a_grid_add_is_the_dense_adds(dtype, split):
+    x = channels_last(randn(2, 12, 3, 5, dtype=dtype))
+    grid = GridAdd(randn(9, split, dtype=dtype), randn(7, 12 - split, dtype=dtype))
+    dense = grid.dense()
+    assert dense.shape == grid.shape == (1, 12, 7, 9) and dense.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(dense[0, :split, 3, 5], grid.along_x[5]) and torch.equal(dense[0, split:, 3, 5], grid.along_y[3])
+    got = upsample_bilinear_add(x, (7, 9), grid, backend="triton")
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(got, upsample_bilinear_add(x, (7, 9), dense, backend="triton"))  # the same arithmetic
+    torch.testing.assert_close(got, upsample_bilinear_add_reference(x, (7, 9), dense), **TOL[dtype])
+    torch.testing.assert_close(upsample_bilinear_add(x, (7, 9), grid, backend="reference"),
+                               upsample_bilinear_add_reference(x, (7, 9), dense), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="GridAdd must hold"):
+        upsample_bilinear_add(x, (7, 9), GridAdd(grid.along_x[:8], grid.along_y))
+    with pytest.raises(ValueError, match="GridAdd must hold"):
+        upsample_bilinear_add(x, (7, 9), GridAdd(grid.along_x, grid.along_y[:, 1:]))
+    with pytest.raises(ValueError, match="GridAdd must hold"):
+        upsample_bilinear_add(x, (7, 9), GridAdd(grid.along_x, grid.along_y.to(torch.float16)))
+
+
+def test_the_uv_embedding_as_a_grid_add_holds_the_same_values():
+    from regvggt.model import dpt_head
+
+    for dtype in (torch.float32, torch.bfloat16):
+        dense = dpt_head.uv_embedding(16, 392, 518, 518, 392, dtype, DEVICE)
+        grid = dpt_head.uv_embedding_grid(16, 392, 518, 518, 392, dtype, DEVICE)
+        assert grid.along_x.shape == (518, 8) and grid.along_y.shape == (392, 8)
+        assert torch.equal(grid.dense(), dense)
+        assert dpt_head.uv_embedding_grid(16, 392, 518, 518, 392, dtype, DEVICE) is grid  # made once
 
 
 def test_upsample_bilinear_add_per_batch_add_nan_and_fallbacks():

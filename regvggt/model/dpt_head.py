@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..ops.upsample import upsample_bilinear_add
+from ..ops.upsample import GridAdd, upsample_bilinear_add
 from .layers import add_layer_norm_of, fused_kernels, matmul_dtype
 
 
@@ -58,16 +58,29 @@ def uv_embedding(channels: int, h: int, w: int, image_w: int, image_h: int, dtyp
     return emb
 
 
+def uv_embedding_grid(channels: int, h: int, w: int, image_w: int, image_h: int, dtype, device,
+                      ratio: float = 0.1) -> GridAdd:
+    """``uv_embedding`` as a ``GridAdd``: its u half varies along x only, its v half along y only, so
+    (w + h) x channels/2 values hold it (the same values) where the map has h x w x channels."""
+    key = ("grid", channels, h, w, image_w, image_h, ratio, dtype, str(device))
+    grid = _UV_EMBEDDINGS.get(key)
+    if grid is None:
+        uv = uv_grid(w, h, image_w / image_h, dtype, device)
+        u, v = uv[0, :, 0], uv[:, 0, 1]  # the positions the map's pixels take along x and along y
+        grid = _UV_EMBEDDINGS[key] = GridAdd(*((sincos_1d(channels // 2, pos) * ratio).to(dtype) for pos in (u, v)))
+    return grid
+
+
 _UV_EMBEDDINGS: dict = {}
 
 
-def upsample(x: torch.Tensor, size, add: torch.Tensor | None = None) -> torch.Tensor:
+def upsample(x: torch.Tensor, size, add: torch.Tensor | GridAdd | None = None) -> torch.Tensor:
     """Bilinear upsampling with aligned corners [+ add]: one kernel over channels-last maps where the blocks'
     fused kernels run (``layers.fused_kernels``), else PyTorch's ops."""
     if fused_kernels(x):
         return upsample_bilinear_add(x, size, add)
     x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
-    return x if add is None else x + add
+    return x if add is None else x + (add.dense() if isinstance(add, GridAdd) else add)
 
 
 def channels_last(t: torch.Tensor) -> bool:
@@ -176,9 +189,14 @@ class DPTHead(nn.Module):
         sizes = [(p.out_channels, h, w) for p in self.projects]
         sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
         like = levels[0]
-        self._weights_to(torch.channels_last if channels_last(like) else torch.contiguous_format)
-        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes]
-        dense = self.__dict__.get("_compiled_dense", self.dense)
+        nhwc = channels_last(like)
+        self._weights_to(torch.channels_last if nhwc else torch.contiguous_format)
+        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes[:-1]]
+        dense = self.__dict__.get("_compiled_dense")
+        # the full-resolution one goes to the upsample kernel as two tables (none of its h x w x C map is read)
+        last = uv_embedding_grid if nhwc and dense is None and fused_kernels(like) else uv_embedding
+        embeddings.append(last(*sizes[-1], width, height, like.dtype, like.device))
+        dense = dense or self.dense
         return dense(levels, embeddings)
 
     def _weights_to(self, memory_format: torch.memory_format) -> None:
@@ -189,8 +207,8 @@ class DPTHead(nn.Module):
                 m.weight.data = m.weight.data.contiguous(memory_format=memory_format)
 
     def dense(self, levels: Sequence[torch.Tensor], embeddings: Sequence[torch.Tensor]):
-        """``forward`` given the five uv embeddings (``uv_embedding``): the fixed-shape work, compiled whole
-        by ``regvggt.model.compile``."""
+        """``forward`` given the five uv embeddings (``uv_embedding``; the last as a ``GridAdd`` for the upsample
+        kernel): the fixed-shape work, compiled whole by ``regvggt.model.compile``."""
         h, w = embeddings[0].shape[-2:]
         nhwc = channels_last(levels[0])
         feats = []
