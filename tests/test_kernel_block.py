@@ -11,7 +11,9 @@ from regvggt import settings
 from regvggt.model.layers import Block, Residual, Rope2D, RotaryEmbedding2D, fused_kernels, summed
 from regvggt.ops.layer_norm import add_layer_norm
 from regvggt.ops.qk_norm_rope import qk_norm_rope
-from regvggt.ops.reference import add_layer_norm_reference, qk_norm_rope_reference, upsample_bilinear_add_reference
+from regvggt.ops.reference import (add_layer_norm_reference, qk_norm_rope_reference, sum_relu_reference,
+                                   upsample_bilinear_add_reference)
+from regvggt.ops.sum_relu import sum_relu
 from regvggt.ops.upsample import GridAdd, upsample_bilinear_add
 
 pytest.importorskip("triton")  # conftest has set TRITON_INTERPRET on a CPU-only machine before this import
@@ -296,6 +298,34 @@ def test_upsample_bilinear_add_of_a_grid_add_is_the_dense_adds(dtype, split):
         upsample_bilinear_add(x, (7, 9), GridAdd(grid.along_x, grid.along_y[:, 1:]))
     with pytest.raises(ValueError, match="GridAdd must hold"):
         upsample_bilinear_add(x, (7, 9), GridAdd(grid.along_x, grid.along_y.to(torch.float16)))
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels-last"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_sum_relu_matches_the_reference(layout, dtype):
+    x, y, z = (randn(2, 5, 7, 11, dtype=dtype) for _ in range(3))
+    if layout == "channels-last":
+        x, y, z = map(channels_last, (x, y, z))
+    x[0, 1, 2, 3] = float("nan")
+    got = sum_relu(x, y, z, backend="triton")
+    want = sum_relu_reference(x, y, z)
+    assert got.stride() == x.stride() and got.dtype == dtype
+    # fp32 adds rounded to the dtype after each, as the eager ops (the interpreter truncates bf16 casts)
+    torch.testing.assert_close(got, want, equal_nan=True, **(dict(rtol=0, atol=0) if dtype == torch.float32
+                                                           else TOL[dtype]))
+    assert got[0, 1, 2, 3].isnan() and (got[~got.isnan()] >= 0).all()
+
+
+def test_sum_relu_fallbacks_and_errors():
+    x, y, z = randn(3, 4, 5), randn(3, 4, 5), randn(3, 4, 5)
+    mixed = channels_last(randn(1, 3, 4, 5))[0]  # another layout than x's
+    torch.testing.assert_close(sum_relu(x, y, mixed), sum_relu_reference(x, y, mixed), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="one dense layout"):
+        sum_relu(x, y, mixed, backend="triton")
+    with pytest.raises(ValueError, match="must have x's shape"):
+        sum_relu(x, y, z[:2])
+    with pytest.raises(ValueError, match="must have x's shape"):
+        sum_relu(x, y, z.double())
 
 
 def test_the_uv_embedding_as_a_grid_add_holds_the_same_values():

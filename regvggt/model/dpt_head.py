@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..ops.sum_relu import sum_relu
 from ..ops.upsample import GridAdd, upsample_bilinear_add
 from .layers import add_layer_norm_of, fused_kernels, matmul_dtype
 
@@ -103,8 +104,15 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(features, features, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu(x)
-        return self.conv2(F.relu(self.conv1(x))) + x
+        return self.rectified(F.relu(x))
+
+    def rectified(self, r: torch.Tensor) -> torch.Tensor:
+        """The unit of an input already rectified: r = relu(x)."""
+        return self.branch(r) + r
+
+    def branch(self, r: torch.Tensor) -> torch.Tensor:
+        """The unit without its skip, r = relu(x)."""
+        return self.conv2(F.relu(self.conv1(r)))
 
 
 class FeatureFusionBlock(nn.Module):
@@ -119,9 +127,16 @@ class FeatureFusionBlock(nn.Module):
         self.resConfUnit2 = ResidualConvUnit(features)
 
     def forward(self, x: torch.Tensor, lateral: torch.Tensor | None = None, size=None) -> torch.Tensor:
-        if self.has_residual:
-            x = x + self.resConfUnit1(lateral)
-        x = self.resConfUnit2(x)
+        if self.has_residual:  # x + unit1(lateral), rectified as unit2 begins
+            r = F.relu(lateral)
+            branch = self.resConfUnit1.branch(r)
+            if fused_kernels(x) and x.dtype == branch.dtype == r.dtype:
+                rectified = sum_relu(x, branch, r)
+            else:
+                rectified = F.relu(x + (branch + r))
+        else:
+            rectified = F.relu(x)
+        x = self.resConfUnit2.rectified(rectified)
         if size is None:
             size = (x.shape[-2] * 2, x.shape[-1] * 2)
         return self.out_conv(upsample(x, size))

@@ -318,3 +318,8 @@ def upsample_bilinear_add_reference(x: torch.Tensor, size: tuple[int, int],
     """Bilinear upsampling with aligned corners, then an add: x (B,C,H,W) -> (B,C,*size) [+ add (1 or B,C,*size)]."""
     out = torch.nn.functional.interpolate(x, size=tuple(size), mode="bilinear", align_corners=True)
     return out if add is None else out + add
+
+
+def sum_relu_reference(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """A DPT fusion block's join: ``relu(x + (y + z))``, as eager PyTorch's two adds and ReLU."""
+    return torch.relu(x + (y + z))
