@@ -225,6 +225,8 @@ def test_a_dpt_head_with_the_fused_norm_gives_the_eager_head(heads_autocast, mon
     # the aggregator's levels, read past their special tokens: strided rows
     levels = [randn(2, 5 + 4 * 6, 64)[:, 5:] * 3 + 1 for _ in range(4)]
     monkeypatch.setattr(dpt_head, "channels_last", lambda t: True)
+    # float32 convolutions on a GPU: TF32 would round an ulp's difference of a norm to a thousandth
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     results = {}
     for backend in ("reference", "triton"):
         monkeypatch.setattr(settings, "backend", backend)
@@ -243,6 +245,7 @@ def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     from regvggt.model import StreamVGGTConfig, dpt_head
 
     frames = torch.rand(3, 1, 3, 28, 42, generator=torch.Generator().manual_seed(1)).to(DEVICE)
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # as in the DPT head test above
     preds = {}
     for backend in ("reference", "triton"):
         monkeypatch.setattr(settings, "backend", backend)
