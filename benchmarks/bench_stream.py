@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
@@ -145,11 +144,6 @@ def growth_against_floor(label, latencies, work, rates) -> None:
     print(text)
 
 
-def _sdpa_formula(q, k, v):
-    """The frame blocks' attention as before kernel 1 took it: PyTorch's SDPA (cuDNN on Hopper)."""
-    return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
-
-
 def _post_attention_without_handoff(self, x, out, defer=False):
     return _POST_ATTENTION(self, x, out, False)
 
@@ -160,7 +154,7 @@ PIECES = {
     # every fused kernel (blocks, DPT norm and upsampling) and the DPT heads NCHW: the default before them
     "fused": [(layers, "fused_kernels", lambda x: False), (dpt_head, "fused_kernels", lambda x: False),
               (dpt_head, "channels_last", lambda x: False)],
-    "frame-kernel": [(layers, "sdpa", _sdpa_formula)],
+    "frame-kernel": [(layers, "sdpa", layers.torch_sdpa)],  # PyTorch's SDPA: cuDNN on Hopper
     "upsample-kernel": [(dpt_head, "upsample_bilinear_add",
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
@@ -183,10 +177,6 @@ def without(pieces=()):
         for owner, name, value in reversed(saved):
             setattr(owner, name, value)
 
-
-def unfused(enabled: bool = True):
-    """``without(("fused",))`` when ``enabled``: the model as before its fused pieces."""
-    return without(("fused",) if enabled else ())
 
 
 def run_policy(key, model, args, device, writer, writer_file, marks, rates=None):

@@ -66,15 +66,15 @@ def _upsample_add_kernel(
     bottom = (1.0 - wx) * p10 + wx * p11
     out = (1.0 - wy) * top + wy * bottom
     out = out.to(OUT.dtype.element_ty)
-    if ADD_MODE == 1:  # the sum of the stored upsampled value, as two PyTorch ops would give
-        add = tl.load(ADD + off_b * stride_ab + oy * stride_ah + (ox * stride_aw)[:, None] + offs_c[None, :],
-                      mask=valid, other=0.0)
-        out = (out.to(tl.float32) + add.to(tl.float32)).to(OUT.dtype.element_ty)
-    if ADD_MODE == 2:
-        along_x = (offs_c < split)[None, :]
-        from_x = tl.load(ADD + (ox * stride_aw)[:, None] + offs_c[None, :], mask=valid & along_x, other=0.0)
-        from_y = tl.load(ADD_Y + oy * stride_ah + (offs_c - split)[None, :], mask=valid & ~along_x, other=0.0)
-        add = tl.where(along_x, from_x, from_y)
+    if ADD_MODE != 0:  # the sum of the stored upsampled value, as two PyTorch ops would give
+        if ADD_MODE == 1:
+            add = tl.load(ADD + off_b * stride_ab + oy * stride_ah + (ox * stride_aw)[:, None] + offs_c[None, :],
+                          mask=valid, other=0.0)
+        else:
+            along_x = (offs_c < split)[None, :]
+            from_x = tl.load(ADD + (ox * stride_aw)[:, None] + offs_c[None, :], mask=valid & along_x, other=0.0)
+            from_y = tl.load(ADD_Y + oy * stride_ah + (offs_c - split)[None, :], mask=valid & ~along_x, other=0.0)
+            add = tl.where(along_x, from_x, from_y)
         out = (out.to(tl.float32) + add.to(tl.float32)).to(OUT.dtype.element_ty)
     tl.store(OUT + off_b * stride_ob + oy * stride_oh + (ox * stride_ow)[:, None] + offs_c[None, :], out, mask=valid)
 

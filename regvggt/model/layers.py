@@ -58,6 +58,11 @@ def sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     kernels run (``fused_kernels``), else PyTorch's SDPA."""
     if q.dtype == k.dtype == v.dtype and fused_kernels(q):
         return flash_attn_with_saliency(q, k, v)
+    return torch_sdpa(q, k, v)
+
+
+def torch_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``sdpa`` through PyTorch's ``scaled_dot_product_attention``, in the blocks' (B,N,H,D) layout."""
     out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
     return out.transpose(1, 2)
 
@@ -265,8 +270,8 @@ class Block(nn.Module):
         """x (B,N,C), attention output (B,N,H,D) -> the block's output (B,N,C), a ``Residual`` if ``defer``
         where the fused kernels run."""
         if fused_kernels(x):  # LayerScale, residual add and norm2 in one kernel
-            x, h = add_layer_norm(x, self.norm2.weight, self.norm2.bias, self.norm2.eps,
-                                  residual=self.attn.project_out(out), gamma=self.ls1.gamma, out_dtype=matmul_dtype(x))
+            first = Residual(x, self.attn.project_out(out), self.ls1.gamma)
+            x, h = add_layer_norm_of(first, self.norm2, matmul_dtype(x))
             rest = Residual(x, self.mlp(h), self.ls2.gamma)
             return rest if defer else rest.total()
         x = x + self.ls1(self.attn.project_out(out))
