@@ -33,7 +33,7 @@ import torch
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
-from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, layers
+from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, graphs, layers
 
 MIB = 2**20
 # key: (label, policy factory, extra stream() arguments)
@@ -52,6 +52,8 @@ POLICIES = {
     "regvggt-sdpa-frame": ("RegVGGT() SDPA frame attention", regvggt.RegVGGT, {"without": ("frame-kernel",)}),
     "regvggt-torch-upsample": ("RegVGGT() PyTorch upsampling", regvggt.RegVGGT, {"without": ("upsample-kernel",)}),
     "regvggt-no-handoff": ("RegVGGT() addcmul per block", regvggt.RegVGGT, {"without": ("residual-handoff",)}),
+    "regvggt-heads-in-line": ("RegVGGT() DPT heads after the camera head", regvggt.RegVGGT,
+                              {"without": ("heads-beside",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -158,6 +160,7 @@ PIECES = {
     "upsample-kernel": [(dpt_head, "upsample_bilinear_add",
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
+    "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
 }
 
 

@@ -83,7 +83,7 @@ tests() {
 quicktests() {  # the kernels and the graphed stream only (QUICK_TESTS: other test ids), for a short call
   local ids=() f
   for f in ${QUICK_TESTS:-tests/test_kernel_attention.py tests/test_kernel_attention_ws.py tests/test_kernel_regulate.py \
-      tests/test_kernel_block.py tests/test_launch.py tests/test_model_streaming.py tests/test_api.py}; do
+      tests/test_kernel_block.py tests/test_graphs.py tests/test_launch.py tests/test_model_streaming.py tests/test_api.py}; do
     [ -e "${f%%::*}" ] && ids+=("$f")
   done
   timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" "${ids[@]}" >"$LOG/pytest_quick.log" 2>&1
@@ -99,7 +99,7 @@ stream() {
 }
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
-    --policies regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused 2>&1 | quiet \
+    --policies regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-heads-in-line,regvggt-unfused 2>&1 | quiet \
     | tee "$LOG/bench_pieces.txt" | tail -14
   python benchmarks/profile_kernels.py 2>&1 | quiet | tee "$LOG/profile_kernels.txt" | head -16
 }

@@ -1,7 +1,7 @@
 """What a streamed frame's GPU time is made of: its kernels by kind, with and without ``compile``.
 
     python benchmarks/profile_kernels.py [--warm 12] [--frames 5] [--compile] [--no-cuda-graphs] [--bf16-heads] [--batch B]
-        [--unfused] [--without frame-kernel|upsample-kernel|residual-handoff ...] [--top 25]
+        [--unfused] [--without frame-kernel|upsample-kernel|residual-handoff|heads-beside ...] [--top 25]
 
 Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights, 518x392, bf16), then
 records ``--frames`` more under ``torch.profiler`` (kernels inside replayed CUDA graphs included) and

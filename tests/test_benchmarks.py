@@ -68,7 +68,7 @@ def test_each_fused_piece_can_be_taken_out_of_the_default_and_comes_back(monkeyp
     import torch
 
     from regvggt import settings
-    from regvggt.model import dpt_head, layers
+    from regvggt.model import dpt_head, graphs, layers
 
     bench = _script("bench_stream")
     monkeypatch.setattr(settings, "backend", "triton")  # the fused pieces run (the interpreter on a CPU)
@@ -85,18 +85,21 @@ def test_each_fused_piece_can_be_taken_out_of_the_default_and_comes_back(monkeyp
             fused = layers.fused_kernels(x), dpt_head.fused_kernels(x), dpt_head.channels_last(x)
             upsample_reference = dpt_head.upsample_bilinear_add is not upsample
             assert dpt_head.upsample_bilinear_add(x[None], (4, 8)).shape == (1, 1, 4, 8)
+            beside = graphs.PieceGraphs.beside
         return dict(kernel_1=bool(calls), handoff=isinstance(handed_on, layers.Residual), fused=fused,
-                    upsample_reference=upsample_reference)
+                    upsample_reference=upsample_reference, beside=beside)
 
-    everything = dict(kernel_1=True, handoff=True, fused=(True, True, False), upsample_reference=False)
+    everything = dict(kernel_1=True, handoff=True, fused=(True, True, False), upsample_reference=False, beside=True)
     with torch.no_grad(), bench.without(()):
         assert isinstance(block(x, defer=True), layers.Residual) and bool(calls)
     assert runs("frame-kernel") == dict(everything, kernel_1=False)
     assert runs("residual-handoff") == dict(everything, handoff=False)
     assert runs("upsample-kernel") == dict(everything, upsample_reference=True)
+    assert runs("heads-beside") == dict(everything, beside=False)
     assert runs("fused") == dict(everything, kernel_1=False, handoff=False, fused=(False, False, False))
     # every patch undone
     assert (layers.sdpa, dpt_head.upsample_bilinear_add, layers.Block.post_attention) == (frame_attention, upsample, post)
+    assert graphs.PieceGraphs.beside is True
     with pytest.raises(ValueError, match="unknown pieces"):
         with bench.without(("no-such-piece",)):
             pass
@@ -104,10 +107,10 @@ def test_each_fused_piece_can_be_taken_out_of_the_default_and_comes_back(monkeyp
 
 def test_stream_benchmark_runs_the_default_less_each_piece(tmp_path, capsys):
     out = tmp_path / "stream.csv"
-    keys = "regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-unfused"
+    keys = "regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-heads-in-line,regvggt-unfused"
     assert _script("bench_stream").main(["--tiny", "--frames", "2", "--policies", keys, "--csv", str(out)]) == 0
     rows = list(csv.DictReader(out.open()))
-    assert len(rows) == 8 and all(r["status"] == "ok" for r in rows)
+    assert len(rows) == 10 and all(r["status"] == "ok" for r in rows)
 
 
 def test_precision_and_profile_scripts_run(capsys):

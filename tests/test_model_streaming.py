@@ -226,6 +226,8 @@ def test_cuda_graphs_give_the_eager_results(policy, dtype):
         session = model.stream(policy=policy, dtype=dtype, cuda_graphs=graphs)
         preds[graphs] = [session.step(img, return_tokens=True) for img in frames]
         assert (session._graphs is not None) == graphs
+        if graphs:  # the DPT heads replay on a second stream beside the camera head
+            assert session._graphs._side is not None
         rep = session.memory()
     tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=2e-2, atol=2e-2)
     for t, (eager, graphed) in enumerate(zip(preds[False], preds[True])):

@@ -17,7 +17,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from .layers import AttentionSteps
+from .layers import AttentionSteps, Beside
 
 
 class PieceGraphs:
@@ -29,32 +29,58 @@ class PieceGraphs:
     to eager execution. All pieces share one memory pool and are always
     replayed in capture order, so a piece may reuse what earlier pieces freed.
 
+    A ``Beside`` request's call is captured as a graph of its own (with a pool
+    of its own) and replayed on a second stream, from the point in the forward
+    where it was requested, while the pieces and attention calls after it run;
+    the first stream waits for it before the last piece, the only one that may
+    read its result. With ``beside = False`` it is captured inline instead.
+
     Args:
         make_steps: inputs -> a fresh ``AttentionSteps`` generator. Shapes and
             Python control flow must not depend on input values.
         example_inputs: tensors like the ones every ``run`` will pass.
     """
 
+    beside = True  # False: Beside requests run in line, in the piece that made them
+
     def __init__(self, make_steps: Callable[..., AttentionSteps], example_inputs: Sequence[torch.Tensor]):
         self.inputs = [t.clone() for t in example_inputs]  # static input buffers
         self._pool = torch.cuda.graph_pool_handle()
-        # (graph, buffer its answer is copied into or None, the request it ends with or None)
+        # (graph, buffer the previous attention answer is copied into or None, the request it ends with or None);
+        # a piece ending with a Beside request ends with its graph instead, replayed on self._side
         self._pieces: list[tuple[torch.cuda.CUDAGraph, Any, Any]] = []
+        self._side = self._side_pool = None
         steps = make_steps(*self.inputs)
-        answer = None
+        answer, answer_buf, started = None, None, False
         while True:
             graph = torch.cuda.CUDAGraph()
             try:
                 # thread_local: other threads (a frame reader, say) may use CUDA while a piece is captured
                 with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
-                    request = next(steps) if answer is None else steps.send(answer)
+                    request = steps.send(answer) if started else next(steps)
+                    while isinstance(request, Beside) and not self.beside:
+                        request = steps.send(request.fn(*request.args))
             except StopIteration as done:
-                self._pieces.append((graph, answer, None))
+                self._pieces.append((graph, answer_buf, None))
                 self.result = done.value  # graph-owned tensors, rewritten by every run
                 break
-            self._pieces.append((graph, answer, request))
-            _, q, _, v = request
-            answer = torch.empty(q.shape, dtype=v.dtype, device=q.device)
+            started = True
+            if isinstance(request, Beside):
+                side_graph, answer = self._capture_beside(request)
+                self._pieces.append((graph, answer_buf, side_graph))
+                answer_buf = None
+            else:
+                self._pieces.append((graph, answer_buf, request))
+                _, q, _, v = request
+                answer = answer_buf = torch.empty(q.shape, dtype=v.dtype, device=q.device)
+
+    def _capture_beside(self, request: Beside) -> tuple[torch.cuda.CUDAGraph, Any]:
+        if self._side is None:
+            self._side, self._side_pool = torch.cuda.Stream(), torch.cuda.graph_pool_handle()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, pool=self._side_pool, stream=self._side, capture_error_mode="thread_local"):
+            result = request.fn(*request.args)
+        return graph, result
 
     def __len__(self) -> int:
         return len(self._pieces)
@@ -67,11 +93,28 @@ class PieceGraphs:
         """
         for buf, t in zip(self.inputs, inputs):
             buf.copy_(t)
+        main = torch.cuda.current_stream()
+        side_done = None
         answer = None
-        for graph, answer_buf, request in self._pieces:
-            if answer_buf is not None:
-                answer_buf.copy_(answer)
-            graph.replay()
-            if request is not None:
-                answer = attend(*request)
+        try:
+            for graph, answer_buf, request in self._pieces:
+                if answer_buf is not None:
+                    answer_buf.copy_(answer)
+                if request is None and side_done is not None:
+                    main.wait_event(side_done)
+                    side_done = None
+                graph.replay()
+                if isinstance(request, torch.cuda.CUDAGraph):
+                    side_done = self._replay_beside(request, main)
+                elif request is not None:
+                    answer = attend(*request)
+        finally:  # a run cut short still waits: the next one's pieces rewrite what the side graph reads
+            if side_done is not None:
+                main.wait_event(side_done)
         return self.result
+
+    def _replay_beside(self, graph: torch.cuda.CUDAGraph, main: torch.cuda.Stream) -> torch.cuda.Event:
+        self._side.wait_stream(main)
+        with torch.cuda.stream(self._side):
+            graph.replay()
+        return self._side.record_event()

@@ -34,13 +34,29 @@ from ..ops.reference import rope_2d_reference
 AttendFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # rope(x) -> x rotated, (B, N, H, D).
 RopeFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+class Beside(NamedTuple):
+    """A request for work without attention that may run beside the rest of the forward: ``fn(*args)``.
+
+    The answer is ``fn``'s result. A forward that yields one reads that result
+    only after its last attention request, and keeps ``args`` referenced until
+    then: a caller may run ``fn`` on a second CUDA stream while the pieces and
+    attention calls in between run on the first (``PieceGraphs``).
+    """
+    fn: Callable[..., Any]
+    args: tuple
+
+
 # A module's forward written as a generator: it yields attention requests
-# (tag, q, k, v) and is sent each request's output (q's shape, v's dtype).
-AttentionSteps = Generator[tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor, Any]
+# (tag, q, k, v) and is sent each request's output (q's shape, v's dtype);
+# it may also yield ``Beside`` requests.
+AttentionSteps = Generator[Union[tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor], Beside], Any, Any]
 
 
 def run_steps(steps: AttentionSteps, attend: Callable[..., torch.Tensor]):
-    """Drive ``steps`` to the end, answering each request with ``attend(tag, q, k, v)``; -> its return value.
+    """Drive ``steps`` to the end, answering each request with ``attend(tag, q, k, v)`` (a ``Beside`` with its
+    own call, in turn); -> its return value.
 
     Splitting a forward at its attention calls lets a caller run the pieces in
     between any way it likes (``StreamSession`` replays them as CUDA graphs).
@@ -48,7 +64,7 @@ def run_steps(steps: AttentionSteps, attend: Callable[..., torch.Tensor]):
     try:
         request = next(steps)
         while True:
-            request = steps.send(attend(*request))
+            request = steps.send(request.fn(*request.args) if isinstance(request, Beside) else attend(*request))
     except StopIteration as done:
         return done.value
 

@@ -25,7 +25,7 @@ from .compile import compile_pieces, is_compiled, uncompile_pieces
 from .config import StreamVGGTConfig
 from .dpt_head import DPTHead
 from .graphs import PieceGraphs
-from .layers import AttentionSteps, run_steps
+from .layers import AttentionSteps, Beside, run_steps
 from .pose import pose_encoding_to_extrinsic_intrinsic
 
 _HALF = (torch.float16, torch.bfloat16)
@@ -329,11 +329,12 @@ class StreamSession:
             if self.autocast_dtype is not None and self.heads_dtype is None:
                 levels = {i: t.float() for i, t in levels.items()}
             last = levels[cfg.depth - 1]
-            pose_enc = yield from model.camera_head.steps(last[:, 0])
             start = model.aggregator.patch_start_idx
             dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
-            depth, depth_conf = model.depth_head(dpt_in, (height, width))
-            points, points_conf = model.point_head(dpt_in, (height, width))
+            # the DPT heads (convolutions) may run beside the camera head (matrix-vector products, small attention)
+            dense = yield Beside(self._dense_heads, (dpt_in, (height, width)))
+            pose_enc = yield from model.camera_head.steps(last[:, 0])
+            (depth, depth_conf), (points, points_conf) = dense
             if self.heads_dtype is not None:  # predictions are float32 whatever the heads ran in
                 pose_enc, depth, depth_conf, points, points_conf = (
                     t.float() for t in (pose_enc, depth, depth_conf, points, points_conf))
@@ -348,6 +349,11 @@ class StreamSession:
             "world_points_conf": points_conf,
             "last_tokens": last,
         }
+
+    def _dense_heads(self, dpt_in: list[torch.Tensor], image_hw: tuple[int, int]):
+        """The depth and point heads on the DPT levels -> ((depth, conf), (points, conf))."""
+        with self._heads_precision():
+            return self.model.depth_head(dpt_in, image_hw), self.model.point_head(dpt_in, image_hw)
 
     def _attend(self, frame):
         """Answer a frame's attention requests: the memory policy's global attention, the camera cache's."""
