@@ -9,8 +9,9 @@ process is the cold start and the second the warm one. Each reports, in seconds:
 kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
 end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
-and count of the Triton JIT's compiles (or loads from its disk cache, when warm). Frames are timed on
-the host, synchronized.
+and count of the Triton JIT's compiles (or loads from its disk cache, when warm), ``triton_slowest`` the
+kernels that took longest in total (``name seconds xcount``, at most five). Frames are timed on the host,
+synchronized.
 
     python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10]
         [--csv benchmarks/out/start.csv]
@@ -31,7 +32,7 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "triton_compile_s", "triton_kernels", "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -49,8 +50,9 @@ def _bench_stream():
 def time_triton_compiles() -> dict:
     """Count the Triton JIT's compiles from now on, through its hooks: -> a dict whose ``seconds`` (from the
     hook before each compile to the one after: compiling, or loading from the disk cache) and ``kernels``
-    grow. Inductor's kernels (``compile=True``) do not go through these hooks."""
-    stats = {"seconds": 0.0, "kernels": 0}
+    grow, and ``by_kernel`` maps each kernel's name to [seconds, compiles]. Inductor's kernels
+    (``compile=True``) do not go through these hooks."""
+    stats = {"seconds": 0.0, "kernels": 0, "by_kernel": {}}
     try:
         from triton import knobs
     except ImportError:
@@ -60,9 +62,13 @@ def time_triton_compiles() -> dict:
     def before(**_):
         started.append(time.perf_counter())
 
-    def after(**_):
-        stats["seconds"] += time.perf_counter() - started.pop()
+    def after(fn=None, **_):
+        seconds = time.perf_counter() - started.pop()
+        stats["seconds"] += seconds
         stats["kernels"] += 1
+        total = stats["by_kernel"].setdefault(getattr(fn, "name", "?"), [0.0, 0])
+        total[0] += seconds
+        total[1] += 1
 
     knobs.runtime.jit_cache_hook, knobs.runtime.jit_post_compile_hook = before, after
     return stats
@@ -99,7 +105,13 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
     return dict(import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
-                triton_kernels=compiles["kernels"])
+                triton_kernels=compiles["kernels"], triton_slowest=slowest(compiles["by_kernel"]))
+
+
+def slowest(by_kernel: dict, count: int = 5) -> str:
+    """``{name: [seconds, compiles]}`` -> ``"name 3.1 x4, ..."``, the ``count`` longest in total."""
+    ranked = sorted(by_kernel.items(), key=lambda item: -item[1][0])[:count]
+    return ", ".join(f"{name} {seconds:.1f} x{n}" for name, (seconds, n) in ranked)
 
 
 def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float) -> dict:
@@ -172,7 +184,8 @@ def main(argv=None) -> int:
                           f"spawn (import {row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 "
                           f"{row['frame1_s']:.1f}), at speed after {row['to_steady_s']:.1f} s (capture "
                           f"{row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; Triton: "
-                          f"{row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s")
+                          f"{row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
+                          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else ""))
     print(f"rows: {out}")
     return 0
 

@@ -5,6 +5,7 @@ import importlib.util
 import json
 import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -144,9 +145,11 @@ def test_start_benchmark_counts_the_triton_jits_compiles_through_its_hooks(monke
     for _ in range(3):  # what the JIT calls around each compile: the hook before (None: go on) and after
         assert knobs.runtime.jit_cache_hook(key="k", repr="r", fn=None, compile={}, is_manual_warmup=False,
                                             already_compiled=False) is None
-        knobs.runtime.jit_post_compile_hook(key="k", repr="r", fn=None, compile={}, is_manual_warmup=False,
-                                            already_compiled=False)
+        knobs.runtime.jit_post_compile_hook(key="k", repr="r", fn=SimpleNamespace(name="_attention"), compile={},
+                                            is_manual_warmup=False, already_compiled=False)
     assert stats["kernels"] == 3 and stats["seconds"] >= 0
+    assert stats["by_kernel"]["_attention"][1] == 3
+    assert _script("bench_start").slowest({"a": [0.5, 1], "b": [2.25, 4]}) == "b 2.2 x4, a 0.5 x1"
 
 
 def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_process(tmp_path, monkeypatch):
