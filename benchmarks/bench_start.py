@@ -4,7 +4,10 @@ Per policy setting (``bench_stream.py``'s keys: ``regvggt`` is what ``reconstruc
 flags, ``regvggt-compile`` adds ``--compile``), two fresh Python processes in turn each build the
 full-size model (random weights) and stream random 518x392 frames. Both use one set of cache folders
 that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
-process is the cold start and the second the warm one. Each reports, in seconds: ``import_s``
+process is the cold start and the second the warm one. A third (``precompiled``) starts cold again,
+with cache folders of its own, but first hands the Triton variants the cold process compiled to
+``regvggt.kernels.precompile`` (worker processes compiling them while the model is built), and waits
+for them before its first frame: ``precompile_wait_s`` is that wait, ``precompiled`` the variants. Each reports, in seconds: ``import_s``
 (torch and regvggt), ``build_s`` (the model on the device), ``frame1_s`` (the eager first frame: its
 kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
@@ -21,6 +24,7 @@ synchronized.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
@@ -32,7 +36,8 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "precompiled", "precompile_wait_s",
+          "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -74,8 +79,11 @@ def time_triton_compiles() -> dict:
     return stats
 
 
-def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
-    """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms)."""
+def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str | None = None,
+          precompile_from: str | None = None) -> dict:
+    """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms). ``record``:
+    a path to write the Triton variants the frames compile to (a JSON list of specs); ``precompile_from``:
+    such a file, whose variants worker processes compile while the model is built."""
     t0 = time.perf_counter()
     import torch
 
@@ -83,14 +91,29 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
     compiles = time_triton_compiles()
     imported = time.perf_counter()
     device, (height, width) = bench_stream.bench_device("bench_start", tiny)
+    job = None
+    if precompile_from and device.type == "cuda":
+        from regvggt.kernels.precompile import precompile
+
+        job = precompile(json.loads(Path(precompile_from).read_text()))
     model = bench_stream.build_model(tiny, device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
     built = time.perf_counter()
+    precompiled = {}
+    if job is not None:
+        failed = job.wait(timeout=600)
+        precompiled = dict(precompiled=len(job.specs) - len(failed), precompile_wait_s=time.perf_counter() - built)
+        built = time.perf_counter()
+    recorder = contextlib.nullcontext([])
+    if record and device.type == "cuda":
+        from regvggt.kernels.precompile import recording
+
+        recorder = recording()
     _, make, stream_kw = bench_stream.POLICIES[policy_key]
     stream_kw = dict(stream_kw)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
-    with bench_stream.without(stream_kw.pop("without", ())):
+    with bench_stream.without(stream_kw.pop("without", ())), recorder as specs:
         session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
         gen = torch.Generator(device=device).manual_seed(0)
         ends, seconds = [], []  # ends: the clock (shared with the parent) at the end of frames 1 and 2
@@ -102,7 +125,9 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float) -> dict:
             seconds.append(time.perf_counter() - begin)
             if frame < 2:
                 ends.append(time.time())
-    return dict(import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
+    if record:
+        Path(record).write_text(json.dumps(specs))
+    return dict(**precompiled, import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
                 triton_kernels=compiles["kernels"], triton_slowest=slowest(compiles["by_kernel"]))
@@ -114,10 +139,11 @@ def slowest(by_kernel: dict, count: int = 5) -> str:
     return ", ".join(f"{name} {seconds:.1f} x{n}" for name, (seconds, n) in ranked)
 
 
-def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float) -> dict:
-    """Spawn one process with the cache folders under ``caches`` -> its times, or a status saying why none."""
+def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float, extra=()) -> dict:
+    """Spawn one process with the cache folders under ``caches`` (and the child's ``extra`` arguments)
+    -> its times, or a status saying why none."""
     env = dict(os.environ, **{name: str(caches / sub) for name, sub in CACHES.items()})
-    cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames)]
+    cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames), *extra]
     cmd += ["--tiny"] if tiny else []
     spawned = time.time()
     try:
@@ -132,6 +158,20 @@ def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: f
     return dict(json.loads(lines[-1][len(RESULT):]), status="ok")
 
 
+def report(row: dict) -> None:
+    """One start's line."""
+    if row["status"] != "ok":
+        print(f"  {row['policy']} {row['start']}: {row['status']}")
+        return
+    print(f"  {row['policy']:<22} {row['start']}: first frame {row['to_first_frame_s']:.1f} s after spawn (import "
+          f"{row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 {row['frame1_s']:.1f}), at speed after "
+          f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
+          f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
+          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")
+          + (f"; {row['precompiled']} precompiled, waited {row['precompile_wait_s']:.1f} s after the build"
+             if row.get("precompiled") is not None else ""))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", default="regvggt,regvggt-compile",
@@ -140,14 +180,19 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", default="benchmarks/out/start.csv")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds one process may take (default 300)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
+    ap.add_argument("--no-precompiled", action="store_true",
+                    help="leave out the third start (cold, the cold start's Triton variants precompiled)")
     ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
+    ap.add_argument("--record", help=argparse.SUPPRESS)  # the child writes its Triton variants here
+    ap.add_argument("--precompile-from", help=argparse.SUPPRESS)  # the child precompiles these first
     ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
     args = ap.parse_args(argv)
     if args.frames < 4:
         ap.error(f"--frames must be at least 4 (frame 1, the capture, and steady frames), got {args.frames}")
     if args.child:
         spawned = time.time() if args.spawned is None else args.spawned
-        print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned)))
+        print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned, args.record,
+                                        args.precompile_from)))
         return 0
 
     import torch
@@ -170,22 +215,20 @@ def main(argv=None) -> int:
         writer = csv.DictWriter(fh, fieldnames=FIELDS)
         writer.writeheader()
         for key in keys:
-            with tempfile.TemporaryDirectory(prefix="regvggt-start-") as caches:  # ours: removed after
-                for start in ("cold", "warm"):
-                    times = run_start(key, args.frames, args.tiny, Path(caches), args.timeout)
+            with tempfile.TemporaryDirectory(prefix="regvggt-start-") as folder:  # ours: removed after
+                variants = Path(folder) / "variants.json"  # what the cold start compiled
+                starts = [("cold", "shared", ["--record", str(variants)]), ("warm", "shared", [])]
+                if not args.no_precompiled:
+                    starts.append(("precompiled", "own", ["--precompile-from", str(variants)]))
+                for start, caches, extra in starts:
+                    if start == "precompiled" and not variants.exists():
+                        continue  # the cold start failed
+                    times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra)
                     row = dict(policy=bench_stream.POLICIES[key][0], start=start,
                                **{k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()})
                     writer.writerow(row)
                     fh.flush()
-                    if times["status"] != "ok":
-                        print(f"  {row['policy']} {start}: {times['status']}")
-                        continue
-                    print(f"  {row['policy']:<22} {start}: first frame {row['to_first_frame_s']:.1f} s after "
-                          f"spawn (import {row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 "
-                          f"{row['frame1_s']:.1f}), at speed after {row['to_steady_s']:.1f} s (capture "
-                          f"{row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; Triton: "
-                          f"{row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
-                          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else ""))
+                    report(row)
     print(f"rows: {out}")
     return 0
 

@@ -1,0 +1,215 @@
+"""Compile Triton kernel variants before their first launch, in parallel worker processes.
+
+A process with an empty Triton cache compiles each kernel variant at its first launch, one after
+another on the launching thread (Triton holds the GIL while it compiles, so threads would not
+overlap them). ``precompile(specs)`` compiles the variants a run will launch in worker processes
+into Triton's disk cache instead, while the caller does other work (building the model, loading
+weights); each launch then finds its variant there.
+
+A variant is the JIT's own ``specialization_data`` (the JSON ``JITFunction.preload`` reads):
+the kernel's full name, argument types, constexprs, alignment attributes and compile options.
+``recording()`` collects it from the compiles a run makes. Workers compile for a given target
+without touching the GPU, and rebuild the compile exactly as the JIT does
+(``ASTSource`` + ``compile``), so the cache keys are the JIT's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from typing import Iterable, Sequence
+
+from triton import knobs
+
+# Options that ``parse_options`` derives from the target and the installation (libdevice's path):
+# left out of a spec, so one recorded elsewhere compiles here as this machine's JIT would.
+_DERIVED = ("arch", "extern_libs")
+
+
+@contextlib.contextmanager
+def recording():
+    """``with recording() as specs:`` -> the ``specialization_data`` of every kernel variant the JIT
+    compiles or loads from its cache inside, in order, each once (other post-compile hooks still run)."""
+    specs: list[str] = []
+    previous = knobs.runtime.jit_post_compile_hook
+
+    def record(**kwargs):
+        spec = kwargs["compile"]["specialization_data"]
+        if spec not in specs:
+            specs.append(spec)
+        if previous is not None:
+            previous(**kwargs)
+
+    knobs.runtime.jit_post_compile_hook = record
+    try:
+        yield specs
+    finally:
+        knobs.runtime.jit_post_compile_hook = previous
+
+
+def current_target():
+    """The current CUDA device's Triton target (``GPUTarget``)."""
+    from triton.runtime import driver
+
+    return driver.active.get_current_target()
+
+
+def _target_arch(target) -> str:
+    return f"sm{target.arch}"
+
+
+def for_target(specs: Iterable[str], target) -> list[str]:
+    """The specs recorded for ``target``'s architecture (a list may hold several cards')."""
+    arch = _target_arch(target)
+    return [s for s in specs if json.loads(s)["options"].get("arch", arch) == arch]
+
+
+def _source(spec: str, target):
+    """spec -> (``ASTSource``, parsed options, backend): what ``JITFunction._do_compile`` passes to ``compile``."""
+    import triton.language as tl
+    from triton.compiler import ASTSource, make_backend
+
+    data = json.loads(spec)
+    module, _, name = data["name"].rpartition(".")
+    fn = getattr(importlib.import_module(module), name)
+    constexprs = {
+        tuple(path): tl.dtype(value) if tl.dtype.is_dtype(value)
+        else tl.constexpr(value["constexpr"]) if isinstance(value, dict) and "constexpr" in value else value
+        for path, value in zip(data["constant_keys"], data["constant_vals"])
+    }
+    attrs = {tuple(path): value for path, value in zip(data["attrs_keys"], data["attrs_vals"])}
+    signature = {k: _tuples(v) for k, v in data["signature"].items()}
+    options = {k: tuple(v) if isinstance(v, list) else v for k, v in data["options"].items() if k not in _DERIVED}
+    backend = make_backend(target)
+    return ASTSource(fn, signature, constexprs, attrs), backend.parse_options(options), backend
+
+
+def _tuples(value):
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def is_cached(spec: str, target) -> bool:
+    """Whether Triton's disk cache holds ``spec``'s variant compiled for ``target`` (a launch would load it)."""
+    from triton.compiler.compiler import get_cache_key
+    from triton.runtime.cache import get_cache_manager
+    from triton.runtime.jit import get_cache_invalidating_env_vars
+
+    src, options, backend = _source(spec, target)
+    options = backend.parse_options(dict(options.__dict__, **src.parse_options()))
+    key = get_cache_key(src, backend, options, env_vars=get_cache_invalidating_env_vars())
+    manager = get_cache_manager(hashlib.sha256(key.encode("utf-8")).hexdigest())
+    metadata = f"{src.name[:150]}.json"
+    return (manager.get_group(metadata) or {}).get(metadata) is not None
+
+
+def _compile(spec: str, target) -> str:
+    """Compile ``spec`` for ``target`` into the disk cache -> the kernel's name."""
+    from triton.compiler import compile
+
+    src, options, _ = _source(spec, target)
+    compile(src, target=target, options=options.__dict__)
+    return src.name
+
+
+class Precompile:
+    """Variants compiling in worker processes (``precompile``'s result); ``wait()`` for them.
+    ``specs``: those started; ``unknown``: those left out because no kernel of this installation
+    matches them (renamed, or another version's).
+
+    Workers are fresh interpreters (``python -m regvggt.kernels.precompile``), not multiprocessing's:
+    those would import the caller's main script again, which need not guard its top level."""
+
+    def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = ()):
+        self.specs = list(specs)
+        self.unknown = list(unknown)
+        self._results: list[dict] = []
+        self._threads = []
+        if not self.specs:
+            return
+        env = dict(os.environ, TRITON_INTERPRET="0")  # workers compile; they launch nothing
+        argv = [sys.executable, "-m", __name__, json.dumps([target.backend, target.arch, target.warp_size])]
+        for i in range(min(workers, len(self.specs))):
+            chunk = self.specs[i::workers]
+            proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    env=env, text=True)
+            result = {"proc": proc, "specs": chunk}
+            thread = threading.Thread(target=self._collect, args=(result, json.dumps(chunk)), daemon=True)
+            thread.start()
+            self._results.append(result)
+            self._threads.append(thread)
+
+    @staticmethod
+    def _collect(result: dict, payload: str) -> None:
+        result["stdout"], result["stderr"] = result["proc"].communicate(payload)
+
+    def wait(self, timeout: float | None = None) -> list[tuple[str, str]]:
+        """Block until every worker ended -> [(spec, error)] for the variants that did not compile
+        (a launch compiles those itself, as without precompiling). After ``timeout`` seconds the
+        workers are stopped and TimeoutError raised."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for thread in self._threads:
+            thread.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            if thread.is_alive():
+                for result in self._results:
+                    result["proc"].kill()
+                raise TimeoutError(f"precompile: {len(self.specs)} variants not compiled in {timeout} s")
+        failed = []
+        for result in self._results:
+            done = set()
+            for line in result["stdout"].splitlines():
+                record = json.loads(line)
+                done.add(record["spec"])
+                if "error" in record:
+                    failed.append((record["spec"], record["error"]))
+            why = (result["stderr"].strip().splitlines() or [f"exit {result['proc'].returncode}"])[-1]
+            failed += [(spec, f"worker ended before it: {why}") for spec in result["specs"] if spec not in done]
+        return failed
+
+
+def precompile(specs: Iterable[str], *, target=None, workers: int | None = None) -> Precompile:
+    """Start compiling, in ``workers`` processes (default: the CPUs less one, at most 16), those of
+    ``specs`` recorded for ``target`` (default: the current CUDA device's) that Triton's disk cache
+    lacks; returns at once. Nothing starts when the cache holds them all (a warm start), nor in
+    Triton's interpreter."""
+    if os.environ.get("TRITON_INTERPRET", "0") == "1":
+        return Precompile([], None, 0)
+    target = current_target() if target is None else target
+    missing, unknown = [], []
+    for spec in for_target(specs, target):
+        try:
+            if not is_cached(spec, target):
+                missing.append(spec)
+        except Exception:  # its kernel is not in this installation (or not as recorded)
+            unknown.append(spec)
+    if workers is None:
+        workers = max(1, min(16, (os.cpu_count() or 2) - 1))
+    return Precompile(missing, target, workers, unknown)
+
+
+
+
+def _worker(target_fields: str) -> None:
+    """A worker: the JSON list of specs on stdin, a JSON line per spec on stdout as each ends."""
+    from triton.backends.compiler import GPUTarget
+
+    target = GPUTarget(*json.loads(target_fields))
+    for spec in json.load(sys.stdin):
+        try:
+            _compile(spec, target)
+            record = {"spec": spec}
+        except Exception as exc:
+            record = {"spec": spec, "error": f"{type(exc).__name__}: {exc}"}
+        print(json.dumps(record), flush=True)
+
+
+__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording"]
+
+if __name__ == "__main__":
+    _worker(sys.argv[1])

@@ -1,0 +1,70 @@
+"""Run by test_precompile.py in a fresh process (Triton compiling, not interpreting):
+``python tests/precompile_run.py CACHE_A CACHE_B`` -> one JSON line of what it saw.
+
+A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
+workers into the empty cache B; the JIT's own compile path then finds it in B. Without a
+GPU the JIT is given a driver that only names an sm_90 target: it compiles, launches nothing.
+"""
+
+import json
+import os
+import sys
+
+import torch
+from triton import knobs
+from triton.backends.compiler import GPUTarget
+from triton.runtime import driver
+
+if not torch.cuda.is_available():
+    class TargetOnly:  # what the JIT asks the driver before it compiles
+        def get_current_device(self):
+            return 0
+
+        def get_current_stream(self, device=None):
+            return 0
+
+        def get_current_target(self):
+            return GPUTarget("cuda", 90, 32)
+
+    driver.set_active(TargetOnly())
+
+from regvggt.kernels import precompile  # noqa: E402
+from regvggt.kernels.sum_relu import BLOCK, _sum_relu_kernel  # noqa: E402
+
+cache_a, cache_b = sys.argv[1:3]
+target = precompile.current_target()
+x = torch.zeros(3000, device="cuda" if torch.cuda.is_available() else "cpu")
+
+
+def compile_in_jit():
+    """The JIT's path for a launch's variant (warmup: compiled or loaded, not launched)."""
+    _sum_relu_kernel.device_caches.clear()  # its in-memory cache: go to the disk's
+    _sum_relu_kernel.warmup(x, x, x, x, x.numel(), BLOCK=BLOCK, grid=(3,), num_warps=4, num_stages=1)
+
+
+os.environ["TRITON_CACHE_DIR"] = cache_a
+with precompile.recording() as specs:
+    compile_in_jit()
+    compile_in_jit()
+os.environ["TRITON_CACHE_DIR"] = cache_b
+seen = {"recorded": len(specs), "cached_before": precompile.is_cached(specs[0], target)}
+job = precompile.precompile(specs, target=target, workers=2)
+seen.update(started=len(job.specs), failed=job.wait(timeout=600), cached_after=precompile.is_cached(specs[0], target))
+hits = []
+knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
+compile_in_jit()
+knobs.compilation.listener = None
+seen["jit_cache_hits"] = hits
+seen["started_when_warm"] = len(precompile.precompile(specs, target=target).specs)
+other_card = json.loads(specs[0])
+other_card["options"]["arch"] = "sm80"
+seen["for_other_card"] = len(precompile.for_target([json.dumps(other_card)], target))
+renamed = json.loads(specs[0])
+renamed["name"] = renamed["name"] + "_renamed"
+job = precompile.precompile([json.dumps(renamed)], target=target)
+seen["renamed"] = [len(job.specs), len(job.unknown)]
+broken = json.loads(specs[0])
+broken["constant_vals"] = [1000]  # BLOCK must be a power of two: the compile fails in the worker
+job = precompile.precompile([json.dumps(broken)], target=target, workers=1)
+seen["broken_failed"] = len(job.wait(timeout=600))
+print(json.dumps(seen))

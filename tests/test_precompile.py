@@ -1,0 +1,46 @@
+"""regvggt.kernels.precompile: Triton variants compiled ahead in worker processes, found by the JIT."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+triton = pytest.importorskip("triton")
+from regvggt.kernels import precompile  # noqa: E402
+
+HERE = Path(__file__).parent
+
+
+def test_precompiled_variants_are_the_jits_cache_hits(tmp_path):
+    env = dict(os.environ, TRITON_INTERPRET="0")  # compile for real (for sm_90 where no GPU is here)
+    done = subprocess.run([sys.executable, str(HERE / "precompile_run.py"), str(tmp_path / "a"), str(tmp_path / "b")],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    assert seen["recorded"] == 1 and not seen["cached_before"]  # one variant, each compile of it once
+    assert seen["started"] == 1 and seen["failed"] == [] and seen["cached_after"]
+    assert seen["jit_cache_hits"] == [True]  # the JIT's own compile loads what the worker wrote
+    assert seen["started_when_warm"] == 0  # a warm cache starts no worker
+    assert seen["for_other_card"] == 0  # a variant recorded for another architecture is left out
+    assert seen["renamed"] == [0, 1]  # no such kernel here: left out, not started
+    assert seen["broken_failed"] == 1  # a worker's compile error is reported, not raised
+
+
+def test_recording_collects_each_variant_once_and_keeps_the_previous_hook(monkeypatch):
+    calls = []
+    monkeypatch.setattr(triton.knobs.runtime, "jit_post_compile_hook", lambda **kw: calls.append(kw["key"]))
+    previous = triton.knobs.runtime.jit_post_compile_hook
+    with precompile.recording() as specs:
+        for key, spec in (("a", "s1"), ("b", "s2"), ("a", "s1")):
+            triton.knobs.runtime.jit_post_compile_hook(key=key, compile={"specialization_data": spec})
+    assert specs == ["s1", "s2"] and calls == ["a", "b", "a"]
+    assert triton.knobs.runtime.jit_post_compile_hook is previous
+
+
+def test_nothing_starts_in_the_interpreter(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    job = precompile.precompile(["{}"])
+    assert job.specs == [] and job.wait() == []
