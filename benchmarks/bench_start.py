@@ -7,7 +7,8 @@ that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT 
 process is the cold start and the second the warm one. A third (``precompiled``) starts cold again,
 with cache folders of its own, but first hands the Triton variants the cold process compiled to
 ``regvggt.kernels.precompile`` (worker processes compiling them while the model is built), and waits
-for them before its first frame: ``precompile_wait_s`` is that wait, ``precompiled`` the variants. Each reports, in seconds: ``import_s``
+for them before its first frame: ``precompile_wait_s`` is that wait, ``precompiled`` the variants.
+The cold start's variants are also written beside the CSV, as ``variants_<policy>.json``. Each reports, in seconds: ``import_s``
 (torch and regvggt), ``build_s`` (the model on the device), ``frame1_s`` (the eager first frame: its
 kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
@@ -229,6 +230,8 @@ def main(argv=None) -> int:
                     writer.writerow(row)
                     fh.flush()
                     report(row)
+                    if start == "cold" and variants.exists():  # kept beside the CSV: a list to ship
+                        (out.parent / f"variants_{key}.json").write_text(variants.read_text())
     print(f"rows: {out}")
     return 0
 

@@ -130,6 +130,7 @@ def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     assert [(r["policy"], r["start"], r["status"]) for r in rows] == [("RegVGGT()", "cold", "ok"),
                                                                       ("RegVGGT()", "warm", "ok"),
                                                                       ("RegVGGT()", "precompiled", "ok")]
+    assert json.loads((tmp_path / "variants_regvggt.json").read_text()) == []  # the CPU reference: no Triton
     times = bench.FIELDS[2:bench.FIELDS.index("triton_compile_s")]
     for r in rows:
         t = {name: float(r[name]) for name in times}
