@@ -11,6 +11,10 @@ the kernel's full name, argument types, constexprs, alignment attributes and com
 ``recording()`` collects it from the compiles a run makes. Workers compile for a given target
 without touching the GPU, and rebuild the compile exactly as the JIT does
 (``ASTSource`` + ``compile``), so the cache keys are the JIT's.
+
+``warm_start()`` precompiles the variants a default stream launches, as shipped beside this module
+(``variants.json``: recorded on a GPU by ``benchmarks/bench_start.py``, for one Triton version),
+once per process; a stream waits for it before its first frame.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
+from pathlib import Path
 from typing import Iterable, Sequence
 
 from triton import knobs
@@ -31,6 +37,7 @@ from triton import knobs
 # Options that ``parse_options`` derives from the target and the installation (libdevice's path):
 # left out of a spec, so one recorded elsewhere compiles here as this machine's JIT would.
 _DERIVED = ("arch", "extern_libs")
+SHIPPED = Path(__file__).with_name("variants.json")
 
 
 @contextlib.contextmanager
@@ -195,6 +202,42 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None)
 
 
 
+def shipped_variants(path: Path = SHIPPED) -> list[str]:
+    """The specs in ``path`` (``{"triton": version, "variants": [spec, ...]}``) when they were recorded
+    with the Triton installed here, else [] (another version's kernels need not be the ones it JITs)."""
+    import triton
+
+    if not path.exists():
+        return []
+    shipped = json.loads(path.read_text())
+    return list(shipped["variants"]) if shipped.get("triton") == triton.__version__ else []
+
+
+_warm_starts: dict = {}  # target -> the Precompile of its shipped variants
+
+
+def warm_start(device=None) -> Precompile:
+    """``precompile(shipped_variants())`` for ``device``'s target (a CUDA device, default the current
+    one), once per process and target: later calls get the same job; an empty one for a device of
+    another type, in the interpreter, or where it cannot start (a warning says why; launches then
+    compile their variants themselves, as without it). Never raises."""
+    import torch
+
+    device = torch.device("cuda") if device is None else torch.device(device)
+    if device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1":
+        return Precompile([], None, 0)
+    try:
+        with torch.cuda.device(device):
+            target = current_target()
+        if target not in _warm_starts:
+            _warm_starts[target] = precompile(shipped_variants(), target=target)
+        return _warm_starts[target]
+    except Exception as exc:
+        warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
+                      stacklevel=2)
+        return Precompile([], None, 0)
+
+
 def _worker(target_fields: str) -> None:
     """A worker: the JSON list of specs on stdin, a JSON line per spec on stdout as each ends."""
     from triton.backends.compiler import GPUTarget
@@ -209,7 +252,8 @@ def _worker(target_fields: str) -> None:
         print(json.dumps(record), flush=True)
 
 
-__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording"]
+__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording", "shipped_variants",
+           "warm_start"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1])
