@@ -38,6 +38,7 @@ from triton import knobs
 # left out of a spec, so one recorded elsewhere compiles here as this machine's JIT would.
 _DERIVED = ("arch", "extern_libs")
 SHIPPED = Path(__file__).with_name("variants.json")
+_RECORD = "precompiled: "  # a worker's line per variant on stdout
 
 
 @contextlib.contextmanager
@@ -171,7 +172,9 @@ class Precompile:
         for result in self._results:
             done = set()
             for line in result["stdout"].splitlines():
-                record = json.loads(line)
+                if not line.startswith(_RECORD):  # something a compile printed
+                    continue
+                record = json.loads(line[len(_RECORD):])
                 done.add(record["spec"])
                 if "error" in record:
                     failed.append((record["spec"], record["error"]))
@@ -239,7 +242,7 @@ def warm_start(device=None) -> Precompile:
 
 
 def _worker(target_fields: str) -> None:
-    """A worker: the JSON list of specs on stdin, a JSON line per spec on stdout as each ends."""
+    """A worker: the JSON list of specs on stdin, a ``_RECORD`` line per spec on stdout as each ends."""
     from triton.backends.compiler import GPUTarget
 
     target = GPUTarget(*json.loads(target_fields))
@@ -249,7 +252,7 @@ def _worker(target_fields: str) -> None:
             record = {"spec": spec}
         except Exception as exc:
             record = {"spec": spec, "error": f"{type(exc).__name__}: {exc}"}
-        print(json.dumps(record), flush=True)
+        print(_RECORD + json.dumps(record), flush=True)
 
 
 __all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording", "shipped_variants",
