@@ -203,8 +203,6 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None)
     return Precompile(missing, target, workers, unknown)
 
 
-
-
 def shipped_variants(path: Path = SHIPPED) -> list[str]:
     """The specs in ``path`` (``{"triton": version, "variants": [spec, ...]}``) when they were recorded
     with the Triton installed here, else [] (another version's kernels need not be the ones it JITs)."""
