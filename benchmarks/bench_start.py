@@ -6,10 +6,13 @@ full-size model (random weights) and stream random 518x392 frames. Both use one 
 that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
 process is the cold start and the second the warm one. A third (``precompiled``) starts cold again,
 with cache folders of its own, but first hands the Triton variants the cold process compiled to
-``regvggt.kernels.precompile`` (worker processes compiling them while the model is built), and waits
-for them before its first frame: ``precompile_wait_s`` is that wait, ``precompiled`` the variants.
-The cold start's variants are also written beside the CSV, as ``variants_<policy>.json``. Each reports, in seconds: ``import_s``
-(torch and regvggt), ``build_s`` (the model on the device), ``frame1_s`` (the eager first frame: its
+``regvggt.kernels.precompile`` (worker processes compiling them while the model is built) and waits
+for them before its session. The cold start's variants are also written beside the CSV, as
+``variants_<policy>.json``.
+
+Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
+device), ``precompile_wait_s`` (the precompiled start's wait after the build; ``precompiled``: the
+variants that compiled), ``session_s`` (``model.stream``), ``frame1_s`` (the eager first frame: its
 kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
 end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
@@ -36,7 +39,7 @@ import tempfile
 import time
 from pathlib import Path
 
-FIELDS = ["policy", "start", "import_s", "build_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
+FIELDS = ["policy", "start", "import_s", "build_s", "session_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
           "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "precompiled", "precompile_wait_s",
           "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
@@ -105,7 +108,6 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     if job is not None:
         failed = job.wait(timeout=600)
         precompiled = dict(precompiled=len(job.specs) - len(failed), precompile_wait_s=time.perf_counter() - built)
-        built = time.perf_counter()
     recorder = contextlib.nullcontext([])
     if record and device.type == "cuda":
         from regvggt.kernels.precompile import recording
@@ -115,7 +117,10 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     stream_kw = dict(stream_kw)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     with bench_stream.without(stream_kw.pop("without", ())), recorder as specs:
+        opened = time.perf_counter()
         session = model.stream(policy=make(), device=device, dtype=dtype, expected_frames=frames, **stream_kw)
+        sync()
+        session_s = time.perf_counter() - opened
         gen = torch.Generator(device=device).manual_seed(0)
         ends, seconds = [], []  # ends: the clock (shared with the parent) at the end of frames 1 and 2
         for frame in range(frames):
@@ -128,7 +133,8 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
                 ends.append(time.time())
     if record:
         Path(record).write_text(json.dumps(specs))
-    return dict(**precompiled, import_s=imported - t0, build_s=built - imported, frame1_s=seconds[0], frame2_s=seconds[1],
+    return dict(**precompiled, import_s=imported - t0, build_s=built - imported, session_s=session_s,
+                frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
                 triton_kernels=compiles["kernels"], triton_slowest=slowest(compiles["by_kernel"]))
@@ -165,7 +171,8 @@ def report(row: dict) -> None:
         print(f"  {row['policy']} {row['start']}: {row['status']}")
         return
     print(f"  {row['policy']:<22} {row['start']}: first frame {row['to_first_frame_s']:.1f} s after spawn (import "
-          f"{row['import_s']:.1f}, build {row['build_s']:.1f}, frame 1 {row['frame1_s']:.1f}), at speed after "
+          f"{row['import_s']:.1f}, build {row['build_s']:.1f}, session {row['session_s']:.1f}, frame 1 "
+          f"{row['frame1_s']:.1f}), at speed after "
           f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
           f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
           + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")

@@ -26,9 +26,9 @@ from regvggt.model import StreamVGGTConfig
 
 KINDS = [  # (kind, pattern on the kernel name), first match wins
     ("attention (ours)", r"_attention|_attn_|_regulate|_decode|_split"),
-    ("attention (cuDNN/flash)", r"cudnn|fmha|flash|sdpa|attention"),
+    ("attention (cuDNN/flash)", r"fmha|flash|sdpa|attention"),  # not bare "cudnn": its convolutions say it too
+    ("conv", r"conv|implicit|winograd|wgrad|dgrad|fprop"),  # before matmul: implicit-GEMM convolutions
     ("matmul", r"gemm|cutlass|sm90_xmma|nvjet|matmul|splitK|gemv|dot_kernel"),
-    ("conv", r"conv|implicit|winograd|wgrad|dgrad|fprop"),
     ("layout (nchw<->nhwc)", r"nchw|nhwc|transpose"),
     ("norm", r"layer_norm|LayerNorm|norm_kernel|welford"),
     ("fused (inductor)", r"^triton_"),

@@ -122,6 +122,20 @@ def test_precision_and_profile_scripts_run(capsys):
     assert "global_blocks" in out and "frame wall time" in out
 
 
+def test_kernel_profile_tells_cudnn_convolutions_from_attention_and_matmuls(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))  # profile_kernels imports bench_stream beside it
+    kind_of = _script("profile_kernels").kind_of
+    kinds = {name: kind_of(name) for name in (
+        "cudnn_generated_fort_native_sdpa_sm90_flash_fprop_wgmma_f16_knob_3_64x64x64",
+        "cutlass__5x_cudnn::Kernel<cutlass_tensorop_s1688dgrad_optimized_tf32_64x128_32x3_nhwc_align4>",
+        "sm90_xmma_fprop_implicit_gemm_f32f32_tf32f32_f32_nhwckrsc_nhwc_tilesize128x128x32",
+        "nvjet_sm90_tst_128x88_64x7_2x4_h_bz_bias_TNT",
+        "void gemv2T_kernel_val<int, int, float, float, float, float, 128, 16, 4, 4, false, true>",
+        "_attn_fwd_kernel",
+    )}
+    assert list(kinds.values()) == ["attention (cuDNN/flash)", "conv", "conv", "matmul", "matmul", "attention (ours)"]
+
+
 def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the child processes' tiny tensors
     bench, out = _script("bench_start"), tmp_path / "start.csv"
@@ -135,7 +149,7 @@ def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     for r in rows:
         t = {name: float(r[name]) for name in times}
         assert all(value > 0 for value in t.values())
-        assert t["to_steady_s"] > t["to_first_frame_s"] > t["import_s"] + t["build_s"] + t["frame1_s"]
+        assert t["to_steady_s"] > t["to_first_frame_s"] > t["import_s"] + t["build_s"] + t["session_s"] + t["frame1_s"]
         assert (float(r["triton_compile_s"]), int(r["triton_kernels"])) == (0.0, 0)  # the CPU reference: no Triton
 
 
