@@ -4,11 +4,12 @@ Per policy setting (``bench_stream.py``'s keys: ``regvggt`` is what ``reconstruc
 flags, ``regvggt-compile`` adds ``--compile``), two fresh Python processes in turn each build the
 full-size model (random weights) and stream random 518x392 frames. Both use one set of cache folders
 that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
-process is the cold start and the second the warm one. A third (``precompiled``) starts cold again,
-with cache folders of its own, but first hands the Triton variants the cold process compiled to
-``regvggt.kernels.precompile`` (worker processes compiling them while the model is built) and waits
-for them before its session. The cold start's variants are also written beside the CSV, as
-``variants_<policy>.json``.
+process is the cold start and the second the warm one. Two more (``precompiled``, ``precompiled-fork``)
+start cold again, each with cache folders of its own, but first hand the Triton variants the cold
+process compiled to ``regvggt.kernels.precompile`` (worker processes compiling them while the model is
+built: fresh interpreters, or copies of the process) and wait for them before the session. The cold
+start's variants are also written beside the CSV, as ``variants_<policy>.json`` in the form a package
+ships them (``regvggt/kernels/variants.json``).
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
 device), ``precompile_wait_s`` (the precompiled start's wait after the build; ``precompiled``: the
@@ -84,10 +85,12 @@ def time_triton_compiles() -> dict:
 
 
 def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str | None = None,
-          precompile_from: str | None = None) -> dict:
+          precompile_from: str | None = None, precompile_start: str = "spawn") -> dict:
     """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms). ``record``:
-    a path to write the Triton variants the frames compile to (a JSON list of specs); ``precompile_from``:
-    such a file, whose variants worker processes compile while the model is built."""
+    a path to write the Triton variants the frames compile to (``{"triton": version, "variants": [spec, ...]}``,
+    as ``regvggt.kernels.precompile.shipped_variants`` reads them); ``precompile_from``:
+    such a file, whose variants worker processes compile while the model is built, started as
+    ``precompile_start`` says ("spawn" or "fork")."""
     t0 = time.perf_counter()
     import torch
 
@@ -97,9 +100,9 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     device, (height, width) = bench_stream.bench_device("bench_start", tiny)
     job = None
     if precompile_from and device.type == "cuda":
-        from regvggt.kernels.precompile import precompile
+        from regvggt.kernels.precompile import precompile, shipped_variants
 
-        job = precompile(json.loads(Path(precompile_from).read_text()))
+        job = precompile(shipped_variants(Path(precompile_from)), start=precompile_start)
     model = bench_stream.build_model(tiny, device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
@@ -132,7 +135,8 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
             if frame < 2:
                 ends.append(time.time())
     if record:
-        Path(record).write_text(json.dumps(specs))
+        triton_version = sys.modules["triton"].__version__ if specs else None  # specs: Triton ran
+        Path(record).write_text(json.dumps({"triton": triton_version, "variants": specs}, indent=0))
     return dict(**precompiled, import_s=imported - t0, build_s=built - imported, session_s=session_s,
                 frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
@@ -189,10 +193,11 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds one process may take (default 300)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
     ap.add_argument("--no-precompiled", action="store_true",
-                    help="leave out the third start (cold, the cold start's Triton variants precompiled)")
+                    help="leave out the precompiled starts (cold, the cold start's Triton variants precompiled)")
     ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     ap.add_argument("--record", help=argparse.SUPPRESS)  # the child writes its Triton variants here
     ap.add_argument("--precompile-from", help=argparse.SUPPRESS)  # the child precompiles these first
+    ap.add_argument("--precompile-start", default="spawn", help=argparse.SUPPRESS)  # its workers: spawn, fork
     ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
     args = ap.parse_args(argv)
     if args.frames < 4:
@@ -200,7 +205,7 @@ def main(argv=None) -> int:
     if args.child:
         spawned = time.time() if args.spawned is None else args.spawned
         print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned, args.record,
-                                        args.precompile_from)))
+                                        args.precompile_from, args.precompile_start)))
         return 0
 
     import torch
@@ -227,9 +232,10 @@ def main(argv=None) -> int:
                 variants = Path(folder) / "variants.json"  # what the cold start compiled
                 starts = [("cold", "shared", ["--record", str(variants)]), ("warm", "shared", [])]
                 if not args.no_precompiled:
-                    starts.append(("precompiled", "own", ["--precompile-from", str(variants)]))
+                    for name, how in (("precompiled", "spawn"), ("precompiled-fork", "fork")):
+                        starts.append((name, name, ["--precompile-from", str(variants), "--precompile-start", how]))
                 for start, caches, extra in starts:
-                    if start == "precompiled" and not variants.exists():
+                    if start.startswith("precompiled") and not variants.exists():
                         continue  # the cold start failed
                     times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra)
                     row = dict(policy=bench_stream.POLICIES[key][0], start=start,

@@ -131,31 +131,55 @@ class Precompile:
     ``specs``: those started; ``unknown``: those left out because no kernel of this installation
     matches them (renamed, or another version's).
 
-    Workers are fresh interpreters (``python -m regvggt.kernels.precompile``), not multiprocessing's:
-    those would import the caller's main script again, which need not guard its top level."""
+    ``start="spawn"``: workers are fresh interpreters (``python -m regvggt.kernels.precompile``), not
+    multiprocessing's, which would import the caller's main script again (it need not guard its top
+    level); each imports torch and the kernels first. ``start="fork"`` (POSIX): copies of this process,
+    its modules already imported; they only compile (no CUDA call) and leave with ``os._exit``."""
 
-    def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = ()):
+    def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = (),
+                 start: str = "spawn"):
+        if start not in ("spawn", "fork"):
+            raise ValueError(f"start must be 'spawn' or 'fork', got {start!r}")
         self.specs = list(specs)
         self.unknown = list(unknown)
-        self._results: list[dict] = []
+        self._workers: list[dict] = []  # per worker: its specs, its output once it ended, how to stop it
         self._threads = []
-        if not self.specs:
-            return
-        env = dict(os.environ, TRITON_INTERPRET="0")  # workers compile; they launch nothing
-        argv = [sys.executable, "-m", __name__, json.dumps([target.backend, target.arch, target.warp_size])]
         for i in range(min(workers, len(self.specs))):
-            chunk = self.specs[i::workers]
-            proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    env=env, text=True)
-            result = {"proc": proc, "specs": chunk}
-            thread = threading.Thread(target=self._collect, args=(result, json.dumps(chunk)), daemon=True)
-            thread.start()
-            self._results.append(result)
+            worker = {"specs": self.specs[i::workers], "stdout": "", "why": ""}
+            run = self._spawned if start == "spawn" else self._forked
+            thread = threading.Thread(target=run, args=(worker, target), daemon=True)
+            self._workers.append(worker)
             self._threads.append(thread)
+        for thread in self._threads:
+            thread.start()
 
     @staticmethod
-    def _collect(result: dict, payload: str) -> None:
-        result["stdout"], result["stderr"] = result["proc"].communicate(payload)
+    def _spawned(worker: dict, target) -> None:
+        env = dict(os.environ, TRITON_INTERPRET="0")  # workers compile; they launch nothing
+        argv = [sys.executable, "-m", __name__, json.dumps([target.backend, target.arch, target.warp_size])]
+        proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                env=env, text=True)
+        worker["stop"] = proc.kill
+        worker["stdout"], stderr = proc.communicate(json.dumps(worker["specs"]))
+        worker["why"] = (stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+
+    @staticmethod
+    def _forked(worker: dict, target) -> None:
+        read, write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the copy: compile, report, leave without running this process's exit handlers
+            try:
+                os.close(read)
+                with os.fdopen(write, "w") as out:
+                    _compile_all(worker["specs"], target, out)
+            finally:
+                os._exit(0)
+        os.close(write)
+        worker["stop"] = lambda: os.kill(pid, 9)
+        with os.fdopen(read) as out:
+            worker["stdout"] = out.read()
+        status = os.waitpid(pid, 0)[1]
+        worker["why"] = f"exit status {status}"
 
     def wait(self, timeout: float | None = None) -> list[tuple[str, str]]:
         """Block until every worker ended -> [(spec, error)] for the variants that did not compile
@@ -165,29 +189,30 @@ class Precompile:
         for thread in self._threads:
             thread.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
             if thread.is_alive():
-                for result in self._results:
-                    result["proc"].kill()
+                for worker in self._workers:
+                    if "stop" in worker:
+                        worker["stop"]()
                 raise TimeoutError(f"precompile: {len(self.specs)} variants not compiled in {timeout} s")
         failed = []
-        for result in self._results:
+        for worker in self._workers:
             done = set()
-            for line in result["stdout"].splitlines():
+            for line in worker["stdout"].splitlines():
                 if not line.startswith(_RECORD):  # something a compile printed
                     continue
                 record = json.loads(line[len(_RECORD):])
                 done.add(record["spec"])
                 if "error" in record:
                     failed.append((record["spec"], record["error"]))
-            why = (result["stderr"].strip().splitlines() or [f"exit {result['proc'].returncode}"])[-1]
-            failed += [(spec, f"worker ended before it: {why}") for spec in result["specs"] if spec not in done]
+            failed += [(spec, f"worker ended before it: {worker['why']}") for spec in worker["specs"]
+                       if spec not in done]
         return failed
 
 
-def precompile(specs: Iterable[str], *, target=None, workers: int | None = None) -> Precompile:
-    """Start compiling, in ``workers`` processes (default: the CPUs less one, at most 16), those of
-    ``specs`` recorded for ``target`` (default: the current CUDA device's) that Triton's disk cache
-    lacks; returns at once. Nothing starts when the cache holds them all (a warm start), nor in
-    Triton's interpreter."""
+def precompile(specs: Iterable[str], *, target=None, workers: int | None = None, start: str = "spawn") -> Precompile:
+    """Start compiling, in ``workers`` processes (default: the CPUs less one, at most 16) started as
+    ``start`` says (``Precompile``), those of ``specs`` recorded for ``target`` (default: the current
+    CUDA device's) that Triton's disk cache lacks; returns at once. Nothing starts when the cache holds
+    them all (a warm start), nor in Triton's interpreter."""
     if os.environ.get("TRITON_INTERPRET", "0") == "1":
         return Precompile([], None, 0)
     target = current_target() if target is None else target
@@ -200,7 +225,7 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None)
             unknown.append(spec)
     if workers is None:
         workers = max(1, min(16, (os.cpu_count() or 2) - 1))
-    return Precompile(missing, target, workers, unknown)
+    return Precompile(missing, target, workers, unknown, start)
 
 
 def shipped_variants(path: Path = SHIPPED) -> list[str]:
@@ -239,18 +264,23 @@ def warm_start(device=None) -> Precompile:
         return Precompile([], None, 0)
 
 
-def _worker(target_fields: str) -> None:
-    """A worker: the JSON list of specs on stdin, a ``_RECORD`` line per spec on stdout as each ends."""
-    from triton.backends.compiler import GPUTarget
-
-    target = GPUTarget(*json.loads(target_fields))
-    for spec in json.load(sys.stdin):
+def _compile_all(specs: Sequence[str], target, out) -> None:
+    """Compile each spec, writing a ``_RECORD`` line per spec to ``out`` as each ends."""
+    for spec in specs:
         try:
             _compile(spec, target)
             record = {"spec": spec}
         except Exception as exc:
             record = {"spec": spec, "error": f"{type(exc).__name__}: {exc}"}
-        print(_RECORD + json.dumps(record), flush=True)
+        out.write(_RECORD + json.dumps(record) + "\n")
+        out.flush()
+
+
+def _worker(target_fields: str) -> None:
+    """A spawned worker: the JSON list of specs on stdin, its records on stdout."""
+    from triton.backends.compiler import GPUTarget
+
+    _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout)
 
 
 __all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording", "shipped_variants",

@@ -1,8 +1,9 @@
 """Run by test_precompile.py in a fresh process (Triton compiling, not interpreting):
-``python tests/precompile_run.py CACHE_A CACHE_B`` -> one JSON line of what it saw.
+``python tests/precompile_run.py CACHE_A CACHE_B CACHE_C`` -> one JSON line of what it saw.
 
 A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
-workers into the empty cache B; the JIT's own compile path then finds it in B. Without a
+spawned workers into the empty cache B and by forked ones into the empty cache C; the JIT's
+own compile path then finds it in each. Without a
 GPU the JIT is given a driver that only names an sm_90 target: it compiles, launches nothing.
 """
 
@@ -31,7 +32,7 @@ if not torch.cuda.is_available():
 from regvggt.kernels import precompile  # noqa: E402
 from regvggt.kernels.sum_relu import BLOCK, _sum_relu_kernel  # noqa: E402
 
-cache_a, cache_b = sys.argv[1:3]
+cache_a, cache_b, cache_c = sys.argv[1:4]
 target = precompile.current_target()
 x = torch.zeros(3000, device="cuda" if torch.cuda.is_available() else "cpu")
 
@@ -55,6 +56,16 @@ knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
 compile_in_jit()
 knobs.compilation.listener = None
 seen["jit_cache_hits"] = hits
+if hasattr(os, "fork"):
+    os.environ["TRITON_CACHE_DIR"] = cache_c
+    job = precompile.precompile(specs, target=target, workers=2, start="fork")
+    seen["forked_failed"] = job.wait(timeout=600)
+    hits.clear()
+    knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
+    compile_in_jit()
+    knobs.compilation.listener = None
+    seen["forked_jit_cache_hits"] = hits
+    os.environ["TRITON_CACHE_DIR"] = cache_b
 seen["started_when_warm"] = len(precompile.precompile(specs, target=target).specs)
 other_card = json.loads(specs[0])
 other_card["options"]["arch"] = "sm80"

@@ -143,8 +143,9 @@ def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     rows = list(csv.DictReader(out.open()))
     assert [(r["policy"], r["start"], r["status"]) for r in rows] == [("RegVGGT()", "cold", "ok"),
                                                                       ("RegVGGT()", "warm", "ok"),
-                                                                      ("RegVGGT()", "precompiled", "ok")]
-    assert json.loads((tmp_path / "variants_regvggt.json").read_text()) == []  # the CPU reference: no Triton
+                                                                      ("RegVGGT()", "precompiled", "ok"),
+                                                                      ("RegVGGT()", "precompiled-fork", "ok")]
+    assert json.loads((tmp_path / "variants_regvggt.json").read_text())["variants"] == []  # the CPU: no Triton
     times = bench.FIELDS[2:bench.FIELDS.index("triton_compile_s")]
     for r in rows:
         t = {name: float(r[name]) for name in times}
@@ -183,20 +184,23 @@ def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_
         if policy == "regvggt-compile":
             return subprocess.CompletedProcess(cmd, 1, stdout="", stderr="Traceback ...\nRuntimeError: no compiler")
         if "--record" in cmd:  # the variants the cold start compiled, for the precompiled start
-            Path(cmd[cmd.index("--record") + 1]).write_text("[]")
+            Path(cmd[cmd.index("--record") + 1]).write_text('{"triton": "3.6.0", "variants": []}')
         times = dict.fromkeys(bench.FIELDS[2:-1], 1.0)
         return subprocess.CompletedProcess(cmd, 0, stdout=bench.RESULT + json.dumps(times) + "\n", stderr="")
 
     monkeypatch.setattr(bench.subprocess, "run", fake_run)
     assert bench.main(["--tiny", "--policies", "regvggt,regvggt-compile", "--csv", str(out)]) == 0
     assert [(p, first) for p, _, first in folders] == [("regvggt", True), ("regvggt", False), ("regvggt", True),
-                                                       ("regvggt-compile", True), ("regvggt-compile", False)]
-    assert folders[0][1] == folders[1][1] != folders[2][1]  # the precompiled start: cold caches of its own
-    assert len({folders[0][1], folders[2][1], folders[3][1]}) == 3 and folders[3][1] == folders[4][1]
+                                                       ("regvggt", True), ("regvggt-compile", True),
+                                                       ("regvggt-compile", False)]
+    # the precompiled starts: cold caches of their own each
+    assert folders[0][1] == folders[1][1] and len({folders[i][1] for i in (0, 2, 3, 4)}) == 4
+    assert folders[4][1] == folders[5][1]
     assert not any(folder.exists() for _, folder, _ in folders)  # its own folders, removed after
     rows = list(csv.DictReader(out.open()))
     failed = "failed (exit 1): RuntimeError: no compiler"
     assert [(r["start"], r["status"]) for r in rows] == [("cold", "ok"), ("warm", "ok"), ("precompiled", "ok"),
-                                                          ("cold", failed), ("warm", failed)]
+                                                          ("precompiled-fork", "ok"), ("cold", failed),
+                                                          ("warm", failed)]
     with pytest.raises(SystemExit):  # an equal-budget baseline needs a stream length: not a start setting
         bench.main(["--tiny", "--policies", "xstream", "--csv", str(out)])

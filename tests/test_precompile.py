@@ -18,13 +18,16 @@ HERE = Path(__file__).parent
 
 def test_precompiled_variants_are_the_jits_cache_hits(tmp_path):
     env = dict(os.environ, TRITON_INTERPRET="0")  # compile for real (for sm_90 where no GPU is here)
-    done = subprocess.run([sys.executable, str(HERE / "precompile_run.py"), str(tmp_path / "a"), str(tmp_path / "b")],
-                          env=env, capture_output=True, text=True, timeout=900)
+    caches = [str(tmp_path / name) for name in "abc"]
+    done = subprocess.run([sys.executable, str(HERE / "precompile_run.py"), *caches], env=env, capture_output=True,
+                          text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     seen = json.loads(done.stdout.strip().splitlines()[-1])
     assert seen["recorded"] == 1 and not seen["cached_before"]  # one variant, each compile of it once
     assert seen["started"] == 1 and seen["failed"] == [] and seen["cached_after"]
     assert seen["jit_cache_hits"] == [True]  # the JIT's own compile loads what the worker wrote
+    if hasattr(os, "fork"):  # the same from copies of the process
+        assert seen["forked_failed"] == [] and seen["forked_jit_cache_hits"] == [True]
     assert seen["started_when_warm"] == 0  # a warm cache starts no worker
     assert seen["for_other_card"] == 0  # a variant recorded for another architecture is left out
     assert seen["renamed"] == [0, 1]  # no such kernel here: left out, not started
@@ -40,6 +43,11 @@ def test_recording_collects_each_variant_once_and_keeps_the_previous_hook(monkey
             triton.knobs.runtime.jit_post_compile_hook(key=key, compile={"specialization_data": spec})
     assert specs == ["s1", "s2"] and calls == ["a", "b", "a"]
     assert triton.knobs.runtime.jit_post_compile_hook is previous
+
+
+def test_an_unknown_start_method_is_refused():
+    with pytest.raises(ValueError, match="start must be 'spawn' or 'fork'"):
+        precompile.Precompile([], None, 1, start="thread")
 
 
 def test_nothing_starts_in_the_interpreter(monkeypatch):
