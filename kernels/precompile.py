@@ -12,9 +12,9 @@ the kernel's full name, argument types, constexprs, alignment attributes and com
 without touching the GPU, and rebuild the compile exactly as the JIT does
 (``ASTSource`` + ``compile``), so the cache keys are the JIT's.
 
-``warm_start()`` precompiles the variants a default stream launches, as shipped beside this module
-(``variants.json``: recorded on a GPU by ``benchmarks/bench_start.py``, for one Triton version),
-once per process; a stream waits for it before its first frame.
+``warm_start()`` precompiles the variants a default stream launches where a package ships them
+beside this module (``variants.json``, as ``benchmarks/bench_start.py`` records them on a GPU for one
+Triton version), once per process; a stream waits for it before its first frame.
 """
 
 from __future__ import annotations
@@ -253,10 +253,13 @@ def warm_start(device=None) -> Precompile:
     if device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1":
         return Precompile([], None, 0)
     try:
+        specs = shipped_variants()
+        if not specs:  # none ship for this Triton: nothing to ask the driver
+            return Precompile([], None, 0)
         with torch.cuda.device(device):
             target = current_target()
         if target not in _warm_starts:
-            _warm_starts[target] = precompile(shipped_variants(), target=target)
+            _warm_starts[target] = precompile(specs, target=target)
         return _warm_starts[target]
     except Exception as exc:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",

@@ -45,6 +45,13 @@ def test_recording_collects_each_variant_once_and_keeps_the_previous_hook(monkey
     assert triton.knobs.runtime.jit_post_compile_hook is previous
 
 
+def test_warm_start_without_shipped_variants_asks_nothing_of_the_driver(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setattr(precompile, "shipped_variants", lambda: [])
+    monkeypatch.setattr(precompile, "current_target", lambda: pytest.fail("the driver was asked"))
+    assert precompile.warm_start("cuda").specs == []
+
+
 def test_an_unknown_start_method_is_refused():
     with pytest.raises(ValueError, match="start must be 'spawn' or 'fork'"):
         precompile.Precompile([], None, 1, start="thread")
@@ -73,6 +80,7 @@ def test_warm_start_runs_once_per_process_and_target(monkeypatch):
     monkeypatch.setattr(precompile, "_warm_starts", {})
     monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
+    monkeypatch.setattr(precompile, "shipped_variants", lambda: ["spec"])
     monkeypatch.setattr(precompile, "precompile", lambda specs, target: started.append(target) or object())
     first = precompile.warm_start("cuda")
     assert precompile.warm_start("cuda:0") is first and len(started) == 1
@@ -86,6 +94,7 @@ def test_warm_start_that_cannot_start_warns_and_returns_an_empty_job(monkeypatch
     def no_gpu():
         raise RuntimeError("no CUDA GPUs are available")
 
+    monkeypatch.setattr(precompile, "shipped_variants", lambda: ["spec"])
     monkeypatch.setattr(precompile, "current_target", no_gpu)
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     with pytest.warns(UserWarning, match="compile at first launch: no CUDA GPUs"):
