@@ -78,8 +78,4 @@ def extensions():
 
 
 ext_modules, cmdclass = extensions()
-# the Triton variants a default stream launches, precompiled at start (regvggt.kernels.precompile), where recorded
-PACKAGE_DATA = {"regvggt.kernels": ["variants.json"]}
-
-setup(packages=PACKAGES, package_dir=PACKAGE_DIR, package_data=PACKAGE_DATA, ext_modules=ext_modules,
-      cmdclass=cmdclass)
+setup(packages=PACKAGES, package_dir=PACKAGE_DIR, ext_modules=ext_modules, cmdclass=cmdclass)

@@ -8,8 +8,7 @@ process is the cold start and the second the warm one. Two more (``precompiled``
 start cold again, each with cache folders of its own, but first hand the Triton variants the cold
 process compiled to ``regvggt.kernels.precompile`` (worker processes compiling them while the model is
 built: fresh interpreters, or copies of the process) and wait for them before the session. The cold
-start's variants are also written beside the CSV, as ``variants_<policy>.json`` in the form a package
-ships them (``regvggt/kernels/variants.json``).
+start's variants are also written beside the CSV, as ``variants_<policy>.json``.
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
 device), ``precompile_wait_s`` (the precompiled start's wait after the build; ``precompiled``: the
@@ -88,7 +87,7 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
           precompile_from: str | None = None, precompile_start: str = "spawn") -> dict:
     """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms). ``record``:
     a path to write the Triton variants the frames compile to (``{"triton": version, "variants": [spec, ...]}``,
-    as ``regvggt.kernels.precompile.shipped_variants`` reads them); ``precompile_from``:
+    as ``regvggt.kernels.precompile.read_variants`` reads them); ``precompile_from``:
     such a file, whose variants worker processes compile while the model is built, started as
     ``precompile_start`` says ("spawn" or "fork")."""
     t0 = time.perf_counter()
@@ -100,9 +99,9 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     device, (height, width) = bench_stream.bench_device("bench_start", tiny)
     job = None
     if precompile_from and device.type == "cuda":
-        from regvggt.kernels.precompile import precompile, shipped_variants
+        from regvggt.kernels.precompile import precompile, read_variants
 
-        job = precompile(shipped_variants(Path(precompile_from)), start=precompile_start)
+        job = precompile(read_variants(Path(precompile_from)), start=precompile_start)
     model = bench_stream.build_model(tiny, device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()

@@ -12,9 +12,9 @@ the kernel's full name, argument types, constexprs, alignment attributes and com
 without touching the GPU, and rebuild the compile exactly as the JIT does
 (``ASTSource`` + ``compile``), so the cache keys are the JIT's.
 
-``warm_start()`` precompiles the variants a default stream launches where a package ships them
-beside this module (``variants.json``, as ``benchmarks/bench_start.py`` records them on a GPU for one
-Triton version), once per process; a stream waits for it before its first frame.
+``benchmarks/bench_start.py`` times a cold start that precompiles the variants another cold start
+recorded; streams do not precompile until that beats compiling at first launch (``benchmarks/RESULTS.md``,
+start-up).
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ import subprocess
 import sys
 import threading
 import time
-import warnings
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -37,7 +36,6 @@ from triton import knobs
 # Options that ``parse_options`` derives from the target and the installation (libdevice's path):
 # left out of a spec, so one recorded elsewhere compiles here as this machine's JIT would.
 _DERIVED = ("arch", "extern_libs")
-SHIPPED = Path(__file__).with_name("variants.json")
 _RECORD = "precompiled: "  # a worker's line per variant on stdout
 
 
@@ -228,43 +226,14 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None,
     return Precompile(missing, target, workers, unknown, start)
 
 
-def shipped_variants(path: Path = SHIPPED) -> list[str]:
-    """The specs in ``path`` (``{"triton": version, "variants": [spec, ...]}``) when they were recorded
-    with the Triton installed here, else [] (another version's kernels need not be the ones it JITs)."""
+def read_variants(path: Path) -> list[str]:
+    """The specs of a variants file (``{"triton": version, "variants": [spec, ...]}``, as
+    ``benchmarks/bench_start.py`` records them) when recorded with the Triton installed here, else []
+    (another version's kernels need not be the ones it JITs)."""
     import triton
 
-    if not path.exists():
-        return []
-    shipped = json.loads(path.read_text())
-    return list(shipped["variants"]) if shipped.get("triton") == triton.__version__ else []
-
-
-_warm_starts: dict = {}  # target -> the Precompile of its shipped variants
-
-
-def warm_start(device=None) -> Precompile:
-    """``precompile(shipped_variants())`` for ``device``'s target (a CUDA device, default the current
-    one), once per process and target: later calls get the same job; an empty one for a device of
-    another type, in the interpreter, or where it cannot start (a warning says why; launches then
-    compile their variants themselves, as without it). Never raises."""
-    import torch
-
-    device = torch.device("cuda") if device is None else torch.device(device)
-    if device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1":
-        return Precompile([], None, 0)
-    try:
-        specs = shipped_variants()
-        if not specs:  # none ship for this Triton: nothing to ask the driver
-            return Precompile([], None, 0)
-        with torch.cuda.device(device):
-            target = current_target()
-        if target not in _warm_starts:
-            _warm_starts[target] = precompile(specs, target=target)
-        return _warm_starts[target]
-    except Exception as exc:
-        warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
-                      stacklevel=2)
-        return Precompile([], None, 0)
+    recorded = json.loads(Path(path).read_text())
+    return list(recorded["variants"]) if recorded.get("triton") == triton.__version__ else []
 
 
 def _compile_all(specs: Sequence[str], target, out) -> None:
@@ -286,8 +255,7 @@ def _worker(target_fields: str) -> None:
     _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout)
 
 
-__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "recording", "shipped_variants",
-           "warm_start"]
+__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "read_variants", "recording"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1])
