@@ -67,13 +67,9 @@ def current_target():
     return driver.active.get_current_target()
 
 
-def _target_arch(target) -> str:
-    return f"sm{target.arch}"
-
-
 def for_target(specs: Iterable[str], target) -> list[str]:
     """The specs recorded for ``target``'s architecture (a list may hold several cards')."""
-    arch = _target_arch(target)
+    arch = f"sm{target.arch}"  # as parse_options names it
     return [s for s in specs if json.loads(s)["options"].get("arch", arch) == arch]
 
 
@@ -115,13 +111,12 @@ def is_cached(spec: str, target) -> bool:
     return (manager.get_group(metadata) or {}).get(metadata) is not None
 
 
-def _compile(spec: str, target) -> str:
-    """Compile ``spec`` for ``target`` into the disk cache -> the kernel's name."""
+def _compile(spec: str, target) -> None:
+    """Compile ``spec`` for ``target`` into the disk cache."""
     from triton.compiler import compile
 
     src, options, _ = _source(spec, target)
     compile(src, target=target, options=options.__dict__)
-    return src.name
 
 
 class Precompile:

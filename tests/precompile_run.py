@@ -3,8 +3,8 @@
 
 A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
 spawned workers into the empty cache B and by forked ones into the empty cache C; the JIT's
-own compile path then finds it in each. Without a
-GPU the JIT is given a driver that only names an sm_90 target: it compiles, launches nothing.
+own compile path then finds it in each. Without a GPU the JIT is given a driver that only names
+an sm_90 target: it compiles, launches nothing.
 """
 
 import json
