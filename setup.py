@@ -78,4 +78,8 @@ def extensions():
 
 
 ext_modules, cmdclass = extensions()
-setup(packages=PACKAGES, package_dir=PACKAGE_DIR, ext_modules=ext_modules, cmdclass=cmdclass)
+# the Triton variants a default stream launches, precompiled at start (regvggt.kernels.precompile), where recorded
+PACKAGE_DATA = {"regvggt.kernels": ["variants.json"]}
+
+setup(packages=PACKAGES, package_dir=PACKAGE_DIR, package_data=PACKAGE_DATA, ext_modules=ext_modules,
+      cmdclass=cmdclass)

@@ -4,16 +4,15 @@ Per policy setting (``bench_stream.py``'s keys: ``regvggt`` is what ``reconstruc
 flags, ``regvggt-compile`` adds ``--compile``), two fresh Python processes in turn each build the
 full-size model (random weights) and stream random 518x392 frames. Both use one set of cache folders
 that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
-process is the cold start and the second the warm one. Two more (``precompiled``, ``precompiled-fork``)
-start cold again, each with cache folders of its own, but first hand the Triton variants the cold
-process compiled to ``regvggt.kernels.precompile`` (worker processes compiling them while the model is
-built: fresh interpreters, or copies of the process) and wait for them before the session. The cold
-start's variants are also written beside the CSV, as ``variants_<policy>.json``.
+process is the cold start and the second the warm one; a stream precompiles the Triton variants the
+package ships (``regvggt/kernels/variants.json``) in forked workers before its first frame. A third
+(``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``: each
+variant compiles at its first launch. The cold start's variants are written beside the CSV, as
+``variants_<policy>.json`` in the form the package ships them.
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
-device), ``precompile_wait_s`` (the precompiled start's wait after the build; ``precompiled``: the
-variants that compiled), ``session_s`` (``model.stream``), ``frame1_s`` (the eager first frame: its
-kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
+device), ``session_s`` (``model.stream``), ``frame1_s`` (the eager first frame: it waits for
+the precompiling workers, its kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
 end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
 and count of the Triton JIT's compiles (or loads from its disk cache, when warm), ``triton_slowest`` the
@@ -40,8 +39,7 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "session_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "precompiled", "precompile_wait_s",
-          "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -83,13 +81,10 @@ def time_triton_compiles() -> dict:
     return stats
 
 
-def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str | None = None,
-          precompile_from: str | None = None, precompile_start: str = "spawn") -> dict:
+def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str | None = None) -> dict:
     """One fresh process's start: -> the times of ``FIELDS`` (seconds, ``steady_ms`` in ms). ``record``:
-    a path to write the Triton variants the frames compile to (``{"triton": version, "variants": [spec, ...]}``,
-    as ``regvggt.kernels.precompile.read_variants`` reads them); ``precompile_from``:
-    such a file, whose variants worker processes compile while the model is built, started as
-    ``precompile_start`` says ("spawn" or "fork")."""
+    a path to write the Triton variants the frames compile or load (``{"triton": version, "variants":
+    [spec, ...]}``, as ``regvggt.kernels.precompile.read_variants`` reads them)."""
     t0 = time.perf_counter()
     import torch
 
@@ -97,19 +92,10 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     compiles = time_triton_compiles()
     imported = time.perf_counter()
     device, (height, width) = bench_stream.bench_device("bench_start", tiny)
-    job = None
-    if precompile_from and device.type == "cuda":
-        from regvggt.kernels.precompile import precompile, read_variants
-
-        job = precompile(read_variants(Path(precompile_from)), start=precompile_start)
     model = bench_stream.build_model(tiny, device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
     built = time.perf_counter()
-    precompiled = {}
-    if job is not None:
-        failed = job.wait(timeout=600)
-        precompiled = dict(precompiled=len(job.specs) - len(failed), precompile_wait_s=time.perf_counter() - built)
     recorder = contextlib.nullcontext([])
     if record and device.type == "cuda":
         from regvggt.kernels.precompile import recording
@@ -136,7 +122,7 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
     if record:
         triton_version = sys.modules["triton"].__version__ if specs else None  # specs: Triton ran
         Path(record).write_text(json.dumps({"triton": triton_version, "variants": specs}, indent=0))
-    return dict(**precompiled, import_s=imported - t0, build_s=built - imported, session_s=session_s,
+    return dict(import_s=imported - t0, build_s=built - imported, session_s=session_s,
                 frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
@@ -149,10 +135,10 @@ def slowest(by_kernel: dict, count: int = 5) -> str:
     return ", ".join(f"{name} {seconds:.1f} x{n}" for name, (seconds, n) in ranked)
 
 
-def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float, extra=()) -> dict:
-    """Spawn one process with the cache folders under ``caches`` (and the child's ``extra`` arguments)
-    -> its times, or a status saying why none."""
-    env = dict(os.environ, **{name: str(caches / sub) for name, sub in CACHES.items()})
+def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float, extra=(), env=None) -> dict:
+    """Spawn one process with the cache folders under ``caches``, the child's ``extra`` arguments and
+    ``env``'s variables -> its times, or a status saying why none."""
+    env = dict(os.environ, **(env or {}), **{name: str(caches / sub) for name, sub in CACHES.items()})
     cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames), *extra]
     cmd += ["--tiny"] if tiny else []
     spawned = time.time()
@@ -178,9 +164,7 @@ def report(row: dict) -> None:
           f"{row['frame1_s']:.1f}), at speed after "
           f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
           f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
-          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")
-          + (f"; {row['precompiled']} precompiled, waited {row['precompile_wait_s']:.1f} s after the build"
-             if row.get("precompiled") is not None else ""))
+          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else ""))
 
 
 def main(argv=None) -> int:
@@ -191,20 +175,17 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", default="benchmarks/out/start.csv")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds one process may take (default 300)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
-    ap.add_argument("--no-precompiled", action="store_true",
-                    help="leave out the precompiled starts (cold, the cold start's Triton variants precompiled)")
+    ap.add_argument("--no-baseline", action="store_true",
+                    help="leave out the cold start without precompiling (REGVGGT_PRECOMPILE=0)")
     ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     ap.add_argument("--record", help=argparse.SUPPRESS)  # the child writes its Triton variants here
-    ap.add_argument("--precompile-from", help=argparse.SUPPRESS)  # the child precompiles these first
-    ap.add_argument("--precompile-start", default="spawn", help=argparse.SUPPRESS)  # its workers: spawn, fork
     ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
     args = ap.parse_args(argv)
     if args.frames < 4:
         ap.error(f"--frames must be at least 4 (frame 1, the capture, and steady frames), got {args.frames}")
     if args.child:
         spawned = time.time() if args.spawned is None else args.spawned
-        print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned, args.record,
-                                        args.precompile_from, args.precompile_start)))
+        print(RESULT + json.dumps(child(args.child, args.frames, args.tiny, spawned, args.record)))
         return 0
 
     import torch
@@ -229,14 +210,11 @@ def main(argv=None) -> int:
         for key in keys:
             with tempfile.TemporaryDirectory(prefix="regvggt-start-") as folder:  # ours: removed after
                 variants = Path(folder) / "variants.json"  # what the cold start compiled
-                starts = [("cold", "shared", ["--record", str(variants)]), ("warm", "shared", [])]
-                if not args.no_precompiled:
-                    for name, how in (("precompiled", "spawn"), ("precompiled-fork", "fork")):
-                        starts.append((name, name, ["--precompile-from", str(variants), "--precompile-start", how]))
-                for start, caches, extra in starts:
-                    if start.startswith("precompiled") and not variants.exists():
-                        continue  # the cold start failed
-                    times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra)
+                starts = [("cold", "shared", ["--record", str(variants)], {}), ("warm", "shared", [], {})]
+                if not args.no_baseline:
+                    starts.append(("cold-no-precompile", "baseline", [], {"REGVGGT_PRECOMPILE": "0"}))
+                for start, caches, extra, env in starts:
+                    times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra, env)
                     row = dict(policy=bench_stream.POLICIES[key][0], start=start,
                                **{k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()})
                     writer.writerow(row)

@@ -12,9 +12,9 @@ the kernel's full name, argument types, constexprs, alignment attributes and com
 without touching the GPU, and rebuild the compile exactly as the JIT does
 (``ASTSource`` + ``compile``), so the cache keys are the JIT's.
 
-``benchmarks/bench_start.py`` times a cold start that precompiles the variants another cold start
-recorded; streams do not precompile until that beats compiling at first launch (``benchmarks/RESULTS.md``,
-start-up).
+``warm_start()`` precompiles the variants a default stream launches where a package ships them
+beside this module (``variants.json``, as ``benchmarks/bench_start.py`` records them on a GPU for one
+Triton version), in forked workers, once per process; a stream waits for it before its first frame.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -36,6 +37,7 @@ from triton import knobs
 # Options that ``parse_options`` derives from the target and the installation (libdevice's path):
 # left out of a spec, so one recorded elsewhere compiles here as this machine's JIT would.
 _DERIVED = ("arch", "extern_libs")
+SHIPPED = Path(__file__).with_name("variants.json")
 _RECORD = "precompiled: "  # a worker's line per variant on stdout
 
 
@@ -139,6 +141,8 @@ class Precompile:
         self._threads = []
         for i in range(min(workers, len(self.specs))):
             worker = {"specs": self.specs[i::workers], "stdout": "", "why": ""}
+            if start == "fork":
+                self._fork(worker, target)
             run = self._spawned if start == "spawn" else self._forked
             thread = threading.Thread(target=run, args=(worker, target), daemon=True)
             self._workers.append(worker)
@@ -157,9 +161,12 @@ class Precompile:
         worker["why"] = (stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
 
     @staticmethod
-    def _forked(worker: dict, target) -> None:
+    def _fork(worker: dict, target) -> None:
+        """Fork a worker from the calling thread; its reader thread (``_forked``) collects its output."""
         read, write = os.pipe()
-        pid = os.fork()
+        with warnings.catch_warnings():  # 3.12+ warns of forking a threaded process: the copy only compiles
+            warnings.simplefilter("ignore", DeprecationWarning)
+            pid = os.fork()
         if pid == 0:  # the copy: compile, report, leave without running this process's exit handlers
             try:
                 os.close(read)
@@ -168,10 +175,14 @@ class Precompile:
             finally:
                 os._exit(0)
         os.close(write)
+        worker["pid"], worker["read"] = pid, read
         worker["stop"] = lambda: os.kill(pid, 9)
-        with os.fdopen(read) as out:
+
+    @staticmethod
+    def _forked(worker: dict, target) -> None:
+        with os.fdopen(worker["read"]) as out:
             worker["stdout"] = out.read()
-        status = os.waitpid(pid, 0)[1]
+        status = os.waitpid(worker["pid"], 0)[1]
         worker["why"] = f"exit status {status}"
 
     def wait(self, timeout: float | None = None) -> list[tuple[str, str]]:
@@ -221,14 +232,48 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None,
     return Precompile(missing, target, workers, unknown, start)
 
 
-def read_variants(path: Path) -> list[str]:
+def read_variants(path: Path = SHIPPED) -> list[str]:
     """The specs of a variants file (``{"triton": version, "variants": [spec, ...]}``, as
-    ``benchmarks/bench_start.py`` records them) when recorded with the Triton installed here, else []
-    (another version's kernels need not be the ones it JITs)."""
+    ``benchmarks/bench_start.py`` records them; default: the one shipped beside this module) when
+    recorded with the Triton installed here, else [] (another version's kernels need not be the ones
+    it JITs); [] where there is none."""
     import triton
 
+    if not Path(path).exists():
+        return []
     recorded = json.loads(Path(path).read_text())
     return list(recorded["variants"]) if recorded.get("triton") == triton.__version__ else []
+
+
+_warm_starts: dict = {}  # target -> the Precompile of its shipped variants
+
+
+def warm_start(device=None) -> Precompile:
+    """``precompile(read_variants(), start="fork")`` for ``device``'s target (a CUDA device, default
+    the current one), once per process and target: later calls get the same job; an empty one for a
+    device of another type, in the interpreter, with ``REGVGGT_PRECOMPILE=0``, where processes cannot
+    fork (spawned workers, each importing torch first, finish later than compiling at first launch),
+    or where it cannot start (a
+    warning says why; launches then compile their variants themselves, as without it). Never raises."""
+    import torch
+
+    device = torch.device("cuda") if device is None else torch.device(device)
+    if (device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1" or not hasattr(os, "fork")
+            or os.environ.get("REGVGGT_PRECOMPILE", "1") == "0"):
+        return Precompile([], None, 0)
+    try:
+        specs = read_variants()
+        if not specs:  # none ship for this Triton: nothing to ask the driver
+            return Precompile([], None, 0)
+        with torch.cuda.device(device):
+            target = current_target()
+        if target not in _warm_starts:
+            _warm_starts[target] = precompile(specs, target=target, start="fork")
+        return _warm_starts[target]
+    except Exception as exc:
+        warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
+                      stacklevel=2)
+        return Precompile([], None, 0)
 
 
 def _compile_all(specs: Sequence[str], target, out) -> None:
@@ -250,7 +295,8 @@ def _worker(target_fields: str) -> None:
     _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout)
 
 
-__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "read_variants", "recording"]
+__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "read_variants",
+           "recording", "warm_start"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1])

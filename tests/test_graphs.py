@@ -52,6 +52,7 @@ def test_piece_graphs_give_the_eager_results_with_beside_work(beside, monkeypatc
     monkeypatch.setattr(PieceGraphs, "beside", beside)
     w = torch.randn(512, 512, device="cuda") / 512**0.5
     make = lambda x: forward(x, w, repeats=200)  # noqa: E731
+    run_steps(make(torch.randn(512, 512, device="cuda")), attend)  # eager first, as a stream's first frame
     graphs = PieceGraphs(make, [torch.randn(512, 512, device="cuda")])
     assert (graphs._side is not None) == beside
     for _ in range(3):  # fresh inputs each run: the side graph reads this run's values, not the last run's
@@ -66,6 +67,7 @@ def test_piece_graphs_give_the_eager_results_with_beside_work(beside, monkeypatc
 def test_a_run_cut_short_waits_for_its_beside_work():
     w = torch.randn(512, 512, device="cuda") / 512**0.5
     make = lambda x: forward(x, w, repeats=200)  # noqa: E731
+    run_steps(make(torch.randn(512, 512, device="cuda")), attend)  # eager first, as a stream's first frame
     graphs = PieceGraphs(make, [torch.randn(512, 512, device="cuda")])
 
     def fails_second(tag, q, k, v):

@@ -1,5 +1,7 @@
 """StreamVGGT sessions: policies against each other on a tiny random model, memory accounting, inputs."""
 
+import contextlib
+
 import pytest
 import torch
 
@@ -371,3 +373,36 @@ def test_the_dpt_head_in_channels_last_gives_the_checkpoint_layout(monkeypatch):
     for got, want in zip(results[True], results[False]):
         assert got.shape == want.shape
         torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+class _KernelJob:
+    """A stand-in for the shipped kernels' precompile job: records each wait (the frames done then)."""
+
+    def __init__(self, session_frames, error=None):
+        self.waits, self.session_frames, self.error = [], session_frames, error
+
+    def wait(self, timeout=None):
+        self.waits.append((self.session_frames(), timeout))
+        if self.error:
+            raise self.error
+        return []
+
+
+@pytest.mark.parametrize("error", [None, TimeoutError("precompile: 3 variants not compiled in 600 s")])
+def test_the_first_frame_waits_for_the_precompiling_kernels(tiny, monkeypatch, error):
+    from regvggt.model import streamvggt
+
+    sessions = []
+    job = _KernelJob(lambda: sessions[0].frames, error)
+    monkeypatch.setattr(streamvggt, "precompile_kernels", lambda device: job)
+    session = tiny.stream(policy=RegVGGT())
+    sessions.append(session)
+    frames = images(3)
+    with pytest.warns(UserWarning, match="compile at first launch") if error else contextlib.nullcontext():
+        first = session.step(frames[0])
+    rest = [session.step(img) for img in frames[1:]]
+    assert job.waits == [(0, streamvggt.PRECOMPILE_TIMEOUT_S)]  # once, before the first frame ran
+    _, plain = run(tiny, RegVGGT(), frames)
+    for got, want in zip([first, *rest], plain):  # the same stream as without it
+        for name in OUTPUTS:
+            torch.testing.assert_close(got[name], want[name], rtol=0, atol=0, equal_nan=True)

@@ -4,9 +4,11 @@ import json
 import os
 import subprocess
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
+import torch
 
 triton = pytest.importorskip("triton")
 from regvggt.kernels import precompile  # noqa: E402
@@ -43,12 +45,11 @@ def test_recording_collects_each_variant_once_and_keeps_the_previous_hook(monkey
     assert triton.knobs.runtime.jit_post_compile_hook is previous
 
 
-def test_a_variants_file_is_read_only_with_the_triton_it_was_recorded_with(tmp_path):
-    path = tmp_path / "variants.json"
-    path.write_text(json.dumps({"triton": triton.__version__, "variants": ["s1", "s2"]}))
-    assert precompile.read_variants(path) == ["s1", "s2"]
-    path.write_text(json.dumps({"triton": "0.0.1", "variants": ["s1"]}))
-    assert precompile.read_variants(path) == []
+def test_warm_start_without_shipped_variants_asks_nothing_of_the_driver(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setattr(precompile, "read_variants", lambda: [])
+    monkeypatch.setattr(precompile, "current_target", lambda: pytest.fail("the driver was asked"))
+    assert precompile.warm_start("cuda").specs == []
 
 
 def test_an_unknown_start_method_is_refused():
@@ -59,4 +60,43 @@ def test_an_unknown_start_method_is_refused():
 def test_nothing_starts_in_the_interpreter(monkeypatch):
     monkeypatch.setenv("TRITON_INTERPRET", "1")
     job = precompile.precompile(["{}"])
+    assert job.specs == [] and job.wait() == []
+
+
+def test_variants_files_are_used_only_with_the_triton_they_were_recorded_with(tmp_path):
+    path = tmp_path / "variants.json"
+    assert precompile.read_variants(path) == []  # none shipped
+    path.write_text(json.dumps({"triton": triton.__version__, "variants": ["s1", "s2"]}))
+    assert precompile.read_variants(path) == ["s1", "s2"]
+    path.write_text(json.dumps({"triton": "0.0.1", "variants": ["s1"]}))
+    assert precompile.read_variants(path) == []
+
+
+def test_warm_start_runs_once_per_process_and_target(monkeypatch):
+    from triton.backends.compiler import GPUTarget
+
+    started = []
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setattr(precompile, "_warm_starts", {})
+    monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
+    monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
+    monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
+    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start: started.append((target, start)) or object())
+    first = precompile.warm_start("cuda")
+    assert precompile.warm_start("cuda:0") is first and started == [(GPUTarget("cuda", 90, 32), "fork")]
+    assert precompile.warm_start("cpu").specs == [] and len(started) == 1  # nothing to compile off CUDA
+
+
+def test_warm_start_that_cannot_start_warns_and_returns_an_empty_job(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setattr(precompile, "_warm_starts", {})
+
+    def no_gpu():
+        raise RuntimeError("no CUDA GPUs are available")
+
+    monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
+    monkeypatch.setattr(precompile, "current_target", no_gpu)
+    monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
+    with pytest.warns(UserWarning, match="compile at first launch: no CUDA GPUs"):
+        job = precompile.warm_start("cuda")
     assert job.specs == [] and job.wait() == []

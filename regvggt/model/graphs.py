@@ -35,6 +35,10 @@ class PieceGraphs:
     the first stream waits for it before the last piece, the only one that may
     read its result. With ``beside = False`` it is captured inline instead.
 
+    Run the forward eagerly once first (a stream's first frame does): what
+    CUDA libraries set up at their first call (cuBLAS's handle) cannot be
+    captured.
+
     Args:
         make_steps: inputs -> a fresh ``AttentionSteps`` generator. Shapes and
             Python control flow must not depend on input values.

@@ -29,6 +29,21 @@ from .layers import AttentionSteps, Beside, run_steps
 from .pose import pose_encoding_to_extrinsic_intrinsic
 
 _HALF = (torch.float16, torch.bfloat16)
+PRECOMPILE_TIMEOUT_S = 60.0  # a stream's first frame waits at most this long for the shipped kernels (~7 s in turn on 2 cores)
+
+
+def precompile_kernels(device) -> Any:
+    """Start compiling the Triton kernel variants a default stream launches on ``device``, in worker
+    processes (``regvggt.kernels.precompile.warm_start``: once per process, nothing when Triton's cache
+    holds them) -> the job, which a stream's first frame waits for; None off CUDA or without Triton.
+    Call it before a slow model load to overlap the two; a stream calls it itself."""
+    if torch.device(device).type != "cuda":
+        return None
+    try:
+        from ..kernels.precompile import warm_start
+    except ImportError:  # no Triton: the stream runs PyTorch's ops
+        return None
+    return warm_start(device)
 
 
 class StreamVGGT(nn.Module):
@@ -238,6 +253,7 @@ class StreamSession:
                 f"got heads_dtype={heads_dtype} with dtype={dtype}"
             )
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        self._precompiling = precompile_kernels(self.device)  # compiling while the weights are stored; waited for by frame 1
         stored_half = getattr(model, "_matmul_dtype", None)
         wanted_half = (dtype, heads_dtype is not None) if dtype in _HALF else None
         if stored_half is not None and wanted_half != stored_half and not model._restore_matmul_weights():
@@ -355,6 +371,14 @@ class StreamSession:
         with self._heads_precision():
             return self.model.depth_head(dpt_in, image_hw), self.model.point_head(dpt_in, image_hw)
 
+    def _wait_for_kernels(self) -> None:
+        """Wait for the shipped Triton kernels compiling in workers: the first frame's launches then load them."""
+        job, self._precompiling = self._precompiling, None
+        try:
+            job.wait(timeout=PRECOMPILE_TIMEOUT_S)
+        except TimeoutError as exc:
+            warnings.warn(f"{exc}; the others compile at first launch", stacklevel=5)  # the caller of step()
+
     def _attend(self, frame):
         """Answer a frame's attention requests: the memory policy's global attention, the camera cache's."""
         def attend(tag, q, k, v):
@@ -433,6 +457,8 @@ class StreamSession:
         )
         if self.frames == 0 and self.expected_frames is not None:
             self._size_arenas(frame)
+        if self._precompiling is not None:
+            self._wait_for_kernels()
         attend = self._attend(frame)
         # The first frame runs eagerly: it takes the first-frame tokens, and warms every kernel up for the capture.
         # Graphs hold no stream state (each replay rewrites their buffers), so a failed frame leaves them usable.

@@ -24,6 +24,7 @@ from ..inputs import Preprocessor, RawFrame, discover, iter_frames
 from ..ply import background_mask, select_points
 from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
 from ...model.config import StreamVGGTConfig
+from ...model.streamvggt import precompile_kernels
 from .model import RANDOM, load_model, make_policy, policy_notes
 from .outputs import RunOutputs, check_out_dir, new_run_record, now, os_error_text, prepare_out_dir, written_record
 from .progress import DeferSigint, Progress
@@ -90,6 +91,7 @@ def cmd_reconstruct(args) -> int:
     check_out_dir(args.out, args.overwrite, written)
     config, device, dtype = model_setup(args)
     info(f"input: {src.describe()}; {planned if planned is not None else 'unknown number of'} frames to process")
+    precompile_kernels(device)  # compiling in workers while the checkpoint loads
     model, cfg, width = load_checked(args, config)
     live = None
     if getattr(args, "live_view", None) is not None:

@@ -24,6 +24,7 @@ from ..inputs import discover, is_live_spec
 from ..runtime import dtype_name
 from ..writers import read_json, write_json_atomic
 from .outputs import TOOL, check_out_dir, now, written_record
+from ...model.streamvggt import precompile_kernels
 from .reconstruct import _check_args, load_checked, model_setup, reconstruct_one
 
 JOBS = "jobs.json"
@@ -240,6 +241,7 @@ def _run_items(args, mine: list[dict], plan: dict, config: dict | None, device, 
     """This rank's inputs, one after another with one model; an input that fails is said and the next one runs."""
     if not mine:
         return 0
+    precompile_kernels(device)  # compiling in workers while the checkpoint loads
     model, cfg, width = load_checked(args, config)
     code = 0
     for it in mine:
