@@ -25,6 +25,7 @@ from .compile import compile_pieces, is_compiled, uncompile_pieces
 from .config import StreamVGGTConfig
 from .dpt_head import DPTHead
 from .graphs import PieceGraphs
+from .host_copy import to_host
 from .layers import AttentionSteps, Beside, run_steps
 from .pose import pose_encoding_to_extrinsic_intrinsic
 
@@ -155,9 +156,10 @@ class StreamVGGT(nn.Module):
     def _store_matmul_weights(self, dtype: torch.dtype, heads: bool = False) -> None:
         """Cast the matmul weights to ``dtype`` in place (the casts autocast makes). Their
         full-precision values stay on the CPU, so that a later float stream gets them back exactly."""
-        self._full_precision_matmul, self._matmul_versions = {}, {}
-        for name, p in self._matmul_params(heads):
-            self._full_precision_matmul[name] = p.detach().to("cpu", copy=True)
+        params = dict(self._matmul_params(heads))
+        self._full_precision_matmul = dict(zip(params, to_host(list(params.values()))))
+        self._matmul_versions = {}
+        for name, p in params.items():
             p.data = p.data.to(dtype)
             self._matmul_versions[name] = p._version
         self._matmul_dtype = (dtype, heads)
