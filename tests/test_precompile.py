@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -100,3 +101,28 @@ def test_warm_start_that_cannot_start_warns_and_returns_an_empty_job(monkeypatch
     with pytest.warns(UserWarning, match="compile at first launch: no CUDA GPUs"):
         job = precompile.warm_start("cuda")
     assert job.specs == [] and job.wait() == []
+
+
+needs_fork = pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork on this platform")
+
+
+@needs_fork
+def test_forked_workers_report_every_variant(monkeypatch):
+    def compile_or_fail(spec, target):  # the workers are copies: they run this
+        if spec == "bad":
+            raise RuntimeError("no such variant")
+
+    monkeypatch.setattr(precompile, "_compile", compile_or_fail)
+    job = precompile.Precompile(["s1", "bad", "s3", "s4"], None, workers=3, start="fork")
+    assert job.wait(timeout=60) == [("bad", "RuntimeError: no such variant")]
+
+
+@needs_fork
+def test_a_forked_precompile_past_its_timeout_is_stopped(monkeypatch):
+    monkeypatch.setattr(precompile, "_compile", lambda spec, target: time.sleep(60))
+    job = precompile.Precompile(["s1", "s2"], None, workers=2, start="fork")
+    started = time.monotonic()
+    with pytest.raises(TimeoutError, match="2 variants not compiled in 0.5 s"):
+        job.wait(timeout=0.5)
+    job._threads[0].join(timeout=20)  # the workers were killed: their pipes closed, the copy reaped
+    assert not job._threads[0].is_alive() and time.monotonic() - started < 20
