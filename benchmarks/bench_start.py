@@ -7,7 +7,8 @@ that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT 
 process is the cold start and the second the warm one; a stream precompiles the Triton variants the
 package ships (``regvggt/kernels/variants.json``) in forked workers before its first frame. A third
 (``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``: each
-variant compiles at its first launch. The cold start's variants are written beside the CSV, as
+variant compiles at its first launch; ``--workers 4,8`` adds cold starts with that many precompiling
+workers. The cold start's variants are written beside the CSV, as
 ``variants_<policy>.json`` in the form the package ships them.
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
@@ -16,7 +17,9 @@ the precompiling workers, its kernels compile or load here), ``frame2_s`` (the C
 frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
 end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
 and count of the Triton JIT's compiles (or loads from its disk cache, when warm), ``triton_slowest`` the
-kernels that took longest in total (``name seconds xcount``, at most five). Frames are timed on the host,
+kernels that took longest in total (``name seconds xcount``, at most five); ``precompiled`` /
+``precompile_s``: the variants the session precompiled and the seconds from its start to the last
+worker's end. Frames are timed on the host,
 synchronized.
 
     python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10]
@@ -39,7 +42,8 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "session_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "precompiled",
+          "precompile_s", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -119,10 +123,17 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
             seconds.append(time.perf_counter() - begin)
             if frame < 2:
                 ends.append(time.time())
+    precompiled = {}
+    if device.type == "cuda":
+        from regvggt.kernels.precompile import warm_start
+
+        job = warm_start(device)  # the session's, once per process
+        if job.specs:
+            precompiled = dict(precompiled=len(job.specs), precompile_s=job.seconds)
     if record:
         triton_version = sys.modules["triton"].__version__ if specs else None  # specs: Triton ran
         Path(record).write_text(json.dumps({"triton": triton_version, "variants": specs}, indent=0))
-    return dict(import_s=imported - t0, build_s=built - imported, session_s=session_s,
+    return dict(**precompiled, import_s=imported - t0, build_s=built - imported, session_s=session_s,
                 frame1_s=seconds[0], frame2_s=seconds[1],
                 steady_ms=statistics.median(seconds[3:]) * 1e3, to_first_frame_s=ends[0] - spawned,
                 to_steady_s=ends[1] - spawned, triton_compile_s=compiles["seconds"],
@@ -164,7 +175,9 @@ def report(row: dict) -> None:
           f"{row['frame1_s']:.1f}), at speed after "
           f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
           f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
-          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else ""))
+          + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")
+          + (f"; {row['precompiled']} precompiled in {row['precompile_s']:.1f} s from the session's start"
+             if row.get("precompiled") else ""))
 
 
 def main(argv=None) -> int:
@@ -177,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
     ap.add_argument("--no-baseline", action="store_true",
                     help="leave out the cold start without precompiling (REGVGGT_PRECOMPILE=0)")
+    ap.add_argument("--workers", default="",
+                    help="comma list of precompile worker counts, a cold start each (REGVGGT_PRECOMPILE=n)")
     ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     ap.add_argument("--record", help=argparse.SUPPRESS)  # the child writes its Triton variants here
     ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
@@ -213,6 +228,8 @@ def main(argv=None) -> int:
                 starts = [("cold", "shared", ["--record", str(variants)], {}), ("warm", "shared", [], {})]
                 if not args.no_baseline:
                     starts.append(("cold-no-precompile", "baseline", [], {"REGVGGT_PRECOMPILE": "0"}))
+                for n in filter(None, args.workers.split(",")):
+                    starts.append((f"cold-{n}-workers", f"workers{n}", [], {"REGVGGT_PRECOMPILE": n}))
                 for start, caches, extra, env in starts:
                     times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra, env)
                     row = dict(policy=bench_stream.POLICIES[key][0], start=start,

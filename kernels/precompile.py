@@ -138,6 +138,7 @@ class Precompile:
             raise ValueError(f"start must be 'spawn' or 'fork', got {start!r}")
         self.specs = list(specs)
         self.unknown = list(unknown)
+        self.started = time.perf_counter()
         # per worker: its specs, its output once it ended, how to stop it
         self._workers: list[dict] = [{"specs": self.specs[i::workers], "stdout": "", "why": ""}
                          for i in range(min(workers, len(self.specs)))]
@@ -159,6 +160,7 @@ class Precompile:
         worker["stop"] = proc.kill
         worker["stdout"], stderr = proc.communicate(json.dumps(worker["specs"]))
         worker["why"] = (stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+        worker["ended"] = time.perf_counter()
 
     def _fork(self, target) -> int:
         """Fork one copy of this process, from the calling thread, that forks the workers and reaps them:
@@ -201,7 +203,14 @@ class Precompile:
             with os.fdopen(worker.pop("read")) as out:
                 worker["stdout"] = out.read()
             worker["why"] = "its forked process ended"
+            worker["ended"] = time.perf_counter()
         os.waitpid(pid, 0)
+
+    @property
+    def seconds(self) -> float | None:
+        """From the start to the last worker's end; None while one runs (0.0 with none)."""
+        ends = [w.get("ended") for w in self._workers]
+        return None if None in ends else max(ends, default=self.started) - self.started
 
     def wait(self, timeout: float | None = None) -> list[tuple[str, str]]:
         """Block until every worker ended -> [(spec, error)] for the variants that did not compile
@@ -268,17 +277,21 @@ _warm_starts: dict = {}  # target -> the Precompile of its shipped variants
 
 def warm_start(device=None) -> Precompile:
     """``precompile(read_variants(), start="fork")`` for ``device``'s target (a CUDA device, default
-    the current one), once per process and target: later calls get the same job; an empty one for a
-    device of another type, in the interpreter, with ``REGVGGT_PRECOMPILE=0``, where processes cannot
-    fork (spawned workers, each importing torch first, finish later than compiling at first launch),
-    or where it cannot start (a
-    warning says why; launches then compile their variants themselves, as without it). Never raises."""
+    the current one), once per process and target: later calls get the same job. An empty one for a
+    device of another type, in the interpreter, with ``REGVGGT_PRECOMPILE=0`` (a positive number: that
+    many workers instead of ``precompile``'s default), where processes cannot fork (spawned workers,
+    each importing torch first, finish later than compiling at first launch), or where it cannot start
+    (a warning says why); launches then compile their variants themselves, as without it. Never raises."""
     import torch
 
     device = torch.device("cuda") if device is None else torch.device(device)
+    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
     if (device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1" or not hasattr(os, "fork")
-            or os.environ.get("REGVGGT_PRECOMPILE", "1") == "0"):
+            or (workers.isdigit() and int(workers) == 0)):
         return Precompile([], None, 0)
+    if workers and not workers.isdigit():
+        warnings.warn(f"REGVGGT_PRECOMPILE must be 0 (off) or a number of workers, got {workers!r}: "
+                      "using the default", stacklevel=2)
     try:
         specs = read_variants()
         if not specs:  # none ship for this Triton: nothing to ask the driver
@@ -286,7 +299,8 @@ def warm_start(device=None) -> Precompile:
         with torch.cuda.device(device):
             target = current_target()
         if target not in _warm_starts:
-            _warm_starts[target] = precompile(specs, target=target, start="fork")
+            _warm_starts[target] = precompile(specs, target=target, start="fork",
+                                              workers=int(workers) if workers.isdigit() else None)
         return _warm_starts[target]
     except Exception as exc:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",

@@ -82,9 +82,9 @@ def test_warm_start_runs_once_per_process_and_target(monkeypatch):
     monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
-    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start: started.append((target, start)) or object())
+    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start, workers: started.append((target, start, workers)) or object())
     first = precompile.warm_start("cuda")
-    assert precompile.warm_start("cuda:0") is first and started == [(GPUTarget("cuda", 90, 32), "fork")]
+    assert precompile.warm_start("cuda:0") is first and started == [(GPUTarget("cuda", 90, 32), "fork", None)]
     assert precompile.warm_start("cpu").specs == [] and len(started) == 1  # nothing to compile off CUDA
 
 
@@ -126,3 +126,29 @@ def test_a_forked_precompile_past_its_timeout_is_stopped(monkeypatch):
         job.wait(timeout=0.5)
     job._threads[0].join(timeout=20)  # the workers were killed: their pipes closed, the copy reaped
     assert not job._threads[0].is_alive() and time.monotonic() - started < 20
+
+
+@pytest.mark.parametrize("value, workers", [("3", 3), ("", None), ("many", None)])
+def test_regvggt_precompile_sets_the_workers(monkeypatch, value, workers):
+    from triton.backends.compiler import GPUTarget
+
+    started = []
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setenv("REGVGGT_PRECOMPILE", value)
+    monkeypatch.setattr(precompile, "_warm_starts", {})
+    monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
+    monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
+    monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
+    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start, workers: started.append(workers))
+    with pytest.warns(UserWarning, match="REGVGGT_PRECOMPILE must be") if value == "many" else nullcontext():
+        precompile.warm_start("cuda")
+    assert started == [workers]
+
+
+@pytest.mark.parametrize("value", ["0", "00"])
+def test_regvggt_precompile_0_turns_it_off(monkeypatch, value):
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.setenv("REGVGGT_PRECOMPILE", value)
+    monkeypatch.setattr(precompile, "_warm_starts", {})
+    monkeypatch.setattr(precompile, "read_variants", lambda: pytest.fail("the variants were read"))
+    assert precompile.warm_start("cuda").specs == []
