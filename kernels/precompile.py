@@ -129,8 +129,8 @@ class Precompile:
     ``start="spawn"``: workers are fresh interpreters (``python -m regvggt.kernels.precompile``), not
     multiprocessing's, which would import the caller's main script again (it need not guard its top
     level); each imports torch and the kernels first. ``start="fork"`` (POSIX): copies of this process,
-    its modules already imported, forked by one copy (this process pays one fork); they only compile
-    (no CUDA call) and leave with ``os._exit``."""
+    its modules already imported, forked from the calling thread; they only compile (no CUDA call) and
+    leave with ``os._exit``."""
 
     def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = (),
                  start: str = "spawn"):
@@ -141,13 +141,12 @@ class Precompile:
         self.started = time.perf_counter()
         # per worker: its specs, its output once it ended, how to stop it
         self._workers: list[dict] = [{"specs": self.specs[i::workers], "stdout": "", "why": ""}
-                         for i in range(min(workers, len(self.specs)))]
-        if start == "spawn":
-            self._threads = [threading.Thread(target=self._spawned, args=(w, target), daemon=True)
-                             for w in self._workers]
-        else:
-            self._threads = [threading.Thread(target=self._forked, args=(self._fork(target),), daemon=True)
-                             for _ in self._workers[:1]]
+                                     for i in range(min(workers, len(self.specs)))]
+        if start == "fork":
+            for worker in self._workers:
+                self._fork(worker, target)
+        run = self._spawned if start == "spawn" else self._forked
+        self._threads = [threading.Thread(target=run, args=(w, target), daemon=True) for w in self._workers]
         for thread in self._threads:
             thread.start()
 
@@ -162,49 +161,31 @@ class Precompile:
         worker["why"] = (stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
         worker["ended"] = time.perf_counter()
 
-    def _fork(self, target) -> int:
-        """Fork one copy of this process, from the calling thread, that forks the workers and reaps them:
-        this process pays one fork however many workers there are -> its pid (the workers' process group)."""
-        pipes = [os.pipe() for _ in self._workers]
-        with warnings.catch_warnings():  # 3.12+ warns of forking a threaded process: the copies only compile
+    @staticmethod
+    def _fork(worker: dict, target) -> None:
+        """Fork a worker from the calling thread; its reader thread (``_forked``) collects its output."""
+        read, write = os.pipe()
+        with warnings.catch_warnings():  # 3.12+ warns of forking a threaded process: the copy only compiles
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
-        if pid == 0:  # the copy: fork a worker per pipe, reap them, leave without this process's exit handlers
+        if pid == 0:  # the copy: compile, report, leave without running this process's exit handlers
             try:
-                os.setpgid(0, 0)
-                children = []
-                for worker, (_, write) in zip(self._workers, pipes):
-                    child = os.fork()
-                    if child == 0:
-                        try:
-                            for fd in (fd for pair in pipes for fd in pair if fd != write):
-                                os.close(fd)
-                            with os.fdopen(write, "w") as out:
-                                _compile_all(worker["specs"], target, out)
-                        finally:
-                            os._exit(0)
-                    children.append(child)
-                for fd in (fd for pair in pipes for fd in pair):
-                    os.close(fd)
-                for child in children:
-                    os.waitpid(child, 0)
+                os.close(read)
+                with os.fdopen(write, "w") as out:
+                    _compile_all(worker["specs"], target, out)
             finally:
                 os._exit(0)
-        with contextlib.suppress(OSError):  # as the copy does: a stop before it ran still reaches the workers
-            os.setpgid(pid, pid)
-        for worker, (read, write) in zip(self._workers, pipes):
-            os.close(write)
-            worker["read"] = read
-            worker["stop"] = lambda: _kill_group(pid)
-        return pid
+        os.close(write)
+        worker["pid"], worker["read"] = pid, read
+        worker["stop"] = lambda: os.kill(pid, 9)
 
-    def _forked(self, pid: int) -> None:
-        for worker in self._workers:  # one at a time: a worker writes a line per variant, far below a pipe's buffer
-            with os.fdopen(worker.pop("read")) as out:
-                worker["stdout"] = out.read()
-            worker["why"] = "its forked process ended"
-            worker["ended"] = time.perf_counter()
-        os.waitpid(pid, 0)
+    @staticmethod
+    def _forked(worker: dict, target) -> None:
+        with os.fdopen(worker["read"]) as out:
+            worker["stdout"] = out.read()
+        status = os.waitpid(worker["pid"], 0)[1]
+        worker["why"] = f"exit status {status}"
+        worker["ended"] = time.perf_counter()
 
     @property
     def seconds(self) -> float | None:
@@ -306,11 +287,6 @@ def warm_start(device=None) -> Precompile:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
                       stacklevel=2)
         return Precompile([], None, 0)
-
-
-def _kill_group(pid: int) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(pid, 9)
 
 
 def _compile_all(specs: Sequence[str], target, out) -> None:

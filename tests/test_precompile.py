@@ -124,8 +124,9 @@ def test_a_forked_precompile_past_its_timeout_is_stopped(monkeypatch):
     started = time.monotonic()
     with pytest.raises(TimeoutError, match="2 variants not compiled in 0.5 s"):
         job.wait(timeout=0.5)
-    job._threads[0].join(timeout=20)  # the workers were killed: their pipes closed, the copy reaped
-    assert not job._threads[0].is_alive() and time.monotonic() - started < 20
+    for thread in job._threads:  # each worker was killed: its pipe closed, its process reaped
+        thread.join(timeout=20)
+    assert not any(t.is_alive() for t in job._threads) and time.monotonic() - started < 20
 
 
 @pytest.mark.parametrize("value, workers", [("3", 3), ("", None), ("many", None)])
