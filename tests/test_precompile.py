@@ -153,3 +153,18 @@ def test_regvggt_precompile_0_turns_it_off(monkeypatch, value):
     monkeypatch.setattr(precompile, "_warm_starts", {})
     monkeypatch.setattr(precompile, "read_variants", lambda: pytest.fail("the variants were read"))
     assert precompile.warm_start("cuda").specs == []
+
+
+def test_the_shipped_variants_name_kernels_of_this_package_with_their_parameters():
+    """A kernel renamed or given other parameters leaves its shipped variants stale: record them again
+    (``benchmarks/bench_start.py`` writes ``variants_regvggt.json`` from a cold start on a GPU)."""
+    import importlib
+
+    shipped = json.loads(precompile.SHIPPED.read_text())
+    assert shipped["variants"], "no variants ship"
+    for spec in shipped["variants"]:
+        data = json.loads(spec)
+        module, _, name = data["name"].rpartition(".")
+        fn = getattr(importlib.import_module(module), name)
+        assert list(data["signature"]) == fn.arg_names, data["name"]
+        assert data["options"]["arch"] == "sm90", data["name"]  # the card it was recorded on
