@@ -149,7 +149,8 @@ def slowest(by_kernel: dict, count: int = 5) -> str:
 def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float, extra=(), env=None) -> dict:
     """Spawn one process with the cache folders under ``caches``, the child's ``extra`` arguments and
     ``env``'s variables -> its times, or a status saying why none."""
-    env = dict(os.environ, **(env or {}), **{name: str(caches / sub) for name, sub in CACHES.items()})
+    inherited = {k: v for k, v in os.environ.items() if k != "REGVGGT_PRECOMPILE"}  # each start sets its own
+    env = dict(inherited, **(env or {}), **{name: str(caches / sub) for name, sub in CACHES.items()})
     cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames), *extra]
     cmd += ["--tiny"] if tiny else []
     spawned = time.time()
