@@ -54,6 +54,7 @@ POLICIES = {
     "regvggt-no-handoff": ("RegVGGT() addcmul per block", regvggt.RegVGGT, {"without": ("residual-handoff",)}),
     "regvggt-heads-in-line": ("RegVGGT() DPT heads after the camera head", regvggt.RegVGGT,
                               {"without": ("heads-beside",)}),
+    "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -161,6 +162,8 @@ PIECES = {
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
+    # the reverse, an opt-in kernel: cuBLAS out of the float32 products over a few rows (the camera trunk)
+    "cublas-few-rows": [(layers, "few_rows_kernel", True)],
 }
 
 

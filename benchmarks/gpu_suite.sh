@@ -13,7 +13,8 @@
 #   precision        check_precision: the bf16 fast path against float32
 #   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
 #   stream           bench_stream over the full-size model (+ plot_stream's PNG); STREAM_BATCH streams at once
-#   pieces           the default frame beside the default less each fused piece (PIECES_FRAMES, default 40),
+#   pieces           the default frame beside the default less each fused piece and with the opt-in
+#                    few-rows kernel (PIECES_FRAMES, default 40),
 #                    then profile_kernels of the default
 #   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
 #   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
@@ -99,7 +100,8 @@ stream() {
 }
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
-    --policies regvggt,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-heads-in-line,regvggt-unfused 2>&1 | quiet \
+    --policies regvggt,regvggt-few-rows,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,\
+regvggt-heads-in-line,regvggt-unfused 2>&1 | quiet \
     | tee "$LOG/bench_pieces.txt" | tail -14
   python benchmarks/profile_kernels.py 2>&1 | quiet | tee "$LOG/profile_kernels.txt" | head -16
 }

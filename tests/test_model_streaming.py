@@ -406,3 +406,44 @@ def test_the_first_frame_waits_for_the_precompiling_kernels(tiny, monkeypatch, e
     for got, want in zip([first, *rest], plain):  # the same stream as without it
         for name in OUTPUTS:
             torch.testing.assert_close(got[name], want[name], rtol=0, atol=0, equal_nan=True)
+
+
+def test_the_few_rows_products_are_the_camera_heads_and_give_its_results(tiny, monkeypatch):
+    """With the few-rows kernel on, the camera head's products over one token per stream go to ``linear_rows``
+    (here its reference: the routing is what the CPU checks) and the stream's outputs stay the same."""
+    from regvggt.model import layers
+    from regvggt.ops.linear_rows import MAX_ROWS
+    from regvggt.ops.reference import linear_rows_reference
+
+    frames = images(3, batch=2)
+    _, plain = run(tiny, RegVGGT(), frames)
+    calls = []
+
+    def counted(x, weight, bias=None, gelu=False):
+        calls.append((x.shape[:-1].numel(), weight.shape, gelu))
+        return linear_rows_reference(x, weight, bias, gelu)
+
+    monkeypatch.setattr(layers, "linear_rows", counted)
+    monkeypatch.setattr(layers, "few_rows", lambda x, layer: x.shape[:-1].numel() <= MAX_ROWS)  # on any device
+    _, routed = run(tiny, RegVGGT(), frames)
+    cam = tiny.camera_head
+    per_iteration = 4 * len(cam.trunk) + 1 + 2  # qkv, proj, fc1, fc2 per block; the modulation; the pose branch
+    assert len(calls) == 3 * cam.iterations * per_iteration
+    assert all(rows == 2 for rows, _, _ in calls)  # one token per stream
+    assert sum(gelu for _, _, gelu in calls) == 3 * cam.iterations * (len(cam.trunk) + 1)  # every fc1
+    for got, want in zip(routed, plain):
+        for name in OUTPUTS:
+            torch.testing.assert_close(got[name], want[name], rtol=0, atol=0, equal_nan=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the few-rows kernel runs on a GPU")
+def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(tiny, monkeypatch):
+    from regvggt.model import layers
+
+    frames = images(3).float().cuda()
+    _, plain = run(tiny, RegVGGT(), frames, device="cuda", dtype=torch.float32)
+    monkeypatch.setattr(layers, "few_rows_kernel", True)
+    _, fast = run(tiny, RegVGGT(), frames, device="cuda", dtype=torch.float32)
+    for got, want in zip(fast, plain):
+        for name in OUTPUTS:
+            torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4, equal_nan=True, msg=name)

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import AttentionSteps, Block, Mlp
+from .layers import AttentionSteps, Block, Mlp, linear
 
 POSE_DIM = 9  # translation (3), quaternion XYZW (4), fov_h, fov_w
 
@@ -52,7 +52,7 @@ class CameraHead(nn.Module):
         pose = None
         for iteration in range(self.iterations):
             cond = self.embed_pose(self.empty_pose_tokens.expand(b, 1, -1) if raw is None else raw)
-            shift, scale, gate = self.poseLN_modulation(cond).chunk(3, dim=-1)
+            shift, scale, gate = linear(self.poseLN_modulation[1], F.silu(cond)).chunk(3, dim=-1)  # SiLU, Linear
             x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for i, blk in enumerate(self.trunk):
                 x = yield from blk.steps(x, tag=("camera", i, iteration), defer=i + 1 < len(self.trunk))

@@ -27,6 +27,7 @@ from torch import nn
 from ..ops.attention import flash_attn_with_saliency
 from ..ops.dispatch import select_backend
 from ..ops.layer_norm import add_layer_norm
+from ..ops.linear_rows import MAX_ROWS, linear_rows
 from ..ops.qk_norm_rope import qk_norm_rope
 from ..ops.reference import rope_2d_reference
 
@@ -104,7 +105,25 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden_features, out_features or in_features)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if few_rows(x, self.fc1) and few_rows(x, self.fc2):  # the GELU in fc1's kernel
+            hidden = linear_rows(x, self.fc1.weight, self.fc1.bias, gelu=True)
+            return linear_rows(hidden, self.fc2.weight, self.fc2.bias)
         return self.fc2(self.act(self.fc1(x)))
+
+
+few_rows_kernel = False  # opt-in until timed on the frame (benchmarks/bench_stream.py's regvggt-few-rows)
+
+
+def few_rows(x: torch.Tensor, layer: nn.Linear) -> bool:
+    """With ``few_rows_kernel``: whether ``layer(x)`` is a float32 product over at most ``MAX_ROWS`` rows on
+    a GPU outside autocast (the camera trunk's), which ``linear_rows`` computes reading the weight once."""
+    return (few_rows_kernel and x.is_cuda and x.dtype == layer.weight.dtype == torch.float32
+            and x.shape[:-1].numel() <= MAX_ROWS and not torch.is_autocast_enabled(x.device.type))
+
+
+def linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)``, as ``linear_rows`` where ``few_rows``."""
+    return linear_rows(x, layer.weight, layer.bias) if few_rows(x, layer) else layer(x)
 
 
 class RotaryEmbedding2D:
@@ -221,7 +240,7 @@ class Attention(nn.Module):
     def project_qkv(self, x: torch.Tensor, rope: Optional[RopeFn] = None):
         """x (B,N,C) -> q, k, v (B,N,H,D), q/k normed and rotated (q/k in v's dtype where one kernel does it)."""
         b, n, _ = x.shape
-        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim)
+        qkv = linear(self.qkv, x).reshape(b, n, 3, self.num_heads, self.head_dim)
         if isinstance(self.q_norm, nn.LayerNorm) and isinstance(rope, Rope2D) and fused_kernels(qkv):
             v = qkv[:, :, 2]
             q, k = qk_norm_rope(qkv, self.q_norm.weight, self.q_norm.bias, self.k_norm.weight, self.k_norm.bias,
@@ -236,7 +255,7 @@ class Attention(nn.Module):
     def project_out(self, out: torch.Tensor) -> torch.Tensor:
         """Attention output (B,N,H,D) -> (B,N,C)."""
         b, n = out.shape[:2]
-        return self.proj(out.reshape(b, n, -1))
+        return linear(self.proj, out.reshape(b, n, -1))
 
     def forward(self, x: torch.Tensor, rope: Optional[RopeFn] = None, attend: Optional[AttendFn] = None) -> torch.Tensor:
         return self.project_out((attend or sdpa)(*self.project_qkv(x, rope)))

@@ -323,3 +323,10 @@ def upsample_bilinear_add_reference(x: torch.Tensor, size: tuple[int, int],
 def sum_relu_reference(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """A DPT fusion block's join: ``relu(x + (y + z))``, as eager PyTorch's two adds and ReLU."""
     return torch.relu(x + (y + z))
+
+
+def linear_rows_reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
+                          gelu: bool = False) -> torch.Tensor:
+    """A Linear layer, then ``nn.GELU()`` (exact, erf) with ``gelu``: x (..., K), weight (N, K) -> (..., N)."""
+    out = torch.nn.functional.linear(x, weight, bias)
+    return torch.nn.functional.gelu(out) if gelu else out

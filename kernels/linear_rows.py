@@ -1,0 +1,92 @@
+"""``linear_rows``: ``x @ w.T + bias`` for a few rows of x, reading the weight once at the memory's rate.
+
+The camera head's trunk runs one float32 token per stream through four 2048-wide blocks, four
+times a frame: 16 passes over 201 MB of float32 weights, about 3.4 GB a frame. cuBLAS's
+matrix-vector kernels read them at about half the card's bandwidth. Here each program owns
+``BLOCK_N`` output features, streams their weight rows in ``BLOCK_K`` slices once, and multiplies
+each slice into every row of x (at most ``MAX_ROWS``), so B streams cost one read of the weight.
+The exact GELU (erf, as ``nn.GELU()``) can follow in the same pass.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from ._common import cdiv, on_device
+from ._launch import KernelLauncher
+
+MAX_ROWS = 4  # rows of x per launch: the accumulators are ROWS x BLOCK_N x BLOCK_K per program
+BLOCK_K = 256
+
+
+@triton.jit
+def _linear_rows_kernel(X, W, BIAS, OUT, n_out, n_in, stride_x, stride_w, stride_out,
+                        HAS_BIAS: tl.constexpr, GELU: tl.constexpr, ROWS: tl.constexpr,
+                        BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr):
+    """Grid (cdiv(n_out, BLOCK_N),): OUT[r, n] = act(sum_k X[r, k] W[n, k] + BIAS[n]) for r < ROWS."""
+    n = tl.program_id(0) * BLOCK_N + tl.arange(0, BLOCK_N)
+    k = tl.arange(0, BLOCK_K)
+    w_rows = W + n.to(tl.int64)[:, None] * stride_w
+    valid_n = n < n_out
+    acc0 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
+    acc1 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
+    acc2 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
+    acc3 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
+    for k0 in range(0, n_in, BLOCK_K):
+        valid_k = k0 + k < n_in
+        w = tl.load(w_rows + (k0 + k)[None, :], mask=valid_n[:, None] & valid_k[None, :], other=0.0,
+                    eviction_policy="evict_first").to(tl.float32)  # read once: keep L2 for x
+        acc0 += w * tl.load(X + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
+        if ROWS > 1:
+            acc1 += w * tl.load(X + stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
+        if ROWS > 2:
+            acc2 += w * tl.load(X + 2 * stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
+        if ROWS > 3:
+            acc3 += w * tl.load(X + 3 * stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
+    bias = tl.load(BIAS + n, mask=valid_n, other=0.0).to(tl.float32) if HAS_BIAS else tl.zeros((BLOCK_N,), tl.float32)
+    _store_row(OUT, n, valid_n, tl.sum(acc0, axis=1) + bias, GELU)
+    if ROWS > 1:
+        _store_row(OUT + stride_out, n, valid_n, tl.sum(acc1, axis=1) + bias, GELU)
+    if ROWS > 2:
+        _store_row(OUT + 2 * stride_out, n, valid_n, tl.sum(acc2, axis=1) + bias, GELU)
+    if ROWS > 3:
+        _store_row(OUT + 3 * stride_out, n, valid_n, tl.sum(acc3, axis=1) + bias, GELU)
+
+
+@triton.jit
+def _store_row(OUT, n, valid_n, y, GELU: tl.constexpr):
+    if GELU:  # 0.5 y (1 + erf(y / sqrt 2)): nn.GELU()'s exact form
+        y = 0.5 * y * (1.0 + tl.math.erf(y * 0.7071067811865476))
+    tl.store(OUT + n, y.to(OUT.dtype.element_ty), mask=valid_n)
+
+
+_launch = KernelLauncher(_linear_rows_kernel, num_tensors=4)
+
+
+def block_n(n_out: int, rows: int) -> int:
+    """Output features per program: enough programs to fill the card (8 rows of W each at most), fewer
+    accumulators per program for more rows of x."""
+    return 4 if rows > 2 or n_out <= 4096 else 8
+
+
+def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, gelu: bool = False) -> torch.Tensor:
+    """x (R, K) with R <= MAX_ROWS and unit stride along K, weight (N, K) contiguous, bias (N,) or None,
+    one dtype -> (R, N) = ``x @ weight.T + bias``, then the exact GELU with ``gelu``; float32 sums.
+
+    Checked by the caller (``regvggt.ops.linear_rows``).
+    """
+    rows, n_in = x.shape
+    n_out = weight.shape[0]
+    out = torch.empty(rows, n_out, dtype=x.dtype, device=x.device)
+    if rows and n_out:
+        bn = block_n(n_out, rows)
+        with on_device(x.device):
+            _launch((cdiv(n_out, bn),), (x, weight, weight if bias is None else bias, out, n_out, n_in, x.stride(0),
+                                         weight.stride(0), out.stride(0)),
+                    (bias is not None, gelu, rows, bn, BLOCK_K), num_warps=4, num_stages=3)
+    return out
+
+
+__all__ = ["MAX_ROWS", "linear_rows"]
