@@ -55,6 +55,8 @@ POLICIES = {
     "regvggt-heads-in-line": ("RegVGGT() DPT heads after the camera head", regvggt.RegVGGT,
                               {"without": ("heads-beside",)}),
     "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
+    "regvggt-bf16-heads-few-rows": ("RegVGGT() bf16 heads, few-rows kernel", regvggt.RegVGGT,
+                                    {"heads_dtype": torch.bfloat16, "without": ("cublas-few-rows",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):

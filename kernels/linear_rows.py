@@ -5,7 +5,8 @@ times a frame: 16 passes over 201 MB of float32 weights, about 3.4 GB a frame. c
 matrix-vector kernels read them at about half the card's bandwidth. Here each program owns
 ``BLOCK_N`` output features, streams their weight rows in ``BLOCK_K`` slices once, and multiplies
 each slice into every row of x (at most ``MAX_ROWS``), so B streams cost one read of the weight.
-The exact GELU (erf, as ``nn.GELU()``) can follow in the same pass.
+The exact GELU (erf, as ``nn.GELU()``, on the product rounded to the output dtype as the eager ops
+round it) can follow in the same pass.
 """
 
 from __future__ import annotations
@@ -57,9 +58,11 @@ def _linear_rows_kernel(X, W, BIAS, OUT, n_out, n_in, stride_x, stride_w, stride
 
 @triton.jit
 def _store_row(OUT, n, valid_n, y, GELU: tl.constexpr):
-    if GELU:  # 0.5 y (1 + erf(y / sqrt 2)): nn.GELU()'s exact form
+    dtype = OUT.dtype.element_ty
+    if GELU:  # 0.5 y (1 + erf(y / sqrt 2)): nn.GELU()'s exact form, on the product rounded as eager rounds it
+        y = y.to(dtype).to(tl.float32)
         y = 0.5 * y * (1.0 + tl.math.erf(y * 0.7071067811865476))
-    tl.store(OUT + n, y.to(OUT.dtype.element_ty), mask=valid_n)
+    tl.store(OUT + n, y.to(dtype), mask=valid_n)
 
 
 _launch = KernelLauncher(_linear_rows_kernel, num_tensors=4)

@@ -437,13 +437,22 @@ def test_the_few_rows_products_are_the_camera_heads_and_give_its_results(tiny, m
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the few-rows kernel runs on a GPU")
-def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(tiny, monkeypatch):
+@pytest.mark.parametrize("settings", [dict(dtype=torch.float32), dict(dtype=torch.bfloat16),
+                                      dict(dtype=torch.bfloat16, heads_dtype=torch.bfloat16)],
+                         ids=["float32", "bf16-float32-heads", "bf16-heads"])
+def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(tiny, monkeypatch, settings):
     from regvggt.model import layers
 
+    calls = []
+    kernel = layers.linear_rows
+    monkeypatch.setattr(layers, "linear_rows", lambda *a, **kw: calls.append(a[1].dtype) or kernel(*a, **kw))
     frames = images(3).float().cuda()
-    _, plain = run(tiny, RegVGGT(), frames, device="cuda", dtype=torch.float32)
+    _, plain = run(tiny, RegVGGT(), frames, device="cuda", **settings)
+    assert not calls
     monkeypatch.setattr(layers, "few_rows_kernel", True)
-    _, fast = run(tiny, RegVGGT(), frames, device="cuda", dtype=torch.float32)
+    _, fast = run(tiny, RegVGGT(), frames, device="cuda", **settings)
+    assert set(calls) == {settings.get("heads_dtype", torch.float32)}  # the camera head's, in its dtype
+    tol = dict(rtol=1e-4, atol=1e-4) if "heads_dtype" not in settings else dict(rtol=3e-2, atol=3e-2)
     for got, want in zip(fast, plain):
         for name in OUTPUTS:
-            torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4, equal_nan=True, msg=name)
+            torch.testing.assert_close(got[name], want[name], equal_nan=True, msg=name, **tol)

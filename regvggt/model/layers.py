@@ -106,8 +106,7 @@ class Mlp(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if few_rows(x, self.fc1) and few_rows(x, self.fc2):  # the GELU in fc1's kernel
-            hidden = linear_rows(x, self.fc1.weight, self.fc1.bias, gelu=True)
-            return linear_rows(hidden, self.fc2.weight, self.fc2.bias)
+            return linear(self.fc2, linear(self.fc1, x, gelu=True))
         return self.fc2(self.act(self.fc1(x)))
 
 
@@ -115,15 +114,23 @@ few_rows_kernel = False  # opt-in until timed on the frame (benchmarks/bench_str
 
 
 def few_rows(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """With ``few_rows_kernel``: whether ``layer(x)`` is a float32 product over at most ``MAX_ROWS`` rows on
-    a GPU outside autocast (the camera trunk's), which ``linear_rows`` computes reading the weight once."""
-    return (few_rows_kernel and x.is_cuda and x.dtype == layer.weight.dtype == torch.float32
-            and x.shape[:-1].numel() <= MAX_ROWS and not torch.is_autocast_enabled(x.device.type))
+    """With ``few_rows_kernel``: whether ``layer(x)`` is a product over at most ``MAX_ROWS`` rows on a GPU
+    (the camera trunk's) that ``linear_rows`` computes reading the weight once: float32 outside autocast,
+    or under autocast with the weight stored in its dtype (bf16 heads; x is cast as autocast casts it)."""
+    if not (few_rows_kernel and x.is_cuda and x.shape[:-1].numel() <= MAX_ROWS
+            and (layer.bias is None or layer.bias.dtype == layer.weight.dtype)):
+        return False
+    if torch.is_autocast_enabled(x.device.type):
+        return layer.weight.dtype == torch.get_autocast_dtype(x.device.type)
+    return x.dtype == layer.weight.dtype == torch.float32
 
 
-def linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
-    """``layer(x)``, as ``linear_rows`` where ``few_rows``."""
-    return linear_rows(x, layer.weight, layer.bias) if few_rows(x, layer) else layer(x)
+def linear(layer: nn.Linear, x: torch.Tensor, gelu: bool = False) -> torch.Tensor:
+    """``layer(x)`` (then the exact GELU with ``gelu``), as ``linear_rows`` where ``few_rows``."""
+    if few_rows(x, layer):
+        return linear_rows(x.to(layer.weight.dtype), layer.weight, layer.bias, gelu=gelu)
+    out = layer(x)
+    return F.gelu(out) if gelu else out
 
 
 class RotaryEmbedding2D:
