@@ -19,6 +19,7 @@
 #   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
 #   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
 #   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
+#   linear_rows      the opt-in few-rows kernel against cuBLAS at the camera trunk's shapes (bench_linear_rows.py)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
@@ -98,6 +99,9 @@ stream() {
     | tee -a "$LOG/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
 }
+linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shapes
+  python benchmarks/bench_linear_rows.py --csv "$LOG/linear_rows.csv" 2>&1 | quiet | tee "$LOG/bench_linear_rows.txt"
+}
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
     --policies regvggt,regvggt-few-rows,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,\
@@ -166,6 +170,8 @@ for r in read("regulate.csv"):
     case = "1041x2082" if r["impl"] in ("cudnn_attention_lse", "regvggt_attention_lse") else "266q-1041k-H16-top10"
     add("regulate", case, r["impl"], "gpu_us", r.get("graph_median_us", ""), "us", show=head)
     add("regulate", case, r["impl"], "e2e_us", r["median_us"], "us", show=head)
+for r in read("linear_rows.csv"):
+    add("linear_rows", f"{r['shape']}-rows{r['rows']}-{r['dtype']}", r["impl"], "gpu_us", r["us"], "us")
 stream = read("stream.csv") + read("pieces.csv")
 for policy in dict.fromkeys(r["policy"] for r in stream):
     ran = [r for r in stream if r["policy"] == policy and r.get("latency_ms")]
