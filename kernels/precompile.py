@@ -183,8 +183,10 @@ class Precompile:
     def _forked(worker: dict, target) -> None:
         with os.fdopen(worker["read"]) as out:
             worker["stdout"] = out.read()
-        status = os.waitpid(worker["pid"], 0)[1]
-        worker["why"] = f"exit status {status}"
+        try:
+            worker["why"] = f"exit status {os.waitpid(worker['pid'], 0)[1]}"
+        except ChildProcessError:  # reaped by the caller's own handler (SIGCHLD ignored, a wait() elsewhere)
+            worker["why"] = "its exit status was taken elsewhere"
         worker["ended"] = time.perf_counter()
 
     @property

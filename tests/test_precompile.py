@@ -168,3 +168,22 @@ def test_the_shipped_variants_name_kernels_of_this_package_with_their_parameters
         fn = getattr(importlib.import_module(module), name)
         assert list(data["signature"]) == fn.arg_names, data["name"]
         assert data["options"]["arch"] == "sm90", data["name"]  # the card it was recorded on
+
+
+@needs_fork
+def test_forked_workers_reaped_elsewhere_still_report(monkeypatch):
+    waitpid = os.waitpid
+    pids = []
+
+    def reaped_elsewhere(pid, options):
+        pids.append(pid)
+        raise ChildProcessError(10, "No child processes")
+
+    monkeypatch.setattr(precompile, "_compile", lambda spec, target: None)
+    monkeypatch.setattr(os, "waitpid", reaped_elsewhere)
+    job = precompile.Precompile(["s1", "s2"], None, workers=2, start="fork")
+    failed = job.wait(timeout=60)
+    monkeypatch.undo()
+    for pid in pids:  # as the caller's handler would have
+        waitpid(pid, 0)
+    assert failed == [] and len(pids) == 2 and not any(t.is_alive() for t in job._threads)
