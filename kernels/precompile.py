@@ -130,7 +130,7 @@ class Precompile:
     multiprocessing's, which would import the caller's main script again (it need not guard its top
     level); each imports torch and the kernels first. ``start="fork"`` (POSIX): copies of this process,
     its modules already imported, forked from the calling thread; they only compile (no CUDA call) and
-    leave with ``os._exit``."""
+    leave with ``os._exit``. Either way they run ``WORKER_NICENESS`` below the caller's CPU priority."""
 
     def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = (),
                  start: str = "spawn"):
@@ -291,8 +291,13 @@ def warm_start(device=None) -> Precompile:
         return Precompile([], None, 0)
 
 
+WORKER_NICENESS = 10  # the workers' CPU yields to the process they compile for (its session, its first frame)
+
+
 def _compile_all(specs: Sequence[str], target, out) -> None:
-    """Compile each spec, writing a ``_RECORD`` line per spec to ``out`` as each ends."""
+    """In a worker: compile each spec, writing a ``_RECORD`` line per spec to ``out`` as each ends."""
+    with contextlib.suppress(OSError, AttributeError):  # no nice() on this platform: as fast as the caller
+        os.nice(WORKER_NICENESS)
     for spec in specs:
         try:
             _compile(spec, target)

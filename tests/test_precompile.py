@@ -187,3 +187,13 @@ def test_forked_workers_reaped_elsewhere_still_report(monkeypatch):
     for pid in pids:  # as the caller's handler would have
         waitpid(pid, 0)
     assert failed == [] and len(pids) == 2 and not any(t.is_alive() for t in job._threads)
+
+
+@needs_fork
+def test_workers_run_at_a_lower_priority_than_their_caller(monkeypatch):
+    def report_niceness(spec, target):
+        raise RuntimeError(f"niceness {os.nice(0)}")
+
+    monkeypatch.setattr(precompile, "_compile", report_niceness)
+    (_, why), = precompile.Precompile(["s1"], None, workers=1, start="fork").wait(timeout=60)
+    assert why == f"RuntimeError: niceness {min(19, os.nice(0) + precompile.WORKER_NICENESS)}"
