@@ -5,9 +5,10 @@ pose modulation's, 4 times a frame. Per shape, rows, dtype (float32: the default
 ``heads_dtype=torch.bfloat16``) and GELU or not, ``triton.testing.do_bench_cudagraph`` times
 ``regvggt.ops.linear_rows.linear_rows`` (the public op) and ``F.linear`` (+ ``F.gelu``: what the
 eager model runs), each checked against the other first; GB/s counts the weight, x and the output
-crossing once. Medians in microseconds.
+crossing once. Medians in microseconds. With ``--sweep``, each float32 one-row shape is also timed at
+the kernel's other tiles (``TILES``: BLOCK_N, BLOCK_K, warps), each checked first, and the fastest named.
 
-    python benchmarks/bench_linear_rows.py [--csv benchmarks/out/linear_rows.csv]
+    python benchmarks/bench_linear_rows.py [--sweep] [--csv benchmarks/out/linear_rows.csv]
 """
 
 from __future__ import annotations
@@ -24,17 +25,20 @@ SHAPES = [("qkv", 6144, 2048, False), ("proj", 2048, 2048, False), ("fc1", 8192,
           ("fc2", 2048, 8192, False), ("modulation", 6144, 2048, False)]
 ROWS = (1, 4)
 DTYPES = (torch.float32, torch.bfloat16)
+TILES = [(bn, bk, w) for bn in (2, 4, 8, 16) for bk in (128, 256, 512) for w in (2, 4, 8) if bn * bk <= 4096]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--csv", default="benchmarks/out/linear_rows.csv")
+    ap.add_argument("--sweep", action="store_true", help="also time the kernel's other tiles (float32, one row)")
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("bench_linear_rows: no GPU, nothing timed")
         return 0
     from triton.testing import do_bench_cudagraph
 
+    from regvggt.kernels.linear_rows import linear_rows as kernel
     from regvggt.ops.linear_rows import linear_rows
 
     card = torch.cuda.get_device_name()
@@ -64,6 +68,17 @@ def main(argv=None) -> int:
                     print(f"  {name:<11} {rows:>4} {str(dtype).removeprefix('torch.'):<9} {times['ours'] * 1e3:>8.2f} "
                           f"{rates['ours']:>6.0f} {times['cublas'] * 1e3:>9.2f} {rates['cublas']:>6.0f} "
                           f"{times['cublas'] / times['ours']:>5.2f}x")
+                    if args.sweep and rows == 1 and dtype == torch.float32:
+                        swept = {}
+                        for tiles in TILES:
+                            fn = lambda: kernel(x, w, b, gelu, tiles=tiles)  # noqa: E731
+                            torch.testing.assert_close(fn(), cublas(), rtol=tol, atol=tol)
+                            swept[tiles] = do_bench_cudagraph(fn, rep=100)
+                            writer.writerow([name, rows, "float32", "ours_bn{}_bk{}_w{}".format(*tiles),
+                                             f"{swept[tiles] * 1e3:.2f}", f"{moved / (swept[tiles] * 1e-3) / 1e9:.0f}"])
+                        best = min(swept, key=swept.get)
+                        print(f"    sweep: fastest BLOCK_N={best[0]} BLOCK_K={best[1]} warps={best[2]}: "
+                              f"{swept[best] * 1e3:.2f} us, {moved / (swept[best] * 1e-3) / 1e9:.0f} GB/s")
     print(f"rows: {out}")
     return 0
 

@@ -100,7 +100,8 @@ stream() {
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
 }
 linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shapes
-  python benchmarks/bench_linear_rows.py --csv "$LOG/linear_rows.csv" 2>&1 | quiet | tee "$LOG/bench_linear_rows.txt"
+  python benchmarks/bench_linear_rows.py $([ "${SWEEP:-0}" = 1 ] && echo --sweep) --csv "$LOG/linear_rows.csv" 2>&1 \
+    | quiet | tee "$LOG/bench_linear_rows.txt"
 }
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \

@@ -74,9 +74,12 @@ def block_n(n_out: int, rows: int) -> int:
     return 4 if rows > 2 or n_out <= 4096 else 8
 
 
-def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, gelu: bool = False) -> torch.Tensor:
+def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, gelu: bool = False, *,
+                tiles: tuple[int, int, int] | None = None) -> torch.Tensor:
     """x (R, K) with R <= MAX_ROWS and unit stride along K, weight (N, K) contiguous, bias (N,) or None,
     one dtype -> (R, N) = ``x @ weight.T + bias``, then the exact GELU with ``gelu``; float32 sums.
+    ``tiles``: (BLOCK_N, BLOCK_K, num_warps) instead of the defaults (``benchmarks/bench_linear_rows.py``
+    sweeps them).
 
     Checked by the caller (``regvggt.ops.linear_rows``).
     """
@@ -84,11 +87,11 @@ def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     n_out = weight.shape[0]
     out = torch.empty(rows, n_out, dtype=x.dtype, device=x.device)
     if rows and n_out:
-        bn = block_n(n_out, rows)
+        bn, bk, warps = tiles or (block_n(n_out, rows), BLOCK_K, 4)
         with on_device(x.device):
             _launch((cdiv(n_out, bn),), (x, weight, weight if bias is None else bias, out, n_out, n_in, x.stride(0),
                                          weight.stride(0), out.stride(0)),
-                    (bias is not None, gelu, rows, bn, BLOCK_K), num_warps=4, num_stages=3)
+                    (bias is not None, gelu, rows, bn, bk), num_warps=warps, num_stages=3)
     return out
 
 

@@ -63,3 +63,12 @@ def test_more_rows_go_to_the_reference_and_bad_inputs_raise():
         linear_rows(x, w, randn(7))
     empty = linear_rows(randn(2, 0), randn(5, 0), randn(5), backend="triton")  # no K: the bias
     assert empty.shape == (2, 5)
+
+
+@pytest.mark.parametrize("tiles", [(2, 128, 2), (16, 64, 4)])
+def test_other_tiles_give_the_same_products(tiles):
+    from regvggt.kernels.linear_rows import linear_rows as kernel
+
+    x, w, b = randn(3, 300), randn(37, 300) / 300**0.5, randn(37)
+    torch.testing.assert_close(kernel(x, w, b, True, tiles=tiles), linear_rows_reference(x, w, b, True),
+                               rtol=2e-6, atol=2e-6)
