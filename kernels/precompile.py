@@ -222,8 +222,18 @@ class Precompile:
         return failed
 
 
+def default_workers() -> int:
+    """The CPUs less one, at most 16, shared among the processes torchrun starts on this host
+    (``LOCAL_WORLD_SIZE``: every rank precompiles the same variants into one cache)."""
+    try:
+        local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        local = 1
+    return max(1, min(16, (os.cpu_count() or 2) - 1) // local)
+
+
 def precompile(specs: Iterable[str], *, target=None, workers: int | None = None, start: str = "spawn") -> Precompile:
-    """Start compiling, in ``workers`` processes (default: the CPUs less one, at most 16) started as
+    """Start compiling, in ``workers`` processes (default: ``default_workers()``) started as
     ``start`` says (``Precompile``), those of ``specs`` recorded for ``target`` (default: the current
     CUDA device's) that Triton's disk cache lacks; returns at once. Nothing starts when the cache holds
     them all (a warm start), nor in Triton's interpreter."""
@@ -238,7 +248,7 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None,
         except Exception:  # its kernel is not in this installation (or not as recorded)
             unknown.append(spec)
     if workers is None:
-        workers = max(1, min(16, (os.cpu_count() or 2) - 1))
+        workers = default_workers()
     return Precompile(missing, target, workers, unknown, start)
 
 
@@ -315,8 +325,8 @@ def _worker(target_fields: str) -> None:
     _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout)
 
 
-__all__ = ["Precompile", "current_target", "for_target", "is_cached", "precompile", "read_variants",
-           "recording", "warm_start"]
+__all__ = ["Precompile", "current_target", "default_workers", "for_target", "is_cached", "precompile",
+           "read_variants", "recording", "warm_start"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1])

@@ -197,3 +197,14 @@ def test_workers_run_at_a_lower_priority_than_their_caller(monkeypatch):
     monkeypatch.setattr(precompile, "_compile", report_niceness)
     (_, why), = precompile.Precompile(["s1"], None, workers=1, start="fork").wait(timeout=60)
     assert why == f"RuntimeError: niceness {min(19, os.nice(0) + precompile.WORKER_NICENESS)}"
+
+
+@pytest.mark.parametrize("cpus, local, workers", [(16, None, 15), (64, None, 16), (16, "4", 3), (2, "8", 1),
+                                                  (None, "x", 1)])
+def test_the_default_workers_share_the_cpus_among_a_hosts_ranks(monkeypatch, cpus, local, workers):
+    monkeypatch.setattr(os, "cpu_count", lambda: cpus)
+    if local is None:
+        monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    else:
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", local)
+    assert precompile.default_workers() == workers
