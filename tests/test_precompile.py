@@ -82,7 +82,8 @@ def test_warm_start_runs_once_per_process_and_target(monkeypatch):
     monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
-    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start, workers: started.append((target, start, workers)) or object())
+    monkeypatch.setattr(precompile, "precompile",
+                        lambda specs, target, start, workers: started.append((target, start, workers)) or object())
     first = precompile.warm_start("cuda")
     assert precompile.warm_start("cuda:0") is first and started == [(GPUTarget("cuda", 90, 32), "fork", None)]
     assert precompile.warm_start("cpu").specs == [] and len(started) == 1  # nothing to compile off CUDA
