@@ -85,7 +85,8 @@ tests() {
 quicktests() {  # the kernels and the graphed stream only (QUICK_TESTS: other test ids), for a short call
   local ids=() f
   for f in ${QUICK_TESTS:-tests/test_kernel_attention.py tests/test_kernel_attention_ws.py tests/test_kernel_regulate.py \
-      tests/test_kernel_block.py tests/test_graphs.py tests/test_launch.py tests/test_model_streaming.py tests/test_api.py}; do
+      tests/test_kernel_block.py tests/test_kernel_linear_rows.py tests/test_graphs.py tests/test_launch.py \
+      tests/test_model_streaming.py tests/test_api.py tests/test_host_copy.py tests/test_precompile.py}; do
     [ -e "${f%%::*}" ] && ids+=("$f")
   done
   timeout 300 python -m pytest -q -p no:cacheprovider -n "${TEST_WORKERS:-12}" "${ids[@]}" >"$LOG/pytest_quick.log" 2>&1
