@@ -6,23 +6,23 @@ full-size model (random weights) and stream random 518x392 frames. Both use one 
 that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT cache), so the first
 process is the cold start and the second the warm one; a stream precompiles the Triton variants the
 package ships (``regvggt/kernels/variants.json``) in forked workers before its first frame. A third
-(``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``: each
-variant compiles at its first launch; ``--workers 4,8`` adds cold starts with that many precompiling
-workers. The cold start's variants are written beside the CSV, as
-``variants_<policy>.json`` in the form the package ships them.
+(``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``:
+each variant compiles at its first launch; ``--workers 4,8`` adds cold starts with that many
+precompiling workers. The cold start's variants are written beside the CSV, as
+``variants_<policy>.json``, in the form the package ships them.
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
-device), ``session_s`` (``model.stream``), ``frame1_s`` (the eager first frame: it waits for
-the precompiling workers, its kernels compile or load here), ``frame2_s`` (the CUDA-graph capture), ``steady_ms`` (median of the
-frames after the third), and from the process's spawn ``to_first_frame_s`` and ``to_steady_s`` (the
-end of frame 2, after which frames run at speed); ``triton_compile_s`` / ``triton_kernels``: the time
-and count of the Triton JIT's compiles (or loads from its disk cache, when warm), ``triton_slowest`` the
-kernels that took longest in total (``name seconds xcount``, at most five); ``precompiled`` /
-``precompile_s``: the variants the session precompiled and the seconds from its start to the last
-worker's end. Frames are timed on the host,
+device), ``session_s`` (``model.stream``), ``frame1_s`` (the eager first frame: it waits for the
+precompiling workers, its kernels compile or load here), ``frame2_s`` (the CUDA-graph capture),
+``steady_ms`` (median of the frames after the third), and from the process's spawn
+``to_first_frame_s`` and ``to_steady_s`` (the end of frame 2, after which frames run at speed);
+``triton_compile_s`` / ``triton_kernels``: the time and count of the Triton JIT's compiles (or loads
+from its disk cache, when warm), ``triton_slowest`` the kernels that took longest in total (``name
+seconds xcount``, at most five); ``precompiled`` / ``precompile_s``: the variants the session
+precompiled and the seconds from its start to the last worker's end. Frames are timed on the host,
 synchronized.
 
-    python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10]
+    python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10] [--workers 4,8]
         [--csv benchmarks/out/start.csv]
     python benchmarks/bench_start.py --tiny   # a tiny model on any device: checks the script
 """
