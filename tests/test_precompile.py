@@ -73,32 +73,35 @@ def test_variants_files_are_used_only_with_the_triton_they_were_recorded_with(tm
     assert precompile.read_variants(path) == []
 
 
-def test_warm_start_runs_once_per_process_and_target(monkeypatch):
+@pytest.fixture
+def one_shipped_variant_on_sm90(monkeypatch):
+    """warm_start on a stand-in GPU whose driver names sm_90, one variant shipped -> the target."""
     from triton.backends.compiler import GPUTarget
 
-    started = []
+    target = GPUTarget("cuda", 90, 32)
     monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.delenv("REGVGGT_PRECOMPILE", raising=False)
     monkeypatch.setattr(precompile, "_warm_starts", {})
-    monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
+    monkeypatch.setattr(precompile, "current_target", lambda: target)
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
+    return target
+
+
+def test_warm_start_runs_once_per_process_and_target(monkeypatch, one_shipped_variant_on_sm90):
+    started = []
     monkeypatch.setattr(precompile, "precompile",
                         lambda specs, target, start, workers: started.append((target, start, workers)) or object())
     first = precompile.warm_start("cuda")
-    assert precompile.warm_start("cuda:0") is first and started == [(GPUTarget("cuda", 90, 32), "fork", None)]
+    assert precompile.warm_start("cuda:0") is first and started == [(one_shipped_variant_on_sm90, "fork", None)]
     assert precompile.warm_start("cpu").specs == [] and len(started) == 1  # nothing to compile off CUDA
 
 
-def test_warm_start_that_cannot_start_warns_and_returns_an_empty_job(monkeypatch):
-    monkeypatch.setenv("TRITON_INTERPRET", "0")
-    monkeypatch.setattr(precompile, "_warm_starts", {})
-
+def test_warm_start_that_cannot_start_warns_and_returns_an_empty_job(monkeypatch, one_shipped_variant_on_sm90):
     def no_gpu():
         raise RuntimeError("no CUDA GPUs are available")
 
-    monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
     monkeypatch.setattr(precompile, "current_target", no_gpu)
-    monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     with pytest.warns(UserWarning, match="compile at first launch: no CUDA GPUs"):
         job = precompile.warm_start("cuda")
     assert job.specs == [] and job.wait() == []
@@ -131,16 +134,9 @@ def test_a_forked_precompile_past_its_timeout_is_stopped(monkeypatch):
 
 
 @pytest.mark.parametrize("value, workers", [("3", 3), ("", None), ("many", None)])
-def test_regvggt_precompile_sets_the_workers(monkeypatch, value, workers):
-    from triton.backends.compiler import GPUTarget
-
+def test_regvggt_precompile_sets_the_workers(monkeypatch, one_shipped_variant_on_sm90, value, workers):
     started = []
-    monkeypatch.setenv("TRITON_INTERPRET", "0")
     monkeypatch.setenv("REGVGGT_PRECOMPILE", value)
-    monkeypatch.setattr(precompile, "_warm_starts", {})
-    monkeypatch.setattr(precompile, "current_target", lambda: GPUTarget("cuda", 90, 32))
-    monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
-    monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
     monkeypatch.setattr(precompile, "precompile", lambda specs, target, start, workers: started.append(workers))
     with pytest.warns(UserWarning, match="REGVGGT_PRECOMPILE must be") if value == "many" else nullcontext():
         precompile.warm_start("cuda")
