@@ -50,6 +50,12 @@ def test_nan_in_is_nan_out():
     assert got[0, 3].isnan() and not got[0, torch.arange(16) != 3].isnan().any()  # in a weight row: its feature
 
 
+def test_the_op_routes_as_many_rows_as_the_kernel_unrolls():
+    from regvggt.kernels import linear_rows as kernel
+
+    assert kernel.MAX_ROWS == MAX_ROWS  # the op keeps its own copy: it must not import Triton
+
+
 def test_more_rows_go_to_the_reference_and_bad_inputs_raise():
     x, w = randn(MAX_ROWS + 1, 32), randn(8, 32)
     torch.testing.assert_close(linear_rows(x, w), linear_rows_reference(x, w), rtol=0, atol=0)
