@@ -202,8 +202,9 @@ for batch, path in sorted((int(p.stem[len("streams_b"):]), p) for p in log.glob(
                 "frames per second over the B streams", show=True)
 for r in read("start.csv"):
     if r["status"] == "ok":
-        for metric in ("to_first_frame_s", "to_steady_s", "session_s", "frame1_s", "triton_compile_s", "precompile_wait_s"):
-            add("start", r["start"], r["policy"], metric, r.get(metric, ""), "s", show=metric not in ("frame1_s", "session_s"))
+        for metric in ("to_first_frame_s", "to_steady_s", "session_s", "frame1_s", "triton_compile_s", "precompile_s"):
+            add("start", r["start"], r["policy"], metric, r.get(metric, ""), "s",
+                show=metric not in ("frame1_s", "session_s"))
     else:
         add("start", r["start"], r["policy"], "status", r["status"], "", show=True)
 for r in read("official.csv"):
