@@ -440,17 +440,18 @@ def test_the_few_rows_products_are_the_camera_heads_and_give_its_results(tiny, m
 @pytest.mark.parametrize("settings", [dict(dtype=torch.float32), dict(dtype=torch.bfloat16),
                                       dict(dtype=torch.bfloat16, heads_dtype=torch.bfloat16)],
                          ids=["float32", "bf16-float32-heads", "bf16-heads"])
-def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(tiny, monkeypatch, settings):
+def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(monkeypatch, settings):
     from regvggt.model import layers
 
     calls = []
     kernel = layers.linear_rows
     monkeypatch.setattr(layers, "linear_rows", lambda *a, **kw: calls.append(a[1].dtype) or kernel(*a, **kw))
     frames = images(3).float().cuda()
-    _, plain = run(tiny, RegVGGT(), frames, device="cuda", **settings)
+    model = random_model(TINY, seed=3).float().cuda()  # float32: a half dtype autocasts it (not the shared float64 one)
+    _, plain = run(model, RegVGGT(), frames, **settings)
     assert not calls
     monkeypatch.setattr(layers, "few_rows_kernel", True)
-    _, fast = run(tiny, RegVGGT(), frames, device="cuda", **settings)
+    _, fast = run(model, RegVGGT(), frames, **settings)
     assert set(calls) == {settings.get("heads_dtype", torch.float32)}  # the camera head's, in its dtype
     half = "heads_dtype" in settings
     camera_tol = dict(rtol=5e-2, atol=5e-2) if half else dict(rtol=1e-4, atol=1e-4)
