@@ -10,7 +10,9 @@ A variant is the JIT's own ``specialization_data`` (the JSON ``JITFunction.prelo
 the kernel's full name, argument types, constexprs, alignment attributes and compile options.
 ``recording()`` collects it from the compiles a run makes. Workers compile for a given target
 without touching the GPU, and rebuild the compile exactly as the JIT does
-(``ASTSource`` + ``compile``), so the cache keys are the JIT's.
+(``ASTSource`` + ``compile``), so the cache keys are the JIT's. They also build what a cold process
+otherwise compiles with the host's C compiler at its first launches, into the same cache: each
+variant's launcher and the CUDA driver's own C module.
 
 ``warm_start()`` precompiles the variants a default stream launches where a package ships them
 beside this module (``variants.json``, as ``benchmarks/bench_start.py`` records them on a GPU for one
@@ -63,7 +65,15 @@ def recording():
 
 
 def current_target():
-    """The current CUDA device's Triton target (``GPUTarget``)."""
+    """The current CUDA device's Triton target (``GPUTarget``), as Triton's driver names it. On NVIDIA
+    cards it is read from torch, so that the driver's C module (``cuda_utils``, compiled at the driver's
+    first use in a cold cache) is left to a worker instead of the caller's thread."""
+    import torch
+    from triton.backends.compiler import GPUTarget
+
+    if torch.version.hip is None:
+        major, minor = torch.cuda.get_device_capability()
+        return GPUTarget("cuda", major * 10 + minor, 32)
     from triton.runtime import driver
 
     return driver.active.get_current_target()
@@ -114,11 +124,31 @@ def is_cached(spec: str, target) -> bool:
 
 
 def _compile(spec: str, target) -> None:
-    """Compile ``spec`` for ``target`` into the disk cache."""
+    """Compile ``spec`` for ``target`` into the disk cache, with its launcher (``_build_launcher``)."""
     from triton.compiler import compile
 
     src, options, _ = _source(spec, target)
-    compile(src, target=target, options=options.__dict__)
+    kernel = compile(src, target=target, options=options.__dict__)
+    if target.backend == "cuda":
+        _build_launcher(src, kernel.metadata)
+
+
+def _build_launcher(src, metadata) -> None:
+    """Build into the disk cache the C launcher that a variant's first launch compiles with the host's C
+    compiler (a fraction of a second per kernel signature, on the launching thread). Best effort: where
+    it cannot be built here (no ``libcuda`` on this machine), the first launch builds it, as without this."""
+    from triton.backends.nvidia.driver import CudaLauncher
+
+    with contextlib.suppress(Exception):
+        CudaLauncher(src, metadata)
+
+
+def _build_driver_module() -> None:
+    """Build into the disk cache the C module Triton's CUDA driver compiles at its first use. Best effort."""
+    from triton.backends.nvidia.driver import CudaUtils
+
+    with contextlib.suppress(Exception):
+        CudaUtils()
 
 
 class Precompile:
@@ -142,6 +172,8 @@ class Precompile:
         # per worker: its specs, its output once it ended, how to stop it
         self._workers: list[dict] = [{"specs": self.specs[i::workers], "stdout": "", "why": ""}
                                      for i in range(min(workers, len(self.specs)))]
+        if self._workers and getattr(target, "backend", None) == "cuda":
+            self._workers[0]["driver_module"] = True  # one worker builds the driver's C module too
         if start == "fork":
             for worker in self._workers:
                 self._fork(worker, target)
@@ -153,7 +185,8 @@ class Precompile:
     @staticmethod
     def _spawned(worker: dict, target) -> None:
         env = dict(os.environ, TRITON_INTERPRET="0")  # workers compile; they launch nothing
-        argv = [sys.executable, "-m", __name__, json.dumps([target.backend, target.arch, target.warp_size])]
+        argv = [sys.executable, "-m", __name__, json.dumps([target.backend, target.arch, target.warp_size]),
+                json.dumps(worker.get("driver_module", False))]
         proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 env=env, text=True)
         worker["stop"] = proc.kill
@@ -172,7 +205,7 @@ class Precompile:
             try:
                 os.close(read)
                 with os.fdopen(write, "w") as out:
-                    _compile_all(worker["specs"], target, out)
+                    _compile_all(worker["specs"], target, out, worker.get("driver_module", False))
             finally:
                 os._exit(0)
         os.close(write)
@@ -304,10 +337,13 @@ def warm_start(device=None) -> Precompile:
 WORKER_NICENESS = 10  # the workers' CPU yields to the process they compile for (its session, its first frame)
 
 
-def _compile_all(specs: Sequence[str], target, out) -> None:
-    """In a worker: compile each spec, writing a ``_RECORD`` line per spec to ``out`` as each ends."""
+def _compile_all(specs: Sequence[str], target, out, driver_module: bool = False) -> None:
+    """In a worker: compile each spec, writing a ``_RECORD`` line per spec to ``out`` as each ends;
+    with ``driver_module``, first build the driver's C module (``_build_driver_module``)."""
     with contextlib.suppress(OSError, AttributeError):  # no nice() on this platform: as fast as the caller
         os.nice(WORKER_NICENESS)
+    if driver_module:
+        _build_driver_module()
     for spec in specs:
         try:
             _compile(spec, target)
@@ -318,15 +354,15 @@ def _compile_all(specs: Sequence[str], target, out) -> None:
         out.flush()
 
 
-def _worker(target_fields: str) -> None:
+def _worker(target_fields: str, driver_module: str) -> None:
     """A spawned worker: the JSON list of specs on stdin, its records on stdout."""
     from triton.backends.compiler import GPUTarget
 
-    _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout)
+    _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout, json.loads(driver_module))
 
 
 __all__ = ["Precompile", "current_target", "default_workers", "for_target", "is_cached", "precompile",
            "read_variants", "recording", "warm_start"]
 
 if __name__ == "__main__":
-    _worker(sys.argv[1])
+    _worker(sys.argv[1], sys.argv[2])

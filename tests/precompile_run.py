@@ -3,13 +3,19 @@
 
 A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
 spawned workers into the empty cache B and by forked ones into the empty cache C; the JIT's
-own compile path then finds it in each. Without a GPU the JIT is given a driver that only names
-an sm_90 target: it compiles, launches nothing.
+own compile path then finds it in each, and its launcher in B and C. Without a GPU the JIT is given
+a driver that only names an sm_90 target: it compiles, launches nothing; the launchers link against a
+stand-in ``libcuda`` and are not loaded.
 """
 
 import json
 import os
+import subprocess
 import sys
+import tempfile
+from contextlib import nullcontext
+from pathlib import Path
+from unittest import mock
 
 import torch
 from triton import knobs
@@ -28,19 +34,43 @@ if not torch.cuda.is_available():
             return GPUTarget("cuda", 90, 32)
 
     driver.set_active(TargetOnly())
+    stand_in = Path(tempfile.mkdtemp())  # a libcuda to link the launchers against (it is never loaded)
+    (stand_in / "empty.c").write_text("")
+    subprocess.run(["gcc", "-shared", "-o", str(stand_in / "libcuda.so.1"), str(stand_in / "empty.c")], check=True)
+    (stand_in / "libcuda.so").symlink_to("libcuda.so.1")
+    os.environ["TRITON_LIBCUDA_PATH"] = str(stand_in)
 
 from regvggt.kernels import precompile  # noqa: E402
 from regvggt.kernels.sum_relu import BLOCK, _sum_relu_kernel  # noqa: E402
 
 cache_a, cache_b, cache_c = sys.argv[1:4]
-target = precompile.current_target()
+target = precompile.current_target() if torch.cuda.is_available() else driver.active.get_current_target()
 x = torch.zeros(3000, device="cuda" if torch.cuda.is_available() else "cpu")
 
 
 def compile_in_jit():
-    """The JIT's path for a launch's variant (warmup: compiled or loaded, not launched)."""
+    """The JIT's path for a launch's variant (warmup: compiled or loaded, not launched) -> its kernel."""
     _sum_relu_kernel.device_caches.clear()  # its in-memory cache: go to the disk's
-    _sum_relu_kernel.warmup(x, x, x, x, x.numel(), BLOCK=BLOCK, grid=(3,), num_warps=4, num_stages=1)
+    return _sum_relu_kernel.warmup(x, x, x, x, x.numel(), BLOCK=BLOCK, grid=(3,), num_warps=4, num_stages=1)
+
+
+def launchers_built(kernel):
+    """How many C modules the first launch of ``kernel`` compiles (0: its launcher and the driver's
+    module are in the disk cache), as ``CompiledKernel._init_handles`` and the driver build them."""
+    from triton.backends.nvidia import driver as cuda_driver
+    from triton.runtime import build
+
+    built = []
+    compile_from_cache = build._build
+    with mock.patch.object(build, "_build", lambda *a, **kw: built.append(a[0]) or compile_from_cache(*a, **kw)):
+        loader = nullcontext() if torch.cuda.is_available() else mock.patch.object(
+            build, "_load_module_from_path", lambda name, path: mock.MagicMock())  # the stand-in does not load
+        with loader:
+            cuda_driver.CudaLauncher(kernel.src, kernel.metadata)
+            if hasattr(cuda_driver.CudaUtils, "instance"):
+                del cuda_driver.CudaUtils.instance
+            cuda_driver.CudaUtils()
+    return len(built)
 
 
 os.environ["TRITON_CACHE_DIR"] = cache_a
@@ -53,18 +83,20 @@ job = precompile.precompile(specs, target=target, workers=2)
 seen.update(started=len(job.specs), failed=job.wait(timeout=600), cached_after=precompile.is_cached(specs[0], target))
 hits = []
 knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
-compile_in_jit()
+kernel = compile_in_jit()
 knobs.compilation.listener = None
 seen["jit_cache_hits"] = hits
+seen["launchers_built"] = launchers_built(kernel)
 if hasattr(os, "fork"):
     os.environ["TRITON_CACHE_DIR"] = cache_c
     job = precompile.precompile(specs, target=target, workers=2, start="fork")
     seen["forked_failed"] = job.wait(timeout=600)
     hits.clear()
     knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
-    compile_in_jit()
+    kernel = compile_in_jit()
     knobs.compilation.listener = None
     seen["forked_jit_cache_hits"] = hits
+    seen["forked_launchers_built"] = launchers_built(kernel)
     os.environ["TRITON_CACHE_DIR"] = cache_b
 seen["started_when_warm"] = len(precompile.precompile(specs, target=target).specs)
 other_card = json.loads(specs[0])

@@ -27,8 +27,10 @@ def test_precompiled_variants_are_the_jits_cache_hits(tmp_path):
     assert seen["recorded"] == 1 and not seen["cached_before"]  # one variant, each compile of it once
     assert seen["started"] == 1 and seen["failed"] == [] and seen["cached_after"]
     assert seen["jit_cache_hits"] == [True]  # the JIT's own compile loads what the worker wrote
+    assert seen["launchers_built"] == 0  # and its first launch finds its launcher and the driver's module
     if hasattr(os, "fork"):  # the same from copies of the process
         assert seen["forked_failed"] == [] and seen["forked_jit_cache_hits"] == [True]
+        assert seen["forked_launchers_built"] == 0
     assert seen["started_when_warm"] == 0  # a warm cache starts no worker
     assert seen["for_other_card"] == 0  # a variant recorded for another architecture is left out
     assert seen["renamed"] == [0, 1]  # no such kernel here: left out, not started
