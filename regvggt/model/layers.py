@@ -110,7 +110,7 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-few_rows_kernel = False  # opt-in until timed on the frame (benchmarks/bench_stream.py's regvggt-few-rows)
+few_rows_kernel = False  # opt-in: on the frame it times within noise of cuBLAS (the trunk runs beside the DPT heads)
 
 
 def few_rows(x: torch.Tensor, layer: nn.Linear) -> bool:
