@@ -265,6 +265,24 @@ def default_workers() -> int:
     return max(1, min(16, (os.cpu_count() or 2) - 1) // local)
 
 
+_hashing: threading.Thread | None = None  # hash_triton_installation's thread, once per process
+
+
+def hash_triton_installation() -> None:
+    """Start computing, in a daemon thread (once per process), the hash of Triton's installation that
+    begins every key of its disk cache (``triton_key``: its compiler's sources and the 415 MB
+    ``libtriton``; 0.3 to 0.7 s). A process otherwise computes it at its first cache lookup, on that
+    thread: a stream's start (``precompile`` checks the cache) or its first launch. Reading and hashing
+    release the GIL, so the thread overlaps what the caller does meanwhile (building the model, loading
+    a checkpoint). ``precompile`` waits for it, so that its workers fork with the hash computed."""
+    global _hashing
+    if _hashing is None and os.environ.get("TRITON_INTERPRET", "0") != "1":
+        from triton.runtime.cache import triton_key
+
+        _hashing = threading.Thread(target=triton_key, name="regvggt-triton-key", daemon=True)
+        _hashing.start()
+
+
 def precompile(specs: Iterable[str], *, target=None, workers: int | None = None, start: str = "spawn") -> Precompile:
     """Start compiling, in ``workers`` processes (default: ``default_workers()``) started as
     ``start`` says (``Precompile``), those of ``specs`` recorded for ``target`` (default: the current
@@ -272,6 +290,8 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None,
     them all (a warm start), nor in Triton's interpreter."""
     if os.environ.get("TRITON_INTERPRET", "0") == "1":
         return Precompile([], None, 0)
+    if _hashing is not None:
+        _hashing.join()
     target = current_target() if target is None else target
     missing, unknown = [], []
     for spec in for_target(specs, target):
@@ -361,8 +381,8 @@ def _worker(target_fields: str, driver_module: str) -> None:
     _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout, json.loads(driver_module))
 
 
-__all__ = ["Precompile", "current_target", "default_workers", "for_target", "is_cached", "precompile",
-           "read_variants", "recording", "warm_start"]
+__all__ = ["Precompile", "current_target", "default_workers", "for_target", "hash_triton_installation", "is_cached",
+           "precompile", "read_variants", "recording", "warm_start"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1], sys.argv[2])

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -207,3 +208,41 @@ def test_the_default_workers_share_the_cpus_among_a_hosts_ranks(monkeypatch, cpu
     else:
         monkeypatch.setenv("LOCAL_WORLD_SIZE", local)
     assert precompile.default_workers() == workers
+
+
+def test_the_installation_hash_runs_once_beside_the_caller_and_precompile_waits_for_it(monkeypatch):
+    import triton.runtime.cache as cache
+    from triton.backends.compiler import GPUTarget
+
+    release, hashed_on = threading.Event(), []
+
+    def slow_key():
+        hashed_on.append(threading.current_thread().name)
+        release.wait(20)
+
+    monkeypatch.setattr(cache, "triton_key", slow_key)
+    monkeypatch.setattr(precompile, "_hashing", None)
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    precompile.hash_triton_installation()
+    precompile.hash_triton_installation()  # once per process
+    hashing_when_checked = []
+    monkeypatch.setattr(precompile, "is_cached",
+                        lambda spec, target: hashing_when_checked.append(precompile._hashing.is_alive()) or True)
+    threading.Timer(0.3, release.set).start()
+    job = precompile.precompile([json.dumps({"options": {}})], target=GPUTarget("cuda", 90, 32))
+    assert hashed_on == ["regvggt-triton-key"] and hashing_when_checked == [False] and job.specs == []
+
+
+@pytest.mark.parametrize("has_cuda, env, started", [(True, None, True), (True, "0", False), (False, None, False)])
+def test_a_model_starts_the_installation_hash_where_torch_has_cuda(monkeypatch, has_cuda, env, started):
+    from regvggt.model.config import StreamVGGTConfig
+    from regvggt.model.streamvggt import StreamVGGT
+
+    calls = []
+    monkeypatch.setattr(torch.cuda, "_is_compiled", lambda: has_cuda)
+    monkeypatch.setattr(precompile, "hash_triton_installation", lambda: calls.append(1))
+    monkeypatch.delenv("REGVGGT_PRECOMPILE", raising=False)
+    if env is not None:
+        monkeypatch.setenv("REGVGGT_PRECOMPILE", env)
+    StreamVGGT(StreamVGGTConfig.tiny())
+    assert calls == ([1] if started else [])

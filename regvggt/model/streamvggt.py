@@ -11,6 +11,7 @@ cache. Every ``step`` returns that frame's predictions and keeps nothing else.
 from __future__ import annotations
 
 import contextlib
+import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Union
@@ -47,11 +48,27 @@ def precompile_kernels(device) -> Any:
     return warm_start(device)
 
 
+def hash_triton_early() -> None:
+    """Where torch has CUDA and the shipped kernels are precompiled (``REGVGGT_PRECOMPILE`` not 0),
+    start hashing Triton's installation in the background (``regvggt.kernels.precompile.
+    hash_triton_installation``), which a stream's start would otherwise wait for. It asks nothing of
+    the GPU, so a process may still fork workers that use CUDA."""
+    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
+    if not torch.cuda._is_compiled() or torch.version.hip or (workers.isdigit() and int(workers) == 0):
+        return
+    try:
+        from ..kernels.precompile import hash_triton_installation
+    except ImportError:  # no Triton
+        return
+    hash_triton_installation()
+
+
 class StreamVGGT(nn.Module):
     """StreamVGGT (aggregator + camera, depth and point heads); sizes from a ``StreamVGGTConfig``."""
 
     def __init__(self, config: Union[StreamVGGTConfig, Mapping[str, Any], None] = None):
         super().__init__()
+        hash_triton_early()  # overlaps the model's build and its checkpoint's load
         cfg = StreamVGGTConfig.from_dict(config)
         self.config = cfg
         dim = 2 * cfg.embed_dim

@@ -24,7 +24,7 @@ from ..inputs import Preprocessor, RawFrame, discover, iter_frames
 from ..ply import background_mask, select_points
 from ..runtime import dtype_name, load_config_arg, model_config, resolve_device, resolve_dtype, tokens_per_frame
 from ...model.config import StreamVGGTConfig
-from ...model.streamvggt import precompile_kernels
+from ...model.streamvggt import hash_triton_early, precompile_kernels
 from .model import RANDOM, load_model, make_policy, policy_notes
 from .outputs import RunOutputs, check_out_dir, new_run_record, now, os_error_text, prepare_out_dir, written_record
 from .progress import DeferSigint, Progress
@@ -75,6 +75,8 @@ def _check_args(args) -> None:
 
 
 def cmd_reconstruct(args) -> int:
+    if not str(args.device).startswith("cpu"):
+        hash_triton_early()  # while the inputs are checked
     specs, listed = expand_inputs(args.input)
     if listed or len(specs) > 1:
         from .reconstruct_many import reconstruct_many
