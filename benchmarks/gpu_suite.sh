@@ -4,7 +4,8 @@
 #   bash benchmarks/gpu_suite.sh                       # default steps
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh  # a subset, in this order
 #
-# Steps (default "bench profile frame_profile precision tests stream"):
+# Steps (default "bench profile frame_profile precision tests stream"; STEPS=all: every step below but
+# ncu_regulate, in this order, where a call may take an hour):
 #   bench            bench_attention then bench_regulate
 #   bench_attention  kernel 1 (attention with LSE, the regulated layer) against cuDNN / SDPA / FlexAttention
 #   bench_regulate   kernel 2 (saliency + top-k + gather) against eager PyTorch and the C++ gather
@@ -249,7 +250,9 @@ python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$LOG/b
   || { tail -40 "$LOG/build.log"; exit 1; }
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
   2>&1 | quiet | tee "$LOG/info.txt"
-for s in ${STEPS:-bench profile frame_profile precision tests stream}; do
+STEPS=${STEPS:-bench profile frame_profile precision tests stream}
+[ "$STEPS" = all ] && STEPS="bench profile frame_profile precision tests official stream pieces streams start linear_rows"
+for s in $STEPS; do
   step "$s"
   "$s"
   pack
