@@ -5,7 +5,7 @@
 #   STEPS="tests stream" bash benchmarks/gpu_suite.sh  # a subset, in this order
 #
 # Steps (default "bench profile frame_profile precision tests stream"; STEPS=all: every step below but
-# ncu_regulate, in this order, where a call may take an hour):
+# ncu_regulate, in this order, where a call has no time limit):
 #   bench            bench_attention then bench_regulate
 #   bench_attention  kernel 1 (attention with LSE, the regulated layer) against cuDNN / SDPA / FlexAttention
 #   bench_regulate   kernel 2 (saliency + top-k + gather) against eager PyTorch and the C++ gather
