@@ -58,9 +58,10 @@ def hash_triton_early() -> None:
         return
     try:
         from ..kernels.precompile import hash_triton_installation
-    except ImportError:  # no Triton
+
+        hash_triton_installation()
+    except Exception:  # no Triton (or one that fails to import): its JIT hashes, if it ever runs
         return
-    hash_triton_installation()
 
 
 class StreamVGGT(nn.Module):
