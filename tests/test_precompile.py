@@ -246,3 +246,21 @@ def test_a_model_starts_the_installation_hash_where_torch_has_cuda(monkeypatch, 
         monkeypatch.setenv("REGVGGT_PRECOMPILE", env)
     StreamVGGT(StreamVGGTConfig.tiny())
     assert calls == ([1] if started else [])
+
+
+def test_info_reports_the_shipped_variants_and_whether_streams_precompile_them(monkeypatch, tmp_path):
+    from regvggt.app import info
+
+    shipped = json.loads(precompile.SHIPPED.read_text())
+    monkeypatch.delenv("REGVGGT_PRECOMPILE", raising=False)
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    lines = info._precompile_lines()
+    assert lines[0].startswith(f"shipped Triton variants: {len(shipped['variants'])} for Triton {shipped['triton']}")
+    assert "precompiled when a CUDA stream opens: in " in lines[1]
+    monkeypatch.setenv("REGVGGT_PRECOMPILE", "0")
+    assert info._precompile_lines()[1].endswith("no (REGVGGT_PRECOMPILE=0)")
+    other = tmp_path / "variants.json"  # recorded with another Triton: not used
+    other.write_text(json.dumps({"triton": "0.0.1", "variants": shipped["variants"][:2]}))
+    monkeypatch.setattr(precompile, "SHIPPED", other)
+    assert info._precompile_lines()[0].endswith(f"not used with Triton {triton.__version__} (launches compile their own)")
+    assert "shipped Triton variants" in info.report()

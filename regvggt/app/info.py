@@ -6,6 +6,8 @@ print; :func:`versions` and :func:`device_info` go into ``run.json``.
 
 from __future__ import annotations
 
+import json
+import os
 import platform
 import sys
 
@@ -98,6 +100,51 @@ def _backend_lines(device: torch.device) -> list[str]:
     return lines
 
 
+def _processes(n: int) -> str:
+    return f"{n} worker process" + ("" if n == 1 else "es")
+
+
+def _precompile_lines() -> list[str]:
+    """The shipped Triton variants (``regvggt.kernels.precompile``): for which Triton and cards, whether this
+    Triton uses them, how many of this GPU's are in Triton's cache, and ``REGVGGT_PRECOMPILE``."""
+    try:
+        import triton
+
+        from ..kernels import precompile
+    except Exception:  # no Triton: nothing is compiled at all
+        return []
+    if not precompile.SHIPPED.exists():
+        return ["shipped Triton variants: none in this installation (launches compile their own)"]
+    recorded = json.loads(precompile.SHIPPED.read_text())
+    specs = recorded.get("variants", [])
+    archs = sorted({json.loads(spec)["options"].get("arch", "?") for spec in specs})
+    line = f"shipped Triton variants: {len(specs)} for Triton {recorded.get('triton')} ({', '.join(archs)})"
+    usable = precompile.read_variants(precompile.SHIPPED)
+    if not usable:
+        line += f"; not used with Triton {triton.__version__} (launches compile their own)"
+    elif torch.cuda.is_available():
+        target = precompile.current_target()
+        mine = precompile.for_target(usable, target)
+        try:
+            cached = sum(precompile.is_cached(spec, target) for spec in mine)
+            line += f"; {cached} of the {len(mine)} for sm{target.arch} in Triton's cache"
+        except Exception as exc:  # a variant no kernel of this installation matches
+            line += f"; Triton's cache not read ({type(exc).__name__}: {exc})"
+    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
+    if workers.isdigit() and int(workers) == 0:
+        when = "no (REGVGGT_PRECOMPILE=0)"
+    elif os.environ.get("TRITON_INTERPRET", "0") == "1":
+        when = "no (TRITON_INTERPRET=1: nothing is compiled)"
+    elif not hasattr(os, "fork"):
+        when = "no (no fork on this platform)"
+    elif workers.isdigit():
+        when = f"in {_processes(int(workers))} (REGVGGT_PRECOMPILE={workers})"
+    else:
+        when = f"in {_processes(precompile.default_workers())} (the CPUs less one)" + (
+            f"; REGVGGT_PRECOMPILE={workers!r} is not a number, ignored" if workers else "")
+    return [line, f"  precompiled when a CUDA stream opens: {when}"]
+
+
 def report() -> str:
     """The whole report, one fact per line."""
     lines = [
@@ -106,6 +153,7 @@ def report() -> str:
         f"torch {torch.__version__} (CUDA {torch.version.cuda or 'none'})",
         f"triton {_version('triton')}",
         *_extension_lines(),
+        *_precompile_lines(),
     ]
     devices = [torch.device("cpu")]
     if torch.cuda.is_available():
