@@ -8,7 +8,9 @@ process is the cold start and the second the warm one; a stream precompiles the 
 package ships (``regvggt/kernels/variants.json``) in forked workers before its first frame. A third
 (``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``:
 each variant compiles at its first launch; ``--workers 4,8`` adds cold starts with that many
-precompiling workers. The cold start's variants are written beside the CSV, as
+precompiling workers. ``--cache-probe`` adds, after the cold start, one start per cache folder in
+folders of its own holding only that folder, copied from the cold start's (``cold-with-its-triton-cache``
+and so on): which cache a cold start's extra time is in. The cold start's variants are written beside the CSV, as
 ``variants_<policy>.json``, in the form the package ships them.
 
 Each process reports, in seconds: ``import_s`` (torch and regvggt), ``build_s`` (the model on the
@@ -23,7 +25,7 @@ precompiled and the seconds from its start to the last worker's end. Frames are 
 synchronized.
 
     python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10] [--workers 4,8]
-        [--csv benchmarks/out/start.csv]
+        [--cache-probe] [--csv benchmarks/out/start.csv]
     python benchmarks/bench_start.py --tiny   # a tiny model on any device: checks the script
 """
 
@@ -34,6 +36,7 @@ import contextlib
 import csv
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -193,6 +196,8 @@ def main(argv=None) -> int:
                     help="leave out the cold start without precompiling (REGVGGT_PRECOMPILE=0)")
     ap.add_argument("--workers", default="",
                     help="comma list of precompile worker counts, a cold start each (REGVGGT_PRECOMPILE=n)")
+    ap.add_argument("--cache-probe", action="store_true",
+                    help="after the cold start, a start per cache folder with only that one, copied from the cold start's")
     ap.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     ap.add_argument("--record", help=argparse.SUPPRESS)  # the child writes its Triton variants here
     ap.add_argument("--spawned", type=float, help=argparse.SUPPRESS)  # the parent's clock at the spawn
@@ -226,12 +231,19 @@ def main(argv=None) -> int:
         for key in keys:
             with tempfile.TemporaryDirectory(prefix="regvggt-start-") as folder:  # ours: removed after
                 variants = Path(folder) / "variants.json"  # what the cold start compiled
-                starts = [("cold", "shared", ["--record", str(variants)], {}), ("warm", "shared", [], {})]
+                # (start, its cache folders, the child's arguments, its environment, the one cache folder it
+                # starts with, copied from the cold start's, or None)
+                starts = [("cold", "shared", ["--record", str(variants)], {}, None)]
+                if args.cache_probe:
+                    starts += [(f"cold-with-its-{sub}-cache", f"probe-{sub}", [], {}, sub) for sub in CACHES.values()]
+                starts.append(("warm", "shared", [], {}, None))
                 if not args.no_baseline:
-                    starts.append(("cold-no-precompile", "baseline", [], {"REGVGGT_PRECOMPILE": "0"}))
+                    starts.append(("cold-no-precompile", "baseline", [], {"REGVGGT_PRECOMPILE": "0"}, None))
                 for n in filter(None, args.workers.split(",")):
-                    starts.append((f"cold-{n}-workers", f"workers{n}", [], {"REGVGGT_PRECOMPILE": n}))
-                for start, caches, extra, env in starts:
+                    starts.append((f"cold-{n}-workers", f"workers{n}", [], {"REGVGGT_PRECOMPILE": n}, None))
+                for start, caches, extra, env, seed in starts:
+                    if seed is not None and (Path(folder) / "shared" / seed).exists():
+                        shutil.copytree(Path(folder) / "shared" / seed, Path(folder) / caches / seed)
                     times = run_start(key, args.frames, args.tiny, Path(folder) / caches, args.timeout, extra, env)
                     row = dict(policy=bench_stream.POLICIES[key][0], start=start,
                                **{k: round(v, 3) if isinstance(v, float) else v for k, v in times.items()})

@@ -25,7 +25,7 @@
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
 # regvggt,regvggt-compile) picks start's settings, START_WORKERS="4 8" adds cold starts with that many
-# precompile workers. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
+# precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
 # ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
@@ -122,6 +122,7 @@ streams() {  # one CSV per B: streams_b<B>.csv
 }
 start() {
   python benchmarks/bench_start.py --policies "${START_POLICIES:-regvggt,regvggt-compile}" ${START_WORKERS:+--workers ${START_WORKERS// /,}} \
+    $([ "${START_PROBE:-0}" = 1 ] && echo --cache-probe) \
     --csv "$LOG/start.csv" 2>&1 | quiet | tee "$LOG/bench_start.txt"
 }
 official() {  # the official StreamVGGT (its src/ at $OFFICIAL_SRC, an ignored copy), for the stream's baseline

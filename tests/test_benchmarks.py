@@ -168,6 +168,27 @@ def test_start_benchmark_counts_the_triton_jits_compiles_through_its_hooks(monke
     assert _script("bench_start").slowest({"a": [0.5, 1], "b": [2.25, 4]}) == "b 2.2 x4, a 0.5 x1"
 
 
+def test_start_benchmarks_cache_probe_starts_each_with_only_one_of_the_cold_starts_caches(tmp_path, monkeypatch):
+    bench, out = _script("bench_start"), tmp_path / "start.csv"
+    found = []  # per start: the cache folders it found filled
+
+    def fake_run(cmd, env, **kwargs):  # a child that leaves something in each cache folder
+        caches = {name: Path(env[name]) for name in bench.CACHES}
+        found.append(sorted(bench.CACHES[name] for name, path in caches.items() if path.exists()))
+        for path in caches.values():
+            path.mkdir(parents=True, exist_ok=True)
+            (path / "kernel").write_text("compiled")
+        times = dict.fromkeys(bench.FIELDS[2:-1], 1.0)
+        return subprocess.CompletedProcess(cmd, 0, stdout=bench.RESULT + json.dumps(times) + "\n", stderr="")
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    assert bench.main(["--tiny", "--policies", "regvggt", "--cache-probe", "--no-baseline", "--csv", str(out)]) == 0
+    starts = [r["start"] for r in csv.DictReader(out.open())]
+    assert starts == ["cold", "cold-with-its-triton-cache", "cold-with-its-inductor-cache", "cold-with-its-cuda-cache",
+                      "warm"]
+    assert found == [[], ["triton"], ["inductor"], ["cuda"], ["cuda", "inductor", "triton"]]
+
+
 def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_process(tmp_path, monkeypatch):
     bench, out = _script("bench_start"), tmp_path / "start.csv"
     folders = []
