@@ -18,22 +18,7 @@ import argparse
 import torch
 
 import regvggt
-from regvggt.model import StreamVGGTConfig
-
-
-def pick_device(tiny: bool):
-    """-> (device, (height, width)), or None (after saying why) when the full-size model has no GPU."""
-    if not torch.cuda.is_available() and not tiny:
-        print("check_precision: the full-size model needs a CUDA GPU (--tiny checks the script on the CPU). "
-              "Nothing to do.")
-        return None
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu"), ((56, 70) if tiny else (392, 518))
-
-
-def build_model(tiny: bool, device: torch.device):
-    """The full-size model (random weights), or with ``tiny`` the small test config at 24 layers."""
-    with torch.device(device):
-        return regvggt.StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
+from bench_stream import bench_device, build_model  # beside this script
 
 
 VARIANTS = {
@@ -59,7 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help="tiny model on the CPU (checks the script)")
     ap.add_argument("--variants", default="", help="comma list of extra RegVGGT() variants: " + ", ".join(VARIANTS))
     args = ap.parse_args(argv)
-    found = pick_device(args.tiny)
+    found = bench_device("check_precision", args.tiny)
     if found is None:
         return 0
     device, (height, width) = found

@@ -27,22 +27,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 import regvggt
-from regvggt.model import StreamVGGTConfig
-
-
-def pick_device(tiny: bool):
-    """-> (device, (height, width)), or None (after saying why) when the full-size model has no GPU."""
-    if not torch.cuda.is_available() and not tiny:
-        print("profile_stream: the full-size model needs a CUDA GPU (--tiny checks the script on the CPU). "
-              "Nothing to do.")
-        return None
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu"), ((56, 70) if tiny else (392, 518))
-
-
-def build_model(tiny: bool, device: torch.device):
-    """The full-size model (random weights), or with ``tiny`` the small test config at 24 layers."""
-    with torch.device(device):
-        return regvggt.StreamVGGT.from_config(StreamVGGTConfig.tiny(depth=24) if tiny else None)
+from bench_stream import bench_device, build_model  # beside this script
 
 
 def stage_modules(model) -> dict[str, list[torch.nn.Module]]:
@@ -119,7 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--timed", type=int, default=20, help="frames timed end to end, eager and with CUDA graphs")
     ap.add_argument("--tiny", action="store_true", help="tiny model on small frames (checks the script anywhere)")
     args = ap.parse_args(argv)
-    found = pick_device(args.tiny)
+    found = bench_device("profile_stream", args.tiny)
     if found is None:
         return 0
     device, (height, width) = found

@@ -13,7 +13,13 @@ from regvggt.model import MemoryReport
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("one_thread", "benchmarks_importable")
+
+
+@pytest.fixture
+def benchmarks_importable(monkeypatch):
+    """Scripts import their neighbours (bench_stream) as ``python benchmarks/<name>.py`` lets them."""
+    monkeypatch.syspath_prepend(str(BENCH))
 
 
 def _script(name):
@@ -122,8 +128,7 @@ def test_precision_and_profile_scripts_run(capsys):
     assert "global_blocks" in out and "frame wall time" in out
 
 
-def test_kernel_profile_tells_cudnn_convolutions_from_attention_and_matmuls(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))  # profile_kernels imports bench_stream beside it
+def test_kernel_profile_tells_cudnn_convolutions_from_attention_and_matmuls():
     kind_of = _script("profile_kernels").kind_of
     kinds = {name: kind_of(name) for name in (
         "cudnn_generated_fort_native_sdpa_sm90_flash_fprop_wgmma_f16_knob_3_64x64x64",
