@@ -137,6 +137,8 @@ def test_ctrl_c_before_the_first_frame(tmp_path, capsys, imgs, monkeypatch):
 
 _CTRL_C_DURING_IMPORT = r"""
 import os, signal, sys
+# Python's Ctrl-C handler, as a terminal's process has it (a shell's background job starts with SIGINT ignored)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import regvggt  # the package itself imports nothing heavy (not torch); main() and __main__ do
 
 MODULE, HOW = sys.argv[1], sys.argv[2]
