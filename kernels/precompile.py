@@ -265,6 +265,14 @@ def default_workers() -> int:
     return max(1, min(16, (os.cpu_count() or 2) - 1) // local)
 
 
+def workers_setting() -> tuple[str, int | None]:
+    """``REGVGGT_PRECOMPILE`` as set and as read: 0 turns precompiling off, a number is that many
+    workers, None (unset, or not a number) ``default_workers()``. Read at each call: a program may set it
+    after importing regvggt."""
+    setting = os.environ.get("REGVGGT_PRECOMPILE", "")
+    return setting, int(setting) if setting.isdigit() else None
+
+
 _hashing: threading.Thread | None = None  # hash_triton_installation's thread, once per process
 
 
@@ -331,12 +339,12 @@ def warm_start(device=None) -> Precompile:
     import torch
 
     device = torch.device("cuda") if device is None else torch.device(device)
-    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
+    setting, workers = workers_setting()
     if (device.type != "cuda" or os.environ.get("TRITON_INTERPRET", "0") == "1" or not hasattr(os, "fork")
-            or (workers.isdigit() and int(workers) == 0)):
+            or workers == 0):
         return Precompile([], None, 0)
-    if workers and not workers.isdigit():
-        warnings.warn(f"REGVGGT_PRECOMPILE must be 0 (off) or a number of workers, got {workers!r}: "
+    if setting and workers is None:
+        warnings.warn(f"REGVGGT_PRECOMPILE must be 0 (off) or a number of workers, got {setting!r}: "
                       "using the default", stacklevel=2)
     try:
         specs = read_variants()
@@ -345,8 +353,7 @@ def warm_start(device=None) -> Precompile:
         with torch.cuda.device(device):
             target = current_target()
         if target not in _warm_starts:
-            _warm_starts[target] = precompile(specs, target=target, start="fork",
-                                              workers=int(workers) if workers.isdigit() else None)
+            _warm_starts[target] = precompile(specs, target=target, start="fork", workers=workers)
         return _warm_starts[target]
     except Exception as exc:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
@@ -382,7 +389,7 @@ def _worker(target_fields: str, driver_module: str) -> None:
 
 
 __all__ = ["Precompile", "current_target", "default_workers", "for_target", "hash_triton_installation", "is_cached",
-           "precompile", "read_variants", "recording", "warm_start"]
+           "precompile", "read_variants", "recording", "warm_start", "workers_setting"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1], sys.argv[2])

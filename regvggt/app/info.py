@@ -130,18 +130,18 @@ def _precompile_lines() -> list[str]:
             line += f"; {cached} of the {len(mine)} for sm{target.arch} in Triton's cache"
         except Exception as exc:  # a variant no kernel of this installation matches
             line += f"; Triton's cache not read ({type(exc).__name__}: {exc})"
-    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
-    if workers.isdigit() and int(workers) == 0:
+    setting, workers = precompile.workers_setting()
+    if workers == 0:
         when = "no (REGVGGT_PRECOMPILE=0)"
     elif os.environ.get("TRITON_INTERPRET", "0") == "1":
         when = "no (TRITON_INTERPRET=1: nothing is compiled)"
     elif not hasattr(os, "fork"):
         when = "no (no fork on this platform)"
-    elif workers.isdigit():
-        when = f"in {_processes(int(workers))} (REGVGGT_PRECOMPILE={workers})"
+    elif workers is not None:
+        when = f"in {_processes(workers)} (REGVGGT_PRECOMPILE={setting})"
     else:
         when = f"in {_processes(precompile.default_workers())} (the CPUs less one)" + (
-            f"; REGVGGT_PRECOMPILE={workers!r} is not a number, ignored" if workers else "")
+            f"; REGVGGT_PRECOMPILE={setting!r} is not a number, ignored" if setting else "")
     return [line, f"  precompiled when a CUDA stream opens: {when}"]
 
 

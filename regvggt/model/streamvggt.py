@@ -11,7 +11,6 @@ cache. Every ``step`` returns that frame's predictions and keeps nothing else.
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Union
@@ -53,13 +52,13 @@ def hash_triton_early() -> None:
     start hashing Triton's installation in the background (``regvggt.kernels.precompile.
     hash_triton_installation``), which a stream's start would otherwise wait for. It asks nothing of
     the GPU, so a process may still fork workers that use CUDA."""
-    workers = os.environ.get("REGVGGT_PRECOMPILE", "")
-    if not torch.cuda._is_compiled() or torch.version.hip or (workers.isdigit() and int(workers) == 0):
+    if not torch.cuda._is_compiled() or torch.version.hip:
         return
     try:
-        from ..kernels.precompile import hash_triton_installation
+        from ..kernels import precompile
 
-        hash_triton_installation()
+        if precompile.workers_setting()[1] != 0:
+            precompile.hash_triton_installation()
     except Exception:  # no Triton (or one that fails to import): its JIT hashes, if it ever runs
         return
 
