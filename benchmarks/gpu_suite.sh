@@ -20,6 +20,8 @@
 #   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
 #   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
 #   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
+#   kernels          profile_kernels for each argument set of KERNEL_PROFILES (default: the default frame, then
+#                    "--bf16-heads"; sets separated by ";"): kernels by kind and a frame's timeline per CUDA stream
 #   linear_rows      the opt-in few-rows kernel against cuBLAS at the camera trunk's shapes (bench_linear_rows.py)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
@@ -100,6 +102,14 @@ stream() {
     --report "${STREAM_REPORT:-100}" --batch "${STREAM_BATCH:-1}" --csv "$LOG/stream.csv" 2>&1 | quiet \
     | tee -a "$LOG/bench_stream.txt" | tail -30
   python benchmarks/plot_stream.py "$LOG/stream.csv" --png "$LOG/stream.png"
+}
+kernels() {  # where a frame's GPU time goes, and which stream is its critical path
+  local profiles set
+  IFS=';' read -ra profiles <<<"${KERNEL_PROFILES:- ;--bf16-heads}"
+  for set in "${profiles[@]}"; do
+    # shellcheck disable=SC2086  # an argument set splits into its arguments
+    python benchmarks/profile_kernels.py $set 2>&1 | quiet | tee -a "$LOG/profile_kernels.txt"
+  done
 }
 linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shapes
   python benchmarks/bench_linear_rows.py $([ "${SWEEP:-0}" = 1 ] && echo --sweep) --csv "$LOG/linear_rows.csv" 2>&1 \

@@ -18,12 +18,13 @@ import time
 from collections import defaultdict
 
 import torch
-from torch.profiler import ProfilerActivity, profile
+from torch.profiler import ProfilerActivity, profile, record_function
 
 import regvggt
 from bench_stream import PIECES, without  # beside this script
 from regvggt.model import StreamVGGTConfig
 
+FRAME_RANGE = "profile_kernels.frame"
 KINDS = [  # (kind, pattern on the kernel name), first match wins
     ("attention (ours)", r"_attention|_attn_|_regulate|_decode|_split"),
     ("attention (cuDNN/flash)", r"fmha|flash|sdpa|attention"),  # not bare "cudnn": its convolutions say it too
@@ -59,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--without", action="append", default=[], choices=sorted(PIECES),
                     help="take one fused piece out of the default (repeatable; bench_stream.PIECES)")
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--no-sync", dest="sync", action="store_false",
+                    help="steps back to back (no timeline: the frames' kernels overlap)")
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("profile_kernels: needs a CUDA GPU. Nothing to do.")
@@ -82,7 +85,10 @@ def profile_frames(args) -> int:
     with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU]) as prof:
         t0 = time.perf_counter()
         for f in frames[args.warm:]:
-            session.step(f)
+            with record_function(FRAME_RANGE):
+                session.step(f)
+                if args.sync:
+                    torch.cuda.synchronize()
         torch.cuda.synchronize()
         wall_ms = (time.perf_counter() - t0) * 1e3 / args.frames
     per_name, count = defaultdict(float), defaultdict(int)
@@ -105,7 +111,53 @@ def profile_frames(args) -> int:
     print("  top kernels:")
     for name, ms in sorted(per_name.items(), key=lambda kv: -kv[1])[: args.top]:
         print(f"  {ms:7.3f} ms {count[name] / args.frames:5.0f}x  {name[:110]}")
+    if args.sync:
+        print_timeline(prof)
     return 0
+
+
+def _union_us(intervals) -> float:
+    """Length of the union of (start, end) intervals."""
+    total, reach = 0.0, float("-inf")
+    for start, end in sorted(intervals):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
+
+
+def print_timeline(prof) -> None:
+    """Each profiled frame's kernels (those that start inside its step's range: each step was waited for),
+    as span, busy time and per-stream start / end / busy, in ms from the frame's first kernel; medians over
+    the frames."""
+    frames, kernels = [], []
+    for e in prof.profiler.kineto_results.events():
+        start, end = e.start_ns() / 1e3, (e.start_ns() + e.duration_ns()) / 1e3
+        if e.device_type() == torch.autograd.DeviceType.CUDA:
+            kernels.append((start, end, e.device_resource_id()))
+        elif e.name() == FRAME_RANGE:
+            frames.append((start, end))
+    rows = defaultdict(list)
+    for lo, hi in sorted(frames):
+        mine = [k for k in kernels if lo <= k[0] < hi]
+        if not mine:
+            continue
+        first = min(k[0] for k in mine)
+        rows["span"].append(max(k[1] for k in mine) - first)
+        rows["busy"].append(_union_us([k[:2] for k in mine]))
+        for stream in {k[2] for k in mine}:
+            on = [k for k in mine if k[2] == stream]
+            rows[stream].append((min(k[0] for k in on) - first, max(k[1] for k in on) - first,
+                                 _union_us([k[:2] for k in on]), len(on)))
+    if not rows:
+        return
+    med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
+    span, busy = med(rows.pop("span")), med(rows.pop("busy"))
+    print(f"  timeline of a frame (median of {len(frames)}): span {span / 1e3:.2f} ms, some kernel running "
+          f"{busy / 1e3:.2f} ms, the GPU waiting on the host {(span - busy) / 1e3:.2f} ms")
+    for stream, stats in sorted(rows.items(), key=lambda kv: med([s[0] for s in kv[1]])):
+        start, end, on, n = (med([s[i] for s in stats]) for i in range(4))
+        print(f"    stream {stream}: {start / 1e3:6.2f} -> {end / 1e3:6.2f} ms, busy {on / 1e3:6.2f} ms, {n} kernels")
 
 
 if __name__ == "__main__":
