@@ -28,7 +28,7 @@
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
 # regvggt,regvggt-compile) picks start's settings, START_WORKERS="4 8" adds cold starts with that many
 # precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
-# ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
+# PRECISION_VARIANTS="bf16-heads,compile" adds check_precision's variants; ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
 #     bash benchmarks/gpu_suite.sh
@@ -72,7 +72,7 @@ bench_regulate() {
 }
 profile() { python benchmarks/profile_launch.py 2>&1 | quiet | tee "$LOG/profile.txt"; }
 frame_profile() { python benchmarks/profile_stream.py 2>&1 | quiet | tee "$LOG/profile_stream.txt" | tail -14; }
-precision() { python benchmarks/check_precision.py 2>&1 | quiet | tee "$LOG/precision.txt"; }
+precision() { python benchmarks/check_precision.py ${PRECISION_VARIANTS:+--variants $PRECISION_VARIANTS} 2>&1 | quiet | tee "$LOG/precision.txt"; }
 ncu_regulate() {  # what bounds kernel 2 (where the machine allows Nsight Compute)
   command -v ncu >/dev/null || { echo "ncu not found"; return; }
   timeout 150 ncu --clock-control none -k regex:_regulate_kernel -c 2 --section SpeedOfLight --section Occupancy \

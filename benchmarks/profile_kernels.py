@@ -93,7 +93,7 @@ def profile_frames(args) -> int:
         wall_ms = (time.perf_counter() - t0) * 1e3 / args.frames
     per_name, count = defaultdict(float), defaultdict(int)
     for e in prof.events():
-        if e.device_type == torch.autograd.DeviceType.CUDA:
+        if e.device_type == torch.autograd.DeviceType.CUDA and e.name != FRAME_RANGE:  # not the range's GPU mirror
             per_name[e.name] += e.device_time / 1e3 / args.frames
             count[e.name] += 1
     per_kind, kind_count = defaultdict(float), defaultdict(int)
@@ -133,7 +133,7 @@ def print_timeline(prof) -> None:
     frames, kernels = [], []
     for e in prof.profiler.kineto_results.events():
         start, end = e.start_ns() / 1e3, (e.start_ns() + e.duration_ns()) / 1e3
-        if e.device_type() == torch.autograd.DeviceType.CUDA:
+        if e.device_type() == torch.autograd.DeviceType.CUDA and e.name() != FRAME_RANGE:
             kernels.append((start, end, e.device_resource_id()))
         elif e.name() == FRAME_RANGE:
             frames.append((start, end))

@@ -206,11 +206,14 @@ class DPTHead(nn.Module):
         like = levels[0]
         nhwc = channels_last(like)
         self._weights_to(torch.channels_last if nhwc else torch.contiguous_format)
-        embeddings = [uv_embedding(c, sh, sw, width, height, like.dtype, like.device) for c, sh, sw in sizes[:-1]]
+        # the embeddings are added to convolutions' outputs: under autocast those come in its dtype, not the tokens'
+        device_type = like.device.type
+        dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else like.dtype
+        embeddings = [uv_embedding(c, sh, sw, width, height, dtype, like.device) for c, sh, sw in sizes[:-1]]
         dense = self.__dict__.get("_compiled_dense")
         # the full-resolution one goes to the upsample kernel as two tables (none of its h x w x C map is read)
         last = uv_embedding_grid if nhwc and dense is None and fused_kernels(like) else uv_embedding
-        embeddings.append(last(*sizes[-1], width, height, like.dtype, like.device))
+        embeddings.append(last(*sizes[-1], width, height, dtype, like.device))
         dense = dense or self.dense
         return dense(levels, embeddings)
 
