@@ -54,10 +54,8 @@ POLICIES = {
     "regvggt-no-handoff": ("RegVGGT() addcmul per block", regvggt.RegVGGT, {"without": ("residual-handoff",)}),
     "regvggt-heads-in-line": ("RegVGGT() DPT heads after the camera head", regvggt.RegVGGT,
                               {"without": ("heads-beside",)}),
-    "regvggt-one-priority": ("RegVGGT() camera head at the DPT heads' priority", regvggt.RegVGGT,
-                             {"without": ("main-first",)}),
-    "regvggt-bf16-heads-one-priority": ("RegVGGT() bf16 heads, one priority", regvggt.RegVGGT,
-                                        {"heads_dtype": torch.bfloat16, "without": ("main-first",)}),
+    "regvggt-bf16-heads-float-embeddings": ("RegVGGT() bf16 heads, float32 uv embeddings", regvggt.RegVGGT,
+                                            {"heads_dtype": torch.bfloat16, "without": ("autocast-embeddings",)}),
     "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
     "regvggt-bf16-heads-few-rows": ("RegVGGT() bf16 heads, few-rows kernel", regvggt.RegVGGT,
                                     {"heads_dtype": torch.bfloat16, "without": ("cublas-few-rows",)}),
@@ -168,7 +166,8 @@ PIECES = {
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
-    "main-first": [(graphs.PieceGraphs, "main_first", False)],  # the camera head at the DPT heads' priority
+    # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
+    "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the reverse, an opt-in kernel: cuBLAS out of the float32 products over a few rows (the camera trunk)
     "cublas-few-rows": [(layers, "few_rows_kernel", True)],
 }

@@ -134,10 +134,10 @@ def print_timeline(prof) -> None:
     for e in prof.profiler.kineto_results.events():
         start, end = e.start_ns() / 1e3, (e.start_ns() + e.duration_ns()) / 1e3
         if e.device_type() == torch.autograd.DeviceType.CUDA and e.name() != FRAME_RANGE:
-            kernels.append((start, end, e.device_resource_id()))
+            kernels.append((start, end, e.device_resource_id(), e.name()))
         elif e.name() == FRAME_RANGE:
             frames.append((start, end))
-    rows = defaultdict(list)
+    rows, gaps = defaultdict(list), defaultdict(float)
     for lo, hi in sorted(frames):
         mine = [k for k in kernels if lo <= k[0] < hi]
         if not mine:
@@ -145,6 +145,8 @@ def print_timeline(prof) -> None:
         first = min(k[0] for k in mine)
         rows["span"].append(max(k[1] for k in mine) - first)
         rows["busy"].append(_union_us([k[:2] for k in mine]))
+        for gap, before, after in _idle_gaps(mine):
+            gaps[(before, after)] += gap / len(frames)
         for stream in {k[2] for k in mine}:
             on = [k for k in mine if k[2] == stream]
             rows[stream].append((min(k[0] for k in on) - first, max(k[1] for k in on) - first,
@@ -158,6 +160,20 @@ def print_timeline(prof) -> None:
     for stream, stats in sorted(rows.items(), key=lambda kv: med([s[0] for s in kv[1]])):
         start, end, on, n = (med([s[i] for s in stats]) for i in range(4))
         print(f"    stream {stream}: {start / 1e3:6.2f} -> {end / 1e3:6.2f} ms, busy {on / 1e3:6.2f} ms, {n} kernels")
+    print("  where the GPU waits (no kernel running), by the kernels either side, per frame:")
+    for (before, after), us in sorted(gaps.items(), key=lambda kv: -kv[1])[:12]:
+        print(f"    {us:7.1f} us  after {before[:50]:<50}  before {after[:50]}")
+
+
+def _idle_gaps(kernels):
+    """(gap, kernel before, kernel after) for each stretch in which none of ``kernels`` runs."""
+    out, reach, last = [], None, ""
+    for start, end, _, name in sorted(kernels):
+        if reach is not None and start > reach:
+            out.append((start - reach, last, name))
+        if reach is None or end > reach:
+            reach, last = end, name
+    return out
 
 
 if __name__ == "__main__":

@@ -91,6 +91,13 @@ def channels_last(t: torch.Tensor) -> bool:
     return t.is_cuda
 
 
+def embedding_dtype(tokens: torch.Tensor) -> torch.dtype:
+    """The dtype of the uv embeddings, added to convolutions' outputs: autocast's where it runs (the tokens stay
+    float32 under it, and a float32 embedding would send the last upsampling to PyTorch's ops), else the tokens'."""
+    device_type = tokens.device.type
+    return torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else tokens.dtype
+
+
 class ResidualConvUnit(nn.Module):
     """relu -> conv3x3 -> relu -> conv3x3, plus the skip.
 
@@ -206,9 +213,7 @@ class DPTHead(nn.Module):
         like = levels[0]
         nhwc = channels_last(like)
         self._weights_to(torch.channels_last if nhwc else torch.contiguous_format)
-        # the embeddings are added to convolutions' outputs: under autocast those come in its dtype, not the tokens'
-        device_type = like.device.type
-        dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else like.dtype
+        dtype = embedding_dtype(like)
         embeddings = [uv_embedding(c, sh, sw, width, height, dtype, like.device) for c, sh, sw in sizes[:-1]]
         dense = self.__dict__.get("_compiled_dense")
         # the full-resolution one goes to the upsample kernel as two tables (none of its h x w x C map is read)

@@ -34,11 +34,6 @@ class PieceGraphs:
     where it was requested, while the pieces and attention calls after it run;
     the first stream waits for it before the last piece, the only one that may
     read its result. With ``beside = False`` it is captured inline instead.
-    Beside such a graph the pieces and attention calls run on a high-priority
-    stream (``main_first``; the caller's stream waits for it), so that the
-    GPU's scheduler gives the SMs the side graph frees to the main chain's
-    small, latency-bound kernels (StreamVGGT's camera head) before the side's
-    convolutions.
 
     Run the forward eagerly once first (a stream's first frame does): what
     CUDA libraries set up at their first call (cuBLAS's handle) cannot be
@@ -51,7 +46,6 @@ class PieceGraphs:
     """
 
     beside = True  # False: Beside requests run in line, in the piece that made them
-    main_first = True  # False: the pieces run on the caller's stream, at its priority, beside a side graph
 
     def __init__(self, make_steps: Callable[..., AttentionSteps], example_inputs: Sequence[torch.Tensor]):
         self.inputs = [t.clone() for t in example_inputs]  # static input buffers
@@ -59,7 +53,7 @@ class PieceGraphs:
         # (graph, buffer the previous attention answer is copied into or None, the request it ends with or None);
         # a piece ending with a Beside request ends with its graph instead, replayed on self._side
         self._pieces: list[tuple[torch.cuda.CUDAGraph, Any, Any]] = []
-        self._side = self._side_pool = self._urgent = None
+        self._side = self._side_pool = None
         steps = make_steps(*self.inputs)
         answer, answer_buf, started = None, None, False
         while True:
@@ -101,20 +95,6 @@ class PieceGraphs:
         -> the forward's return value, as graph-owned tensors that the next
         ``run`` overwrites (clone what must outlive it).
         """
-        caller = torch.cuda.current_stream()
-        if self._side is None or not self.main_first:
-            return self._run(inputs, attend)
-        if self._urgent is None:
-            self._urgent = torch.cuda.Stream(priority=-1)  # torch maps it to the device's highest
-        self._urgent.wait_stream(caller)
-        try:
-            with torch.cuda.stream(self._urgent):
-                return self._run(inputs, attend)
-        finally:
-            caller.wait_stream(self._urgent)
-
-    def _run(self, inputs: Sequence[torch.Tensor], attend: Callable[..., torch.Tensor]):
-        """``run`` on the current stream."""
         for buf, t in zip(self.inputs, inputs):
             buf.copy_(t)
         main = torch.cuda.current_stream()
