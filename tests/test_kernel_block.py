@@ -238,6 +238,33 @@ def test_a_dpt_head_with_the_fused_norm_gives_the_eager_head(heads_autocast, mon
         torch.testing.assert_close(got, want, **tol)
 
 
+def test_a_dpt_head_under_autocast_upsamples_with_the_kernel(monkeypatch):
+    """Under the heads' bf16 autocast the tokens stay float32; the uv embeddings come in autocast's dtype, that of
+    the convolutions' outputs they are added to, so every upsampling, the last (with its embedding) too, runs
+    the kernel rather than PyTorch's ops on a float32 map."""
+    from regvggt.kernels import upsample as upsample_kernel
+    from regvggt.model import dpt_head
+    from regvggt.ops import upsample as upsample_op
+
+    torch.manual_seed(6)
+    head = dpt_head.DPTHead(64, patch_size=2, output_dim=4, features=16, out_channels=(8, 16, 32, 32)).to(DEVICE)
+    levels = [randn(1, 5 + 4 * 6, 64)[:, 5:] for _ in range(4)]
+    monkeypatch.setattr(dpt_head, "channels_last", lambda t: True)
+    monkeypatch.setattr(settings, "backend", "triton")
+    kernel_inputs, fallbacks = [], []
+    kernel, reference = upsample_kernel.upsample_bilinear_add, upsample_op.upsample_bilinear_add_reference
+    monkeypatch.setattr(upsample_kernel, "upsample_bilinear_add",
+                        lambda x, *a, **kw: kernel_inputs.append(x.dtype) or kernel(x, *a, **kw))
+    monkeypatch.setattr(upsample_op, "upsample_bilinear_add_reference",
+                        lambda *a, **kw: fallbacks.append(1) or reference(*a, **kw))
+    with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16):
+        assert dpt_head.embedding_dtype(levels[0]) == torch.bfloat16
+        values, conf = head(levels, (8, 12))
+    assert dpt_head.embedding_dtype(levels[0]) == torch.float32  # autocast off: the tokens' dtype
+    assert kernel_inputs == [torch.bfloat16] * 5 and not fallbacks  # four fusion blocks and the full resolution
+    assert values.shape == (1, 8, 12, 3) and torch.isfinite(values).all() and torch.isfinite(conf).all()
+
+
 def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     from helpers import random_model
 
