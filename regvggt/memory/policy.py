@@ -181,17 +181,32 @@ class LayerMemory:
             self._merge()
 
     def _merge(self) -> None:
-        """Append the pending records to the frame (B, 1|G, len) and token (B, G', len) tables."""
+        """Append the pending records to the frame (B, 1|G, len) and token (B, G', len) tables.
+
+        A few launches whatever the number of records: the frame numbers and the ranges' tokens are built on
+        the host and copied over at once (pinned, so without a sync), the tables extended by one concatenation
+        each. Launches per record (a camera block merges 64 of them) left the GPU waiting on the host.
+        """
         if not self._records:
             return
         b, device = self.arena.batch, self.arena.device
-        frames, tokens = [] if self._frames is None else [self._frames], [] if self._tokens is None else [self._tokens]
-        for frame_index, t in self._records:
-            if isinstance(t, range):  # arange runs on the device: no host-to-device copy, no sync
-                t = torch.arange(t.start, t.stop, device=device).expand(b, 1, -1)
-            tokens.append(t.to(_TOKEN_DTYPE))
-            frames.append(torch.full((1, 1, t.shape[-1]), frame_index, dtype=torch.int32, device=device))
-        self._frames, self._tokens = _cat_rows(frames, b), _cat_rows(tokens, b)
+        lengths = [len(t) if isinstance(t, range) else t.shape[-1] for _, t in self._records]
+        frames = torch.tensor([f for f, _ in self._records], dtype=torch.int32).repeat_interleave(torch.tensor(lengths))
+        ranges = [torch.arange(t.start, t.stop, dtype=_TOKEN_DTYPE) for _, t in self._records if isinstance(t, range)]
+        host = torch.cat([frames, *ranges])
+        if device.type == "cuda":
+            host = host.pin_memory()
+        rows = host.to(device, non_blocking=True)
+        new_frames, range_tokens = rows[: frames.numel()], rows[frames.numel():]
+        tokens, start = [], 0
+        for _, t in self._records:
+            if isinstance(t, range):
+                t, start = range_tokens[start : start + len(t)].expand(b, 1, -1), start + len(t)
+            tokens.append(t)
+        old_frames = [] if self._frames is None else [self._frames]
+        old_tokens = [] if self._tokens is None else [self._tokens]
+        self._frames = _cat_rows([*old_frames, new_frames.view(1, 1, -1)], b)
+        self._tokens = _cat_rows([*old_tokens, *tokens], b).to(_TOKEN_DTYPE)  # cat promotes a record's int64
         self._records = []
 
     def origins(self) -> torch.Tensor:
