@@ -85,10 +85,10 @@ def profile_frames(args) -> int:
     with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU]) as prof:
         t0 = time.perf_counter()
         for f in frames[args.warm:]:
-            with record_function(FRAME_RANGE):
+            with record_function(FRAME_RANGE):  # the host's part: the step until it returns
                 session.step(f)
-                if args.sync:
-                    torch.cuda.synchronize()
+            if args.sync:
+                torch.cuda.synchronize()
         torch.cuda.synchronize()
         wall_ms = (time.perf_counter() - t0) * 1e3 / args.frames
     per_name, count = defaultdict(float), defaultdict(int)
@@ -127,22 +127,26 @@ def _union_us(intervals) -> float:
 
 
 def print_timeline(prof) -> None:
-    """Each profiled frame's kernels (those that start inside its step's range: each step was waited for),
-    as span, busy time and per-stream start / end / busy, in ms from the frame's first kernel; medians over
-    the frames."""
+    """Each profiled frame's kernels (those that start after its step began and before the next one: each step
+    was waited for) as span, busy time and per-stream start / end / busy, in ms from the frame's first kernel,
+    beside the step's host time; medians over the frames."""
     frames, kernels = [], []
     for e in prof.profiler.kineto_results.events():
         start, end = e.start_ns() / 1e3, (e.start_ns() + e.duration_ns()) / 1e3
-        if e.device_type() == torch.autograd.DeviceType.CUDA and e.name() != FRAME_RANGE:
+        on_gpu = e.device_type() == torch.autograd.DeviceType.CUDA
+        if on_gpu and e.name() != FRAME_RANGE:  # not the range's GPU mirror
             kernels.append((start, end, e.device_resource_id(), e.name()))
-        elif e.name() == FRAME_RANGE:
+        elif not on_gpu and e.name() == FRAME_RANGE:
             frames.append((start, end))
     rows, gaps = defaultdict(list), defaultdict(float)
-    for lo, hi in sorted(frames):
-        mine = [k for k in kernels if lo <= k[0] < hi]
+    frames.sort()
+    for (lo, hi), (next_lo, _) in zip(frames, frames[1:] + [(float("inf"), None)]):
+        mine = [k for k in kernels if lo <= k[0] < next_lo]  # the step's kernels run before the next step begins
         if not mine:
             continue
         first = min(k[0] for k in mine)
+        rows["host"].append(hi - lo)
+        rows["first"].append(first - lo)
         rows["span"].append(max(k[1] for k in mine) - first)
         rows["busy"].append(_union_us([k[:2] for k in mine]))
         for gap, before, after in _idle_gaps(mine):
@@ -155,8 +159,11 @@ def print_timeline(prof) -> None:
         return
     med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
     span, busy = med(rows.pop("span")), med(rows.pop("busy"))
-    print(f"  timeline of a frame (median of {len(frames)}): span {span / 1e3:.2f} ms, some kernel running "
-          f"{busy / 1e3:.2f} ms, the GPU waiting on the host {(span - busy) / 1e3:.2f} ms")
+    host, first = med(rows.pop("host")), med(rows.pop("first"))
+    print(f"  timeline of a frame (median of {len(frames)}): the step returns after {host / 1e3:.2f} ms on the host, "
+          f"its first kernel starts {first / 1e3:.2f} ms after the step began; from there a span of "
+          f"{span / 1e3:.2f} ms, some kernel running {busy / 1e3:.2f} ms, the GPU waiting on the host "
+          f"{(span - busy) / 1e3:.2f} ms")
     for stream, stats in sorted(rows.items(), key=lambda kv: med([s[0] for s in kv[1]])):
         start, end, on, n = (med([s[i] for s in stats]) for i in range(4))
         print(f"    stream {stream}: {start / 1e3:6.2f} -> {end / 1e3:6.2f} ms, busy {on / 1e3:6.2f} ms, {n} kernels")
