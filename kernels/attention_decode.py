@@ -94,6 +94,14 @@ def _attn_decode_kernel(
 _launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
 
 
+def decode_plan(q: torch.Tensor, k: torch.Tensor, cache_len: int) -> tuple[int, int]:
+    """(splits, KV tiles per split) of ``launch_decode`` for q (B,1,H,D) over ``cache_len`` memory rows and
+    k's Sk current keys, by default."""
+    bn = tuning.decode_block_n(q.shape[-1])
+    kv_tiles = cdiv(cache_len, bn) + cdiv(k.shape[1], bn)
+    return tuning.decode_splits(q.shape[0] * q.shape[2], kv_tiles, q.device)
+
+
 def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     """q (B,1,H,D), k/v (B,Sk,HK,D), k_cache/v_cache (B,HK,L,D) or None; qk_scale > 0
     already includes log2(e). -> out (B,1,H,D) q.dtype, lse (B,H,1) fp32."""
@@ -103,7 +111,7 @@ def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     bn = tuning.decode_block_n(D)
     kv_tiles = cdiv(L, bn) + cdiv(Sk, bn)
     if num_splits is None:
-        splits, per = tuning.decode_splits(BH, kv_tiles, q.device)
+        splits, per = decode_plan(q, k, L)
     else:
         n = num_splits if isinstance(num_splits, int) else max(num_splits)
         splits, per = tuning.even_split(kv_tiles, max(1, min(int(n), kv_tiles)))

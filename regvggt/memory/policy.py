@@ -2,8 +2,8 @@
 
 A policy is a small class that overrides one decision of ``MemoryPolicy``
 (in the spirit of kvpress presses): the attention itself always runs through
-``flash_attn_with_saliency`` over ``[arena ; current frame]`` and memory lives
-in one ``KVArena`` per layer.
+``flash_attn_with_saliency`` over ``[arena ; current frame]`` (``arena_attention``: its plans keyed
+without the arena's length) and memory lives in one ``KVArena`` per layer.
 
 * ``FullCache()`` -- StreamVGGT: every token of every frame, in every layer.
 * ``RegVGGT(...)`` -- regulated memory: frame 1 whole (the anchor), then
@@ -27,9 +27,9 @@ from typing import Iterable, Optional, Union
 
 import torch
 
-from ..ops.attention import flash_attn_with_saliency
 from ..ops.query_index import grid_query_index
 from .arena import KVArena
+from .arena_attention import arena_attention
 from .regulated import regulated_attention
 
 # L_qs of the paper: 0-based global layers 10..16 of the 24-layer model
@@ -361,8 +361,9 @@ def _query_index(mem: LayerMemory, frame: FrameInfo, stride: int, device) -> tor
 
 def _attention(q, k, v, arena: KVArena, return_lse: bool):
     """Kernel-API attention of the frame over [arena ; frame] -> (out, lse or None)."""
-    res = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v, return_lse=return_lse)
-    return (res.out, res.lse) if return_lse else (res, None)
+    if return_lse:
+        return arena_attention(q, k, v, arena, return_lse=True)
+    return arena_attention(q, k, v, arena), None
 
 
 # ----------------------------------------------------------------------------- base
@@ -427,7 +428,7 @@ class MemoryPolicy:
         plain SDPA call would give each head one program.
         """
         arena = mem.arena_for(k, capacity=64)
-        out = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v)  # an empty arena: L = 0
+        out = arena_attention(q, k, v, arena)
         arena.append(k, v)
         mem.record(frame.index, range(iteration, iteration + 1))
         return out

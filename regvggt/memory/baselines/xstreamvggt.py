@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ...ops.attention import flash_attn_with_saliency
+from ..arena_attention import arena_attention
 from ..policy import FrameInfo, LayerMemory, MemoryPolicy
 
 __all__ = ["XStreamVGGT"]
@@ -77,7 +77,7 @@ class XStreamVGGT(MemoryPolicy):
 
     def camera_attend(self, mem: LayerMemory, q, k, v, frame: FrameInfo, iteration: int) -> torch.Tensor:
         arena = mem.arena_for(k, capacity=min(64, self.cache_size + 1))
-        out = flash_attn_with_saliency(q, k, v, k_cache=arena.k, v_cache=arena.v)  # an empty arena: L = 0
+        out = arena_attention(q, k, v, arena)
         self._append(mem, k, v)
         mem.record(frame.index, _tokens(mem, iteration, iteration + 1, k.device))
         self._prune(mem, q, specials=q.shape[1])
