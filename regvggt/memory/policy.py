@@ -190,19 +190,27 @@ class LayerMemory:
         if not self._records:
             return
         b, device = self.arena.batch, self.arena.device
-        lengths = [len(t) if isinstance(t, range) else t.shape[-1] for _, t in self._records]
-        frames = torch.tensor([f for f, _ in self._records], dtype=torch.int32).repeat_interleave(torch.tensor(lengths))
-        ranges = [torch.arange(t.start, t.stop, dtype=_TOKEN_DTYPE) for _, t in self._records if isinstance(t, range)]
-        host = torch.cat([frames, *ranges])
+        records = self._records
+        lengths = torch.tensor([len(t) if isinstance(t, range) else t.shape[-1] for _, t in records])
+        frames = torch.tensor([f for f, _ in records], dtype=torch.int32).repeat_interleave(lengths)
+        ranges = [(i, t.start, len(t)) for i, (_, t) in enumerate(records) if isinstance(t, range)]
+        if ranges:  # every range's tokens in one arange: position in the run, less the run's offset, plus its start
+            _, starts, sizes = (torch.tensor(c) for c in zip(*ranges))
+            shift = (torch.cumsum(sizes, 0) - sizes - starts).to(torch.int32)
+            ranges_host = torch.arange(int(sizes.sum()), dtype=torch.int32) - shift.repeat_interleave(sizes)
+            host = torch.cat((frames, ranges_host))
+        else:
+            host = frames
         if device.type == "cuda":
             host = host.pin_memory()
         rows = host.to(device, non_blocking=True)
         new_frames, range_tokens = rows[: frames.numel()], rows[frames.numel():]
-        tokens, start = [], 0
-        for _, t in self._records:
-            if isinstance(t, range):
-                t, start = range_tokens[start : start + len(t)].expand(b, 1, -1), start + len(t)
-            tokens.append(t)
+        if len(ranges) == len(records):  # ranges only (a camera block's iterations): one part
+            tokens = [range_tokens.expand(b, 1, -1)]
+        else:
+            tokens, offset = [t for _, t in records], 0
+            for i, _, size in ranges:
+                tokens[i], offset = range_tokens[offset : offset + size].expand(b, 1, -1), offset + size
         old_frames = [] if self._frames is None else [self._frames]
         old_tokens = [] if self._tokens is None else [self._tokens]
         self._frames = _cat_rows([*old_frames, new_frames.view(1, 1, -1)], b)
@@ -340,7 +348,7 @@ def _cat_rows(parts: list[torch.Tensor], batch: int) -> torch.Tensor:
     """Concatenate (B|1, G|1, n) parts along rows, broadcasting batch and heads to the widest part."""
     g = max(p.shape[1] for p in parts)
     b = batch if any(p.shape[0] > 1 for p in parts) else 1
-    return torch.cat([p.expand(b, g, -1) for p in parts], dim=-1)
+    return torch.cat([p if p.shape[0] == b and p.shape[1] == g else p.expand(b, g, -1) for p in parts], dim=-1)
 
 
 def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
