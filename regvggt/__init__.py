@@ -4,12 +4,12 @@ Layers, each importing only those below it:
 
 * ``regvggt.kernels`` -- Triton kernels (the top-level ``kernels/`` folder).
 * ``regvggt.ops``     -- one file per op: checks, custom op, dispatch; ``ops.reference``.
-* ``regvggt.memory``  -- ``KVArena``, the memory policies, ``regulated_attention``.
+* ``regvggt.memory``  -- ``KVArena``, the memory policies, ``regulated_attention``, ``arena_attention``.
 * ``regvggt.model``   -- StreamVGGT, streaming through a policy.
 * ``regvggt.app``     -- command line, demo, inputs/outputs, metrics.
 
 Kernel API: ``flash_attn_with_saliency``, ``grid_query_index``, ``KVArena``,
-``regulated_attention``. Model API: ``StreamVGGT`` and the memory policies
+``regulated_attention``, ``arena_attention``. Model API: ``StreamVGGT`` and the memory policies
 (``FullCache``, ``RegVGGT`` and the baselines). Every name loads on first use.
 """
 
@@ -22,7 +22,7 @@ __version__ = "0.1.0"
 _LAZY = {
     **dict.fromkeys(
         ("Evict3R", "FullCache", "InfiniteVGGT", "KVArena", "MemoryPolicy", "RegulatedEvict3R", "RegVGGT",
-         "XStreamVGGT", "regulated_attention", "regvggt_budget"),
+         "XStreamVGGT", "arena_attention", "regulated_attention", "regvggt_budget"),
         ".memory",
     ),
     "reference": ".ops.reference",
@@ -53,6 +53,7 @@ __all__ = [
     "flash_attn_with_saliency",
     "grid_query_index",
     "regulated_attention",
+    "arena_attention",
     "reference",
     "StreamVGGT",
     "MemoryPolicy",

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 import regvggt
-from regvggt.memory import arena_attention as module
-from regvggt.memory.arena_attention import arena_attention
+from regvggt.memory import attention as module
+from regvggt.memory.attention import arena_attention
 from regvggt.ops.reference import attention_reference
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"

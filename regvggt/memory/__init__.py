@@ -1,6 +1,8 @@
-"""KV memory: the growable arena, the policies that decide what it keeps, and one regulated layer step."""
+"""KV memory: the growable arena, the policies that decide what it keeps, one regulated layer step, and a frame's
+attention over an arena."""
 
 from .arena import KVArena
+from .attention import arena_attention
 from .baselines import Evict3R, InfiniteVGGT, RegulatedEvict3R, XStreamVGGT
 from .policy import (
     DEFAULT_REGULATED_LAYERS,
@@ -19,6 +21,7 @@ from .regulated import regulated_attention
 __all__ = [
     "KVArena",
     "regulated_attention",
+    "arena_attention",
     "DEFAULT_REGULATED_LAYERS",
     "FrameInfo",
     "LayerMemory",

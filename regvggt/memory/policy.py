@@ -29,7 +29,7 @@ import torch
 
 from ..ops.query_index import grid_query_index
 from .arena import KVArena
-from .arena_attention import arena_attention
+from .attention import arena_attention
 from .regulated import regulated_attention
 
 # L_qs of the paper: 0-based global layers 10..16 of the 24-layer model

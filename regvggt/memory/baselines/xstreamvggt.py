@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..arena_attention import arena_attention
+from ..attention import arena_attention
 from ..policy import FrameInfo, LayerMemory, MemoryPolicy
 
 __all__ = ["XStreamVGGT"]
