@@ -184,8 +184,9 @@ class LayerMemory:
         """Append the pending records to the frame (B, 1|G, len) and token (B, G', len) tables.
 
         A few launches whatever the number of records: the frame numbers and the ranges' tokens are built on
-        the host and copied over at once (pinned, so without a sync), the tables extended by one concatenation
-        each. Launches per record (a camera block merges 64 of them) left the GPU waiting on the host.
+        the host and copied over at once (pinned, so without a sync), index tensors concatenated before their
+        one cast, the tables extended by one concatenation each. Launches per record (a camera block merges
+        64 of them) left the GPU waiting on the host.
         """
         if not self._records:
             return
@@ -205,16 +206,19 @@ class LayerMemory:
             host = host.pin_memory()
         rows = host.to(device, non_blocking=True)
         new_frames, range_tokens = rows[: frames.numel()], rows[frames.numel():]
-        if len(ranges) == len(records):  # ranges only (a camera block's iterations): one part
+        # one dtype in each concatenation: the GPU's cat copies inputs of another dtype one launch each
+        if len(ranges) == len(records):  # ranges only (a camera block's iterations)
             tokens = [range_tokens.expand(b, 1, -1)]
+        elif not ranges:  # index tensors only (a regulated layer's picks): concatenated, then cast once
+            tokens = [_cat_rows([t for _, t in records], b).to(_TOKEN_DTYPE)]
         else:
-            tokens, offset = [t for _, t in records], 0
+            tokens, offset = [t if isinstance(t, range) else t.to(_TOKEN_DTYPE) for _, t in records], 0
             for i, _, size in ranges:
                 tokens[i], offset = range_tokens[offset : offset + size].expand(b, 1, -1), offset + size
         old_frames = [] if self._frames is None else [self._frames]
         old_tokens = [] if self._tokens is None else [self._tokens]
         self._frames = _cat_rows([*old_frames, new_frames.view(1, 1, -1)], b)
-        self._tokens = _cat_rows([*old_tokens, *tokens], b).to(_TOKEN_DTYPE)  # cat promotes a record's int64
+        self._tokens = _cat_rows([*old_tokens, *tokens], b)
         self._records = []
 
     def origins(self) -> torch.Tensor:
