@@ -202,19 +202,22 @@ class KVArena:
         Returns:
             (B, Hk, topk) int64 token indices, ascending, now at rows [len-topk, len).
         """
-        if torch.compiler.is_compiling():
-            key = None
-        else:
-            try:
-                key = call_key(q, k, v, lse, self.batch, self.nheads, self.headdim, self.dtype, self.device, topk,
-                               softmax_scale, head_specific, backend, settings.backend)
-            except TypeError:
-                key = None
+        key = self._plan_key(q, k, v, lse, topk, softmax_scale, head_specific, backend)
         plan = _REGULATE_PLANS.get(key)
         if plan is None:  # a lookup that builds: its closure is made on a miss only
             plan = _REGULATE_PLANS.lookup(
                 key, lambda: self._plan_regulate(q, k, v, lse, topk, softmax_scale, head_specific, backend))
         return plan(self, q, k, v, lse, saliency_queries)
+
+    def _plan_key(self, *values):
+        """A call's plan key: ``call_key`` of ``values`` (its tensors and options), this arena's layout and the
+        backend setting; None under torch.compile or for a value ``call_key`` does not take (no plan stored)."""
+        if torch.compiler.is_compiling():
+            return None
+        try:
+            return call_key(*values, self.batch, self.nheads, self.headdim, self.dtype, self.device, settings.backend)
+        except TypeError:
+            return None
 
     def _plan_regulate(self, q, k, v, lse, topk, softmax_scale, head_specific, backend):
         """Every argument check of ``regulate`` -> the plan: (arena, q, k, v, lse, queries) -> chosen (B,Hk,topk)."""

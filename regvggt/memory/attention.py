@@ -15,7 +15,6 @@ from typing import Optional
 
 import torch
 
-from .. import settings
 from ..ops import checks
 from ..ops.attention import attend
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
@@ -42,14 +41,7 @@ def arena_attention(
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
-    if torch.compiler.is_compiling():
-        key = None
-    else:
-        try:
-            key = call_key(q, k, v, arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device,
-                           softmax_scale, backend, settings.backend)
-        except TypeError:
-            key = None
+    key = arena._plan_key(q, k, v, softmax_scale, backend)
     plan = _PLANS.get(key)
     if plan is None:
         plan = _PLANS.lookup(key, lambda: _plan_call(q, k, v, arena, softmax_scale, backend))

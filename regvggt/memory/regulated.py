@@ -7,7 +7,6 @@ from typing import Optional
 
 import torch
 
-from .. import settings
 from ..ops import checks
 from ..ops.attention import attend
 from ..ops.dispatch import call_features, calls_backend_directly, select_backend
@@ -47,14 +46,7 @@ def regulated_attention(
     """
     if not isinstance(arena, KVArena):
         raise TypeError(f"arena must be a KVArena, got {type(arena).__name__}")
-    if torch.compiler.is_compiling():
-        key = None
-    else:
-        try:
-            key = call_key(q, k, v, arena.batch, arena.nheads, arena.headdim, arena.dtype, arena.device, topk,
-                           softmax_scale, head_specific, backend, settings.backend)
-        except TypeError:
-            key = None
+    key = arena._plan_key(q, k, v, topk, softmax_scale, head_specific, backend)
     plan = _PLANS.get(key)
     if plan is None:  # a lookup that builds: its closure is made on a miss only
         plan = _PLANS.lookup(key, lambda: _plan_step(q, k, v, arena, topk, softmax_scale, head_specific, backend))
