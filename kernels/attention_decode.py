@@ -109,10 +109,10 @@ def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
     Sk, BH = k.shape[1], B * H
     k_cache, v_cache, has_cache, L, cache_strides = memory_args(k_cache, v_cache, k, v)
     bn = tuning.decode_block_n(D)
-    kv_tiles = cdiv(L, bn) + cdiv(Sk, bn)
     if num_splits is None:
         splits, per = decode_plan(q, k, L)
     else:
+        kv_tiles = cdiv(L, bn) + cdiv(Sk, bn)
         n = num_splits if isinstance(num_splits, int) else max(num_splits)
         splits, per = tuning.even_split(kv_tiles, max(1, min(int(n), kv_tiles)))
     out = torch.empty_like(q)

@@ -196,7 +196,7 @@ class LayerMemory:
         frames = torch.tensor([f for f, _ in records], dtype=torch.int32).repeat_interleave(lengths)
         ranges = [(i, t.start, len(t)) for i, (_, t) in enumerate(records) if isinstance(t, range)]
         if ranges:  # every range's tokens in one arange: position in the run, less the run's offset, plus its start
-            _, starts, sizes = (torch.tensor(c) for c in zip(*ranges))
+            starts, sizes = torch.tensor([start for _, start, _ in ranges]), torch.tensor([n for *_, n in ranges])
             shift = (torch.cumsum(sizes, 0) - sizes - starts).to(torch.int32)
             ranges_host = torch.arange(int(sizes.sum()), dtype=torch.int32) - shift.repeat_interleave(sizes)
             host = torch.cat((frames, ranges_host))
