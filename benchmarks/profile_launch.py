@@ -1,7 +1,9 @@
 """Host time of what users call, beside cuDNN and SDPA: the public API, the internal launchers,
-``arena.regulate`` and one ``regulated_attention`` step (at one memory length, and along a stream whose
-memory grows 10 rows a call from the anchor frame), at StreamVGGT shapes (bf16, B=1, H=16, D=64,
-1041 queries), plus cProfiles of the public call's launch path.
+``arena.regulate``, one ``regulated_attention`` step (at one memory length, and along a stream whose
+memory grows 10 rows a call from the anchor frame) and ``arena_attention`` (a frame over the anchor
+memory, the same over a memory growing 10 rows a call, and the camera trunk's one float32 query, D = 128,
+over a memory growing 4 rows a call), at StreamVGGT shapes (bf16, B=1, H=16, D=64, 1041 queries), plus
+cProfiles of the public call's launch path.
 
 Columns (medians of 5 rounds):
 * ``host us``: wall time per call of 200 calls issued back to back without a sync (the host's
@@ -54,6 +56,13 @@ def measure(fn) -> tuple[float, float, float]:
         fn()
     gpu = triton.testing.do_bench_cudagraph(fn, rep=50, return_mode="median") * 1e3
     return per_call_us(fn, sync=False), per_call_us(fn, sync=True), gpu
+
+
+def filled_arena(heads: int, headdim: int, dtype, rows: int) -> regvggt.KVArena:
+    """An arena of ``rows`` random rows; a benchmark sets its length (``_length``) at will below that."""
+    arena = regvggt.KVArena(1, heads, headdim, dtype=dtype, device="cuda", capacity=rows)
+    arena.append(*(torch.randn(1, rows, heads, headdim, device="cuda", dtype=dtype) for _ in range(2)))
+    return arena
 
 
 def profile(fn, label, n=2000):
@@ -109,6 +118,25 @@ def main():
             stream_arena.append(k, v)
         regvggt.regulated_attention(q, k, v, stream_arena, saliency_queries=idx, topk=10)
 
+    anchor_arena = regvggt.KVArena(1, h, d, dtype=dt, device=dev, capacity=n)
+    anchor_arena.append(k, v)
+    growing_arena = filled_arena(h, d, dt, 1 << 14)
+
+    def api_arena_stream():  # a global layer's memory, 10 more rows before every call: each length new
+        growing_arena._length = n if growing_arena._length + 10 > growing_arena.capacity else growing_arena._length + 10
+        regvggt.arena_attention(q, k, v, growing_arena)
+
+    # the camera trunk: one float32 query per head over 4 entries per past frame (4,000 at frame 1,000)
+    cq, ck, cv = (torch.randn(1, 1, h, 128, device=dev) for _ in range(3))
+    camera_arena = filled_arena(h, 128, torch.float32, 1 << 13)
+    camera_arena.truncate(4000)
+    cqt, ckt, cvt = cq.transpose(1, 2), torch.cat([camera_arena.k, ck.transpose(1, 2)], 2), \
+        torch.cat([camera_arena.v, cv.transpose(1, 2)], 2)
+
+    def api_camera_stream():  # 4 more entries a call, from 4,000 (each length new)
+        camera_arena._length = 4000 if camera_arena._length + 4 > camera_arena.capacity else camera_arena._length + 4
+        regvggt.arena_attention(cq, ck, cv, camera_arena)
+
     cases = [
         ("1041x1041", "api flash_attn_with_saliency", lambda: regvggt.flash_attn_with_saliency(q, k, v)),
         ("1041x1041", "kernel attention_with_lse", lambda: attention_with_lse(q, k, v, softmax_scale=scale)),
@@ -126,6 +154,13 @@ def main():
                                                          softmax_scale=scale)),
         ("layer 1041x2082", "api regulated_attention", api_step),
         ("layer, stream", "api regulated_attention, memory +10", api_stream_step),
+        ("arena 1041x2082", "api arena_attention", lambda: regvggt.arena_attention(q, k, v, anchor_arena)),
+        ("arena 1041x2082", "api k_cache=arena.k", lambda: regvggt.flash_attn_with_saliency(
+            q, k, v, k_cache=anchor_arena.k, v_cache=anchor_arena.v)),
+        ("arena, stream", "api arena_attention, memory +10", api_arena_stream),
+        ("camera 1x4001", "api arena_attention", lambda: regvggt.arena_attention(cq, ck, cv, camera_arena)),
+        ("camera 1x4001", "F.scaled_dot_product_attention", lambda: F.scaled_dot_product_attention(cqt, ckt, cvt)),
+        ("camera, stream", "api arena_attention, memory +4", api_camera_stream),
     ]
     try:  # flash-attn's own call, where it is installed
         from flash_attn import flash_attn_func
@@ -156,6 +191,7 @@ def main():
     profile(by_impl[("1041x2082", "api memory + lse + saliency")], "api memory + lse + saliency")
     profile(by_impl[("1041x2082", "kernel attention_with_lse")], "kernel attention_with_lse 1041x2082")
     profile(api_regulate, "api arena.regulate")
+    profile(api_camera_stream, "api arena_attention, camera stream", n=1000)
     return 0
 
 

@@ -231,6 +231,61 @@ def test_layer_memory_origins_survive_merges_and_keeps():
     assert [[[tuple(r) for r in origins[i, j].tolist()] for j in range(h)] for i in range(b)] == want
 
 
+@pytest.mark.parametrize("kind", ["camera", "whole frames", "anchor then picks", "irregular"])
+def test_layer_memory_merges_regular_records_on_the_device(kind, monkeypatch):
+    """A stream's regular records (a camera block's iterations, whole frames, the anchor then a regulated
+    layer's picks) merge without a host tensor; any records give the origins they noted."""
+    from regvggt.memory import policy as policy_module
+    from regvggt.memory.policy import LayerMemory
+
+    g = torch.Generator().manual_seed(1)
+    b, h, d, n = 2, 3, 8, 7
+    if kind != "irregular":
+        monkeypatch.setattr(policy_module, "_to_device", lambda *a: pytest.fail("a regular merge built host data"))
+    mem, want = LayerMemory(0, {}), [[[] for _ in range(h)] for _ in range(b)]
+    for frame in range(70):  # more than one merge of 64 records
+        if kind == "camera":
+            notes = [range(i, i + 1) for i in range(4)]
+        elif kind == "whole frames" or (kind == "anchor then picks" and frame == 0):
+            notes = [range(n)]
+        elif kind == "anchor then picks":
+            notes = [torch.stack([torch.stack([torch.randperm(n, generator=g)[:2].sort().values for _ in range(h)])
+                                  for _ in range(b)])]
+        else:  # frames skipped, runs of other lengths, a range with a step
+            notes = [range(frame % 3, 3)] if frame % 5 else [range(0, 6, 2), range(5, 6)]
+            if frame % 7 == 0:
+                continue
+        for tokens in notes:
+            per_head = [[list(tokens)] * h] * b if isinstance(tokens, range) else tokens.tolist()
+            count = len(per_head[0][0])
+            mem.arena_for(torch.zeros(b, 1, h, d)).append(torch.zeros(b, count, h, d), torch.zeros(b, count, h, d))
+            mem.record(frame, tokens)
+            for i in range(b):
+                for j in range(h):
+                    want[i][j] += [(frame, tok) for tok in per_head[i][j]]
+    origins = mem.origins()
+    assert origins.dtype == torch.int64 and origins.shape[2] == len(mem)
+    got = origins.expand(b, h, -1, 2)
+    assert [[[tuple(r) for r in got[i, j].tolist()] for j in range(h)] for i in range(b)] == want
+
+
+def test_regular_record_patterns():
+    from regvggt.memory.policy import _range_pattern, _rows_per_frame
+
+    assert _rows_per_frame([3, 3, 3, 3, 4, 4, 4, 4], [1] * 8) == 4  # a camera block: 4 iterations a frame
+    assert _rows_per_frame([0, 1, 2], [10, 10, 10]) == 10
+    assert _rows_per_frame([0, 1, 2], [10, 9, 11]) is None  # the rows of frame 1 would run into frame 2's
+    assert _rows_per_frame([0, 2], [5, 5]) is None  # frame 1 has none
+    assert _rows_per_frame([1, 0], [5, 5]) is None
+    assert _range_pattern([range(4)]) == (0, None)
+    assert _range_pattern([range(2, 3), range(3, 5)]) == (2, None)
+    assert _range_pattern([range(i, i + 1) for i in range(4)] * 3) == (0, 4)
+    assert _range_pattern([range(5), range(5), range(3)]) == (0, 5)  # the last run may stop short
+    assert _range_pattern([range(5), range(3), range(5)]) is None
+    assert _range_pattern([range(1, 3), range(0, 2)]) is None
+    assert _range_pattern([range(0, 6, 2)]) is None
+
+
 def test_regulated_layers_run_through_regulated_attention(monkeypatch):
     """A regulated layer after the anchor is one ``regulated_attention`` call (one plan for both kernels),
     and it keeps what the kernel-level composition (attention with LSE, then ``arena.regulate``) keeps."""

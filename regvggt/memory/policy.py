@@ -137,7 +137,7 @@ class LayerMemory:
         self.shared = shared
         self.arena: Optional[KVArena] = None
         self.rows: dict[str, torch.Tensor] = {}
-        self._records: list[tuple[int, Union[range, torch.Tensor]]] = []
+        self._records: list[tuple[int, Union[range, torch.Tensor], int]] = []  # (frame, tokens, rows)
         self.expected_rows: Optional[int] = None  # rows held at the stream's expected end, if known
         self._frames: Optional[torch.Tensor] = None  # (B|1, G|1, len) int32 frame of each merged row
         self._tokens: Optional[torch.Tensor] = None  # (B|1, G|1, len) token within its frame
@@ -176,48 +176,35 @@ class LayerMemory:
         head), so a long stream keeps ~4 bytes per row and head, not one small
         tensor per frame.
         """
-        self._records.append((frame_index, tokens))
+        self._records.append((frame_index, tokens, len(tokens) if isinstance(tokens, range) else tokens.shape[-1]))
         if len(self._records) >= _MERGE_EVERY:
             self._merge()
 
     def _merge(self) -> None:
-        """Append the pending records to the frame (B, 1|G, len) and token (B, G', len) tables.
+        """Append the pending records to the frame (B|1, 1|G, len) and token (B|1, 1|G', len) tables.
 
-        A few launches whatever the number of records: the frame numbers and the ranges' tokens are built on
-        the host and copied over at once (pinned, so without a sync), index tensors concatenated before their
-        one cast, the tables extended by one concatenation each. Launches per record (a camera block merges
-        64 of them) left the GPU waiting on the host.
+        A stream's records are regular: ``n`` rows of every frame in turn (a regulated layer's picks, a camera
+        block's iterations, whole frames), and ranges that repeat one run of tokens. Such tables are computed
+        on the device from an ``arange`` (two or three launches, no host data); index records are concatenated
+        before their one cast. Only irregular records go through the host, copied at once (pinned, no sync).
+        A merge's host time is what the GPU waits for in that frame, so a merge costs a few launches whatever
+        the number of records.
         """
         if not self._records:
             return
         b, device = self.arena.batch, self.arena.device
         records = self._records
-        lengths = torch.tensor([len(t) if isinstance(t, range) else t.shape[-1] for _, t in records])
-        frames = torch.tensor([f for f, _ in records], dtype=torch.int32).repeat_interleave(lengths)
-        ranges = [(i, t.start, len(t)) for i, (_, t) in enumerate(records) if isinstance(t, range)]
-        if ranges:  # every range's tokens in one arange: position in the run, less the run's offset, plus its start
-            starts, sizes = torch.tensor([start for _, start, _ in ranges]), torch.tensor([n for *_, n in ranges])
-            shift = (torch.cumsum(sizes, 0) - sizes - starts).to(torch.int32)
-            ranges_host = torch.arange(int(sizes.sum()), dtype=torch.int32) - shift.repeat_interleave(sizes)
-            host = torch.cat((frames, ranges_host))
-        else:
-            host = frames
-        if device.type == "cuda":
-            host = host.pin_memory()
-        rows = host.to(device, non_blocking=True)
-        new_frames, range_tokens = rows[: frames.numel()], rows[frames.numel():]
-        # one dtype in each concatenation: the GPU's cat copies inputs of another dtype one launch each
-        if len(ranges) == len(records):  # ranges only (a camera block's iterations)
-            tokens = [range_tokens.expand(b, 1, -1)]
-        elif not ranges:  # index tensors only (a regulated layer's picks): concatenated, then cast once
-            tokens = [_cat_rows([t for _, t in records], b).to(_TOKEN_DTYPE)]
-        else:
-            tokens, offset = [t if isinstance(t, range) else t.to(_TOKEN_DTYPE) for _, t in records], 0
-            for i, _, size in ranges:
-                tokens[i], offset = range_tokens[offset : offset + size].expand(b, 1, -1), offset + size
+        frames = _frame_rows([f for f, _, _ in records], [n for *_, n in records], device)
+        tokens, run = [], []  # consecutive records of one kind (ranges, index tensors) make one part
+        for i, (_, t, _) in enumerate(records):
+            run.append(t)
+            if i + 1 == len(records) or isinstance(records[i + 1][1], range) != isinstance(t, range):
+                tokens.append(_range_rows(run, device) if isinstance(t, range) else
+                              _cat_rows(run, b).to(_TOKEN_DTYPE))  # one dtype in a cat: no copy launch per input
+                run = []
         old_frames = [] if self._frames is None else [self._frames]
         old_tokens = [] if self._tokens is None else [self._tokens]
-        self._frames = _cat_rows([*old_frames, new_frames.view(1, 1, -1)], b)
+        self._frames = _cat_rows([*old_frames, frames], b)
         self._tokens = _cat_rows([*old_tokens, *tokens], b)
         self._records = []
 
@@ -346,13 +333,95 @@ class StepCheckpoint:
 
 _MERGE_EVERY = 64
 _TOKEN_DTYPE = torch.int32  # int16 would overflow past 32767 tokens a frame
+_REGULAR_RUNS = 4  # records of more runs of one length are merged on the host
 
 
 def _cat_rows(parts: list[torch.Tensor], batch: int) -> torch.Tensor:
     """Concatenate (B|1, G|1, n) parts along rows, broadcasting batch and heads to the widest part."""
+    if len(parts) > 1:
+        try:  # parts of one (batch, heads), as a layer's records are: no per-part checks in Python
+            return torch.cat(parts, dim=-1)
+        except RuntimeError:
+            pass
     g = max(p.shape[1] for p in parts)
     b = batch if any(p.shape[0] > 1 for p in parts) else 1
-    return torch.cat([p if p.shape[0] == b and p.shape[1] == g else p.expand(b, g, -1) for p in parts], dim=-1)
+    parts = [p if p.shape[0] == b and p.shape[1] == g else p.expand(b, g, -1) for p in parts]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)  # tables are replaced, never written into
+
+
+def _rows_per_frame(frames: list[int], lengths: list[int]) -> Optional[int]:
+    """``n`` when records of frames ``frames`` with ``lengths`` rows are ``n`` rows of each of the consecutive
+    frames frames[0] .. frames[-1] in turn (then row j came from frame frames[0] + j // n), else None."""
+    first, total = frames[0], sum(lengths)
+    span = frames[-1] - first + 1
+    if span <= 0 or total % span or not total:
+        return None
+    per, row = total // span, 0
+    for frame, n in zip(frames, lengths):  # each record's rows inside its frame's window of the table
+        low = (frame - first) * per
+        if not low <= row <= row + n <= low + per:
+            return None
+        row += n
+    return per
+
+
+def _frame_rows(frames: list[int], lengths: list[int], device) -> torch.Tensor:
+    """(1, 1, sum(lengths)) int32: the frame of each row of records of frames ``frames`` with ``lengths`` rows.
+    Records of one length in a row are a run; a few regular runs (the anchor's frame, then the picks of the
+    frames after it) are aranges on the device."""
+    bounds = [0] + [i for i in range(1, len(lengths)) if lengths[i] != lengths[i - 1]] + [len(lengths)]
+    runs = [(frames[lo:hi], lengths[lo:hi]) for lo, hi in zip(bounds, bounds[1:])]
+    per_run = [_rows_per_frame(*run) for run in runs] if len(runs) <= _REGULAR_RUNS else [None]
+    if None in per_run:
+        host = torch.tensor(frames, dtype=_TOKEN_DTYPE).repeat_interleave(torch.tensor(lengths))
+        return _to_device(host, device).view(1, 1, -1)
+    parts = []
+    for (run_frames, run_lengths), per in zip(runs, per_run):
+        first, total = run_frames[0] * per, sum(run_lengths)  # row j counts from the run's first frame's first row
+        if total:
+            wide = torch.int64 if first + total > torch.iinfo(_TOKEN_DTYPE).max else _TOKEN_DTYPE
+            rows = torch.arange(first, first + total, dtype=wide, device=device).div_(per, rounding_mode="floor")
+            parts.append(rows.to(_TOKEN_DTYPE).view(1, 1, -1))
+    return _cat_rows(parts, 1) if parts else torch.zeros(1, 1, 0, dtype=_TOKEN_DTYPE, device=device)
+
+
+def _range_rows(ranges: list[range], device) -> torch.Tensor:
+    """(1, 1, n) int32: the tokens of consecutive ranges; an arange on the device when they are one run of
+    tokens or repeat one (a camera block's iterations, whole frames), else built on the host and copied."""
+    pattern = _range_pattern([r for r in ranges if len(r)])
+    if pattern is None:
+        return _to_device(torch.tensor([t for r in ranges for t in r], dtype=_TOKEN_DTYPE), device).view(1, 1, -1)
+    start, period = pattern
+    total = sum(len(r) for r in ranges)
+    if period is None:
+        return torch.arange(start, start + total, dtype=_TOKEN_DTYPE, device=device).view(1, 1, -1)
+    rows = torch.arange(total, dtype=_TOKEN_DTYPE, device=device).remainder_(period)
+    return (rows.add_(start) if start else rows).view(1, 1, -1)
+
+
+def _range_pattern(ranges: list[range]) -> Optional[tuple[int, Optional[int]]]:
+    """(start, period) when the non-empty ranges' tokens, in order, are start + j % period (period None:
+    start + j), else None."""
+    start = ranges[0].start if ranges else 0
+    position, period = start, None
+    for r in ranges:
+        if r.step != 1 and len(r) > 1:
+            return None
+        if r.start != position:  # a new run: from the start again, after a whole one
+            if r.start != start or (period is not None and position - start != period):
+                return None
+            period = position - start
+        position = r.start + len(r)
+        if period is not None and position - start > period:
+            return None
+    return start, period
+
+
+def _to_device(host: torch.Tensor, device) -> torch.Tensor:
+    """A host tensor on ``device``, without a sync (through pinned memory)."""
+    if torch.device(device).type == "cuda":
+        host = host.pin_memory()
+    return host.to(device, non_blocking=True)
 
 
 def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
