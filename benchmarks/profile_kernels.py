@@ -68,6 +68,9 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--no-sync", dest="sync", action="store_false",
                     help="steps back to back (no timeline: the frames' kernels overlap)")
+    ap.add_argument("--copies", action="store_true",
+                    help="with --no-cuda-graphs: the frame's copies and casts (aten::copy_) by shapes and the code that "
+                         "made them")
     ap.add_argument("--host-profile", action="store_true",
                     help="the host's side instead: each profiled frame's wall time, then cProfile's slowest functions")
     args = ap.parse_args(argv)
@@ -92,7 +95,10 @@ def profile_frames(args) -> int:
     torch.cuda.synchronize()
     if args.host_profile:
         return profile_host(session, frames[args.warm:], args)
-    with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU]) as prof:
+    copies = args.copies and args.no_cuda_graphs  # eager: a graph replay shows no ATen op
+    python_calls = {"with_stack": True, "experimental_config": torch._C._profiler._ExperimentalConfig(verbose=True)}
+    with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU], record_shapes=copies,
+                 **(python_calls if copies else {})) as prof:
         t0 = time.perf_counter()
         for f in frames[args.warm:]:
             with record_function(FRAME_RANGE):  # the host's part: the step until it returns
@@ -123,7 +129,30 @@ def profile_frames(args) -> int:
         print(f"  {ms:7.3f} ms {count[name] / args.frames:5.0f}x  {name[:110]}")
     if args.sync:
         print_timeline(prof)
+    if copies:
+        print_copies(prof, args.frames, args.top)
     return 0
+
+
+def print_copies(prof, frames: int, top: int) -> None:
+    """The copies and casts of the profiled frames (aten::copy_, each one a launch) by input shapes and the
+    innermost calls of regvggt code that made them, most frequent first."""
+    count, gpu_ms = defaultdict(float), defaultdict(float)
+    for e in prof.events():
+        if e.name != "aten::copy_":
+            continue
+        where, parent = [], e.cpu_parent
+        while parent is not None and len(where) < 3:
+            if "regvggt/" in parent.name:
+                where.append(parent.name.split("regvggt/")[-1])
+            parent = parent.cpu_parent
+        key = (str(e.input_shapes)[:56], " < ".join(where))
+        count[key] += 1 / frames
+        gpu_ms[key] += sum(k.device_time for k in e.kernels) / 1e3 / frames
+    print(f"  copies (aten::copy_) per frame: {sum(count.values()):.0f}, {sum(gpu_ms.values()):.3f} ms of kernels; "
+          "by shapes and the code that made them:")
+    for key in sorted(count, key=lambda k: -count[k])[:top]:
+        print(f"  {count[key]:5.0f}x {gpu_ms[key]:7.3f} ms  {key[0]:<56}  {key[1]}")
 
 
 def profile_host(session, frames, args) -> int:
