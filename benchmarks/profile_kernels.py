@@ -148,7 +148,7 @@ def print_copies(prof, frames: int, top: int) -> None:
             parent = parent.cpu_parent
         key = (str(e.input_shapes)[:56], " < ".join(where))
         count[key] += 1 / frames
-        gpu_ms[key] += sum(k.device_time for k in e.kernels) / 1e3 / frames
+        gpu_ms[key] += sum(k.duration for k in e.kernels) / 1e3 / frames
     print(f"  copies (aten::copy_) per frame: {sum(count.values()):.0f}, {sum(gpu_ms.values()):.3f} ms of kernels; "
           "by shapes and the code that made them:")
     for key in sorted(count, key=lambda k: -count[k])[:top]:

@@ -157,6 +157,7 @@ class LayerMemory:
                     self.expected_rows = None
             if self.arena is None:
                 self.arena = KVArena(b, h, d, dtype=k.dtype, device=k.device, capacity=guess)
+            _warm_merges(k.device)
         return self.arena
 
     def __len__(self) -> int:
@@ -415,6 +416,26 @@ def _range_pattern(ranges: list[range]) -> Optional[tuple[int, Optional[int]]]:
         if period is not None and position - start > period:
             return None
     return start, period
+
+
+_WARM_DEVICES: set = set()
+
+
+def _warm_merges(device: torch.device) -> None:
+    """Merge records of each kind once on a CUDA device, in a stream's first frame: a kernel's first launch in
+    a process loads its module (CUDA's lazy loading), tens of milliseconds that the GPU would otherwise wait
+    for in the frame of the stream's first merge."""
+    if device.type != "cuda" or device in _WARM_DEVICES:
+        return
+    _WARM_DEVICES.add(device)
+    mem = LayerMemory(0, {})
+    mem.arena = KVArena(1, 1, 1, dtype=torch.float32, device=device)
+    picks = torch.zeros(1, 2, 1, dtype=torch.int64, device=device)  # a regulated layer's (B, H, topk)
+    for records in ([(0, range(3)), (1, picks), (2, picks)], [(3, range(0, 1)), (3, range(1, 2)), (4, range(0, 1))],
+                    [(5, range(1, 2)), (7, range(0, 1))]):  # the anchor then picks; repeating ranges; irregular
+        for frame, tokens in records:
+            mem.record(frame, tokens)
+        mem._merge()
 
 
 def _to_device(host: torch.Tensor, device) -> torch.Tensor:
