@@ -57,6 +57,8 @@ POLICIES = {
     "regvggt-bf16-heads-float-embeddings": ("RegVGGT() bf16 heads, float32 uv embeddings", regvggt.RegVGGT,
                                             {"heads_dtype": torch.bfloat16, "without": ("autocast-embeddings",)}),
     "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
+    "regvggt-conv-bias-relu": ("RegVGGT() DPT convolution, bias and ReLU apart", regvggt.RegVGGT,
+                               {"without": ("conv-relu",)}),
     "regvggt-bf16-heads-few-rows": ("RegVGGT() bf16 heads, few-rows kernel", regvggt.RegVGGT,
                                     {"heads_dtype": torch.bfloat16, "without": ("cublas-few-rows",)}),
 }
@@ -168,6 +170,8 @@ PIECES = {
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
     # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
+    # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)
+    "conv-relu": [(dpt_head, "conv_relu", lambda conv, x: torch.nn.functional.relu(conv(x)))],
     # the reverse, an opt-in kernel: cuBLAS out of the float32 products over a few rows (the camera trunk)
     "cublas-few-rows": [(layers, "few_rows_kernel", True)],
 }

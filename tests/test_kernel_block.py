@@ -265,6 +265,31 @@ def test_a_dpt_head_under_autocast_upsamples_with_the_kernel(monkeypatch):
     assert values.shape == (1, 8, 12, 3) and torch.isfinite(values).all() and torch.isfinite(conf).all()
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="cuDNN's fused convolution runs on a GPU")
+def test_conv_relu_is_one_cudnn_call_giving_the_two_ops_nan_included(monkeypatch):
+    """The DPT heads' convolutions before a ReLU: cuDNN's convolution + bias + ReLU in one call, channels-last in
+    and out, with the values of ``relu(conv(x))``; a NaN pixel's neighbourhood stays NaN through the ReLU."""
+    import torch.nn.functional as F
+
+    from regvggt.model import dpt_head
+
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # compare float32 with float32
+    monkeypatch.setattr(settings, "backend", "triton")
+    torch.manual_seed(7)
+    conv = torch.nn.Conv2d(16, 16, 3, padding=1).to(DEVICE, memory_format=torch.channels_last)
+    x = randn(2, 16, 9, 13).contiguous(memory_format=torch.channels_last)
+    x[1, 3, 4, 5] = float("nan")
+    calls, fused = [], torch.cudnn_convolution_relu
+    monkeypatch.setattr(torch, "cudnn_convolution_relu", lambda *a: calls.append(1) or fused(*a))
+    with torch.no_grad():
+        got, want = dpt_head.conv_relu(conv, x), F.relu(conv(x))
+        with torch.autocast(DEVICE, dtype=torch.bfloat16):  # the bf16 heads: autocast's convolution, as before
+            assert dpt_head.conv_relu(conv, x).dtype == torch.bfloat16
+    assert len(calls) == 1 and got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.isnan(got[1, :, 3:6, 4:7]).all() and not torch.isnan(got[0]).any()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5, equal_nan=True)
+
+
 def test_a_stream_with_the_fused_blocks_gives_the_reference_stream(monkeypatch):
     from helpers import random_model
 

@@ -98,6 +98,18 @@ def embedding_dtype(tokens: torch.Tensor) -> torch.dtype:
     return torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else tokens.dtype
 
 
+def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """``relu(conv(x))``: cuDNN's fused convolution, bias and ReLU (one kernel) where the heads' fused kernels run
+    outside autocast (float32, as the checkpoint's code computes them), else the two ops. PyTorch's convolution
+    adds its bias in a broadcast kernel of its own, which then writes the map for the ReLU to read again."""
+    if (fused_kernels(x) and x.is_cuda and torch.backends.cudnn.enabled and not torch.is_autocast_enabled("cuda")
+            and conv.bias is not None and x.dtype == conv.weight.dtype == conv.bias.dtype
+            and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)):
+        return torch.cudnn_convolution_relu(x, conv.weight, conv.bias, conv.stride, conv.padding, conv.dilation,
+                                            conv.groups)
+    return F.relu(conv(x))
+
+
 class ResidualConvUnit(nn.Module):
     """relu -> conv3x3 -> relu -> conv3x3, plus the skip.
 
@@ -119,7 +131,7 @@ class ResidualConvUnit(nn.Module):
 
     def branch(self, r: torch.Tensor) -> torch.Tensor:
         """The unit without its skip, r = relu(x)."""
-        return self.conv2(F.relu(self.conv1(r)))
+        return self.conv2(conv_relu(self.conv1, r))
 
 
 class FeatureFusionBlock(nn.Module):
@@ -248,7 +260,8 @@ class DPTHead(nn.Module):
             feats.append(self.resize_layers[i](self.projects[i](x) + embeddings[i]))
         x = self._fuse(feats)
         x = upsample(x, embeddings[4].shape[-2:], embeddings[4])
-        x = self.scratch.output_conv2(x).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
+        head = self.scratch.output_conv2  # conv, ReLU, conv
+        x = head[2](conv_relu(head[0], x)).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
         values, conf = x[..., :-1], x[..., -1]
         values = torch.exp(values) if self.activation == "exp" else inverse_log(values)
         return values, 1 + conf.exp()
