@@ -339,11 +339,9 @@ _REGULAR_RUNS = 4  # records of more runs of one length are merged on the host
 
 def _cat_rows(parts: list[torch.Tensor], batch: int) -> torch.Tensor:
     """Concatenate (B|1, G|1, n) parts along rows, broadcasting batch and heads to the widest part."""
-    if len(parts) > 1:
-        try:  # parts of one (batch, heads), as a layer's records are: no per-part checks in Python
-            return torch.cat(parts, dim=-1)
-        except RuntimeError:
-            pass
+    batch_heads = parts[0].shape[:2]
+    if len(parts) > 1 and all(p.shape[:2] == batch_heads for p in parts):  # a layer's records: one (batch, heads)
+        return torch.cat(parts, dim=-1)
     g = max(p.shape[1] for p in parts)
     b = batch if any(p.shape[0] > 1 for p in parts) else 1
     parts = [p if p.shape[0] == b and p.shape[1] == g else p.expand(b, g, -1) for p in parts]
