@@ -59,6 +59,9 @@ POLICIES = {
     "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
     "regvggt-conv-bias-relu": ("RegVGGT() DPT convolution, bias and ReLU apart", regvggt.RegVGGT,
                                {"without": ("conv-relu",)}),
+    "regvggt-torch-bias": ("RegVGGT() DPT biases by PyTorch's add", regvggt.RegVGGT, {"without": ("bias-kernel",)}),
+    "regvggt-torch-conv-bias": ("RegVGGT() DPT convolutions as PyTorch runs them", regvggt.RegVGGT,
+                                {"without": ("conv-relu", "bias-kernel")}),
     "regvggt-bf16-heads-few-rows": ("RegVGGT() bf16 heads, few-rows kernel", regvggt.RegVGGT,
                                     {"heads_dtype": torch.bfloat16, "without": ("cublas-few-rows",)}),
 }
@@ -172,6 +175,8 @@ PIECES = {
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)
     "conv-relu": [(dpt_head, "conv_relu", lambda conv, x: torch.nn.functional.relu(conv(x)))],
+    # the DPT heads' other convolutions with PyTorch's broadcast add of their bias
+    "bias-kernel": [(dpt_head, "conv_bias", lambda conv, x: conv(x))],
     # the reverse, an opt-in kernel: cuBLAS out of the float32 products over a few rows (the camera trunk)
     "cublas-few-rows": [(layers, "few_rows_kernel", True)],
 }

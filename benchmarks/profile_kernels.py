@@ -42,7 +42,7 @@ KINDS = [  # (kind, pattern on the kernel name), first match wins
     ("copy / cast", r"copy|cast|Copy"),
     ("reduce", r"reduce|Reduce|softmax"),
     ("upsample", r"upsample|interp|bilinear"),
-    ("elementwise", r"elementwise|vectorized|unrolled|CatArray|index|_sum_relu"),
+    ("elementwise", r"elementwise|vectorized|unrolled|CatArray|index|_sum_relu|_bias_add"),
 ]
 
 

@@ -11,8 +11,9 @@ from regvggt import settings
 from regvggt.model.layers import Block, Residual, Rope2D, RotaryEmbedding2D, fused_kernels, summed
 from regvggt.ops.layer_norm import add_layer_norm
 from regvggt.ops.qk_norm_rope import qk_norm_rope
-from regvggt.ops.reference import (add_layer_norm_reference, qk_norm_rope_reference, sum_relu_reference,
-                                   upsample_bilinear_add_reference)
+from regvggt.ops.bias_add import bias_add_
+from regvggt.ops.reference import (add_layer_norm_reference, bias_add_reference, qk_norm_rope_reference,
+                                   sum_relu_reference, upsample_bilinear_add_reference)
 from regvggt.ops.sum_relu import sum_relu
 from regvggt.ops.upsample import GridAdd, upsample_bilinear_add
 
@@ -381,6 +382,57 @@ def test_sum_relu_fallbacks_and_errors():
         sum_relu(x, y, z[:2])
     with pytest.raises(ValueError, match="must have x's shape"):
         sum_relu(x, y, z.double())
+
+
+@pytest.mark.parametrize("channels", [4, 16, 256, 1024])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_bias_add_matches_the_reference(channels, dtype):
+    y = channels_last(randn(2, channels, 5, 7, dtype=dtype) * 3)  # 2 x 35 pixels: a block ends inside a pixel
+    bias = randn(channels, dtype=dtype)
+    y[1, 0, 2, 3] = float("nan")
+    bias[-1] = float("nan")
+    want = bias_add_reference(y.clone(), bias)
+    got = bias_add_(y, bias, backend="triton")
+    assert got is y and got.is_contiguous(memory_format=torch.channels_last)
+    # the eager add's float32 sum, rounded to the dtype (the interpreter truncates bf16 casts)
+    torch.testing.assert_close(got, want, equal_nan=True, **(dict(rtol=0, atol=0) if dtype == torch.float32
+                                                           else TOL[dtype]))
+    assert got[1, 0, 2, 3].isnan() and got[:, -1].isnan().all()
+
+
+def test_bias_add_fallbacks_and_errors():
+    nchw, bias = randn(2, 8, 3, 5), randn(8)
+    want = nchw + bias.view(1, -1, 1, 1)
+    assert torch.equal(bias_add_(nchw, bias), want)  # not channels-last: the reference, in place
+    odd = channels_last(randn(1, 6, 3, 5))  # 6 channels: not a power of two
+    want = odd + randn(6).view(1, -1, 1, 1) * 0
+    torch.testing.assert_close(bias_add_(odd, torch.zeros(6, device=DEVICE)), want, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="power-of-two"):
+        bias_add_(odd, torch.zeros(6, device=DEVICE), backend="triton")
+    with pytest.raises(ValueError, match="bias must be"):
+        bias_add_(nchw, randn(7))
+    with pytest.raises(ValueError, match="dtype"):
+        bias_add_(nchw, bias.double())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the float32 heads' convolution path runs on a GPU")
+@pytest.mark.parametrize("kind", ["conv", "conv_transpose"])
+def test_conv_bias_gives_the_convolution_with_its_bias(kind, monkeypatch):
+    """The DPT heads' convolutions: cuDNN's without the bias, then ``bias_add_``, equal to the module's call."""
+    from regvggt.model import dpt_head
+
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    monkeypatch.setattr(settings, "backend", "triton")
+    torch.manual_seed(8)
+    conv = (torch.nn.Conv2d(16, 32, 3, padding=1) if kind == "conv" else torch.nn.ConvTranspose2d(16, 32, 2, stride=2))
+    conv = conv.to(DEVICE, memory_format=torch.channels_last)
+    x = randn(2, 16, 9, 13).contiguous(memory_format=torch.channels_last)
+    added = []
+    monkeypatch.setattr(dpt_head, "bias_add_", lambda y, b: added.append(y.shape) or bias_add_(y, b))
+    with torch.no_grad():
+        got, want = dpt_head.conv_bias(conv, x), conv(x)
+    assert added == [want.shape] and got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
 
 
 def test_the_uv_embedding_as_a_grid_add_holds_the_same_values():

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..ops.bias_add import bias_add_
 from ..ops.sum_relu import sum_relu
 from ..ops.upsample import GridAdd, upsample_bilinear_add
 from .layers import add_layer_norm_of, fused_kernels, matmul_dtype
@@ -98,16 +99,37 @@ def embedding_dtype(tokens: torch.Tensor) -> torch.dtype:
     return torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else tokens.dtype
 
 
+def fused_float32_conv(conv: nn.Module, x: torch.Tensor) -> bool:
+    """Whether ``conv`` (a convolution with a bias) runs on x as cuDNN's convolution with the bias and any ReLU
+    after it fused or added by a kernel of ours: where the heads' fused kernels run outside autocast (float32,
+    as the checkpoint's code computes them)."""
+    return (isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)) and conv.bias is not None and fused_kernels(x)
+            and x.is_cuda and torch.backends.cudnn.enabled and not torch.is_autocast_enabled("cuda")
+            and x.dtype == conv.weight.dtype == conv.bias.dtype and conv.padding_mode == "zeros"
+            and not isinstance(conv.padding, str))
+
+
 def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
-    """``relu(conv(x))``: cuDNN's fused convolution, bias and ReLU (one kernel) where the heads' fused kernels run
-    outside autocast (float32, as the checkpoint's code computes them), else the two ops. PyTorch's convolution
-    adds its bias in a broadcast kernel of its own, which then writes the map for the ReLU to read again."""
-    if (fused_kernels(x) and x.is_cuda and torch.backends.cudnn.enabled and not torch.is_autocast_enabled("cuda")
-            and conv.bias is not None and x.dtype == conv.weight.dtype == conv.bias.dtype
-            and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)):
+    """``relu(conv(x))``: cuDNN's fused convolution, bias and ReLU (one kernel) where ``fused_float32_conv``, else
+    the two ops. PyTorch's convolution adds its bias in a broadcast kernel of its own, which then writes the map
+    for the ReLU to read again."""
+    if fused_float32_conv(conv, x):
         return torch.cudnn_convolution_relu(x, conv.weight, conv.bias, conv.stride, conv.padding, conv.dilation,
                                             conv.groups)
     return F.relu(conv(x))
+
+
+def conv_bias(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)``: where ``fused_float32_conv``, the convolution without its bias, then the bias added in place by
+    ``bias_add_`` (PyTorch's broadcast add of it reads and writes the map at about 40% of the bandwidth)."""
+    if not fused_float32_conv(conv, x):
+        return conv(x)
+    if isinstance(conv, nn.ConvTranspose2d):
+        y = F.conv_transpose2d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding, conv.groups,
+                               conv.dilation)
+    else:
+        y = F.conv2d(x, conv.weight, None, conv.stride, conv.padding, conv.dilation, conv.groups)
+    return bias_add_(y, conv.bias)
 
 
 class ResidualConvUnit(nn.Module):
@@ -131,7 +153,7 @@ class ResidualConvUnit(nn.Module):
 
     def branch(self, r: torch.Tensor) -> torch.Tensor:
         """The unit without its skip, r = relu(x)."""
-        return self.conv2(conv_relu(self.conv1, r))
+        return conv_bias(self.conv2, conv_relu(self.conv1, r))
 
 
 class FeatureFusionBlock(nn.Module):
@@ -158,7 +180,7 @@ class FeatureFusionBlock(nn.Module):
         x = self.resConfUnit2.rectified(rectified)
         if size is None:
             size = (x.shape[-2] * 2, x.shape[-1] * 2)
-        return self.out_conv(upsample(x, size))
+        return conv_bias(self.out_conv, upsample(x, size))
 
 
 class DPTHead(nn.Module):
@@ -214,7 +236,7 @@ class DPTHead(nn.Module):
         x = s.refinenet3(x, l3, size=l2.shape[2:])
         x = s.refinenet2(x, l2, size=l1.shape[2:])
         x = s.refinenet1(x, l1)
-        return s.output_conv1(x)
+        return conv_bias(s.output_conv1, x)
 
     def forward(self, levels: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """levels: 4 x (B, h*w, dim_in) patch tokens; image_hw (H, W) -> values (B,H,W,output_dim-1), conf (B,H,W)."""
@@ -257,11 +279,11 @@ class DPTHead(nn.Module):
                 x = x.reshape(x.shape[0], h, w, x.shape[-1]).permute(0, 3, 1, 2)
             else:
                 x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
-            feats.append(self.resize_layers[i](self.projects[i](x) + embeddings[i]))
+            feats.append(conv_bias(self.resize_layers[i], conv_bias(self.projects[i], x) + embeddings[i]))
         x = self._fuse(feats)
         x = upsample(x, embeddings[4].shape[-2:], embeddings[4])
         head = self.scratch.output_conv2  # conv, ReLU, conv
-        x = head[2](conv_relu(head[0], x)).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
+        x = conv_bias(head[2], conv_relu(head[0], x)).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
         values, conf = x[..., :-1], x[..., -1]
         values = torch.exp(values) if self.activation == "exp" else inverse_log(values)
         return values, 1 + conf.exp()

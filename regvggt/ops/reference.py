@@ -320,6 +320,11 @@ def upsample_bilinear_add_reference(x: torch.Tensor, size: tuple[int, int],
     return out if add is None else out + add
 
 
+def bias_add_reference(y: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """A convolution's bias, added in place as PyTorch's convolution adds it: y (B,C,H,W), bias (C,) -> y."""
+    return y.add_(bias.view(1, -1, 1, 1))
+
+
 def sum_relu_reference(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """A DPT fusion block's join: ``relu(x + (y + z))``, as eager PyTorch's two adds and ReLU."""
     return torch.relu(x + (y + z))
