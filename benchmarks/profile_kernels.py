@@ -2,23 +2,20 @@
 
     python benchmarks/profile_kernels.py [--warm 12] [--frames 5] [--compile] [--no-cuda-graphs] [--bf16-heads] [--batch B]
         [--unfused] [--without frame-kernel|upsample-kernel|residual-handoff|heads-beside ...] [--top 25]
-        [--host-profile]
+        [--no-cuda-graphs --copies]
 
 Streams ``--warm`` frames with ``RegVGGT()`` (full-size model, random weights, 518x392, bf16), then
 records ``--frames`` more under ``torch.profiler`` (kernels inside replayed CUDA graphs included) and
 prints, per frame: wall time, summed kernel time, kernel count, the time per kind of kernel (matrix
 products, attention, convolutions, normalization, fused Triton, copies and casts, other elementwise)
-and the ``--top`` kernels by time. ``--host-profile`` instead runs the profiled frames under cProfile
-(e.g. ``--warm 63 --frames 1`` for the 64th frame alone) and prints each one's wall time and the host's
-slowest functions.
+and the ``--top`` kernels by time. With ``--no-cuda-graphs --copies`` it also counts the frame's copies
+and casts (``aten::copy_``) by input shapes, with the regvggt code that made them where the profiler
+records Python calls.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import io
-import pstats
 import re
 import time
 from collections import defaultdict
@@ -71,8 +68,6 @@ def main(argv=None) -> int:
     ap.add_argument("--copies", action="store_true",
                     help="with --no-cuda-graphs: the frame's copies and casts (aten::copy_) by shapes and the code that "
                          "made them")
-    ap.add_argument("--host-profile", action="store_true",
-                    help="the host's side instead: each profiled frame's wall time, then cProfile's slowest functions")
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("profile_kernels: needs a CUDA GPU. Nothing to do.")
@@ -93,8 +88,6 @@ def profile_frames(args) -> int:
     for f in frames[: args.warm]:
         session.step(f)
     torch.cuda.synchronize()
-    if args.host_profile:
-        return profile_host(session, frames[args.warm:], args)
     copies = args.copies and args.no_cuda_graphs  # eager: a graph replay shows no ATen op
     python_calls = {"with_stack": True, "experimental_config": torch._C._profiler._ExperimentalConfig(verbose=True)}
     with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU], record_shapes=copies,
@@ -153,25 +146,6 @@ def print_copies(prof, frames: int, top: int) -> None:
           "by shapes and the code that made them:")
     for key in sorted(count, key=lambda k: -count[k])[:top]:
         print(f"  {count[key]:5.0f}x {gpu_ms[key]:7.3f} ms  {key[0]:<56}  {key[1]}")
-
-
-def profile_host(session, frames, args) -> int:
-    """cProfile over ``frames``, each step waited for: where a slow frame's host time goes."""
-    profiler, walls = cProfile.Profile(), []
-    for f in frames:
-        t0 = time.perf_counter()
-        profiler.enable()
-        session.step(f)
-        torch.cuda.synchronize()
-        profiler.disable()
-        walls.append((time.perf_counter() - t0) * 1e3)
-    print(f"profile_kernels --host-profile: {torch.cuda.get_device_name()}, frames {args.warm + 1}.."
-          f"{args.warm + len(frames)} (1-based) under cProfile: " + ", ".join(f"{ms:.2f}" for ms in walls) + " ms")
-    for order in ("tottime", "cumulative"):
-        text = io.StringIO()
-        pstats.Stats(profiler, stream=text).sort_stats(order).print_stats(args.top)
-        print(f"  by {order}:\n" + "\n".join(line for line in text.getvalue().splitlines()[4:] if line.strip()))
-    return 0
 
 
 def _union_us(intervals) -> float:

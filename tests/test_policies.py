@@ -269,6 +269,20 @@ def test_layer_memory_merges_regular_records_on_the_device(kind, monkeypatch):
     assert [[[tuple(r) for r in got[i, j].tolist()] for j in range(h)] for i in range(b)] == want
 
 
+def test_the_merge_warm_up_takes_every_path(monkeypatch):
+    from regvggt.memory import policy as policy_module
+
+    hosted = []
+    real = policy_module._to_device
+    monkeypatch.setattr(policy_module, "_to_device", lambda host, device: hosted.append(1) or real(host, device))
+    mem = policy_module._merge_each_kind(torch.device("cpu"))
+    assert len(hosted) == 2  # the irregular records' frames and tokens, and nothing else
+    want = [(0, 0), (0, 1), (0, 2), (1, 0), (2, 0), (3, 0), (3, 1), (4, 0), (4, 1), (5, 1), (7, 0)]
+    assert [tuple(r) for r in mem.origins()[0, 0].tolist()] == want
+    monkeypatch.setattr(policy_module, "_merge_each_kind", lambda device: pytest.fail("warmed off CUDA"))
+    policy_module._warm_merges(torch.device("cpu"))
+
+
 def test_regular_record_patterns():
     from regvggt.memory.policy import _range_pattern, _rows_per_frame
 

@@ -423,17 +423,23 @@ def _warm_merges(device: torch.device) -> None:
     """Merge records of each kind once on a CUDA device, in a stream's first frame: a kernel's first launch in
     a process loads its module (CUDA's lazy loading), tens of milliseconds that the GPU would otherwise wait
     for in the frame of the stream's first merge."""
-    if device.type != "cuda" or device in _WARM_DEVICES:
-        return
-    _WARM_DEVICES.add(device)
+    if device.type == "cuda" and device not in _WARM_DEVICES:
+        _WARM_DEVICES.add(device)
+        _merge_each_kind(device)
+
+
+def _merge_each_kind(device: torch.device) -> LayerMemory:
+    """A throwaway memory on ``device`` whose merges take every path: the anchor's range then index records,
+    repeating ranges, irregular ones (through the host)."""
     mem = LayerMemory(0, {})
     mem.arena = KVArena(1, 1, 1, dtype=torch.float32, device=device)
     picks = torch.zeros(1, 2, 1, dtype=torch.int64, device=device)  # a regulated layer's (B, H, topk)
-    for records in ([(0, range(3)), (1, picks), (2, picks)], [(3, range(0, 1)), (3, range(1, 2)), (4, range(0, 1))],
-                    [(5, range(1, 2)), (7, range(0, 1))]):  # the anchor then picks; repeating ranges; irregular
+    camera = [(frame, range(i, i + 1)) for frame in (3, 4) for i in range(2)]  # 2 iterations a frame
+    for records in ([(0, range(3)), (1, picks), (2, picks)], camera, [(5, range(1, 2)), (7, range(0, 1))]):
         for frame, tokens in records:
             mem.record(frame, tokens)
         mem._merge()
+    return mem
 
 
 def _to_device(host: torch.Tensor, device) -> torch.Tensor:
