@@ -201,6 +201,26 @@ def test_default_regvggt_on_a_reduced_model_keeps_the_anchor():
     assert session.memory().tokens_per_layer == [n] * 4
 
 
+def random_picks(g, n: int, b: int, h: int) -> torch.Tensor:
+    """(b, h, 2) ascending token indices below n: a few tokens chosen per head."""
+    return torch.stack([torch.stack([torch.randperm(n, generator=g)[:2].sort().values for _ in range(h)])
+                        for _ in range(b)])
+
+
+def note_rows(mem, want, frame: int, tokens, headdim: int) -> None:
+    """Append rows for ``tokens`` of ``frame`` to mem's arena, record them, and extend want[b][h] with their
+    (frame, token) origins."""
+    b, h = len(want), len(want[0])
+    per_head = [[list(tokens)] * h] * b if isinstance(tokens, range) else tokens.tolist()
+    count = len(per_head[0][0])
+    rows = torch.zeros(b, count, h, headdim)
+    mem.arena_for(torch.zeros(b, 1, h, headdim)).append(rows, rows)
+    mem.record(frame, tokens)
+    for i in range(b):
+        for j in range(h):
+            want[i][j] += [(frame, tok) for tok in per_head[i][j]]
+
+
 def test_layer_memory_origins_survive_merges_and_keeps():
     from regvggt.memory.policy import LayerMemory
 
@@ -210,17 +230,9 @@ def test_layer_memory_origins_survive_merges_and_keeps():
     for frame in range(150):  # more than one merge of the pending records
         if frame % 3 == 0:  # a whole frame, the same tokens in every head
             tokens = range(n)
-            per_head = [[list(tokens)] * h] * b
         else:  # a few tokens chosen per head
-            t = torch.stack([torch.stack([torch.randperm(n, generator=g)[:2].sort().values for _ in range(h)])
-                             for _ in range(b)])
-            tokens, per_head = t, t.tolist()
-        count = len(per_head[0][0])
-        mem.arena_for(torch.zeros(b, 1, h, d)).append(torch.zeros(b, count, h, d), torch.zeros(b, count, h, d))
-        mem.record(frame, tokens)
-        for i in range(b):
-            for j in range(h):
-                want[i][j] += [(frame, tok) for tok in per_head[i][j]]
+            tokens = random_picks(g, n, b, h)
+        note_rows(mem, want, frame, tokens, d)
         if frame % 40 == 39:  # a policy evicts: each head keeps its own rows
             keep = torch.stack([torch.stack([torch.randperm(len(mem), generator=g)[: len(mem) // 2].sort().values
                                              for _ in range(h)]) for _ in range(b)])
@@ -249,20 +261,13 @@ def test_layer_memory_merges_regular_records_on_the_device(kind, monkeypatch):
         elif kind == "whole frames" or (kind == "anchor then picks" and frame == 0):
             notes = [range(n)]
         elif kind == "anchor then picks":
-            notes = [torch.stack([torch.stack([torch.randperm(n, generator=g)[:2].sort().values for _ in range(h)])
-                                  for _ in range(b)])]
+            notes = [random_picks(g, n, b, h)]
         else:  # frames skipped, runs of other lengths, a range with a step
             notes = [range(frame % 3, 3)] if frame % 5 else [range(0, 6, 2), range(5, 6)]
             if frame % 7 == 0:
                 continue
         for tokens in notes:
-            per_head = [[list(tokens)] * h] * b if isinstance(tokens, range) else tokens.tolist()
-            count = len(per_head[0][0])
-            mem.arena_for(torch.zeros(b, 1, h, d)).append(torch.zeros(b, count, h, d), torch.zeros(b, count, h, d))
-            mem.record(frame, tokens)
-            for i in range(b):
-                for j in range(h):
-                    want[i][j] += [(frame, tok) for tok in per_head[i][j]]
+            note_rows(mem, want, frame, tokens, d)
     origins = mem.origins()
     assert origins.dtype == torch.int64 and origins.shape[2] == len(mem)
     got = origins.expand(b, h, -1, 2)
