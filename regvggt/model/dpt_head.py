@@ -100,9 +100,8 @@ def embedding_dtype(tokens: torch.Tensor) -> torch.dtype:
 
 
 def fused_float32_conv(conv: nn.Module, x: torch.Tensor) -> bool:
-    """Whether ``conv`` (a convolution with a bias) runs on x as cuDNN's convolution with the bias and any ReLU
-    after it fused or added by a kernel of ours: where the heads' fused kernels run outside autocast (float32,
-    as the checkpoint's code computes them)."""
+    """Whether ``conv`` (a convolution with a bias) takes ``conv_relu``'s and ``conv_bias``'s fused paths on x:
+    where the heads' fused kernels run, outside autocast (float32, as the checkpoint's code computes them)."""
     return (isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)) and conv.bias is not None and fused_kernels(x)
             and x.is_cuda and torch.backends.cudnn.enabled and not torch.is_autocast_enabled("cuda")
             and x.dtype == conv.weight.dtype == conv.bias.dtype and conv.padding_mode == "zeros"
