@@ -69,6 +69,8 @@ def main(argv=None) -> int:
                     help="with --no-cuda-graphs: the frame's copies and casts (aten::copy_) by shapes and the code that "
                          "made them")
     args = ap.parse_args(argv)
+    if args.copies and not args.no_cuda_graphs:
+        ap.error("--copies needs --no-cuda-graphs: a replayed graph shows no ATen op")
     if not torch.cuda.is_available():
         print("profile_kernels: needs a CUDA GPU. Nothing to do.")
         return 0
@@ -88,10 +90,11 @@ def profile_frames(args) -> int:
     for f in frames[: args.warm]:
         session.step(f)
     torch.cuda.synchronize()
-    copies = args.copies and args.no_cuda_graphs  # eager: a graph replay shows no ATen op
-    python_calls = {"with_stack": True, "experimental_config": torch._C._profiler._ExperimentalConfig(verbose=True)}
+    copies = args.copies  # eager only (main refuses it with graphs): a graph replay shows no ATen op
+    python_calls = ({"with_stack": True, "experimental_config": torch._C._profiler._ExperimentalConfig(verbose=True)}
+                    if copies else {})
     with profile(activities=[ProfilerActivity.CUDA, ProfilerActivity.CPU], record_shapes=copies,
-                 **(python_calls if copies else {})) as prof:
+                 **python_calls) as prof:
         t0 = time.perf_counter()
         for f in frames[args.warm:]:
             with record_function(FRAME_RANGE):  # the host's part: the step until it returns

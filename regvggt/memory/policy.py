@@ -374,14 +374,13 @@ def _frame_rows(frames: list[int], lengths: list[int], device) -> torch.Tensor:
     if None in per_run:
         host = torch.tensor(frames, dtype=_TOKEN_DTYPE).repeat_interleave(torch.tensor(lengths))
         return _to_device(host, device).view(1, 1, -1)
-    parts = []
+    parts = []  # one per run (each holds rows: _rows_per_frame takes no empty run)
     for (run_frames, run_lengths), per in zip(runs, per_run):
         first, total = run_frames[0] * per, sum(run_lengths)  # row j counts from the run's first frame's first row
-        if total:
-            wide = torch.int64 if first + total > torch.iinfo(_TOKEN_DTYPE).max else _TOKEN_DTYPE
-            rows = torch.arange(first, first + total, dtype=wide, device=device).div_(per, rounding_mode="floor")
-            parts.append(rows.to(_TOKEN_DTYPE).view(1, 1, -1))
-    return _cat_rows(parts, 1) if parts else torch.zeros(1, 1, 0, dtype=_TOKEN_DTYPE, device=device)
+        wide = torch.int64 if first + total > torch.iinfo(_TOKEN_DTYPE).max else _TOKEN_DTYPE
+        rows = torch.arange(first, first + total, dtype=wide, device=device).div_(per, rounding_mode="floor")
+        parts.append(rows.to(_TOKEN_DTYPE).view(1, 1, -1))
+    return _cat_rows(parts, 1)
 
 
 def _range_rows(ranges: list[range], device) -> torch.Tensor:

@@ -112,7 +112,7 @@ def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """``relu(conv(x))``: cuDNN's fused convolution, bias and ReLU (one kernel) where ``fused_float32_conv``, else
     the two ops. PyTorch's convolution adds its bias in a broadcast kernel of its own, which then writes the map
     for the ReLU to read again."""
-    if fused_float32_conv(conv, x):
+    if isinstance(conv, nn.Conv2d) and fused_float32_conv(conv, x):  # a forward convolution, not a transposed one
         return torch.cudnn_convolution_relu(x, conv.weight, conv.bias, conv.stride, conv.padding, conv.dilation,
                                             conv.groups)
     return F.relu(conv(x))
