@@ -173,7 +173,7 @@ def print_timeline(prof) -> None:
             kernels.append((start, end, e.device_resource_id(), e.name()))
         elif not on_gpu and e.name() == FRAME_RANGE:
             frames.append((start, end))
-    rows, gaps = defaultdict(list), defaultdict(float)
+    rows, gaps, bins = defaultdict(list), defaultdict(float), []
     frames.sort()
     for (lo, hi), (next_lo, _) in zip(frames, frames[1:] + [(float("inf"), None)]):
         mine = [k for k in kernels if lo <= k[0] < next_lo]  # the step's kernels run before the next step begins
@@ -190,6 +190,7 @@ def print_timeline(prof) -> None:
             on = [k for k in mine if k[2] == stream]
             rows[stream].append((min(k[0] for k in on) - first, max(k[1] for k in on) - first,
                                  _union_us([k[:2] for k in on]), len(on)))
+        bins.append((rows["span"][-1], _busy_per_ms(mine, first)))
     if not rows:
         return
     med = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
@@ -202,9 +203,25 @@ def print_timeline(prof) -> None:
     for stream, stats in sorted(rows.items(), key=lambda kv: med([s[0] for s in kv[1]])):
         start, end, on, n = (med([s[i] for s in stats]) for i in range(4))
         print(f"    stream {stream}: {start / 1e3:6.2f} -> {end / 1e3:6.2f} ms, busy {on / 1e3:6.2f} ms, {n} kernels")
+    _, per_ms = sorted(bins, key=lambda b: b[0])[len(bins) // 2]  # the frame of the median span
+    print("  busy % of each ms, per stream (the frame of the median span; 'all': some kernel running):")
+    for stream, busy in sorted(per_ms.items(), key=lambda kv: str(kv[0])):
+        print(f"    {str(stream):>6}: " + " ".join(f"{b:3.0f}" for b in busy))
     print("  where the GPU waits (no kernel running), by the kernels either side, per frame:")
     for (before, after), us in sorted(gaps.items(), key=lambda kv: -kv[1])[:12]:
         print(f"    {us:7.1f} us  after {before[:50]:<50}  before {after[:50]}")
+
+
+def _busy_per_ms(kernels, first: float) -> dict:
+    """{stream or 'all': [% of each ms from ``first`` (us) in which a kernel of it runs]}."""
+    end = max(k[1] for k in kernels)
+    slots = range(int((end - first) // 1000) + 1)
+    out = {}
+    for stream in ["all", *sorted({k[2] for k in kernels})]:
+        on = [k[:2] for k in kernels if stream == "all" or k[2] == stream]
+        out[stream] = [_union_us([(max(a, first + 1000 * i), min(b, first + 1000 * (i + 1))) for a, b in on
+                                  if a < first + 1000 * (i + 1) and b > first + 1000 * i]) / 10 for i in slots]
+    return out
 
 
 def _idle_gaps(kernels):
