@@ -285,6 +285,20 @@ def test_each_dpt_level_is_requested_as_soon_as_its_layer_is_done(tiny):
     assert order[len(want):] and all(tag[0] == "camera" for tag in order[len(want):])
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+@pytest.mark.parametrize("early", [True, False], ids=["dpt-levels-early", "dpt-levels-late"])
+@pytest.mark.parametrize("settings", [dict(dtype=torch.float32), dict(dtype=torch.bfloat16)], ids=["fp32", "bf16"])
+def test_a_graphed_stream_gives_the_same_outputs_every_time(monkeypatch, early, settings):
+    monkeypatch.setattr(streamvggt, "dpt_levels_early", early)
+    frames = images(4).float().cuda()
+    model = random_model(TINY, seed=3).float().cuda()
+    first, *others = (run(model, RegVGGT(), frames, **settings)[1] for _ in range(3))
+    for other in others:
+        for t, (a, b) in enumerate(zip(first, other)):
+            for name in OUTPUTS:
+                torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, equal_nan=True, msg=f"frame {t}: {name}")
+
+
 def test_outputs_to_cpu(tiny):
     pred = tiny.stream(policy=FullCache(), outputs_to_cpu=True).step(images(1)[0])
     assert all(t.device.type == "cpu" for t in pred.values())
