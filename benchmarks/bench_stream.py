@@ -33,7 +33,7 @@ import torch
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
-from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, graphs, layers, streamvggt
+from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, graphs, layers
 
 MIB = 2**20
 # key: (label, policy factory, extra stream() arguments)
@@ -54,8 +54,6 @@ POLICIES = {
     "regvggt-no-handoff": ("RegVGGT() addcmul per block", regvggt.RegVGGT, {"without": ("residual-handoff",)}),
     "regvggt-heads-in-line": ("RegVGGT() DPT heads after the camera head", regvggt.RegVGGT,
                               {"without": ("heads-beside",)}),
-    "regvggt-dpt-levels-late": ("RegVGGT() DPT levels after the aggregator", regvggt.RegVGGT,
-                                {"without": ("dpt-levels-early",)}),
     "regvggt-bf16-heads-float-embeddings": ("RegVGGT() bf16 heads, float32 uv embeddings", regvggt.RegVGGT,
                                             {"heads_dtype": torch.bfloat16, "without": ("autocast-embeddings",)}),
     "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
@@ -173,8 +171,6 @@ PIECES = {
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
-    # the DPT heads' levels beside the aggregator's last layers: all of the heads after the aggregator instead
-    "dpt-levels-early": [(streamvggt, "dpt_levels_early", False)],
     # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)

@@ -26,17 +26,6 @@ def forward(x: torch.Tensor, w: torch.Tensor, repeats: int = 1):
     return {"out": b + y, "total": total * 3, "a": a}
 
 
-def forward_two_besides(x: torch.Tensor, w: torch.Tensor, repeats: int = 1):
-    """A Beside request on a temporary the forward drops, and a later one that reads the first's result."""
-    a = yield ("first", x * 2, x, x)
-    early = yield Beside(slow_dense, (a + 1, w, repeats))
-    b = yield ("second", a.sin(), a, x)
-    late = yield Beside(lambda e, c: slow_dense(e[0] + c, w, repeats), (early, b.cos()))
-    c = yield ("third", b * 3, b, x)
-    y, total = late
-    return {"out": c + y, "total": total, "early": early[1]}
-
-
 def attend(tag, q, k, v):
     return torch.softmax(q @ k.transpose(-1, -2), dim=-1) @ v
 
@@ -94,18 +83,3 @@ def test_a_run_cut_short_waits_for_its_beside_work():
     want = run_steps(make(x), attend)
     got = graphs.run([x], attend)
     torch.testing.assert_close(got["out"], want["out"], rtol=1e-5, atol=1e-5)
-
-
-@needs_cuda
-def test_piece_graphs_run_beside_requests_in_turn_and_keep_what_they_read():
-    w = torch.randn(512, 512, device="cuda") / 512**0.5
-    make = lambda x: forward_two_besides(x, w, repeats=100)  # noqa: E731
-    run_steps(make(torch.randn(512, 512, device="cuda")), attend)  # eager first, as a stream's first frame
-    graphs = PieceGraphs(make, [torch.randn(512, 512, device="cuda")])
-    assert sum(isinstance(r, torch.cuda.CUDAGraph) for _, _, r in graphs._pieces) == 2
-    for _ in range(3):
-        x = torch.randn(512, 512, device="cuda")
-        want = run_steps(make(x), attend)
-        got = {k: v.clone() for k, v in graphs.run([x], attend).items()}
-        for name in want:
-            torch.testing.assert_close(got[name], want[name], rtol=1e-5, atol=1e-5, msg=name)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import regvggt
-from regvggt.model import StreamVGGT, StreamVGGTConfig, streamvggt
+from regvggt.model import StreamVGGT, StreamVGGTConfig
 from regvggt.memory import Evict3R, FullCache, RegVGGT
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 
@@ -228,11 +228,8 @@ def test_cuda_graphs_give_the_eager_results(policy, dtype):
         session = model.stream(policy=policy, dtype=dtype, cuda_graphs=graphs)
         preds[graphs] = [session.step(img, return_tokens=True) for img in frames]
         assert (session._graphs is not None) == graphs
-        if graphs:  # the DPT heads replay on a second stream: the levels beside the aggregator, the rest at its end
-            levels_beside = len({i % model.config.depth for i in model.config.intermediate_layer_idx} - {
-                model.config.depth - 1})
-            side_graphs = [r for _, _, r in session._graphs._pieces if isinstance(r, torch.cuda.CUDAGraph)]
-            assert len(side_graphs) == levels_beside + 1 > 1
+        if graphs:  # the DPT heads replay on a second stream beside the camera head
+            assert session._graphs._side is not None
         rep = session.memory()
     tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=2e-2, atol=2e-2)
     for t, (eager, graphed) in enumerate(zip(preds[False], preds[True])):
@@ -243,57 +240,13 @@ def test_cuda_graphs_give_the_eager_results(policy, dtype):
     assert rep.frames == len(frames)
 
 
-@pytest.mark.parametrize("policy", [RegVGGT(retention=0.2, regulated_layers=[1, 2]), FullCache()], ids=["regvggt", "full"])
-def test_dpt_levels_beside_the_aggregator_give_the_heads_after_it(policy, monkeypatch):
-    model = random_model(TINY, seed=5)
-    frames = images(3)
-    preds = {}
-    for early in (False, True):
-        monkeypatch.setattr(streamvggt, "dpt_levels_early", early)
-        session = model.stream(policy=policy)
-        preds[early] = [session.step(img, return_tokens=True) for img in frames]
-    for t, (late, early) in enumerate(zip(preds[False], preds[True])):
-        for name in (*OUTPUTS, "last_tokens"):
-            torch.testing.assert_close(early[name], late[name], rtol=0, atol=0, msg=f"frame {t}: {name}")
-
-
-def test_each_dpt_level_is_requested_as_soon_as_its_layer_is_done(tiny):
-    session = tiny.stream(policy=FullCache())
-    cfg = tiny.config
-    order = []
-    attend_of, levels_of, heads_of = session._attend, session._dpt_levels, session._dense_heads
-
-    def logged_attend(frame):
-        attend = attend_of(frame)
-        return lambda tag, *qkv: (order.append(tag), attend(tag, *qkv))[1]
-
-    session._attend = logged_attend
-    session._dpt_levels = lambda levels, *args: (order.append(("levels", tuple(levels))), levels_of(levels, *args))[1]
-    session._dense_heads = lambda *args: (order.append(("heads",)), heads_of(*args))[1]
-    session.step(images(1)[0])
-    want, last = [], ()
-    for layer in range(cfg.depth):
-        want.append(("global", layer))
-        levels = tuple(i for i, at in enumerate(cfg.intermediate_layer_idx) if at % cfg.depth == layer)
-        if layer < cfg.depth - 1 and levels:
-            want.append(("levels", levels))
-        elif levels:
-            last = levels
-    want += [("heads",), ("levels", last)]  # the last layer's levels in the heads' call: the camera reads it too
-    assert len(want) > cfg.depth + 3
-    assert order[: len(want)] == want
-    assert order[len(want):] and all(tag[0] == "camera" for tag in order[len(want):])
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
-@pytest.mark.parametrize("early", [True, False], ids=["dpt-levels-early", "dpt-levels-late"])
 @pytest.mark.parametrize("settings", [dict(dtype=torch.float32), dict(dtype=torch.bfloat16)], ids=["fp32", "bf16"])
-def test_a_graphed_stream_gives_the_same_outputs_every_time(monkeypatch, early, settings):
-    monkeypatch.setattr(streamvggt, "dpt_levels_early", early)
+def test_a_graphed_stream_gives_the_same_outputs_every_time(settings):
     frames = images(4).float().cuda()
     model = random_model(TINY, seed=3).float().cuda()
     first, *others = (run(model, RegVGGT(), frames, **settings)[1] for _ in range(3))
-    for other in others:
+    for other in others:  # the DPT heads' stream races nothing on the first
         for t, (a, b) in enumerate(zip(first, other)):
             for name in OUTPUTS:
                 torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, equal_nan=True, msg=f"frame {t}: {name}")

@@ -9,14 +9,14 @@ supplied ``global_attend(layer, q, k, v)``, which is where the KV memory lives
 
 from __future__ import annotations
 
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable
 
 import torch
 from torch import nn
 
 from .config import StreamVGGTConfig
 from .dinov2 import DinoV2
-from .layers import AttentionSteps, Beside, Block, Rope2D, RotaryEmbedding2D, run_steps
+from .layers import AttentionSteps, Block, Rope2D, RotaryEmbedding2D, run_steps
 
 # ImageNet statistics: the aggregator takes [0, 1] RGB and normalizes inside.
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -111,14 +111,8 @@ class Aggregator(nn.Module):
         steps = self.frame_steps(images, first_frame, keep_layers)
         return run_steps(steps, lambda tag, q, k, v: global_attend(tag[1], q, k, v))
 
-    def frame_steps(self, images: torch.Tensor, first_frame: bool, keep_layers: Iterable[int],
-                    beside: Optional[Callable[[int, torch.Tensor], Optional[Beside]]] = None) -> AttentionSteps:
-        """``forward_frame`` as a generator: yields ``(("global", layer), q, k, v)`` per global layer.
-
-        ``beside(layer, output)``, for each kept layer as soon as its output is ready, may return a ``Beside``
-        request for work on that output: it is yielded at once, and its answer stands in the result for the
-        layer's output.
-        """
+    def frame_steps(self, images: torch.Tensor, first_frame: bool, keep_layers: Iterable[int]) -> AttentionSteps:
+        """``forward_frame`` as a generator: yields ``(("global", layer), q, k, v)`` per global layer."""
         keep = set(keep_layers)
         h, w = images.shape[-2] // self.cfg.patch_size, images.shape[-1] // self.cfg.patch_size
         x = self.embed(images, first_frame)
@@ -135,7 +129,4 @@ class Aggregator(nn.Module):
                 x, rope=rope, tag=("global", layer), defer=not kept and layer + 1 < self.cfg.depth)
             if kept:
                 out[layer] = torch.cat((frame_out, x), dim=-1)
-                request = beside(layer, out[layer]) if beside is not None else None
-                if request is not None:
-                    out[layer] = yield request
         return out

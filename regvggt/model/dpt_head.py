@@ -7,7 +7,7 @@ scratch.output_conv2.{0,2}``.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, Union
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -155,13 +155,6 @@ class ResidualConvUnit(nn.Module):
         return conv_bias(self.conv2, conv_relu(self.conv1, r))
 
 
-class Lateral(NamedTuple):
-    """The part of a fusion block that reads only its lateral feature: the rectified feature and the first
-    residual unit's branch of it, each (B, features, h, w)."""
-    rectified: torch.Tensor
-    branch: torch.Tensor
-
-
 class FeatureFusionBlock(nn.Module):
     """Adds the lateral feature (through a residual unit), refines, upsamples (bilinear, corners aligned), 1x1 conv."""
 
@@ -174,17 +167,9 @@ class FeatureFusionBlock(nn.Module):
         self.resConfUnit2 = ResidualConvUnit(features)
 
     def forward(self, x: torch.Tensor, lateral: torch.Tensor | None = None, size=None) -> torch.Tensor:
-        return self.join(x, self.lateral(lateral) if self.has_residual else None, size)
-
-    def lateral(self, lateral: torch.Tensor) -> Lateral:
-        """The lateral feature's part of the block, which needs no ``x`` (so it may run before ``x`` is ready)."""
-        r = F.relu(lateral)
-        return Lateral(r, self.resConfUnit1.branch(r))
-
-    def join(self, x: torch.Tensor, lateral: Lateral | None, size=None) -> torch.Tensor:
-        """The block given its lateral part (``lateral``; None without a residual unit)."""
         if self.has_residual:  # x + unit1(lateral), rectified as unit2 begins
-            r, branch = lateral
+            r = F.relu(lateral)
+            branch = self.resConfUnit1.branch(r)
             if fused_kernels(x) and x.dtype == branch.dtype == r.dtype:
                 rectified = sum_relu(x, branch, r)
             else:
@@ -243,28 +228,32 @@ class DPTHead(nn.Module):
             nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1)
         )
 
+    def _fuse(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        s = self.scratch
+        l1, l2, l3, l4 = (getattr(s, f"layer{i}_rn")(f) for i, f in enumerate(feats, start=1))
+        x = s.refinenet4(l4, size=l3.shape[2:])
+        x = s.refinenet3(x, l3, size=l2.shape[2:])
+        x = s.refinenet2(x, l2, size=l1.shape[2:])
+        x = s.refinenet1(x, l1)
+        return conv_bias(s.output_conv1, x)
+
     def forward(self, levels: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """levels: 4 x (B, h*w, dim_in) patch tokens; image_hw (H, W) -> values (B,H,W,output_dim-1), conf (B,H,W)."""
-        dense = self.__dict__.get("_compiled_dense") or self.dense
-        return dense(levels, self.embeddings(levels[0], image_hw))
-
-    def embeddings(self, like: torch.Tensor, image_hw: tuple[int, int]) -> list:
-        """The five uv embeddings ``dense`` adds for tokens like ``like`` from an (H, W) image: one per level
-        (``uv_embedding``), then the full resolution's (a ``GridAdd`` where the upsample kernel takes it). They
-        are cached; the convolution weights are put in the layout the head runs in first."""
         height, width = image_hw
         h, w = height // self.patch_size, width // self.patch_size
         sizes = [(p.out_channels, h, w) for p in self.projects]
         sizes.append((self.scratch.output_conv1.out_channels, h * self.patch_size, w * self.patch_size))
+        like = levels[0]
         nhwc = channels_last(like)
         self._weights_to(torch.channels_last if nhwc else torch.contiguous_format)
         dtype = embedding_dtype(like)
         embeddings = [uv_embedding(c, sh, sw, width, height, dtype, like.device) for c, sh, sw in sizes[:-1]]
-        compiled = "_compiled_dense" in self.__dict__
+        dense = self.__dict__.get("_compiled_dense")
         # the full-resolution one goes to the upsample kernel as two tables (none of its h x w x C map is read)
-        last = uv_embedding_grid if nhwc and not compiled and fused_kernels(like) else uv_embedding
+        last = uv_embedding_grid if nhwc and dense is None and fused_kernels(like) else uv_embedding
         embeddings.append(last(*sizes[-1], width, height, dtype, like.device))
-        return embeddings
+        dense = dense or self.dense
+        return dense(levels, embeddings)
 
     def _weights_to(self, memory_format: torch.memory_format) -> None:
         """Every convolution weight in ``memory_format`` (same values): converted once (and again after a cast
@@ -274,41 +263,25 @@ class DPTHead(nn.Module):
                 m.weight.data = m.weight.data.contiguous(memory_format=memory_format)
 
     def dense(self, levels: Sequence[torch.Tensor], embeddings: Sequence[torch.Tensor]):
-        """``forward`` given the five uv embeddings (``embeddings``): the fixed-shape work, compiled whole by
-        ``regvggt.model.compile``."""
-        return self.fuse([self.level(i, t, e) for i, (t, e) in enumerate(zip(levels, embeddings))], embeddings[4])
-
-    def level(self, i: int, tokens: torch.Tensor, embedding: torch.Tensor) -> Union[Lateral, torch.Tensor]:
-        """The head's work on level ``i`` alone: tokens (B, h*w, dim_in) and the level's uv embedding -> what
-        ``fuse`` takes for it, the ``Lateral`` part of its fusion block (the deepest level: its features, (B,
-        features, h', w')). A level's work needs no other level, so a stream starts it as soon as the
-        aggregator layer it reads is done."""
-        h, w = embedding.shape[-2:]
-        if fused_kernels(tokens):  # strided rows read in place, written in the projection's dtype
-            x = add_layer_norm_of(tokens, self.norm, matmul_dtype(tokens))[1]
-        else:
-            x = self.norm(tokens)  # (B, h*w, dim_in)
-        if channels_last(tokens):  # (B, C, h, w) over the tokens' own memory, channels last
-            x = x.reshape(x.shape[0], h, w, x.shape[-1]).permute(0, 3, 1, 2)
-        else:
-            x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
-        x = conv_bias(self.resize_layers[i], conv_bias(self.projects[i], x) + embedding)
-        x = getattr(self.scratch, f"layer{i + 1}_rn")(x)
-        fusion = getattr(self.scratch, f"refinenet{i + 1}")
-        return fusion.lateral(x) if fusion.has_residual else x
-
-    def fuse(self, levels: Sequence[Union[Lateral, torch.Tensor]], embedding) -> tuple[torch.Tensor, torch.Tensor]:
-        """The fusion blocks from the deepest level up, then the output convolutions: the four ``level`` results
-        and the full-resolution uv embedding -> values (B,H,W,output_dim-1), conf (B,H,W)."""
-        s = self.scratch
-        l1, l2, l3, l4 = levels
-        x = s.refinenet4.join(l4, None, size=l3.rectified.shape[2:])
-        x = s.refinenet3.join(x, l3, size=l2.rectified.shape[2:])
-        x = s.refinenet2.join(x, l2, size=l1.rectified.shape[2:])
-        x = s.refinenet1.join(x, l1)
-        x = conv_bias(s.output_conv1, x)
-        x = upsample(x, embedding.shape[-2:], embedding)
-        head = s.output_conv2  # conv, ReLU, conv
+        """``forward`` given the five uv embeddings (``uv_embedding``; the last as a ``GridAdd`` for the upsample
+        kernel): the fixed-shape work, compiled whole by ``regvggt.model.compile``."""
+        h, w = embeddings[0].shape[-2:]
+        nhwc = channels_last(levels[0])
+        feats = []
+        fused = fused_kernels(levels[0])
+        for i, tokens in enumerate(levels):
+            if fused:  # strided rows read in place, written in the projection's dtype
+                x = add_layer_norm_of(tokens, self.norm, matmul_dtype(tokens))[1]
+            else:
+                x = self.norm(tokens)  # (B, h*w, dim_in)
+            if nhwc:  # (B, C, h, w) over the tokens' own memory, channels last
+                x = x.reshape(x.shape[0], h, w, x.shape[-1]).permute(0, 3, 1, 2)
+            else:
+                x = x.transpose(1, 2).reshape(x.shape[0], x.shape[-1], h, w)
+            feats.append(conv_bias(self.resize_layers[i], conv_bias(self.projects[i], x) + embeddings[i]))
+        x = self._fuse(feats)
+        x = upsample(x, embeddings[4].shape[-2:], embeddings[4])
+        head = self.scratch.output_conv2  # conv, ReLU, conv
         x = conv_bias(head[2], conv_relu(head[0], x)).permute(0, 2, 3, 1)  # (B, H', W', output_dim)
         values, conf = x[..., :-1], x[..., -1]
         values = torch.exp(values) if self.activation == "exp" else inverse_log(values)

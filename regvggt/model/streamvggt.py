@@ -11,7 +11,6 @@ cache. Every ``step`` returns that frame's predictions and keeps nothing else.
 from __future__ import annotations
 
 import contextlib
-import functools
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Union
@@ -31,8 +30,6 @@ from .layers import AttentionSteps, Beside, run_steps
 from .pose import pose_encoding_to_extrinsic_intrinsic
 
 _HALF = (torch.float16, torch.bfloat16)
-# the DPT heads' levels start beside the aggregator, each after the layer it reads (False: all after the aggregator)
-dpt_levels_early = True
 PRECOMPILE_TIMEOUT_S = 60.0  # a stream's first frame waits at most this long for the shipped kernels (~7 s in turn on 2 cores)
 
 
@@ -197,10 +194,6 @@ class StreamVGGT(nn.Module):
         return fresh
 
 
-class DenseLevels(dict):
-    """{DPT level: (the depth head's ``DPTHead.level`` result, the point head's)}: levels done ahead of the fusion."""
-
-
 @dataclass
 class MemoryReport:
     """What a stream holds in memory.
@@ -362,27 +355,25 @@ class StreamSession:
 
     def _frame_steps(self, images: torch.Tensor, first_frame: bool) -> AttentionSteps:
         """One frame, images (B,3,H,W) -> predictions, as a generator of its attention requests:
-        ``("global", layer)`` for the aggregator's global blocks, ``("camera", block, iteration)`` for the camera trunk.
-
-        The DPT heads (convolutions) are ``Beside`` requests, which may run beside the rest of the frame: each
-        level's own work (``DPTHead.level``) from the end of the aggregator layer it reads (``dpt_levels_early``),
-        the deepest level's and the fusion beside the camera head (matrix-vector products, small attention)."""
+        ``("global", layer)`` for the aggregator's global blocks, ``("camera", block, iteration)`` for the camera trunk."""
         model, cfg = self.model, self.model.config
-        image_hw = tuple(images.shape[-2:])
-        early = functools.partial(self._dpt_levels_beside, image_hw)
-        if not dpt_levels_early or is_compiled(model):  # compiled heads: one compiled call each, at the end
-            early = None
+        height, width = images.shape[-2:]
         with self._autocast():
-            layers = yield from model.aggregator.frame_steps(images, first_frame, self._keep, beside=early)
+            levels = yield from model.aggregator.frame_steps(images, first_frame, self._keep)
         with self._heads_precision():
-            last = self._heads_input(layers[cfg.depth - 1])
-            dense = yield Beside(self._dense_heads, (layers, last, image_hw))
+            if self.autocast_dtype is not None and self.heads_dtype is None:
+                levels = {i: t.float() for i, t in levels.items()}
+            last = levels[cfg.depth - 1]
+            start = model.aggregator.patch_start_idx
+            dpt_in = [levels[i % cfg.depth][:, start:] for i in cfg.intermediate_layer_idx]
+            # the DPT heads (convolutions) may run beside the camera head (matrix-vector products, small attention)
+            dense = yield Beside(self._dense_heads, (dpt_in, (height, width)))
             pose_enc = yield from model.camera_head.steps(last[:, 0])
             (depth, depth_conf), (points, points_conf) = dense
             if self.heads_dtype is not None:  # predictions are float32 whatever the heads ran in
                 pose_enc, depth, depth_conf, points, points_conf = (
                     t.float() for t in (pose_enc, depth, depth_conf, points, points_conf))
-            extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, image_hw)
+            extrinsic, intrinsic = pose_encoding_to_extrinsic_intrinsic(pose_enc, (height, width))
         return {
             "pose_enc": pose_enc,
             "extrinsic": extrinsic,
@@ -394,51 +385,10 @@ class StreamSession:
             "last_tokens": last,
         }
 
-    def _heads_input(self, tokens: torch.Tensor) -> torch.Tensor:
-        """An aggregator layer's output as the heads read it: float32 for float32 heads after a half aggregator."""
-        return tokens.float() if self.autocast_dtype is not None and self.heads_dtype is None else tokens
-
-    def _dense_heads_of(self, layer: int) -> list[int]:
-        """The DPT levels that read aggregator layer ``layer``."""
-        depth = self.model.config.depth
-        return [i for i, at in enumerate(self.model.config.intermediate_layer_idx) if at % depth == layer]
-
-    def _dpt_levels_beside(self, image_hw: tuple[int, int], layer: int, tokens: torch.Tensor) -> Optional[Beside]:
-        """The DPT levels' work on a finished aggregator layer, as a ``Beside`` request (none for the last layer,
-        whose tokens the camera head reads too)."""
-        levels = self._dense_heads_of(layer)
-        if not levels or layer == self.model.config.depth - 1:
-            return None
-        return Beside(self._dpt_levels, (levels, tokens, image_hw))
-
-    def _dpt_levels(self, levels: list[int], tokens: torch.Tensor, image_hw: tuple[int, int]) -> DenseLevels:
-        """``DPTHead.level`` of both heads for ``levels`` on one layer's output -> {level: (depth's, points')}."""
+    def _dense_heads(self, dpt_in: list[torch.Tensor], image_hw: tuple[int, int]):
+        """The depth and point heads on the DPT levels -> ((depth, conf), (points, conf))."""
         with self._heads_precision():
-            x = self._heads_input(tokens)[:, self.model.aggregator.patch_start_idx:]
-            heads = (self.model.depth_head, self.model.point_head)
-            embeddings = [head.embeddings(x, image_hw) for head in heads]
-            return DenseLevels({i: tuple(head.level(i, x, e[i]) for head, e in zip(heads, embeddings)) for i in levels})
-
-    def _dense_heads(self, layers: dict, last: torch.Tensor, image_hw: tuple[int, int]):
-        """The depth and point heads on the aggregator's kept layers (their outputs, or ``DenseLevels`` done
-        beside the aggregator), ``last`` the last layer's as the heads read it -> ((depth, conf), (points, conf))."""
-        cfg = self.model.config
-        heads = (self.model.depth_head, self.model.point_head)
-        with self._heads_precision():
-            inputs = {layer: last if layer == cfg.depth - 1 else got for layer, got in layers.items()}
-            done = DenseLevels(
-                (i, parts) for got in inputs.values() if isinstance(got, DenseLevels) for i, parts in got.items())
-            if not done:  # each head in one call (compiled whole where it is compiled)
-                start = self.model.aggregator.patch_start_idx
-                dpt_in = [self._heads_input(inputs[i % cfg.depth])[:, start:] for i in cfg.intermediate_layer_idx]
-                return tuple(head(dpt_in, image_hw) for head in heads)
-            for layer, got in inputs.items():
-                missing = [i for i in self._dense_heads_of(layer) if i not in done]
-                if missing:
-                    done.update(self._dpt_levels(missing, got, image_hw))
-            levels = range(len(cfg.intermediate_layer_idx))
-            return tuple(head.fuse([done[i][j] for i in levels], head.embeddings(last, image_hw)[-1])
-                         for j, head in enumerate(heads))
+            return self.model.depth_head(dpt_in, image_hw), self.model.point_head(dpt_in, image_hw)
 
     def _wait_for_kernels(self) -> None:
         """Wait for the shipped Triton kernels compiling in workers: the first frame's launches then load them."""
