@@ -1,4 +1,4 @@
-"""The few-rows kernel against cuBLAS at the camera trunk's shapes: a Linear over 1 or 4 rows.
+"""The few-rows kernel against cuBLAS at the camera trunk's shapes: a Linear over 1, 4 or 8 rows.
 
 The camera head multiplies one token per stream (B rows) by each trunk block's four weights and the
 pose modulation's, 4 times a frame. Per shape, rows, dtype (float32: the default heads; bf16: with
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 # (name, out features, in features, GELU after it) of one 2048-wide trunk block and the pose modulation
 SHAPES = [("qkv", 6144, 2048, False), ("proj", 2048, 2048, False), ("fc1", 8192, 2048, True),
           ("fc2", 2048, 8192, False), ("modulation", 6144, 2048, False)]
-ROWS = (1, 4)
+ROWS = (1, 4, 8)
 DTYPES = (torch.float32, torch.bfloat16)
 TILES = [(bn, bk, w) for bn in (2, 4, 8, 16) for bk in (128, 256, 512) for w in (2, 4, 8) if bn * bk <= 4096]
 

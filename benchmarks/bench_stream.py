@@ -56,14 +56,14 @@ POLICIES = {
                               {"without": ("heads-beside",)}),
     "regvggt-bf16-heads-float-embeddings": ("RegVGGT() bf16 heads, float32 uv embeddings", regvggt.RegVGGT,
                                             {"heads_dtype": torch.bfloat16, "without": ("autocast-embeddings",)}),
-    "regvggt-few-rows": ("RegVGGT() few-rows kernel", regvggt.RegVGGT, {"without": ("cublas-few-rows",)}),
+    "regvggt-cublas-rows": ("RegVGGT() camera products by cuBLAS", regvggt.RegVGGT, {"without": ("few-rows-kernel",)}),
     "regvggt-conv-bias-relu": ("RegVGGT() DPT convolution, bias and ReLU apart", regvggt.RegVGGT,
                                {"without": ("conv-relu",)}),
     "regvggt-torch-bias": ("RegVGGT() DPT biases by PyTorch's add", regvggt.RegVGGT, {"without": ("bias-kernel",)}),
     "regvggt-torch-conv-bias": ("RegVGGT() DPT convolutions as PyTorch runs them", regvggt.RegVGGT,
                                 {"without": ("conv-relu", "bias-kernel")}),
-    "regvggt-bf16-heads-few-rows": ("RegVGGT() bf16 heads, few-rows kernel", regvggt.RegVGGT,
-                                    {"heads_dtype": torch.bfloat16, "without": ("cublas-few-rows",)}),
+    "regvggt-bf16-heads-cublas-rows": ("RegVGGT() bf16 heads, camera products by cuBLAS", regvggt.RegVGGT,
+                                       {"heads_dtype": torch.bfloat16, "without": ("few-rows-kernel",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -177,8 +177,8 @@ PIECES = {
     "conv-relu": [(dpt_head, "conv_relu", lambda conv, x: torch.nn.functional.relu(conv(x)))],
     # the DPT heads' other convolutions with PyTorch's broadcast add of their bias
     "bias-kernel": [(dpt_head, "conv_bias", lambda conv, x: conv(x))],
-    # the reverse, an opt-in kernel: cuBLAS out of the float32 products over a few rows (the camera trunk)
-    "cublas-few-rows": [(layers, "few_rows_kernel", True)],
+    # the camera trunk's products over a few rows by cuBLAS (F.linear) instead of linear_rows
+    "few-rows-kernel": [(layers, "few_rows_kernel", False)],
 }
 
 

@@ -14,15 +14,14 @@
 #   precision        check_precision: the bf16 fast path against float32
 #   tests            the whole test suite on CUDA tensors; quicktests: the kernel and stream tests only
 #   stream           bench_stream over the full-size model (+ plot_stream's PNG); STREAM_BATCH streams at once
-#   pieces           the default frame beside the default less each fused piece and with the opt-in
-#                    few-rows kernel (PIECES_FRAMES, default 40),
+#   pieces           the default frame beside the default less each fused piece (PIECES_FRAMES, default 40),
 #                    then profile_kernels of the default
 #   streams          bench_stream at each B of STREAM_BATCHES (default "1 4 8"): frames per second in total
 #   start            bench_start: a fresh process's first frames, cold (empty caches) and warm
 #   official         the official StreamVGGT's frame loop (bench_official.py; needs its source, see there)
 #   kernels          profile_kernels for each argument set of KERNEL_PROFILES (default: the default frame, then
 #                    "--bf16-heads"; sets separated by ";"): kernels by kind and a frame's timeline per CUDA stream
-#   linear_rows      the opt-in few-rows kernel against cuBLAS at the camera trunk's shapes (bench_linear_rows.py)
+#   linear_rows      the few-rows kernel against cuBLAS at the camera trunk's shapes (bench_linear_rows.py)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
@@ -117,7 +116,7 @@ linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shap
 }
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
-    --policies regvggt,regvggt-few-rows,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,\
+    --policies regvggt,regvggt-cublas-rows,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,\
 regvggt-heads-in-line,regvggt-torch-conv-bias,regvggt-unfused 2>&1 | quiet \
     | tee "$LOG/bench_pieces.txt" | tail -14
   python benchmarks/profile_kernels.py 2>&1 | quiet | tee "$LOG/profile_kernels.txt" | head -16

@@ -18,51 +18,36 @@ import triton.language as tl
 from ._common import cdiv, on_device
 from ._launch import KernelLauncher
 
-MAX_ROWS = 4  # rows of x per launch: the accumulators are ROWS x BLOCK_N x BLOCK_K per program
+MAX_ROWS = 8  # rows of x per launch: the accumulator is rows (to a power of two) x BLOCK_N x BLOCK_K per program
 BLOCK_K = 256
 
 
 @triton.jit
-def _linear_rows_kernel(X, W, BIAS, OUT, n_out, n_in, stride_x, stride_w, stride_out,
+def _linear_rows_kernel(X, W, BIAS, OUT, n_rows, n_out, n_in, stride_x, stride_w, stride_out,
                         HAS_BIAS: tl.constexpr, GELU: tl.constexpr, ROWS: tl.constexpr,
                         BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr):
-    """Grid (cdiv(n_out, BLOCK_N),): OUT[r, n] = act(sum_k X[r, k] W[n, k] + BIAS[n]) for r < ROWS."""
+    """Grid (cdiv(n_out, BLOCK_N),): OUT[r, n] = act(sum_k X[r, k] W[n, k] + BIAS[n]) for r < n_rows <= ROWS."""
     n = tl.program_id(0) * BLOCK_N + tl.arange(0, BLOCK_N)
+    r = tl.arange(0, ROWS)
     k = tl.arange(0, BLOCK_K)
     w_rows = W + n.to(tl.int64)[:, None] * stride_w
-    valid_n = n < n_out
-    acc0 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
-    acc1 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
-    acc2 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
-    acc3 = tl.zeros((BLOCK_N, BLOCK_K), dtype=tl.float32)
+    x_rows = X + r[:, None] * stride_x
+    valid_n, valid_r = n < n_out, r < n_rows
+    acc = tl.zeros((ROWS, BLOCK_N, BLOCK_K), dtype=tl.float32)
     for k0 in range(0, n_in, BLOCK_K):
         valid_k = k0 + k < n_in
         w = tl.load(w_rows + (k0 + k)[None, :], mask=valid_n[:, None] & valid_k[None, :], other=0.0,
                     eviction_policy="evict_first").to(tl.float32)  # read once: keep L2 for x
-        acc0 += w * tl.load(X + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
-        if ROWS > 1:
-            acc1 += w * tl.load(X + stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
-        if ROWS > 2:
-            acc2 += w * tl.load(X + 2 * stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
-        if ROWS > 3:
-            acc3 += w * tl.load(X + 3 * stride_x + k0 + k, mask=valid_k, other=0.0).to(tl.float32)[None, :]
-    bias = tl.load(BIAS + n, mask=valid_n, other=0.0).to(tl.float32) if HAS_BIAS else tl.zeros((BLOCK_N,), tl.float32)
-    _store_row(OUT, n, valid_n, tl.sum(acc0, axis=1) + bias, GELU)
-    if ROWS > 1:
-        _store_row(OUT + stride_out, n, valid_n, tl.sum(acc1, axis=1) + bias, GELU)
-    if ROWS > 2:
-        _store_row(OUT + 2 * stride_out, n, valid_n, tl.sum(acc2, axis=1) + bias, GELU)
-    if ROWS > 3:
-        _store_row(OUT + 3 * stride_out, n, valid_n, tl.sum(acc3, axis=1) + bias, GELU)
-
-
-@triton.jit
-def _store_row(OUT, n, valid_n, y, GELU: tl.constexpr):
+        x = tl.load(x_rows + (k0 + k)[None, :], mask=valid_r[:, None] & valid_k[None, :], other=0.0).to(tl.float32)
+        acc += w[None, :, :] * x[:, None, :]
+    y = tl.sum(acc, axis=2)  # (ROWS, BLOCK_N)
+    if HAS_BIAS:
+        y += tl.load(BIAS + n, mask=valid_n, other=0.0).to(tl.float32)[None, :]
     dtype = OUT.dtype.element_ty
     if GELU:  # 0.5 y (1 + erf(y / sqrt 2)): nn.GELU()'s exact form, on the product rounded as eager rounds it
         y = y.to(dtype).to(tl.float32)
         y = 0.5 * y * (1.0 + tl.math.erf(y * 0.7071067811865476))
-    tl.store(OUT + n, y.to(dtype), mask=valid_n)
+    tl.store(OUT + r[:, None] * stride_out + n[None, :], y.to(dtype), mask=valid_r[:, None] & valid_n[None, :])
 
 
 _launch = KernelLauncher(_linear_rows_kernel, num_tensors=4)
@@ -72,6 +57,11 @@ def block_n(n_out: int, rows: int) -> int:
     """Output features per program: enough programs to fill the card (8 rows of W each at most), fewer
     accumulators per program for more rows of x."""
     return 4 if rows > 2 or n_out <= 4096 else 8
+
+
+def padded_rows(rows: int) -> int:
+    """The kernel's row axis: ``rows`` to a power of two (the padding rows are masked)."""
+    return 1 << (rows - 1).bit_length()
 
 
 def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, gelu: bool = False, *,
@@ -89,9 +79,9 @@ def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     if rows and n_out:
         bn, bk, warps = tiles or (block_n(n_out, rows), BLOCK_K, 4)
         with on_device(x.device):
-            _launch((cdiv(n_out, bn),), (x, weight, weight if bias is None else bias, out, n_out, n_in, x.stride(0),
-                                         weight.stride(0), out.stride(0)),
-                    (bias is not None, gelu, rows, bn, bk), num_warps=warps, num_stages=3)
+            _launch((cdiv(n_out, bn),), (x, weight, weight if bias is None else bias, out, rows, n_out, n_in,
+                                         x.stride(0), weight.stride(0), out.stride(0)),
+                    (bias is not None, gelu, padded_rows(rows), bn, bk), num_warps=warps, num_stages=3)
     return out
 
 

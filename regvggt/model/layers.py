@@ -110,18 +110,23 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-few_rows_kernel = False  # opt-in: on the frame it times within noise of cuBLAS (the trunk runs beside the DPT heads)
+# cuBLAS reads a float32 weight for 1-8 rows at half the bandwidth or less (gemmSN at 8 rows: about 100 us
+# a trunk product, H100); False: the camera trunk's products through F.linear
+few_rows_kernel = True
+MAX_HALF_ROWS = 1  # half-precision rows the kernel takes: over 4 bf16 rows cuBLAS's tensor-core kernels win
 
 
 def few_rows(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """With ``few_rows_kernel``: whether ``layer(x)`` is a product over at most ``MAX_ROWS`` rows on a GPU
-    (the camera trunk's) that ``linear_rows`` computes reading the weight once: float32 outside autocast,
-    or under autocast with the weight stored in its dtype (bf16 heads; x is cast as autocast casts it)."""
-    if not (few_rows_kernel and x.is_cuda and x.shape[:-1].numel() <= MAX_ROWS
+    """With ``few_rows_kernel``: whether ``layer(x)`` is a product over a few rows on a GPU (the camera
+    trunk's) that ``linear_rows`` computes reading the weight once: up to ``MAX_ROWS`` float32 rows outside
+    autocast, or ``MAX_HALF_ROWS`` under autocast with the weight stored in its dtype (bf16 heads; x is cast
+    as autocast casts it)."""
+    rows = x.shape[:-1].numel()
+    if not (few_rows_kernel and x.is_cuda and rows <= MAX_ROWS
             and (layer.bias is None or layer.bias.dtype == layer.weight.dtype)):
         return False
     if torch.is_autocast_enabled(x.device.type):
-        return layer.weight.dtype == torch.get_autocast_dtype(x.device.type)
+        return rows <= MAX_HALF_ROWS and layer.weight.dtype == torch.get_autocast_dtype(x.device.type)
     return x.dtype == layer.weight.dtype == torch.float32
 
 

@@ -12,7 +12,7 @@ import torch
 from .dispatch import select_backend
 from .reference import linear_rows_reference
 
-MAX_ROWS = 4  # as the kernel's
+MAX_ROWS = 8  # as the kernel's
 
 
 def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, gelu: bool = False,
