@@ -62,8 +62,6 @@ POLICIES = {
     "regvggt-torch-bias": ("RegVGGT() DPT biases by PyTorch's add", regvggt.RegVGGT, {"without": ("bias-kernel",)}),
     "regvggt-torch-conv-bias": ("RegVGGT() DPT convolutions as PyTorch runs them", regvggt.RegVGGT,
                                 {"without": ("conv-relu", "bias-kernel")}),
-    "regvggt-bf16-heads-cublas-rows": ("RegVGGT() bf16 heads, camera products by cuBLAS", regvggt.RegVGGT,
-                                       {"heads_dtype": torch.bfloat16, "without": ("few-rows-kernel",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):

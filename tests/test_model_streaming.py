@@ -452,7 +452,7 @@ def test_the_few_rows_products_are_the_camera_heads_and_give_its_results(tiny, m
 @pytest.mark.parametrize("settings", [dict(dtype=torch.float32), dict(dtype=torch.bfloat16),
                                       dict(dtype=torch.bfloat16, heads_dtype=torch.bfloat16)],
                          ids=["float32", "bf16-float32-heads", "bf16-heads"])
-@pytest.mark.parametrize("batch", [1, 3, 8])
+@pytest.mark.parametrize("batch", [1, 3, 8, 9])  # 9 rows: more than the kernel takes
 def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(monkeypatch, settings, batch):
     from regvggt.model import layers
 
@@ -467,8 +467,8 @@ def test_the_few_rows_kernel_gives_the_camera_heads_results_on_a_gpu(monkeypatch
     monkeypatch.setattr(layers, "few_rows_kernel", True)  # the default
     _, fast = run(model, RegVGGT(), frames, **settings)
     half = "heads_dtype" in settings
-    routed = batch <= (layers.MAX_HALF_ROWS if half else layers.MAX_ROWS)
-    assert set(calls) == ({settings.get("heads_dtype", torch.float32)} if routed else set())  # the camera head's
+    routed = not half and batch <= layers.MAX_ROWS  # float32 rows: the camera head's
+    assert set(calls) == ({torch.float32} if routed else set())
     camera_tol = dict(rtol=5e-2, atol=5e-2) if half else dict(rtol=1e-4, atol=1e-4)
     dpt_tol = dict(rtol=1e-2, atol=1e-2) if half else dict(rtol=1e-5, atol=1e-5)  # they do not read the camera head
     for got, want in zip(fast, plain):

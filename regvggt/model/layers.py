@@ -110,24 +110,19 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-# cuBLAS reads a float32 weight for 1-8 rows at half the bandwidth or less (gemmSN at 8 rows: about 100 us
-# a trunk product, H100); False: the camera trunk's products through F.linear
+# cuBLAS's float32 kernels read a weight for 1-8 rows at 0.8-0.3x the kernel's rate in all (its small-N
+# gemm at 8 rows: 84 us for the trunk's fc2, 37 us here; H200); False: the trunk's products through F.linear
 few_rows_kernel = True
-MAX_HALF_ROWS = 1  # half-precision rows the kernel takes: over 4 bf16 rows cuBLAS's tensor-core kernels win
 
 
 def few_rows(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """With ``few_rows_kernel``: whether ``layer(x)`` is a product over a few rows on a GPU (the camera
-    trunk's) that ``linear_rows`` computes reading the weight once: up to ``MAX_ROWS`` float32 rows outside
-    autocast, or ``MAX_HALF_ROWS`` under autocast with the weight stored in its dtype (bf16 heads; x is cast
-    as autocast casts it)."""
-    rows = x.shape[:-1].numel()
-    if not (few_rows_kernel and x.is_cuda and rows <= MAX_ROWS
-            and (layer.bias is None or layer.bias.dtype == layer.weight.dtype)):
-        return False
-    if torch.is_autocast_enabled(x.device.type):
-        return rows <= MAX_HALF_ROWS and layer.weight.dtype == torch.get_autocast_dtype(x.device.type)
-    return x.dtype == layer.weight.dtype == torch.float32
+    """With ``few_rows_kernel``: whether ``layer(x)`` is a float32 product over at most ``MAX_ROWS`` rows on a
+    GPU outside autocast (the camera trunk's, float32 heads) that ``linear_rows`` computes reading the weight
+    once. Half-precision rows (bf16 heads) stay with cuBLAS, whose tensor-core kernels read them as fast."""
+    return (few_rows_kernel and x.is_cuda and x.shape[:-1].numel() <= MAX_ROWS
+            and not torch.is_autocast_enabled(x.device.type)
+            and x.dtype == layer.weight.dtype == torch.float32
+            and (layer.bias is None or layer.bias.dtype == torch.float32))
 
 
 def linear(layer: nn.Linear, x: torch.Tensor, gelu: bool = False) -> torch.Tensor:
