@@ -110,8 +110,8 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
-# cuBLAS's float32 kernels read a weight for 1-8 rows at 0.8-0.3x the kernel's rate in all (its small-N
-# gemm at 8 rows: 84 us for the trunk's fc2, 37 us here; H200); False: the trunk's products through F.linear
+# linear_rows reads each weight once for up to 8 float32 rows: cuBLAS takes 1.04x its time for a trunk block's four
+# products at 1 row, 1.6x at 8 (its small-N gemm: 84 against 37 us for fc2; H200). False: all through F.linear
 few_rows_kernel = True
 
 
