@@ -5,10 +5,12 @@ pose modulation's, 4 times a frame. Per shape, rows, dtype (float32: the default
 ``heads_dtype=torch.bfloat16``) and GELU or not, ``triton.testing.do_bench_cudagraph`` times
 ``regvggt.ops.linear_rows.linear_rows`` (the public op) and ``F.linear`` (+ ``F.gelu``: what the
 eager model runs), each checked against the other first; GB/s counts the weight, x and the output
-crossing once. Medians in microseconds. With ``--sweep``, each float32 one-row shape is also timed at
-the kernel's other tiles (``TILES``: BLOCK_N, BLOCK_K, warps), each checked first, and the fastest named.
+crossing once. Medians in microseconds. With ``--sweep``, each float32 shape at the rows of ``--sweep-rows``
+(default 1) is also timed at the kernel's other tiles (``TILES``: BLOCK_N, BLOCK_K, warps; those whose
+accumulator, rows x BLOCK_N x BLOCK_K, holds at most ``SWEEP_ACCUMULATOR`` values), each checked first, and
+the fastest named.
 
-    python benchmarks/bench_linear_rows.py [--sweep] [--csv benchmarks/out/linear_rows.csv]
+    python benchmarks/bench_linear_rows.py [--sweep [--sweep-rows 1,8]] [--csv benchmarks/out/linear_rows.csv]
 """
 
 from __future__ import annotations
@@ -26,19 +28,28 @@ SHAPES = [("qkv", 6144, 2048, False), ("proj", 2048, 2048, False), ("fc1", 8192,
 ROWS = (1, 4, 8)
 DTYPES = (torch.float32, torch.bfloat16)
 TILES = [(bn, bk, w) for bn in (2, 4, 8, 16) for bk in (128, 256, 512) for w in (2, 4, 8) if bn * bk <= 4096]
+SWEEP_ACCUMULATOR = 8192  # fp32 values per program: more spill at 4 warps
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--csv", default="benchmarks/out/linear_rows.csv")
-    ap.add_argument("--sweep", action="store_true", help="also time the kernel's other tiles (float32, one row)")
+    ap.add_argument("--sweep", action="store_true", help="also time the kernel's other tiles (float32)")
+    ap.add_argument("--sweep-rows", default="1", help="the rows --sweep times at, comma-separated (default 1)")
     args = ap.parse_args(argv)
+    try:
+        sweep_rows = {int(r) for r in args.sweep_rows.split(",") if r.strip()}
+    except ValueError:
+        sweep_rows = None
+    if sweep_rows is None or not sweep_rows <= set(ROWS):
+        ap.error(f"--sweep-rows: comma-separated rows among {ROWS}, got {args.sweep_rows!r}")
     if not torch.cuda.is_available():
         print("bench_linear_rows: no GPU, nothing timed")
         return 0
     from triton.testing import do_bench_cudagraph
 
     from regvggt.kernels.linear_rows import linear_rows as kernel
+    from regvggt.kernels.linear_rows import padded_rows
     from regvggt.ops.linear_rows import linear_rows
 
     card = torch.cuda.get_device_name()
@@ -68,9 +79,9 @@ def main(argv=None) -> int:
                     print(f"  {name:<11} {rows:>4} {str(dtype).removeprefix('torch.'):<9} {times['ours'] * 1e3:>8.2f} "
                           f"{rates['ours']:>6.0f} {times['cublas'] * 1e3:>9.2f} {rates['cublas']:>6.0f} "
                           f"{times['cublas'] / times['ours']:>5.2f}x")
-                    if args.sweep and rows == 1 and dtype == torch.float32:
+                    if args.sweep and rows in sweep_rows and dtype == torch.float32:
                         swept = {}
-                        for tiles in TILES:
+                        for tiles in [t for t in TILES if padded_rows(rows) * t[0] * t[1] <= SWEEP_ACCUMULATOR]:
                             fn = lambda: kernel(x, w, b, gelu, tiles=tiles)  # noqa: E731
                             torch.testing.assert_close(fn(), cublas(), rtol=tol, atol=tol)
                             swept[tiles] = do_bench_cudagraph(fn, rep=100)

@@ -26,7 +26,7 @@
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
 # regvggt,regvggt-compile) picks start's settings, START_WORKERS="4 8" adds cold starts with that many
-# precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only);
+# precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only) and of linear_rows at SWEEP_ROWS rows (default 1; e.g. "1,8");
 # PRECISION_VARIANTS="bf16-heads,compile" adds check_precision's variants; ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
@@ -111,7 +111,8 @@ kernels() {  # where a frame's GPU time goes, and which stream is its critical p
   done
 }
 linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shapes
-  python benchmarks/bench_linear_rows.py $([ "${SWEEP:-0}" = 1 ] && echo --sweep) --csv "$LOG/linear_rows.csv" 2>&1 \
+  python benchmarks/bench_linear_rows.py $([ "${SWEEP:-0}" = 1 ] && echo --sweep --sweep-rows "${SWEEP_ROWS:-1}") \
+    --csv "$LOG/linear_rows.csv" 2>&1 \
     | quiet | tee "$LOG/bench_linear_rows.txt"
 }
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
