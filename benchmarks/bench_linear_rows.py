@@ -48,8 +48,7 @@ def main(argv=None) -> int:
         return 0
     from triton.testing import do_bench_cudagraph
 
-    from regvggt.kernels.linear_rows import linear_rows as kernel
-    from regvggt.kernels.linear_rows import padded_rows
+    from regvggt.kernels.linear_rows import linear_rows as kernel, padded_rows
     from regvggt.ops.linear_rows import linear_rows
 
     card = torch.cuda.get_device_name()

@@ -246,7 +246,7 @@ def test_a_graphed_stream_gives_the_same_outputs_every_time(settings):
     frames = images(4).float().cuda()
     model = random_model(TINY, seed=3).float().cuda()
     first, *others = (run(model, RegVGGT(), frames, **settings)[1] for _ in range(3))
-    for other in others:  # the DPT heads' stream races nothing on the first
+    for other in others:  # the DPT heads' second CUDA stream must race nothing on the first
         for t, (a, b) in enumerate(zip(first, other)):
             for name in OUTPUTS:
                 torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, equal_nan=True, msg=f"frame {t}: {name}")
