@@ -67,6 +67,8 @@ POLICIES = {
                                 {"without": ("conv-relu", "bias-kernel")}),
     "regvggt-bias-apart": ("RegVGGT() DPT biases not folded into the adds after them", regvggt.RegVGGT,
                            {"without": ("bias-folds",)}),
+    "regvggt-same-priority": ("RegVGGT() pieces and DPT heads' graph at one stream priority", regvggt.RegVGGT,
+                              {"without": ("priorities",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -186,6 +188,8 @@ PIECES = {
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
+    # the pieces on the caller's stream, at the DPT heads' graph's priority
+    "priorities": [(graphs.PieceGraphs, "prioritized", False)],
     # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)
