@@ -72,8 +72,6 @@ POLICIES = {
     "regvggt-gelu-apart": ("RegVGGT() fc1 by cuBLAS, then F.gelu", regvggt.RegVGGT, {"without": ("gelu-epilogue",)}),
     "regvggt-frame-tiles": ("RegVGGT() kernel 1's 128-row tiles at B >= 2 frames", regvggt.RegVGGT,
                             {"without": ("wide-frame-tiles",)}),
-    "regvggt-same-priority": ("RegVGGT() pieces and DPT heads' graph at one stream priority", regvggt.RegVGGT,
-                              {"without": ("priorities",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -198,8 +196,6 @@ PIECES = {
     # kernel 1's CONFIGS_16BIT for B >= 2 streams' frames (plans made without the rule, apart from the default's)
     "wide-frame-tiles": [(tuning, "wide_frame_tiles", False), (attention_kernel, "_PREPARED", {}),
                          (attention_kernel, "attention_plan", tuning.attention_plan.__wrapped__)],
-    # the pieces on the caller's stream, at the DPT heads' graph's priority
-    "priorities": [(graphs.PieceGraphs, "prioritized", False)],
     # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)

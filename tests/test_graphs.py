@@ -47,31 +47,20 @@ def test_run_steps_answers_a_beside_request_with_its_call():
 
 
 @needs_cuda
-@pytest.mark.parametrize("prioritized", [True, False], ids=["prioritized", "caller-stream"])
 @pytest.mark.parametrize("beside", [True, False], ids=["second-stream", "in-line"])
-def test_piece_graphs_give_the_eager_results_with_beside_work(beside, prioritized, monkeypatch):
+def test_piece_graphs_give_the_eager_results_with_beside_work(beside, monkeypatch):
     monkeypatch.setattr(PieceGraphs, "beside", beside)
-    monkeypatch.setattr(PieceGraphs, "prioritized", prioritized)
     w = torch.randn(512, 512, device="cuda") / 512**0.5
     make = lambda x: forward(x, w, repeats=200)  # noqa: E731
     run_steps(make(torch.randn(512, 512, device="cuda")), attend)  # eager first, as a stream's first frame
     graphs = PieceGraphs(make, [torch.randn(512, 512, device="cuda")])
     assert (graphs._side is not None) == beside
-    caller = torch.cuda.Stream()  # not the default stream: the results must be ready on the caller's own
-    caller.wait_stream(torch.cuda.current_stream())
     for _ in range(3):  # fresh inputs each run: the side graph reads this run's values, not the last run's
         x = torch.randn(512, 512, device="cuda")
         want = run_steps(make(x), attend)
-        caller.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(caller):
-            got = {k: v.clone() for k, v in graphs.run([x], attend).items()}
-        torch.cuda.current_stream().wait_stream(caller)
+        got = {k: v.clone() for k, v in graphs.run([x], attend).items()}
         for name in want:
             torch.testing.assert_close(got[name], want[name], rtol=1e-5, atol=1e-5, msg=name)
-    if prioritized:  # the pieces before the side graph's convolutions: lower is higher
-        assert (graphs._main is not None) and (not beside or graphs._main.priority < graphs._side.priority)
-    else:
-        assert graphs._main is None
 
 
 @needs_cuda
@@ -88,8 +77,8 @@ def test_a_run_cut_short_waits_for_its_beside_work():
 
     with pytest.raises(RuntimeError, match="attention failed"):
         graphs.run([torch.randn(512, 512, device="cuda")], fails_second)
-    torch.cuda.current_stream().synchronize()  # the caller waited for the pieces, they for the side work
-    assert graphs._main.query() and graphs._side.query()
+    torch.cuda.current_stream().synchronize()  # the first stream waited for the side work: it has ended too
+    assert graphs._side.query()
     x = torch.randn(512, 512, device="cuda")
     want = run_steps(make(x), attend)
     got = graphs.run([x], attend)

@@ -19,9 +19,6 @@ import torch
 
 from .layers import AttentionSteps, Beside
 
-# stream priorities: lower is higher; torch maps values past the device's range to its ends
-HIGHEST_PRIORITY, LOWEST_PRIORITY = -(2**16), 0
-
 
 class PieceGraphs:
     """CUDA graphs of every piece of ``make_steps(*inputs)`` between its attention requests.
@@ -38,14 +35,6 @@ class PieceGraphs:
     the first stream waits for it before the last piece, the only one that may
     read its result. With ``beside = False`` it is captured inline instead.
 
-    With ``prioritized`` the pieces and attention calls run on a stream of the
-    highest priority (waiting for the caller's stream, which then waits for
-    it), the side graph on one of the lowest. What follows a ``Beside`` request
-    (the camera head: a chain of small kernels) is the frame's critical path,
-    while the side graph's convolutions would fill every SM: at the higher
-    priority the block scheduler starts the chain's blocks first as SMs free,
-    and the side graph's fill the rest.
-
     Run the forward eagerly once first (a stream's first frame does): what
     CUDA libraries set up at their first call (cuBLAS's handle) cannot be
     captured.
@@ -57,7 +46,6 @@ class PieceGraphs:
     """
 
     beside = True  # False: Beside requests run in line, in the piece that made them
-    prioritized = True  # False: the pieces run on the caller's stream, the side graph on one of the same priority
 
     def __init__(self, make_steps: Callable[..., AttentionSteps], example_inputs: Sequence[torch.Tensor]):
         self.inputs = [t.clone() for t in example_inputs]  # static input buffers
@@ -65,7 +53,7 @@ class PieceGraphs:
         # (graph, buffer the previous attention answer is copied into or None, the request it ends with or None);
         # a piece ending with a Beside request ends with its graph instead, replayed on self._side
         self._pieces: list[tuple[torch.cuda.CUDAGraph, Any, Any]] = []
-        self._side = self._side_pool = self._main = None
+        self._side = self._side_pool = None
         steps = make_steps(*self.inputs)
         answer, answer_buf, started = None, None, False
         while True:
@@ -91,8 +79,8 @@ class PieceGraphs:
                 answer = answer_buf = torch.empty(q.shape, dtype=v.dtype, device=q.device)
 
     def _capture_beside(self, request: Beside) -> tuple[torch.cuda.CUDAGraph, Any]:
-        if self._side is None:  # priorities out of range map to the lowest / highest the device has
-            self._side, self._side_pool = torch.cuda.Stream(priority=LOWEST_PRIORITY), torch.cuda.graph_pool_handle()
+        if self._side is None:
+            self._side, self._side_pool = torch.cuda.Stream(), torch.cuda.graph_pool_handle()
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, pool=self._side_pool, stream=self._side, capture_error_mode="thread_local"):
             result = request.fn(*request.args)
@@ -105,22 +93,8 @@ class PieceGraphs:
         """Replay every piece on ``inputs``, answering each request with ``attend(tag, q, k, v)``.
 
         -> the forward's return value, as graph-owned tensors that the next
-        ``run`` overwrites (clone what must outlive it), ready on the caller's
-        stream.
+        ``run`` overwrites (clone what must outlive it).
         """
-        if not self.prioritized:
-            return self._run(inputs, attend)
-        caller = torch.cuda.current_stream()
-        if self._main is None:
-            self._main = torch.cuda.Stream(priority=HIGHEST_PRIORITY)
-        self._main.wait_stream(caller)
-        try:
-            with torch.cuda.stream(self._main):
-                return self._run(inputs, attend)
-        finally:
-            caller.wait_stream(self._main)
-
-    def _run(self, inputs: Sequence[torch.Tensor], attend: Callable[..., torch.Tensor]):
         for buf, t in zip(self.inputs, inputs):
             buf.copy_(t)
         main = torch.cuda.current_stream()
