@@ -5,7 +5,7 @@ the exact GELU of the result. ``triton.testing.do_bench_cudagraph`` times ``regv
 (the public op) against ``F.gelu(F.linear(x, w, b))`` (what the eager model runs) and against ``F.linear``
 alone (the product's floor without the GELU's pass), each checked against the eager ops first. TFLOP/s
 counts the product's 2 M N K. Medians in microseconds. With ``--sweep`` the kernel is also timed at each
-of ``TILES`` (BLOCK_M, BLOCK_N, BLOCK_K, GROUP_M, warps, stages), each checked first, and the fastest named.
+of ``TILES`` (``kernels.linear_gelu.Tiles``), each checked first, and the fastest named.
 
     python benchmarks/bench_linear_gelu.py [--sweep] [--csv benchmarks/out/linear_gelu.csv]
 """
@@ -20,10 +20,13 @@ import torch
 import torch.nn.functional as F
 
 TOKENS, N_IN, N_OUT = 1041, 1024, 4096  # a frame's tokens, the blocks' width and fc1's
-STREAMS = (1, 4, 8)
-TILES = [(128, 256, 64, 8, 8, 3), (128, 256, 64, 8, 8, 4), (128, 128, 64, 8, 4, 4), (128, 128, 64, 8, 8, 4),
-         (128, 128, 128, 8, 8, 3), (64, 256, 64, 8, 4, 4), (64, 128, 64, 8, 4, 4), (256, 128, 64, 8, 8, 3),
-         (128, 64, 64, 8, 4, 4)]
+STREAMS = (1, 2, 4, 8)
+# (BLOCK_M, BLOCK_N, BLOCK_K, GROUP_M, warps, stages, programs per SM, epilogue in halves, loops flattened)
+TILES = [(128, 256, 64, 8, 8, 3, 1, True, False), (128, 256, 64, 8, 8, 3, 1, True, True),
+         (128, 256, 64, 8, 8, 3, 1, False, False), (128, 256, 64, 8, 8, 4, 1, True, False),
+         (128, 128, 64, 8, 4, 3, 2, True, False), (128, 128, 64, 8, 4, 3, 2, True, True),
+         (128, 128, 64, 8, 8, 4, 1, True, False), (64, 256, 64, 8, 4, 3, 2, True, False),
+         (256, 128, 64, 8, 8, 3, 1, True, False)]
 
 
 def main(argv=None) -> int:
@@ -68,11 +71,12 @@ def main(argv=None) -> int:
                     fn = lambda: kernel(x, w, b, tiles=tiles)  # noqa: E731
                     try:
                         torch.testing.assert_close(fn(), eager(), rtol=2**-7, atol=2**-7)
-                    except Exception as exc:  # a tile the card cannot hold (shared memory): named, skipped
+                    except Exception as exc:  # tiles the card cannot hold (shared memory): named, skipped
                         print(f"    tiles {tiles}: {type(exc).__name__}: {str(exc).splitlines()[0][:100]}")
                         continue
                     swept[tiles] = do_bench_cudagraph(fn, rep=100)
-                    writer.writerow([rows, "ours_m{}_n{}_k{}_g{}_w{}_s{}".format(*tiles), f"{swept[tiles] * 1e3:.2f}",
+                    writer.writerow([rows, "ours_m{}_n{}_k{}_g{}_w{}_s{}_p{}_sub{:d}_flat{:d}".format(*tiles),
+                                     f"{swept[tiles] * 1e3:.2f}",
                                      f"{flop / (swept[tiles] * 1e-3) / 1e12:.0f}"])
                 ranked = sorted(swept, key=swept.get)
                 print("    sweep: " + ", ".join(f"{t}: {swept[t] * 1e3:.2f}" for t in ranked[:4]))

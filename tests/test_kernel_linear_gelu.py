@@ -27,7 +27,7 @@ def rounded_twice(x, w, b, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("rows, n_out, n_in", [(37, 80, 96), (130, 256, 128), (9, 300, 64)],
+@pytest.mark.parametrize("rows, n_out, n_in", [(37, 80, 96), (130, 256, 128), (9, 304, 64)],
                          ids=["tails", "even", "one-k-tile"])
 @pytest.mark.parametrize("with_bias", [True, False], ids=["bias", "no-bias"])
 def test_linear_gelu_matches_the_reference(dtype, rows, n_out, n_in, with_bias):
@@ -51,7 +51,7 @@ def test_linear_gelu_rounds_as_cublas_then_f_gelu(rows):
 
 
 def test_leading_dims_and_strided_rows():
-    x = randn(2, 3, 200, dtype=torch.float16)[..., :96]  # rows of a wider buffer: unit stride along K
+    x = randn(2, 3, 200, dtype=torch.float16)[..., :96]  # rows of a wider buffer (16-byte aligned): unit stride along K
     w, b = (randn(40, 96) / 10).half(), randn(40, dtype=torch.float16)
     got = linear_gelu(x, w, b, backend="triton")
     assert got.shape == (2, 3, 40)
@@ -74,19 +74,27 @@ def test_other_dtypes_go_to_the_reference_and_bad_inputs_raise():
     torch.testing.assert_close(linear_gelu(x, w), linear_gelu_reference(x, w), rtol=0, atol=0)
     with pytest.raises(ValueError, match="bf16 or fp16"):
         linear_gelu(x, w, backend="triton")
+    half, w12 = x.half(), randn(12, 32, dtype=torch.float16)  # 12 features: output rows of 24 bytes
+    torch.testing.assert_close(linear_gelu(half, w12), linear_gelu_reference(half, w12), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        linear_gelu(half, w12, backend="triton")
+    with pytest.raises(ValueError, match="aligned"):
+        linear_gelu(randn(12, 41, dtype=torch.float16)[:, 1:33], w.half(), backend="triton")  # 82-byte rows
     with pytest.raises(ValueError, match="weight must be"):
         linear_gelu(x, w[:, :31])
     with pytest.raises(ValueError, match="dtype"):
         linear_gelu(x, w.double())
     with pytest.raises(ValueError, match="bias must be"):
         linear_gelu(x, w, randn(7))
-    half, b = x.half(), randn(8, dtype=torch.float16)
-    no_k = linear_gelu(half[:, :0], w.half()[:, :0], b, backend="triton")  # every row: the bias's GELU
+    b = randn(8, dtype=torch.float16)
+    no_k = linear_gelu(half[:, :0], w.half()[:, :0], b)  # every row: the bias's GELU (the reference's)
     torch.testing.assert_close(no_k, F.gelu(b.float()).half().expand(12, 8), rtol=0, atol=0)
     assert linear_gelu(half[:0], w.half(), backend="triton").shape == (0, 8)
 
 
-@pytest.mark.parametrize("tiles", [(64, 64, 32, 2, 4, 2), (32, 128, 64, 1, 4, 3)])
+@pytest.mark.parametrize("tiles", [(64, 64, 32, 2, 4, 2, 1, False, False), (32, 128, 64, 1, 4, 3, 2, True, True),
+                                   (16, 32, 16, 4, 4, 1, 1, False, True)],
+                         ids=["whole-epilogue", "two-per-sm-flattened", "many-tiles-flattened"])
 def test_other_tiles_give_the_same_products(tiles):
     from regvggt.kernels.linear_gelu import linear_gelu as kernel
 
@@ -101,6 +109,7 @@ def test_an_mlp_takes_the_epilogue_only_where_it_computes_what_f_linear_would(au
 
     mlp = layers.Mlp(64, 256).to(DEVICE, torch.bfloat16)
     x = randn(2, 40, 64, dtype=torch.bfloat16)
+    monkeypatch.setattr(layers, "GELU_EPILOGUE_MIN_ROWS", 80)  # a small product stands in for 4 frames' rows
     calls = []
     monkeypatch.setattr(layers, "linear_gelu", lambda *a: calls.append(a) or linear_gelu(*a))
     with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=autocast):
@@ -108,7 +117,7 @@ def test_an_mlp_takes_the_epilogue_only_where_it_computes_what_f_linear_would(au
         want = mlp.fc2(F.gelu(mlp.fc1(x)))
         on_gpu = DEVICE == "cuda"
         assert layers.gelu_in_epilogue(x, mlp.fc1) == on_gpu and bool(calls) == on_gpu
-        assert not layers.gelu_in_epilogue(x[:, :4], mlp.fc1)  # 8 rows: linear_rows' or cuBLAS's
+        assert not layers.gelu_in_epilogue(x[:, :39], mlp.fc1)  # fewer rows: cuBLAS's
         with torch.autocast(DEVICE, dtype=torch.float16):  # F.linear would compute in fp16
             assert not layers.gelu_in_epilogue(x, mlp.fc1)
         monkeypatch.setattr(layers, "gelu_epilogue_kernel", False)

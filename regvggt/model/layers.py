@@ -116,15 +116,18 @@ class Mlp(nn.Module):
 # linear_gelu takes the GELU into fc1's epilogue for the half-precision rows of the aggregator's and DINOv2's
 # blocks, where cuBLAS writes fc1's output and F.gelu reads and writes it again. False: F.linear, then F.gelu
 gelu_epilogue_kernel = True
+# From 4 streams' frames (4 x 1041 rows) on its 128 x 256 output tiles fill the card in whole waves; over one
+# frame's 1041 rows they leave it a second, short one, where cuBLAS's own tiles fit better
+GELU_EPILOGUE_MIN_ROWS = 4096
 
 
 def gelu_in_epilogue(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """With ``gelu_epilogue_kernel``: whether ``F.gelu(layer(x))`` is a half-precision product over more than
-    ``MAX_ROWS`` rows where the fused kernels run, in the dtype F.linear would compute it in (x's, the weight's
-    and autocast's, where autocast is on)."""
+    """With ``gelu_epilogue_kernel``: whether ``F.gelu(layer(x))`` is a half-precision product over at least
+    ``GELU_EPILOGUE_MIN_ROWS`` rows where the fused kernels run, in the dtype F.linear would compute it in (x's,
+    the weight's and autocast's, where autocast is on)."""
     dtype = x.dtype
     return (gelu_epilogue_kernel and x.is_cuda and dtype in (torch.bfloat16, torch.float16)
-            and x.shape[:-1].numel() > MAX_ROWS and layer.weight.dtype == dtype
+            and x.shape[:-1].numel() >= GELU_EPILOGUE_MIN_ROWS and layer.weight.dtype == dtype
             and (layer.bias is None or layer.bias.dtype == dtype)
             and (not torch.is_autocast_enabled(x.device.type) or torch.get_autocast_dtype(x.device.type) == dtype)
             and fused_kernels(x))
