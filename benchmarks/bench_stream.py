@@ -33,9 +33,7 @@ import torch
 
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
-from regvggt.kernels import attention as attention_kernel
 from regvggt.kernels import linear_rows as linear_rows_kernel
-from regvggt.kernels import tuning
 from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, graphs, layers
 
 MIB = 2**20
@@ -69,9 +67,6 @@ POLICIES = {
                                 {"without": ("conv-relu", "bias-kernel")}),
     "regvggt-bias-apart": ("RegVGGT() DPT biases not folded into the adds after them", regvggt.RegVGGT,
                            {"without": ("bias-folds",)}),
-    "regvggt-gelu-apart": ("RegVGGT() fc1 by cuBLAS, then F.gelu", regvggt.RegVGGT, {"without": ("gelu-epilogue",)}),
-    "regvggt-frame-tiles": ("RegVGGT() kernel 1's 128-row tiles at B >= 2 frames", regvggt.RegVGGT,
-                            {"without": ("wide-frame-tiles",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -191,11 +186,6 @@ PIECES = {
                          functools.partial(dpt_head.upsample_bilinear_add, backend="reference"))],
     "residual-handoff": [(layers.Block, "post_attention", _post_attention_without_handoff)],
     "heads-beside": [(graphs.PieceGraphs, "beside", False)],  # one stream: the DPT heads in line
-    # the blocks' fc1 by cuBLAS and the GELU in a pass of its own, instead of linear_gelu's epilogue
-    "gelu-epilogue": [(layers, "gelu_epilogue_kernel", False)],
-    # kernel 1's CONFIGS_16BIT for B >= 2 streams' frames (plans made without the rule, apart from the default's)
-    "wide-frame-tiles": [(tuning, "wide_frame_tiles", False), (attention_kernel, "_PREPARED", {}),
-                         (attention_kernel, "attention_plan", tuning.attention_plan.__wrapped__)],
     # the uv embeddings in the tokens' dtype (float32 under bf16-heads autocast): the last upsampling on PyTorch's ops
     "autocast-embeddings": [(dpt_head, "embedding_dtype", lambda like: like.dtype)],
     # the DPT heads' convolutions followed by a ReLU as three kernels (convolution, bias add, ReLU)

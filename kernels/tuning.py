@@ -48,14 +48,6 @@ CONFIG_LONG_MEMORY = (128, 64, 8, 3)
 LONG_MEMORY_MIN_KEYS = 8192
 
 
-# Wider grids of a frame's queries (B >= 2 streams: two waves or more of 128-row programs), up to D = 64: 64-row
-# tiles pad 1041 queries to 1088 rather than 1152 where a frame attends to itself, and the long-memory tiles read
-# each K/V tile once per 128 queries where it attends to a memory too (GPU time on an H100 at B = 8: 113.4 against
-# 121.2 us at 1041^2, 208.9 against 219.3 us at 1041 x 2082). Longer query sequences keep CONFIGS_16BIT.
-FRAME_MAX_QUERIES = 2048
-wide_frame_tiles = True  # False: wider grids of a frame's queries take CONFIGS_16BIT too
-
-
 def short_grid(programs: int, device: torch.device) -> bool:
     """Fewer than two waves of 128-row programs: the card would sit partly idle."""
     return programs < 2 * num_sms(device)
@@ -90,13 +82,9 @@ def attention_tiles(batch: int, seqlen_q: int, nheads: int, headdim: int, contex
     if dtype == torch.float32:
         return CONFIGS_FP32[headdim]
     config = CONFIGS_16BIT[headdim]
-    if headdim > SHORT_GRID_MAX_HEAD_DIM:
-        return config
-    if short_grid(cdiv(seqlen_q, config[0]) * batch * nheads, device):
+    if headdim <= SHORT_GRID_MAX_HEAD_DIM and short_grid(cdiv(seqlen_q, config[0]) * batch * nheads, device):
         long_memory = context >= LONG_MEMORY_MIN_KEYS and seqlen_q >= CONFIG_LONG_MEMORY[0]  # measured at 1041
         return CONFIG_LONG_MEMORY if long_memory else CONFIG_SHORT_GRID
-    if wide_frame_tiles and seqlen_q <= FRAME_MAX_QUERIES:
-        return CONFIG_SHORT_GRID if context <= seqlen_q else CONFIG_LONG_MEMORY
     return config
 
 

@@ -278,12 +278,6 @@ def test_long_memory_tiles(monkeypatch):
     assert tuning.attention_tiles(1, 16, 16, 64, 131072, bf16, cuda) == tuning.CONFIG_SHORT_GRID  # a few queries
     assert tuning.attention_tiles(1, 1041, 16, 128, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[128]
     assert tuning.attention_tiles(4, 8192, 16, 64, 102072, bf16, cuda) == tuning.CONFIGS_16BIT[64]  # many waves
-    # wider grids of a frame's queries (B >= 2 streams): 64-row tiles over the frame itself, 128-row over a memory
-    assert tuning.attention_tiles(8, 1041, 16, 64, 1041, bf16, cuda) == tuning.CONFIG_SHORT_GRID
-    assert tuning.attention_tiles(2, 1041, 16, 64, 2082, bf16, cuda) == tuning.CONFIG_LONG_MEMORY
-    assert tuning.attention_tiles(8, 1041, 16, 128, 2082, bf16, cuda) == tuning.CONFIGS_16BIT[128]
-    monkeypatch.setattr(tuning, "wide_frame_tiles", False)
-    assert tuning.attention_tiles(8, 1041, 16, 64, 2082, bf16, cuda) == tuning.CONFIGS_16BIT[64]
     assert tuning.attention_tiles(1, 1041, 16, 64, 102072, torch.float32, cuda) == tuning.CONFIGS_FP32[64]
     plan = tuning.attention_plan(1, 1041, 16, 64, 1041, 101031, bf16, cuda)
     assert plan[:4] == tuning.CONFIG_LONG_MEMORY and plan.splits_main == 2

@@ -27,7 +27,6 @@ from torch import nn
 from ..ops.attention import flash_attn_with_saliency
 from ..ops.dispatch import select_backend
 from ..ops.layer_norm import add_layer_norm
-from ..ops.linear_gelu import linear_gelu
 from ..ops.linear_rows import MAX_ROWS, linear_rows
 from ..ops.qk_norm_rope import qk_norm_rope
 from ..ops.reference import rope_2d_reference
@@ -108,29 +107,7 @@ class Mlp(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if few_rows(x, self.fc1) and few_rows(x, self.fc2):  # the GELU in fc1's kernel
             return linear(self.fc2, linear(self.fc1, x, gelu=True))
-        if gelu_in_epilogue(x, self.fc1):
-            return self.fc2(linear_gelu(x, self.fc1.weight, self.fc1.bias))
         return self.fc2(self.act(self.fc1(x)))
-
-
-# linear_gelu takes the GELU into fc1's epilogue for the half-precision rows of the aggregator's and DINOv2's
-# blocks, where cuBLAS writes fc1's output and F.gelu reads and writes it again. False: F.linear, then F.gelu
-gelu_epilogue_kernel = True
-# From 4 streams' frames (4 x 1041 rows) on its 128 x 256 output tiles fill the card in whole waves; over one
-# frame's 1041 rows they leave it a second, short one, where cuBLAS's own tiles fit better
-GELU_EPILOGUE_MIN_ROWS = 4096
-
-
-def gelu_in_epilogue(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """With ``gelu_epilogue_kernel``: whether ``F.gelu(layer(x))`` is a half-precision product over at least
-    ``GELU_EPILOGUE_MIN_ROWS`` rows where the fused kernels run, in the dtype F.linear would compute it in (x's,
-    the weight's and autocast's, where autocast is on)."""
-    dtype = x.dtype
-    return (gelu_epilogue_kernel and x.is_cuda and dtype in (torch.bfloat16, torch.float16)
-            and x.shape[:-1].numel() >= GELU_EPILOGUE_MIN_ROWS and layer.weight.dtype == dtype
-            and (layer.bias is None or layer.bias.dtype == dtype)
-            and (not torch.is_autocast_enabled(x.device.type) or torch.get_autocast_dtype(x.device.type) == dtype)
-            and fused_kernels(x))
 
 
 # linear_rows reads each weight once for up to 8 float32 rows: cuBLAS takes 1.04x its time for a trunk block's four

@@ -336,11 +336,6 @@ def sum_relu_reference(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor,
     return torch.relu(x + (y + z))
 
 
-def linear_gelu_reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """A Linear layer, then ``nn.GELU()`` (exact, erf): x (..., K), weight (N, K) -> (..., N)."""
-    return torch.nn.functional.gelu(torch.nn.functional.linear(x, weight, bias))
-
-
 def linear_rows_reference(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
                           gelu: bool = False) -> torch.Tensor:
     """A Linear layer, then ``nn.GELU()`` (exact, erf) with ``gelu``: x (..., K), weight (N, K) -> (..., N)."""
