@@ -34,7 +34,9 @@ import torch
 import regvggt
 from regvggt.memory.budget import equal_budget, policy_at_equal_budget
 from regvggt.kernels import linear_rows as linear_rows_kernel
+from regvggt.kernels import tuning
 from regvggt.model import StreamVGGT, StreamVGGTConfig, dpt_head, graphs, layers
+from regvggt.ops.plans import clear_plans
 
 MIB = 2**20
 # key: (label, policy factory, extra stream() arguments)
@@ -67,6 +69,8 @@ POLICIES = {
                                 {"without": ("conv-relu", "bias-kernel")}),
     "regvggt-bias-apart": ("RegVGGT() DPT biases not folded into the adds after them", regvggt.RegVGGT,
                            {"without": ("bias-folds",)}),
+    "regvggt-merge-by-split": ("RegVGGT() camera attention's merge split by split", regvggt.RegVGGT,
+                               {"without": ("merge-chunks",)}),
 }
 # the paper's baselines at RegVGGT's total for the streamed length (the equal-budget protocol)
 for _name, _label in (("xstream", "XStreamVGGT"), ("infinite", "InfiniteVGGT"), ("evict3r", "Evict3R")):
@@ -194,6 +198,8 @@ PIECES = {
     "bias-kernel": [(dpt_head, "conv_unbiased", lambda conv, x: (conv(x), None))],
     # the DPT biases by bias_add_ alone: the skip, embedding and fusion-block adds after it in passes of their own
     "bias-folds": [(dpt_head, "conv_bias", _conv_bias_then_add), (dpt_head, "sum_relu", _bias_then_sum_relu)],
+    # the one-query launch's last split merging the partials one after another, not 16 a read
+    "merge-chunks": [(tuning, "DECODE_MERGE_CHUNK", 1)],
     # the camera trunk's products over a few rows by cuBLAS (F.linear) instead of linear_rows
     "few-rows-kernel": [(layers, "few_rows_kernel", False)],
     # linear_rows' one-row products in 256-wide slices over 4 or 8 rows of W a program, as at more rows
@@ -212,11 +218,15 @@ def without(pieces=()):
     saved = [(owner, name, getattr(owner, name)) for owner, name, _ in patches]
     for owner, name, replacement in patches:
         setattr(owner, name, replacement)
+    if patches:  # the natively replayed programs recorded before (launch settings included) are not these pieces'
+        clear_plans()
     try:
         yield
     finally:
         for owner, name, value in reversed(saved):
             setattr(owner, name, value)
+        if patches:
+            clear_plans()
 
 
 

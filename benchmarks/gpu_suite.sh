@@ -22,11 +22,12 @@
 #   kernels          profile_kernels for each argument set of KERNEL_PROFILES (default: the default frame, then
 #                    "--bf16-heads"; sets separated by ";"): kernels by kind and a frame's timeline per CUDA stream
 #   linear_rows      the few-rows kernel against cuBLAS at the camera trunk's shapes (bench_linear_rows.py)
+#   decode           kernel 1's one-query launch (the camera trunk's attention) against SDPA (bench_decode.py)
 #   ncu_regulate     kernel 2's Nsight Compute counters (not in the default)
 #
 # Knobs: BATCH_FRAMES, BATCH_POLICIES (default 60 frames of regvggt) size streams; START_POLICIES (default
 # regvggt,regvggt-compile) picks start's settings, START_WORKERS="4 8" adds cold starts with that many
-# precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only) and of linear_rows at SWEEP_ROWS rows (default 1; e.g. "1,8");
+# precompile workers, START_PROBE=1 the starts with one of the cold start's cache folders each. SWEEP=1 times alternative launch settings of both kernels (SWEEP=regulate: kernel 2's only), of the one-query launch, and of linear_rows at SWEEP_ROWS rows (default 1; e.g. "1,8");
 # PRECISION_VARIANTS="bf16-heads,compile" adds check_precision's variants; ATTN_SHAPES="1041x2082 ..." and ATTN_BASELINES="cudnn-sdpa ..." narrow bench_attention;
 # STREAM_FRAMES, STREAM_POLICIES, STREAM_SECONDS, STREAM_REPORT size the stream, e.g. 10,000 frames:
 #   STEPS=stream STREAM_FRAMES=10000 STREAM_POLICIES=regvggt,full STREAM_SECONDS=full=0 STREAM_REPORT=1000 \
@@ -115,6 +116,10 @@ linear_rows() {  # the few-rows kernel against cuBLAS at the camera trunk's shap
     --csv "$LOG/linear_rows.csv" 2>&1 \
     | quiet | tee "$LOG/bench_linear_rows.txt"
 }
+decode() {  # kernel 1's one-query launch against SDPA, its merge a chunk at a time and split by split
+  python benchmarks/bench_decode.py $([ "${SWEEP:-0}" = 1 ] && echo --sweep) --csv "$LOG/decode.csv" 2>&1 \
+    | quiet | tee "$LOG/bench_decode.txt"
+}
 pieces() {  # the default beside the default less each fused piece (one stream each), then its kernel profile
   python benchmarks/bench_stream.py --frames "${PIECES_FRAMES:-40}" --report 1000 --csv "$LOG/pieces.csv" \
     --policies regvggt,regvggt-cublas-rows,regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,\
@@ -186,6 +191,9 @@ for r in read("regulate.csv"):
     add("regulate", case, r["impl"], "e2e_us", r["median_us"], "us", show=head)
 for r in read("linear_rows.csv"):
     add("linear_rows", f"{r['shape']}-rows{r['rows']}-{r['dtype']}", r["impl"], "gpu_us", r["us"], "us")
+for r in read("decode.csv"):
+    add("decode", f"B{r['streams']}-1x{int(r['memory']) + 1}-{r['dtype']}", f"{r['impl']}[splits={r['splits']}]",
+        "gpu_us", r["us"], "us", show=r["streams"] == "1" and r["dtype"] == "float32" and r["impl"] != "swept")
 stream = read("stream.csv") + read("pieces.csv")
 for policy in dict.fromkeys(r["policy"] for r in stream):
     ran = [r for r in stream if r["policy"] == policy and r.get("latency_ms")]
@@ -262,7 +270,7 @@ python -m pip install -q --no-build-isolation --no-deps --no-index -e . >"$LOG/b
 { python -m regvggt.info; nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv,noheader; } \
   2>&1 | quiet | tee "$LOG/info.txt"
 STEPS=${STEPS:-bench profile frame_profile precision tests stream}
-[ "$STEPS" = all ] && STEPS="bench profile frame_profile precision tests official stream pieces streams start linear_rows"
+[ "$STEPS" = all ] && STEPS="bench profile frame_profile precision tests official stream pieces streams start linear_rows decode"
 for s in $STEPS; do
   step "$s"
   "$s"

@@ -3,7 +3,8 @@
 Same result as ``attention.attention_with_lse`` for Sq = 1 (causal masking is then a
 no-op), which routes such calls here. Elementwise scores over split KV ranges of
 ``[k_cache ; k]``; the last split of each head to finish merges the partials by their
-LSE (``_common.merge_partials``).
+LSE (``_merge_splits``: kernel 1's ``_common.merge_partials`` merges a query tile's rows split by split,
+this one row's splits a chunk at a time).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import triton
 import triton.language as tl
 
 from . import tuning
-from ._common import cdiv, last_to_finish, memory_args, merge_partials, new_partials, on_device, zeroed_tickets
+from ._common import LN2_C, cdiv, last_to_finish, memory_args, new_partials, on_device, zeroed_tickets
 from ._launch import KernelLauncher
 
 
@@ -29,6 +30,7 @@ def _attn_decode_kernel(
     stride_lb, stride_lh,
     H, BH, Sk, L, qk_scale, tiles_per_split, group,
     HEAD_DIM: tl.constexpr, BLOCK_N: tl.constexpr, HAS_CACHE: tl.constexpr, D: tl.constexpr,
+    MERGE_CHUNK: tl.constexpr,
 ):
     """One query per (batch, head) over ``[KC ; K]``: grid (B*H, splits), one KV range each.
 
@@ -39,6 +41,7 @@ def _attn_decode_kernel(
     growing memory then never switches variants (a mid-stream compile, ~0.4 s).
     A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
     so scores and the weighted sum are elementwise products reduced over D and keys.
+    A tile's V load is issued beside its K load, so the two reads wait once.
     """
     pid_bh = tl.program_id(0)
     split = tl.program_id(1)
@@ -69,11 +72,11 @@ def _attn_decode_kernel(
             v_ptrs = V + off_b * stride_vb + off_hk * stride_vh + rows[:, None] * stride_vs
         kv_mask = valid[:, None] & d_valid[None, :]
         k = tl.load(k_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
+        v = tl.load(v_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
         m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
         p = tl.math.exp2(s - m_new)
         alpha = tl.math.exp2(m_i - m_new)
-        v = tl.load(v_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         l_i = l_i * alpha + tl.sum(p, axis=0)
         acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
         m_i = m_new
@@ -82,13 +85,40 @@ def _attn_decode_kernel(
     tl.store(OP + row * HEAD_DIM + offs_d, acc / l_i)
     tl.store(LP + row, m_i + tl.math.log2(l_i))
     if last_to_finish(TICKETS + pid_bh, tl.num_programs(1)):
-        offs_r = tl.arange(0, 16)  # one row, in a tile of 16 (masked rows cost nothing)
-        first = offs_r < 1
-        out, lse = merge_partials(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), offs_r, first,
-                                   HEAD_DIM)
-        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_r[:, None] * 0 + offs_d[None, :],
-                 out.to(O.dtype.element_ty), mask=first[:, None] & d_valid[None, :])
-        tl.store(LSE + off_b * stride_lb + off_h * stride_lh + offs_r * 0, lse, mask=first)
+        out, lse = _merge_splits(OP, LP, pid_bh.to(tl.int64), BH.to(tl.int64), tl.num_programs(1), HEAD_DIM,
+                                 MERGE_CHUNK)
+        tl.store(O + off_b * stride_ob + off_h * stride_oh + offs_d, out.to(O.dtype.element_ty), mask=d_valid)
+        tl.store(LSE + off_b * stride_lb + off_h * stride_lh, lse)
+
+
+@triton.jit
+def _merge_splits(OP, LP, row, n_rows, n_splits, HEAD_DIM: tl.constexpr, CHUNK: tl.constexpr):
+    """One row's ``n_splits`` normalized fp32 partials combined by their base-2 LSE, ``CHUNK`` splits a load: split s
+    is OP[s * n_rows + row, :] (HEAD_DIM floats), LP[...] its LSE; row and n_rows int64
+    -> (out fp32 (HEAD_DIM,), lse natural log): ``out = sum_s 2^(lse_s - lse) * out_s``, ``lse = log2 sum_s 2^lse_s``.
+    The chunk's reads are independent, so they wait once rather than once per split (33 splits at 16 heads).
+    Partials come from other SMs: read from L2 (.cg), never a stale L1."""
+    offs_s = tl.arange(0, CHUNK)
+    offs_d = tl.arange(0, HEAD_DIM)
+    m = tl.full([], float("-inf"), tl.float32)
+    l = tl.zeros([], tl.float32)
+    acc = tl.zeros([HEAD_DIM], tl.float32)
+    for s0 in range(0, n_splits, CHUNK):
+        split = s0 + offs_s
+        valid = split < n_splits
+        rows = split.to(tl.int64) * n_rows + row
+        lse_s = tl.load(LP + rows, mask=valid, other=float("-inf"), cache_modifier=".cg")
+        o_s = tl.load(OP + rows[:, None] * HEAD_DIM + offs_d[None, :], mask=valid[:, None], other=0.0,
+                      cache_modifier=".cg")
+        m_new = tl.maximum(m, tl.max(lse_s, axis=0))
+        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
+        w = tl.math.exp2(lse_s - m_ref)
+        alpha = tl.math.exp2(m - m_ref)
+        l = l * alpha + tl.sum(w, axis=0)
+        acc = acc * alpha + tl.sum(w[:, None] * o_s, axis=0)
+        m = m_new
+    l_ref = tl.where(l == 0.0, 1.0, l)
+    return acc * (1.0 / l_ref), tl.where(l == 0.0, float("-inf"), (m + tl.math.log2(l_ref)) * LN2_C)
 
 
 _launch_decode_kernel = KernelLauncher(_attn_decode_kernel, num_tensors=10)
@@ -132,7 +162,7 @@ def launch_decode(q, k, v, k_cache, v_cache, qk_scale, num_splits=None):
                 *lse.stride()[:2],
                 H, BH, Sk, L, qk_scale, per, H // k.shape[2],
             ),
-            (head_dim, bn, has_cache, D),  # HEAD_DIM, BLOCK_N, HAS_CACHE, D
+            (head_dim, bn, has_cache, D, tuning.DECODE_MERGE_CHUNK),  # HEAD_DIM, BLOCK_N, HAS_CACHE, D, MERGE_CHUNK
             num_warps=tuning.DECODE_WARPS, num_stages=tuning.DECODE_STAGES,
         )
     return out, lse

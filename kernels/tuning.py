@@ -233,6 +233,8 @@ DECODE_WARPS, DECODE_STAGES = 4, 2
 # per program), each still long enough to amortize its partial write and the merge.
 DECODE_PROGRAMS_PER_SM = 4
 DECODE_MIN_TILES_PER_SPLIT = 4
+# Partials the last split of a head reads per step of its merge (1: one split after another, each read waiting)
+DECODE_MERGE_CHUNK = 16
 
 
 def decode_block_n(headdim: int) -> int:

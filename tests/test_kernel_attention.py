@@ -126,6 +126,7 @@ DECODE = [
     (1, 5, 47, 4, 128, 4),        # a split spans cache and current tiles
     (3, 1, 333, 2, 64, None),     # auto splits over a long memory
     (1, 1, 40, 1, 64, 2),         # B*H = 1 (a GPU compile would make it a constant)
+    (1, 1, 700, 2, 64, 40),       # more splits than the merge reads at once (16), the last chunk part full
 ]
 
 
@@ -136,6 +137,13 @@ def test_single_query_decode(case, dtype):
     q, k, v, kc, vc = _make(B, 1, Sk, L, H, D, dtype, seed=Sk + (L or 0))
     _check(q, k, v, kc, vc, num_splits=splits)
     _check(q, k, v, kc, vc, num_splits=splits, causal=True)  # one query sees every key
+
+
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_decode_merges_the_same_in_any_chunk(chunk, monkeypatch):
+    monkeypatch.setattr(tuning, "DECODE_MERGE_CHUNK", chunk)  # 1: split after split
+    q, k, v, kc, vc = _make(2, 1, 1, 300, 2, 64, torch.float32, seed=chunk)
+    _check(q, k, v, kc, vc, num_splits=19)
 
 
 def test_decode_splits_fill_the_card_and_never_go_empty():
