@@ -42,6 +42,7 @@ def _attn_decode_kernel(
     A 1-row tile would waste 15/16 of a ``tl.dot`` (and its FMA form spills at D=128),
     so scores and the weighted sum are elementwise products reduced over D and keys.
     A tile's V load is issued beside its K load, so the two reads wait once.
+    The split's BLOCK_N running states are combined once, after its loop.
     """
     pid_bh = tl.program_id(0)
     split = tl.program_id(1)
@@ -53,9 +54,12 @@ def _attn_decode_kernel(
     offs_n = tl.arange(0, BLOCK_N)
     q = tl.load(Q + off_b * stride_qb + off_h * stride_qh + offs_d, mask=d_valid, other=0.0).to(tl.float32) * qk_scale
 
-    m_i = tl.full([], float("-inf"), tl.float32)
-    l_i = tl.zeros([], tl.float32)
-    acc = tl.zeros([HEAD_DIM], tl.float32)
+    # Each of the tile's BLOCK_N rows runs its own online softmax over the keys that land in it (key j in row
+    # j % BLOCK_N): inside the loop only the score's sum over D reduces (within a warp), no reduction across the
+    # rows (warps, through shared memory, behind barriers) as one running state for the whole split would need.
+    m_rows = tl.full([BLOCK_N], float("-inf"), tl.float32)
+    l_rows = tl.zeros([BLOCK_N], tl.float32)
+    acc_rows = tl.zeros([BLOCK_N, HEAD_DIM], tl.float32)
     cache_tiles = tl.cdiv(L, BLOCK_N) if HAS_CACHE else 0
     lo = split * tiles_per_split
     hi = tl.minimum(lo + tiles_per_split, cache_tiles + tl.cdiv(Sk, BLOCK_N))
@@ -74,12 +78,17 @@ def _attn_decode_kernel(
         k = tl.load(k_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         v = tl.load(v_ptrs + offs_d[None, :], mask=kv_mask, other=0.0).to(tl.float32)
         s = tl.where(valid, tl.sum(k * q[None, :], axis=1), float("-inf"))
-        m_new = tl.maximum(m_i, tl.max(s, axis=0))  # finite: every tile holds a valid key
-        p = tl.math.exp2(s - m_new)
-        alpha = tl.math.exp2(m_i - m_new)
-        l_i = l_i * alpha + tl.sum(p, axis=0)
-        acc = acc * alpha + tl.sum(p[:, None] * v, axis=0)
-        m_i = m_new
+        m_new = tl.maximum(m_rows, s)
+        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)  # a row without a key yet: p and alpha 0, not NaN
+        p = tl.math.exp2(s - m_ref)
+        alpha = tl.math.exp2(m_rows - m_ref)
+        l_rows = l_rows * alpha + p
+        acc_rows = acc_rows * alpha[:, None] + p[:, None] * v
+        m_rows = m_new
+    m_i = tl.max(m_rows, axis=0)  # finite: every tile holds a valid key
+    w = tl.math.exp2(m_rows - m_i)
+    l_i = tl.sum(l_rows * w, axis=0)
+    acc = tl.sum(acc_rows * w[:, None], axis=0)
 
     row = split.to(tl.int64) * BH + pid_bh
     tl.store(OP + row * HEAD_DIM + offs_d, acc / l_i)
