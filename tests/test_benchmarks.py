@@ -112,6 +112,25 @@ def test_each_fused_piece_can_be_taken_out_of_the_default_and_comes_back(monkeyp
             pass
 
 
+def test_taking_a_piece_out_drops_the_recorded_plans_on_entry_and_exit():
+    """Natively replayed programs keep the launch settings they were recorded with: a policy without a piece
+    must not replay the default's, nor the default after it the policy's."""
+    from regvggt.kernels import tuning
+    from regvggt.ops.plans import PlanCache
+
+    bench = _script("bench_stream")
+    chunk = tuning.DECODE_MERGE_CHUNK
+    plans = PlanCache()
+    plans.lookup("default's", lambda: "recorded")
+    with bench.without(("merge-chunks",)):
+        assert len(plans) == 0 and tuning.DECODE_MERGE_CHUNK == 1
+        plans.lookup("the policy's", lambda: "recorded")
+    assert len(plans) == 0 and tuning.DECODE_MERGE_CHUNK == chunk
+    plans.lookup("default's", lambda: "recorded")
+    with bench.without(()):  # nothing taken out: nothing dropped
+        assert len(plans) == 1
+
+
 def test_stream_benchmark_runs_the_default_less_each_piece(tmp_path, capsys):
     out = tmp_path / "stream.csv"
     keys = "regvggt-sdpa-frame,regvggt-torch-upsample,regvggt-no-handoff,regvggt-heads-in-line,regvggt-unfused"
