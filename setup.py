@@ -9,6 +9,11 @@ Environment flags:
   REGVGGT_SKIP_EXT=1          build no extension at all (pure Python)
   REGVGGT_CUDA_ARCH           e.g. "9.0" (default "8.0;9.0+PTX": A100, H100/H200, newer cards
                               through the PTX; TORCH_CUDA_ARCH_LIST is not read)
+  REGVGGT_SKIP_KERNEL_CACHE=1 ship no compiled Triton kernels (below)
+Where Triton is importable at build time, the Triton variants a default stream launches
+(kernels/variants.json) are compiled for their card and shipped with their launchers
+(regvggt/kernels/compiled/, ``regvggt.kernels.compiled_cache``): a cold start on a machine with the
+same Triton then loads them instead of compiling them.
 A machine without CUDA never fails the install: the extension falls back to
 CPU only, and without torch at build time to pure Python. The extension is
 built against the torch found at build time, so build without isolation
@@ -17,10 +22,14 @@ to build it against the torch that will run it.
 """
 
 import glob
+import importlib.util
 import os
 import warnings
 
+from pathlib import Path
+
 from setuptools import find_packages, setup
+from setuptools.command.build_py import build_py
 
 # Every package under regvggt/, plus the Triton kernels, which live in the top-level kernels/
 PACKAGES = find_packages(include=["regvggt", "regvggt.*"]) + ["regvggt.kernels"]
@@ -77,7 +86,26 @@ def extensions():
     return [ext], cmdclass
 
 
+class build_py_with_kernels(build_py):
+    """build_py, then the compiled Triton kernels into the built package (the source tree's kernels/ when
+    installed editable)."""
+
+    def run(self):
+        super().run()
+        if _flag("REGVGGT_SKIP_KERNEL_CACHE"):
+            return
+        here = Path(__file__).resolve().parent
+        built = here / "kernels" if getattr(self, "editable_mode", False) else Path(self.build_lib) / "regvggt/kernels"
+        # the module by its path (the package is not importable while it builds); it runs the compiles in a
+        # fresh interpreter
+        spec = importlib.util.spec_from_file_location("_regvggt_compiled_cache", here / "kernels/compiled_cache.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        print("regvggt: " + module.build_for_package(here / "kernels", built / "compiled"))
+
+
 ext_modules, cmdclass = extensions()
+cmdclass["build_py"] = build_py_with_kernels
 # the Triton variants a default stream launches, precompiled at start (regvggt.kernels.precompile), where recorded
 PACKAGE_DATA = {"regvggt.kernels": ["variants.json"]}
 

@@ -7,7 +7,9 @@ that starts empty (Triton's compiled kernels, inductor's, the CUDA driver's JIT 
 process is the cold start and the second the warm one; a stream precompiles the Triton variants the
 package ships (``regvggt/kernels/variants.json``) in forked workers before its first frame. A third
 (``cold-no-precompile``) starts cold with cache folders of its own and ``REGVGGT_PRECOMPILE=0``:
-each variant compiles at its first launch; ``--workers 4,8`` adds cold starts with that many
+each variant compiles at its first launch; a fourth (``cold-unshipped``) starts cold with
+``REGVGGT_SHIPPED_KERNELS=0``: the kernels the package built (``regvggt/kernels/compiled/``) are not copied
+into the empty cache, the workers compile them all; ``--workers 4,8`` adds cold starts with that many
 precompiling workers. ``--cache-probe`` adds, after the cold start, one start per cache folder in
 folders of its own holding only that folder, copied from the cold start's (``cold-with-its-triton-cache``
 and so on): which cache a cold start's extra time is in. The cold start's variants are written beside the CSV, as
@@ -20,8 +22,9 @@ precompiling workers, its kernels compile or load here), ``frame2_s`` (the CUDA-
 ``to_first_frame_s`` and ``to_steady_s`` (the end of frame 2, after which frames run at speed);
 ``triton_compile_s`` / ``triton_kernels``: the time and count of the Triton JIT's compiles (or loads
 from its disk cache, when warm), ``triton_slowest`` the kernels that took longest in total (``name
-seconds xcount``, at most five); ``precompiled`` / ``precompile_s``: the variants the session
-precompiled and the seconds from its start to the last worker's end. Frames are timed on the host,
+seconds xcount``, at most five); ``seeded``: the cache entries copied from the package's compiled kernels;
+``precompiled`` / ``precompile_s``: the variants the session precompiled and the seconds from its start to
+the last worker's end. Frames are timed on the host,
 synchronized.
 
     python benchmarks/bench_start.py [--policies regvggt,regvggt-compile] [--frames 10] [--workers 4,8]
@@ -45,8 +48,8 @@ import time
 from pathlib import Path
 
 FIELDS = ["policy", "start", "import_s", "build_s", "session_s", "frame1_s", "frame2_s", "steady_ms", "to_first_frame_s",
-          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "precompiled",
-          "precompile_s", "status"]
+          "to_steady_s", "triton_compile_s", "triton_kernels", "triton_slowest", "seeded",
+          "precompiled", "precompile_s", "status"]
 RESULT = "bench_start result: "  # the child's one line of JSON on stdout
 CACHES = {"TRITON_CACHE_DIR": "triton", "TORCHINDUCTOR_CACHE_DIR": "inductor", "CUDA_CACHE_PATH": "cuda"}
 SCRIPT = Path(__file__).resolve()
@@ -131,8 +134,9 @@ def child(policy_key: str, frames: int, tiny: bool, spawned: float, record: str 
         from regvggt.kernels.precompile import warm_start
 
         job = warm_start(device)  # the session's, once per process
+        precompiled = dict(seeded=job.seeded)
         if job.specs:
-            precompiled = dict(precompiled=len(job.specs), precompile_s=job.seconds)
+            precompiled.update(precompiled=len(job.specs), precompile_s=job.seconds)
     if record:
         triton_version = sys.modules["triton"].__version__ if specs else None  # specs: Triton ran
         Path(record).write_text(json.dumps({"triton": triton_version, "variants": specs}, indent=0))
@@ -152,7 +156,8 @@ def slowest(by_kernel: dict, count: int = 5) -> str:
 def run_start(policy_key: str, frames: int, tiny: bool, caches: Path, timeout: float, extra=(), env=None) -> dict:
     """Spawn one process with the cache folders under ``caches``, the child's ``extra`` arguments and
     ``env``'s variables -> its times, or a status saying why none."""
-    inherited = {k: v for k, v in os.environ.items() if k != "REGVGGT_PRECOMPILE"}  # each start sets its own
+    inherited = {k: v for k, v in os.environ.items()  # each start sets its own
+                 if k not in ("REGVGGT_PRECOMPILE", "REGVGGT_SHIPPED_KERNELS")}
     env = dict(inherited, **(env or {}), **{name: str(caches / sub) for name, sub in CACHES.items()})
     cmd = [sys.executable, str(SCRIPT), "--child", policy_key, "--frames", str(frames), *extra]
     cmd += ["--tiny"] if tiny else []
@@ -180,6 +185,7 @@ def report(row: dict) -> None:
           f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
           f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
           + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")
+          + (f"; {row['seeded']} cache entries from the package's compiled kernels" if row.get("seeded") else "")
           + (f"; {row['precompiled']} precompiled in {row['precompile_s']:.1f} s from the session's start"
              if row.get("precompiled") else ""))
 
@@ -193,7 +199,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds one process may take (default 300)")
     ap.add_argument("--tiny", action="store_true", help="tiny random model: a functional check on any device")
     ap.add_argument("--no-baseline", action="store_true",
-                    help="leave out the cold start without precompiling (REGVGGT_PRECOMPILE=0)")
+                    help="leave out the cold starts without precompiling (REGVGGT_PRECOMPILE=0) and without the "
+                         "compiled kernels (REGVGGT_SHIPPED_KERNELS=0)")
     ap.add_argument("--workers", default="",
                     help="comma list of precompile worker counts, a cold start each (REGVGGT_PRECOMPILE=n)")
     ap.add_argument("--cache-probe", action="store_true",
@@ -239,6 +246,7 @@ def main(argv=None) -> int:
                 starts.append(("warm", "shared", [], {}, None))
                 if not args.no_baseline:
                     starts.append(("cold-no-precompile", "baseline", [], {"REGVGGT_PRECOMPILE": "0"}, None))
+                    starts.append(("cold-unshipped", "unshipped", [], {"REGVGGT_SHIPPED_KERNELS": "0"}, None))
                 for n in filter(None, args.workers.split(",")):
                     starts.append((f"cold-{n}-workers", f"workers{n}", [], {"REGVGGT_PRECOMPILE": n}, None))
                 for start, caches, extra, env, seed in starts:

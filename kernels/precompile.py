@@ -162,6 +162,8 @@ class Precompile:
     its modules already imported, forked from the calling thread; they only compile (no CUDA call) and
     leave with ``os._exit``. Either way they run ``WORKER_NICENESS`` below the caller's CPU priority."""
 
+    seeded = 0  # entries ``warm_start`` copied into Triton's cache from the shipped compiled kernels
+
     def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = (),
                  start: str = "spawn"):
         if start not in ("spawn", "fork"):
@@ -331,11 +333,13 @@ _warm_starts: dict = {}  # target -> the Precompile of its shipped variants
 
 def warm_start(device=None) -> Precompile:
     """``precompile(read_variants(), start="fork")`` for ``device``'s target (a CUDA device, default
-    the current one), once per process and target: later calls get the same job. An empty one for a
-    device of another type, in the interpreter, with ``REGVGGT_PRECOMPILE=0`` (a positive number: that
-    many workers instead of ``precompile``'s default), where processes cannot fork (spawned workers,
-    each importing torch first, finish later than compiling at first launch), or where it cannot start
-    (a warning says why); launches then compile their variants themselves, as without it. Never raises."""
+    the current one), once per process and target: later calls get the same job. It first copies the
+    kernels compiled when the package was built into Triton's cache (``seed_shipped``), so that only
+    what they leave is compiled. An empty one for a device of another type, in the interpreter, with
+    ``REGVGGT_PRECOMPILE=0`` (a positive number: that many workers instead of ``precompile``'s default),
+    where processes cannot fork (spawned workers, each importing torch first, finish later than compiling
+    at first launch), or where it cannot start (a warning says why); launches then compile their variants
+    themselves, as without it. Never raises."""
     import torch
 
     device = torch.device("cuda") if device is None else torch.device(device)
@@ -353,12 +357,33 @@ def warm_start(device=None) -> Precompile:
         with torch.cuda.device(device):
             target = current_target()
         if target not in _warm_starts:
+            seeded = seed_shipped(target)
             _warm_starts[target] = precompile(specs, target=target, start="fork", workers=workers)
+            _warm_starts[target].seeded = seeded
         return _warm_starts[target]
     except Exception as exc:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
                       stacklevel=2)
         return Precompile([], None, 0)
+
+
+def seed_shipped(target) -> int:
+    """``compiled_cache.seed()`` where the shipped compiled kernels are for ``target`` and
+    ``REGVGGT_SHIPPED_KERNELS`` is not 0 -> the entries written (a warning, and 0, where seeding fails)."""
+    from . import compiled_cache
+
+    if _hashing is not None:  # the installation's hash, which the seeding compares, is being computed
+        _hashing.join()
+    if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
+        return 0
+    index = compiled_cache.read_index()
+    if index is None or index.get("target") != [target.backend, target.arch, target.warp_size]:
+        return 0
+    try:
+        return compiled_cache.seed()
+    except Exception as exc:  # a cache that cannot be written: the workers compile everything, as without it
+        warnings.warn(f"the shipped compiled kernels were not copied into Triton's cache: {exc}", stacklevel=3)
+        return 0
 
 
 WORKER_NICENESS = 10  # the workers' CPU yields to the process they compile for (its session, its first frame)
@@ -389,7 +414,7 @@ def _worker(target_fields: str, driver_module: str) -> None:
 
 
 __all__ = ["Precompile", "current_target", "default_workers", "for_target", "hash_triton_installation", "is_cached",
-           "precompile", "read_variants", "recording", "warm_start", "workers_setting"]
+           "precompile", "read_variants", "recording", "seed_shipped", "warm_start", "workers_setting"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1], sys.argv[2])

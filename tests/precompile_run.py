@@ -3,7 +3,9 @@
 
 A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
 spawned workers into the empty cache B and by forked ones into the empty cache C; the JIT's
-own compile path then finds it in each, and its launcher in B and C. Without a GPU the JIT is given
+own compile path then finds it in each, and its launcher in B and C. Last it is built as the
+package ships it (``compiled_cache.build``) and seeded into the empty cache A-seeded, where the
+JIT finds it and its launcher too. Without a GPU the JIT is given
 a driver that only names an sm_90 target: it compiles, launches nothing; the launchers link against a
 stand-in ``libcuda`` and are not loaded.
 """
@@ -111,4 +113,20 @@ broken = json.loads(specs[0])
 broken["constant_vals"] = [1000]  # BLOCK must be a power of two: the compile fails in the worker
 job = precompile.precompile([json.dumps(broken)], target=target, workers=1)
 seen["broken_failed"] = len(job.wait(timeout=600))
+
+# the shipped compiled kernels: built into a folder, seeded into an empty cache, found there by the JIT
+from regvggt.kernels import compiled_cache  # noqa: E402
+
+shipped, cache_d = Path(cache_a + "-shipped"), cache_a + "-seeded"
+index = compiled_cache.build(shipped, specs, target, workers=1)
+os.environ["TRITON_CACHE_DIR"] = cache_d
+seen["shipped_groups"] = sorted(e["group"] for e in index["entries"] if e["group"])
+seen["shipped_suffixes"] = sorted({Path(f).suffix for e in index["entries"] for f in e["files"]})
+seen["seeded"] = [compiled_cache.seed(shipped), compiled_cache.seed(shipped)]  # the second finds them all there
+hits.clear()
+knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
+kernel = compile_in_jit()
+knobs.compilation.listener = None
+seen["seeded_jit_cache_hits"] = hits
+seen["seeded_launchers_built"] = launchers_built(kernel)
 print(json.dumps(seen))

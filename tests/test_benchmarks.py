@@ -167,7 +167,8 @@ def test_start_benchmark_times_a_cold_and_a_warm_process(tmp_path, monkeypatch):
     rows = list(csv.DictReader(out.open()))
     assert [(r["policy"], r["start"], r["status"]) for r in rows] == [("RegVGGT()", "cold", "ok"),
                                                                       ("RegVGGT()", "warm", "ok"),
-                                                                      ("RegVGGT()", "cold-no-precompile", "ok")]
+                                                                      ("RegVGGT()", "cold-no-precompile", "ok"),
+                                                                      ("RegVGGT()", "cold-unshipped", "ok")]
     assert json.loads((tmp_path / "variants_regvggt.json").read_text())["variants"] == []  # the CPU: no Triton
     times = bench.FIELDS[2:bench.FIELDS.index("triton_compile_s")]
     for r in rows:
@@ -221,7 +222,8 @@ def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_
         policy = cmd[cmd.index("--child") + 1]
         caches = [Path(env[name]) for name in bench.CACHES]
         first = not any(path.exists() for path in caches)  # the cold process finds nothing
-        folders.append((policy, caches[0].parent, first, env.get("REGVGGT_PRECOMPILE")))
+        setting = env.get("REGVGGT_PRECOMPILE") or (env.get("REGVGGT_SHIPPED_KERNELS") and "unshipped")
+        folders.append((policy, caches[0].parent, first, setting))
         for path in caches:
             path.mkdir(parents=True, exist_ok=True)
             (path / "kernel").write_text("compiled")
@@ -236,17 +238,21 @@ def test_start_benchmark_warms_one_fresh_cache_per_setting_and_reports_a_failed_
     monkeypatch.setattr(bench.subprocess, "run", fake_run)
     assert bench.main(["--tiny", "--policies", "regvggt,regvggt-compile", "--workers", "4", "--csv", str(out)]) == 0
     starts = [(p, first, precompile) for p, _, first, precompile in folders]
-    assert starts == [("regvggt", True, None), ("regvggt", False, None), ("regvggt", True, "0"), ("regvggt", True, "4"),
+    assert starts == [("regvggt", True, None), ("regvggt", False, None), ("regvggt", True, "0"),
+                      ("regvggt", True, "unshipped"), ("regvggt", True, "4"),
                       ("regvggt-compile", True, None), ("regvggt-compile", False, None),
-                      ("regvggt-compile", True, "0"), ("regvggt-compile", True, "4")]
+                      ("regvggt-compile", True, "0"), ("regvggt-compile", True, "unshipped"),
+                      ("regvggt-compile", True, "4")]
     # the warm start shares the cold one's caches; the others start cold in folders of their own
-    assert folders[0][1] == folders[1][1] and len({folders[i][1] for i in (0, 2, 3, 4)}) == 4
-    assert folders[4][1] == folders[5][1]
+    assert folders[0][1] == folders[1][1] and len({folders[i][1] for i in (0, 2, 3, 4, 5)}) == 5
+    assert folders[5][1] == folders[6][1]
     assert not any(folder.exists() for _, folder, _, _ in folders)  # its own folders, removed after
     rows = list(csv.DictReader(out.open()))
     failed = "failed (exit 1): RuntimeError: no compiler"
-    assert [(r["start"], r["status"]) for r in rows] == [("cold", "ok"), ("warm", "ok"), ("cold-no-precompile", "ok"),
-                                                          ("cold-4-workers", "ok"), ("cold", failed), ("warm", failed),
-                                                          ("cold-no-precompile", failed), ("cold-4-workers", failed)]
+    assert [(r["start"], r["status"]) for r in rows] == [
+        ("cold", "ok"), ("warm", "ok"), ("cold-no-precompile", "ok"), ("cold-unshipped", "ok"),
+        ("cold-4-workers", "ok"),
+        ("cold", failed), ("warm", failed), ("cold-no-precompile", failed), ("cold-unshipped", failed),
+        ("cold-4-workers", failed)]
     with pytest.raises(SystemExit):  # an equal-budget baseline needs a stream length: not a start setting
         bench.main(["--tiny", "--policies", "xstream", "--csv", str(out)])

@@ -36,6 +36,11 @@ def test_precompiled_variants_are_the_jits_cache_hits(tmp_path):
     assert seen["for_other_card"] == 0  # a variant recorded for another architecture is left out
     assert seen["renamed"] == [0, 1]  # no such kernel here: left out, not started
     assert seen["broken_failed"] == 1  # a worker's compile error is reported, not raised
+    # shipped as the package builds it: the kernel's metadata and cubin, its launcher, the driver's module
+    assert seen["shipped_groups"] == ["_sum_relu_kernel.json"]
+    assert seen["shipped_suffixes"] == [".cubin", ".json", ".so"]
+    assert seen["seeded"] == [3, 0]  # the kernel, its launcher, the driver's module; then nothing to write
+    assert seen["seeded_jit_cache_hits"] == [True] and seen["seeded_launchers_built"] == 0
 
 
 def test_recording_collects_each_variant_once_and_keeps_the_previous_hook(monkeypatch):
@@ -88,13 +93,19 @@ def one_shipped_variant_on_sm90(monkeypatch):
     monkeypatch.setattr(precompile, "current_target", lambda: target)
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
+    monkeypatch.setattr(precompile, "seed_shipped", lambda target: 0)  # no compiled kernels ship here
     return target
+
+
+def started_job(record):
+    """A stand-in ``precompile`` that records its call -> an empty job."""
+    return lambda specs, target, start, workers: record.append((target, start, workers)) or precompile.Precompile(
+        [], None, 0)
 
 
 def test_warm_start_runs_once_per_process_and_target(monkeypatch, one_shipped_variant_on_sm90):
     started = []
-    monkeypatch.setattr(precompile, "precompile",
-                        lambda specs, target, start, workers: started.append((target, start, workers)) or object())
+    monkeypatch.setattr(precompile, "precompile", started_job(started))
     first = precompile.warm_start("cuda")
     assert precompile.warm_start("cuda:0") is first and started == [(one_shipped_variant_on_sm90, "fork", None)]
     assert precompile.warm_start("cpu").specs == [] and len(started) == 1  # nothing to compile off CUDA
@@ -140,10 +151,42 @@ def test_a_forked_precompile_past_its_timeout_is_stopped(monkeypatch):
 def test_regvggt_precompile_sets_the_workers(monkeypatch, one_shipped_variant_on_sm90, value, workers):
     started = []
     monkeypatch.setenv("REGVGGT_PRECOMPILE", value)
-    monkeypatch.setattr(precompile, "precompile", lambda specs, target, start, workers: started.append(workers))
+    monkeypatch.setattr(precompile, "precompile", started_job(started))
     with pytest.warns(UserWarning, match="REGVGGT_PRECOMPILE must be") if value == "many" else nullcontext():
         precompile.warm_start("cuda")
-    assert started == [workers]
+    assert [w for _, _, w in started] == [workers]
+
+
+def test_warm_start_seeds_the_shipped_kernels_before_it_looks_for_missing_ones(monkeypatch,
+                                                                                one_shipped_variant_on_sm90):
+    order = []
+    monkeypatch.setattr(precompile, "seed_shipped", lambda target: order.append(("seed", target)) or 7)
+    monkeypatch.setattr(precompile, "precompile", started_job(order))
+    job = precompile.warm_start("cuda")
+    assert order == [("seed", one_shipped_variant_on_sm90), (one_shipped_variant_on_sm90, "fork", None)]
+    assert job.seeded == 7
+
+
+def test_seed_shipped_only_for_their_target_and_not_when_turned_off(monkeypatch):
+    from triton.backends.compiler import GPUTarget
+
+    from regvggt.kernels import compiled_cache
+
+    monkeypatch.setattr(compiled_cache, "read_index", lambda: {"target": ["cuda", 90, 32]})
+    monkeypatch.setattr(compiled_cache, "seed", lambda: 5)
+    monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS", raising=False)
+    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 5
+    assert precompile.seed_shipped(GPUTarget("cuda", 80, 32)) == 0  # built for another card
+    monkeypatch.setenv("REGVGGT_SHIPPED_KERNELS", "0")
+    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 0
+
+    def unwritable():
+        raise PermissionError("read-only cache")
+
+    monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS")
+    monkeypatch.setattr(compiled_cache, "seed", unwritable)
+    with pytest.warns(UserWarning, match="not copied into Triton's cache: read-only cache"):
+        assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 0
 
 
 @pytest.mark.parametrize("value", ["0", "00"])
@@ -256,11 +299,29 @@ def test_info_reports_the_shipped_variants_and_whether_streams_precompile_them(m
     monkeypatch.setenv("TRITON_INTERPRET", "0")
     lines = info._precompile_lines()
     assert lines[0].startswith(f"shipped Triton variants: {len(shipped['variants'])} for Triton {shipped['triton']}")
-    assert "precompiled when a CUDA stream opens: in " in lines[1]
+    assert lines[1].startswith("  compiled with the package: ")
+    assert "precompiled when a CUDA stream opens: in " in lines[2]
     monkeypatch.setenv("REGVGGT_PRECOMPILE", "0")
-    assert info._precompile_lines()[1].endswith("no (REGVGGT_PRECOMPILE=0)")
+    assert info._precompile_lines()[2].endswith("no (REGVGGT_PRECOMPILE=0)")
     other = tmp_path / "variants.json"  # recorded with another Triton: not used
     other.write_text(json.dumps({"triton": "0.0.1", "variants": shipped["variants"][:2]}))
     monkeypatch.setattr(precompile, "SHIPPED", other)
     assert info._precompile_lines()[0].endswith(f"not used with Triton {triton.__version__} (launches compile their own)")
     assert "shipped Triton variants" in info.report()
+
+
+def test_info_says_whether_the_compiled_kernels_are_used(monkeypatch):
+    from regvggt.app import info
+    from regvggt.kernels import compiled_cache
+
+    index = {"triton": "3.6.0", "target": ["cuda", 90, 32], "entries": [{}] * 3}
+    monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS", raising=False)
+    monkeypatch.setattr(compiled_cache, "read_index", lambda: None)
+    assert "none (built without Triton" in info._compiled_line()
+    monkeypatch.setattr(compiled_cache, "read_index", lambda: dict(index, installation="0" * 64))
+    assert info._compiled_line() == ("  compiled with the package: 3 cache entries for sm90, Triton 3.6.0; not used: "
+                                     "this Triton installation is not the one that built them")
+    monkeypatch.setattr(compiled_cache, "read_index", lambda: dict(index, installation=compiled_cache.installation_hash()))
+    assert info._compiled_line().endswith("; copied into Triton's cache when a stream opens")
+    monkeypatch.setenv("REGVGGT_SHIPPED_KERNELS", "0")
+    assert info._compiled_line().endswith("; not used (REGVGGT_SHIPPED_KERNELS=0)")

@@ -142,7 +142,27 @@ def _precompile_lines() -> list[str]:
     else:
         when = f"in {_processes(precompile.default_workers())} (the CPUs less one)" + (
             f"; REGVGGT_PRECOMPILE={setting!r} is not a number, ignored" if setting else "")
-    return [line, f"  precompiled when a CUDA stream opens: {when}"]
+    return [line, _compiled_line(), f"  precompiled when a CUDA stream opens: {when}"]
+
+
+def _compiled_line() -> str:
+    """The kernels compiled when the package was built (``regvggt.kernels.compiled_cache``), and whether this
+    Triton can load them."""
+    from ..kernels import compiled_cache
+
+    index = compiled_cache.read_index()
+    if index is None:
+        return "  compiled with the package: none (built without Triton, or REGVGGT_SKIP_KERNEL_CACHE=1)"
+    line = (f"  compiled with the package: {len(index['entries'])} cache entries for sm{index['target'][1]}, "
+            f"Triton {index['triton']}")
+    if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
+        return line + "; not used (REGVGGT_SHIPPED_KERNELS=0)"
+    try:
+        usable = index.get("installation") == compiled_cache.installation_hash()
+    except Exception as exc:
+        return line + f"; Triton's installation not hashed ({type(exc).__name__}: {exc})"
+    return line + ("; copied into Triton's cache when a stream opens" if usable
+                   else "; not used: this Triton installation is not the one that built them")
 
 
 def report() -> str:
