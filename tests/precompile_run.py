@@ -76,6 +76,17 @@ def launchers_built(kernel):
     return len(built)
 
 
+def jit_from_cache(name):
+    """The JIT's compile of the variant, from the disk cache now set: ``seen[name + "jit_cache_hits"]`` (whether
+    each compile was a cache hit) and ``seen[name + "launchers_built"]``."""
+    hits = []
+    knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
+    kernel = compile_in_jit()
+    knobs.compilation.listener = None
+    seen[name + "jit_cache_hits"] = hits
+    seen[name + "launchers_built"] = launchers_built(kernel)
+
+
 os.environ["TRITON_CACHE_DIR"] = cache_a
 with precompile.recording() as specs:
     compile_in_jit()
@@ -84,22 +95,12 @@ os.environ["TRITON_CACHE_DIR"] = cache_b
 seen = {"recorded": len(specs), "cached_before": precompile.is_cached(specs[0], target)}
 job = precompile.precompile(specs, target=target, workers=2)
 seen.update(started=len(job.specs), failed=job.wait(timeout=600), cached_after=precompile.is_cached(specs[0], target))
-hits = []
-knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
-kernel = compile_in_jit()
-knobs.compilation.listener = None
-seen["jit_cache_hits"] = hits
-seen["launchers_built"] = launchers_built(kernel)
+jit_from_cache("")
 if hasattr(os, "fork"):
     os.environ["TRITON_CACHE_DIR"] = cache_c
     job = precompile.precompile(specs, target=target, workers=2, start="fork")
     seen["forked_failed"] = job.wait(timeout=600)
-    hits.clear()
-    knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
-    kernel = compile_in_jit()
-    knobs.compilation.listener = None
-    seen["forked_jit_cache_hits"] = hits
-    seen["forked_launchers_built"] = launchers_built(kernel)
+    jit_from_cache("forked_")
     os.environ["TRITON_CACHE_DIR"] = cache_b
 seen["started_when_warm"] = len(precompile.precompile(specs, target=target).specs)
 other_card = json.loads(specs[0])
@@ -123,10 +124,5 @@ os.environ["TRITON_CACHE_DIR"] = cache_d
 seen["shipped_groups"] = sorted(e["group"] for e in index["entries"] if e["group"])
 seen["shipped_suffixes"] = sorted({Path(f).suffix for e in index["entries"] for f in e["files"]})
 seen["seeded"] = [compiled_cache.seed(shipped), compiled_cache.seed(shipped)]  # the second finds them all there
-hits.clear()
-knobs.compilation.listener = lambda **kw: hits.append(kw["cache_hit"])
-kernel = compile_in_jit()
-knobs.compilation.listener = None
-seen["seeded_jit_cache_hits"] = hits
-seen["seeded_launchers_built"] = launchers_built(kernel)
+jit_from_cache("seeded_")
 print(json.dumps(seen))
