@@ -11,9 +11,9 @@ Environment flags:
                               through the PTX; TORCH_CUDA_ARCH_LIST is not read)
   REGVGGT_SKIP_KERNEL_CACHE=1 ship no compiled Triton kernels (below)
 Where Triton is importable at build time, the Triton variants a default stream launches
-(kernels/variants.json) are compiled for their card and shipped with their launchers
-(regvggt/kernels/compiled/, ``regvggt.kernels.compiled_cache``): a cold start on a machine with the
-same Triton then loads them instead of compiling them.
+(kernels/variants.json) are compiled for their card and shipped (regvggt/kernels/compiled/,
+``regvggt.kernels.compiled_cache``): a cold start on a machine with the same Triton then loads them
+instead of compiling them.
 A machine without CUDA never fails the install: the extension falls back to
 CPU only, and without torch at build time to pure Python. The extension is
 built against the torch found at build time, so build without isolation

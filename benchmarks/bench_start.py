@@ -22,7 +22,7 @@ precompiling workers, its kernels compile or load here), ``frame2_s`` (the CUDA-
 ``to_first_frame_s`` and ``to_steady_s`` (the end of frame 2, after which frames run at speed);
 ``triton_compile_s`` / ``triton_kernels``: the time and count of the Triton JIT's compiles (or loads
 from its disk cache, when warm), ``triton_slowest`` the kernels that took longest in total (``name
-seconds xcount``, at most five); ``seeded``: the cache entries copied from the package's compiled kernels;
+seconds xcount``, at most five); ``seeded``: the variants copied from the kernels compiled with the package;
 ``precompiled`` / ``precompile_s``: the variants the session precompiled and the seconds from its start to
 the last worker's end. Frames are timed on the host,
 synchronized.
@@ -185,7 +185,7 @@ def report(row: dict) -> None:
           f"{row['to_steady_s']:.1f} s (capture {row['frame2_s']:.1f}), then {row['steady_ms']:.1f} ms per frame; "
           f"Triton: {row['triton_kernels']} kernels compiled or loaded in {row['triton_compile_s']:.1f} s"
           + (f" ({row['triton_slowest']})" if row.get("triton_slowest") else "")
-          + (f"; {row['seeded']} cache entries from the package's compiled kernels" if row.get("seeded") else "")
+          + (f"; {row['seeded']} seeded from the package's compiled kernels" if row.get("seeded") else "")
           + (f"; {row['precompiled']} precompiled in {row['precompile_s']:.1f} s from the session's start"
              if row.get("precompiled") else ""))
 

@@ -1,14 +1,14 @@
-"""The shipped variants' Triton cache entries: compiled when the package is built, copied into Triton's cache at start.
+"""The shipped variants' kernels: compiled when the package is built, copied into Triton's cache at a stream's start.
 
-A process with an empty Triton cache compiles every kernel variant it launches, with its C launcher and the
-CUDA driver's own C module (``precompile`` moves that into worker processes; it still costs a cold start
-several seconds). ``build(dest)`` compiles the variants of ``variants.json`` for the target they were
-recorded for into an empty Triton cache when the package is built (``setup.py``), and keeps of each entry
-what a launch loads: the kernel's metadata and cubin, the launchers and the driver's module (the intermediate
-IRs stay behind). ``seed()`` copies them into this process's Triton cache where it lacks them, but only
-when the installed Triton is the one that compiled them: a kernel's cache key begins with the hash of
-Triton's installation (``triton_key``), so an entry seeded under its key is the one this machine's JIT would
-have written there. A launcher or module built for another Python (its file suffix) is left out.
+A process with an empty Triton cache compiles every kernel variant it launches (``precompile`` moves that
+into worker processes; it still costs a cold start several seconds). ``build(dest)`` compiles the variants
+of ``variants.json`` for the target they were recorded for into an empty Triton cache when the package is
+built (``setup.py``), and keeps of each kernel what a launch loads: its metadata and cubin (the
+intermediate IRs stay behind). ``seed()`` copies them into this process's Triton cache where it lacks them,
+but only when the installed Triton is the one that compiled them: a kernel's cache key begins with the hash
+of Triton's installation (``triton_key``), so an entry seeded under its key is the one this machine's JIT
+would have written there. The C launchers are not shipped: they are compiled against this machine's CUDA
+driver and Python, by ``precompile``'s workers, which find the seeded kernels and build only those.
 """
 
 from __future__ import annotations
@@ -20,13 +20,12 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import tempfile
 from pathlib import Path
 
 SHIPPED_CACHE = Path(__file__).with_name("compiled")  # built beside this module (setup.py), with an index.json
 _INDEX = "index.json"
-_KEPT_SUFFIXES = (".json", ".cubin", ".hsaco", ".so")  # what a launch loads; __grp__ files are rewritten on seeding
+_KEPT_SUFFIXES = (".json", ".cubin", ".hsaco")  # what a launch loads; the __grp__ files are rewritten when seeded
 
 
 def installation_hash() -> str:
@@ -38,9 +37,9 @@ def installation_hash() -> str:
 
 
 def build(dest: Path, specs, target, workers: int | None = None) -> dict:
-    """Compile ``specs`` for ``target`` into an empty Triton cache (``precompile`` in spawned workers,
-    launchers and the driver's module included) and keep its entries under ``dest`` (replaced) -> the index
-    written to ``dest/index.json``. Raises RuntimeError when a variant does not compile."""
+    """Compile ``specs`` for ``target`` into an empty Triton cache (``precompile`` in spawned workers) and
+    keep its kernels under ``dest`` (replaced) -> the index written to ``dest/index.json``. Raises
+    RuntimeError when a variant does not compile."""
     from . import precompile
 
     dest = Path(dest)
@@ -52,7 +51,8 @@ def build(dest: Path, specs, target, workers: int | None = None) -> dict:
         saved = {name: os.environ.get(name) for name in env}
         os.environ.update(env)  # read by the spawned workers and by the key computation here
         try:
-            job = precompile.precompile(specs, target=target, workers=workers or os.cpu_count() or 1)
+            # each spawned worker imports torch (~0.4 GB): at most 8 of them, however many CPUs the build has
+            job = precompile.precompile(specs, target=target, workers=workers or min(8, os.cpu_count() or 1))
             failed = job.wait()
         finally:
             for name, value in saved.items():
@@ -62,18 +62,18 @@ def build(dest: Path, specs, target, workers: int | None = None) -> dict:
         entries = []
         staged = Path(tmp) / "compiled"
         for entry in sorted(p for p in cache.iterdir() if p.is_dir()):
+            groups = sorted(f.name[len("__grp__"):] for f in entry.glob("__grp__*"))
+            if len(groups) != 1:  # not a kernel (a launcher, the driver's module)
+                continue
             files = sorted(f.name for f in entry.iterdir() if f.is_file() and f.suffix in _KEPT_SUFFIXES
                            and not f.name.startswith("__grp__"))
-            if not files:
-                continue
-            groups = sorted(f.name[len("__grp__"):] for f in entry.glob("__grp__*"))
             (staged / entry.name).mkdir(parents=True)
             for name in files:
                 shutil.copy2(entry / name, staged / entry.name / name)
             # the key as get_cache_manager takes it (hex; the folder is named by its base32)
             key = base64.b32decode(entry.name + "=" * (-len(entry.name) % 8)).hex()
-            entries.append({"key": key, "folder": entry.name, "files": files, "group": groups[0] if groups else None})
-        index = {"triton": _triton_version(), "installation": installation_hash(), "ext_suffix": _ext_suffix(),
+            entries.append({"key": key, "folder": entry.name, "group": groups[0], "files": files})
+        index = {"triton": _triton_version(), "installation": installation_hash(),
                  "target": [target.backend, target.arch, target.warp_size], "entries": entries}
         (staged / _INDEX).write_text(json.dumps(index, indent=1) + "\n")
         if dest.exists():
@@ -91,35 +91,23 @@ def read_index(path: Path = SHIPPED_CACHE) -> dict | None:
         return None
 
 
-def seed(path: Path = SHIPPED_CACHE) -> int:
-    """Copy the shipped entries this process's Triton cache lacks into it -> how many were written (0 when
+def seed(path: Path = SHIPPED_CACHE) -> set[str]:
+    """Copy the shipped kernels this process's Triton cache lacks into it -> the cache keys written (none when
     none ship, the installed Triton is not the one that built them, or the cache holds them all)."""
     from triton.runtime.cache import get_cache_manager
 
     index = read_index(path)
     if index is None or index.get("installation") != installation_hash():
-        return 0
-    written = 0
+        return set()
+    written = set()
     for entry in index["entries"]:
-        files = [f for f in entry["files"] if not f.endswith(".so") or f.endswith(index["ext_suffix"])]
-        if index["ext_suffix"] != _ext_suffix():
-            files = [f for f in files if not f.endswith(".so")]
-        if not files:
+        manager, group = get_cache_manager(entry["key"]), entry["group"]
+        if group in (manager.get_group(group) or {}):
             continue
-        manager = get_cache_manager(entry["key"])
-        group = entry["group"]
-        if group is not None:
-            if group in (manager.get_group(group) or {}):
-                continue
-            children = {name: manager.put((Path(path) / entry["folder"] / name).read_bytes(), name) for name in files}
-            manager.put_group(group, children)  # last: a lookup finds the group only once its files are there
-        else:
-            missing = [name for name in files if manager.get_file(name) is None]
-            if not missing:
-                continue
-            for name in missing:
-                manager.put((Path(path) / entry["folder"] / name).read_bytes(), name)
-        written += 1
+        children = {name: manager.put((Path(path) / entry["folder"] / name).read_bytes(), name)
+                    for name in entry["files"]}
+        manager.put_group(group, children)  # last: a lookup finds the group only once its files are there
+        written.add(entry["key"])
     return written
 
 
@@ -129,14 +117,10 @@ def _triton_version() -> str:
     return triton.__version__
 
 
-def _ext_suffix() -> str:
-    return sysconfig.get_config_var("EXT_SUFFIX") or ""
-
-
 def build_for_package(kernels_dir: Path, dest: Path) -> str:
-    """setup.py's step: ``build`` of the variants shipped in ``kernels_dir`` (for each recorded target), run in
-    a fresh interpreter that imports them from there -> a line saying what was built or why not. Never
-    raises: without Triton, CUDA's compiler or shipped variants the package just ships no compiled kernels."""
+    """setup.py's step: ``build`` of the variants shipped in ``kernels_dir`` for the card they were recorded
+    on, run in a fresh interpreter that imports them from there -> a line saying what was built or why not.
+    Never raises: without Triton or shipped variants the package just ships no compiled kernels."""
     bootstrap = (
         "import importlib.util, sys, types\n"
         "sys.modules['regvggt'] = types.ModuleType('regvggt'); sys.modules['regvggt'].__path__ = []\n"
@@ -171,26 +155,8 @@ def _build_shipped(dest: str) -> str:
     if len(arches) != 1 or not arches[0].startswith("sm"):
         return f"no compiled kernels: the shipped variants are for {arches}, one CUDA target expected"
     target = GPUTarget("cuda", int(arches[0][2:]), 32)
-    with tempfile.TemporaryDirectory(prefix="regvggt-libcuda-") as stand_in:
-        # the launchers link against libcuda.so.1; a build machine without the driver links them against a
-        # stand-in (where they run, the driver's own is loaded)
-        if "TRITON_LIBCUDA_PATH" not in os.environ and _stand_in_libcuda(Path(stand_in)):
-            os.environ["TRITON_LIBCUDA_PATH"] = stand_in
-        try:
-            index = build(Path(dest), precompile.for_target(specs, target), target)
-        except Exception as exc:  # a wheel without compiled kernels still works: they compile at first use
-            return f"no compiled kernels: {type(exc).__name__}: {exc}"
-    return f"compiled kernels: {len(index['entries'])} cache entries for sm{target.arch} into {dest}"
-
-
-def _stand_in_libcuda(folder: Path) -> bool:
-    """Where Triton finds no libcuda.so.1, write an empty one into ``folder`` -> whether it did."""
-    from triton.backends.nvidia.driver import libcuda_dirs
-
-    try:
-        libcuda_dirs()
-        return False
-    except Exception:
-        (folder / "empty.c").write_text("")
-        subprocess.run(["gcc", "-shared", "-o", str(folder / "libcuda.so.1"), str(folder / "empty.c")], check=True)
-        return True
+    try:  # a wheel without compiled kernels still works: they compile at first use
+        index = build(Path(dest), precompile.for_target(specs, target), target)
+    except Exception as exc:
+        return f"no compiled kernels: {type(exc).__name__}: {exc}"
+    return f"compiled kernels: {len(index['entries'])} kernels for sm{target.arch} into {dest}"

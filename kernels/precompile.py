@@ -109,18 +109,24 @@ def _tuples(value):
     return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
-def is_cached(spec: str, target) -> bool:
-    """Whether Triton's disk cache holds ``spec``'s variant compiled for ``target`` (a launch would load it)."""
+def cache_key(spec: str, target) -> tuple[str, str]:
+    """``spec``'s variant for ``target`` -> (its key in Triton's disk cache, its metadata file there), as
+    ``compile`` computes them."""
     from triton.compiler.compiler import get_cache_key
-    from triton.runtime.cache import get_cache_manager
     from triton.runtime.jit import get_cache_invalidating_env_vars
 
     src, options, backend = _source(spec, target)
     options = backend.parse_options(dict(options.__dict__, **src.parse_options()))
     key = get_cache_key(src, backend, options, env_vars=get_cache_invalidating_env_vars())
-    manager = get_cache_manager(hashlib.sha256(key.encode("utf-8")).hexdigest())
-    metadata = f"{src.name[:150]}.json"
-    return (manager.get_group(metadata) or {}).get(metadata) is not None
+    return hashlib.sha256(key.encode("utf-8")).hexdigest(), f"{src.name[:150]}.json"
+
+
+def is_cached(spec: str, target) -> bool:
+    """Whether Triton's disk cache holds ``spec``'s variant compiled for ``target`` (a launch would load it)."""
+    from triton.runtime.cache import get_cache_manager
+
+    key, metadata = cache_key(spec, target)
+    return (get_cache_manager(key).get_group(metadata) or {}).get(metadata) is not None
 
 
 def _compile(spec: str, target) -> None:
@@ -162,7 +168,7 @@ class Precompile:
     its modules already imported, forked from the calling thread; they only compile (no CUDA call) and
     leave with ``os._exit``. Either way they run ``WORKER_NICENESS`` below the caller's CPU priority."""
 
-    seeded = 0  # entries ``warm_start`` copied into Triton's cache from the shipped compiled kernels
+    seeded = 0  # variants ``warm_start`` copied into Triton's cache from the shipped compiled kernels
 
     def __init__(self, specs: Sequence[str], target, workers: int, unknown: Sequence[str] = (),
                  start: str = "spawn"):
@@ -293,20 +299,24 @@ def hash_triton_installation() -> None:
         _hashing.start()
 
 
-def precompile(specs: Iterable[str], *, target=None, workers: int | None = None, start: str = "spawn") -> Precompile:
+def precompile(specs: Iterable[str], *, target=None, workers: int | None = None, start: str = "spawn",
+               launchers_for: Iterable[str] = ()) -> Precompile:
     """Start compiling, in ``workers`` processes (default: ``default_workers()``) started as
     ``start`` says (``Precompile``), those of ``specs`` recorded for ``target`` (default: the current
     CUDA device's) that Triton's disk cache lacks; returns at once. Nothing starts when the cache holds
-    them all (a warm start), nor in Triton's interpreter."""
+    them all (a warm start), nor in Triton's interpreter. ``launchers_for``: cache keys of variants the
+    cache holds without their launchers (just seeded, ``seed_shipped``): their workers find the kernel
+    and build the launcher."""
     if os.environ.get("TRITON_INTERPRET", "0") == "1":
         return Precompile([], None, 0)
     if _hashing is not None:
         _hashing.join()
     target = current_target() if target is None else target
     missing, unknown = [], []
+    launchers_for = set(launchers_for)
     for spec in for_target(specs, target):
         try:
-            if not is_cached(spec, target):
+            if (launchers_for and cache_key(spec, target)[0] in launchers_for) or not is_cached(spec, target):
                 missing.append(spec)
         except Exception:  # its kernel is not in this installation (or not as recorded)
             unknown.append(spec)
@@ -334,8 +344,8 @@ _warm_starts: dict = {}  # target -> the Precompile of its shipped variants
 def warm_start(device=None) -> Precompile:
     """``precompile(read_variants(), start="fork")`` for ``device``'s target (a CUDA device, default
     the current one), once per process and target: later calls get the same job. It first copies the
-    kernels compiled when the package was built into Triton's cache (``seed_shipped``), so that only
-    what they leave is compiled. An empty one for a device of another type, in the interpreter, with
+    kernels compiled when the package was built into Triton's cache (``seed_shipped``): the workers then
+    only build those variants' launchers. An empty one for a device of another type, in the interpreter, with
     ``REGVGGT_PRECOMPILE=0`` (a positive number: that many workers instead of ``precompile``'s default),
     where processes cannot fork (spawned workers, each importing torch first, finish later than compiling
     at first launch), or where it cannot start (a warning says why); launches then compile their variants
@@ -358,8 +368,9 @@ def warm_start(device=None) -> Precompile:
             target = current_target()
         if target not in _warm_starts:
             seeded = seed_shipped(target)
-            _warm_starts[target] = precompile(specs, target=target, start="fork", workers=workers)
-            _warm_starts[target].seeded = seeded
+            _warm_starts[target] = precompile(specs, target=target, start="fork", workers=workers,
+                                              launchers_for=seeded)
+            _warm_starts[target].seeded = len(seeded)
         return _warm_starts[target]
     except Exception as exc:
         warnings.warn(f"precompiling the shipped Triton kernels failed, they compile at first launch: {exc}",
@@ -367,23 +378,23 @@ def warm_start(device=None) -> Precompile:
         return Precompile([], None, 0)
 
 
-def seed_shipped(target) -> int:
+def seed_shipped(target) -> set[str]:
     """``compiled_cache.seed()`` where the shipped compiled kernels are for ``target`` and
-    ``REGVGGT_SHIPPED_KERNELS`` is not 0 -> the entries written (a warning, and 0, where seeding fails)."""
+    ``REGVGGT_SHIPPED_KERNELS`` is not 0 -> the cache keys written (a warning, and none, where seeding fails)."""
     from . import compiled_cache
 
     if _hashing is not None:  # the installation's hash, which the seeding compares, is being computed
         _hashing.join()
     if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
-        return 0
+        return set()
     index = compiled_cache.read_index()
     if index is None or index.get("target") != [target.backend, target.arch, target.warp_size]:
-        return 0
+        return set()
     try:
         return compiled_cache.seed()
     except Exception as exc:  # a cache that cannot be written: the workers compile everything, as without it
         warnings.warn(f"the shipped compiled kernels were not copied into Triton's cache: {exc}", stacklevel=3)
-        return 0
+        return set()
 
 
 WORKER_NICENESS = 10  # the workers' CPU yields to the process they compile for (its session, its first frame)
@@ -413,8 +424,8 @@ def _worker(target_fields: str, driver_module: str) -> None:
     _compile_all(json.load(sys.stdin), GPUTarget(*json.loads(target_fields)), sys.stdout, json.loads(driver_module))
 
 
-__all__ = ["Precompile", "current_target", "default_workers", "for_target", "hash_triton_installation", "is_cached",
-           "precompile", "read_variants", "recording", "seed_shipped", "warm_start", "workers_setting"]
+__all__ = ["Precompile", "cache_key", "current_target", "default_workers", "for_target", "hash_triton_installation",
+           "is_cached", "precompile", "read_variants", "recording", "seed_shipped", "warm_start", "workers_setting"]
 
 if __name__ == "__main__":
     _worker(sys.argv[1], sys.argv[2])

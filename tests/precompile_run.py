@@ -4,8 +4,8 @@
 A kernel variant is compiled by the JIT into cache A while recorded, then precompiled by
 spawned workers into the empty cache B and by forked ones into the empty cache C; the JIT's
 own compile path then finds it in each, and its launcher in B and C. Last it is built as the
-package ships it (``compiled_cache.build``) and seeded into the empty cache A-seeded, where the
-JIT finds it and its launcher too. Without a GPU the JIT is given
+package ships it (``compiled_cache.build``: the kernel, no launcher) and seeded into the empty cache
+A-seeded, a worker builds its launcher there, and the JIT finds both. Without a GPU the JIT is given
 a driver that only names an sm_90 target: it compiles, launches nothing; the launchers link against a
 stand-in ``libcuda`` and are not loaded.
 """
@@ -115,14 +115,20 @@ broken["constant_vals"] = [1000]  # BLOCK must be a power of two: the compile fa
 job = precompile.precompile([json.dumps(broken)], target=target, workers=1)
 seen["broken_failed"] = len(job.wait(timeout=600))
 
-# the shipped compiled kernels: built into a folder, seeded into an empty cache, found there by the JIT
+# the shipped compiled kernels: built into a folder, seeded into an empty cache, their launchers built by a
+# worker (as warm_start runs them), then found there by the JIT
 from regvggt.kernels import compiled_cache  # noqa: E402
 
 shipped, cache_d = Path(cache_a + "-shipped"), cache_a + "-seeded"
 index = compiled_cache.build(shipped, specs, target, workers=1)
 os.environ["TRITON_CACHE_DIR"] = cache_d
-seen["shipped_groups"] = sorted(e["group"] for e in index["entries"] if e["group"])
+seen["shipped_groups"] = [e["group"] for e in index["entries"]]
 seen["shipped_suffixes"] = sorted({Path(f).suffix for e in index["entries"] for f in e["files"]})
-seen["seeded"] = [compiled_cache.seed(shipped), compiled_cache.seed(shipped)]  # the second finds them all there
+seeded = compiled_cache.seed(shipped)
+seen["seeded"] = [len(seeded), len(compiled_cache.seed(shipped))]  # the second finds them all there
+seen["seeded_cached"] = precompile.is_cached(specs[0], target)
+seen["seeded_started_without_launchers_for"] = len(precompile.precompile(specs, target=target).specs)
+job = precompile.precompile(specs, target=target, workers=1, launchers_for=seeded)
+seen["seeded_started"], seen["seeded_failed"] = len(job.specs), job.wait(timeout=600)
 jit_from_cache("seeded_")
 print(json.dumps(seen))

@@ -36,10 +36,11 @@ def test_precompiled_variants_are_the_jits_cache_hits(tmp_path):
     assert seen["for_other_card"] == 0  # a variant recorded for another architecture is left out
     assert seen["renamed"] == [0, 1]  # no such kernel here: left out, not started
     assert seen["broken_failed"] == 1  # a worker's compile error is reported, not raised
-    # shipped as the package builds it: the kernel's metadata and cubin, its launcher, the driver's module
-    assert seen["shipped_groups"] == ["_sum_relu_kernel.json"]
-    assert seen["shipped_suffixes"] == [".cubin", ".json", ".so"]
-    assert seen["seeded"] == [3, 0]  # the kernel, its launcher, the driver's module; then nothing to write
+    # shipped as the package builds it: the kernel's metadata and cubin (no launcher: built where it runs)
+    assert seen["shipped_groups"] == ["_sum_relu_kernel.json"] and seen["shipped_suffixes"] == [".cubin", ".json"]
+    assert seen["seeded"] == [1, 0] and seen["seeded_cached"]  # then nothing left to write
+    assert seen["seeded_started_without_launchers_for"] == 0  # cached: without launchers_for no worker would start
+    assert seen["seeded_started"] == 1 and seen["seeded_failed"] == []  # the worker builds its launcher
     assert seen["seeded_jit_cache_hits"] == [True] and seen["seeded_launchers_built"] == 0
 
 
@@ -93,14 +94,14 @@ def one_shipped_variant_on_sm90(monkeypatch):
     monkeypatch.setattr(precompile, "current_target", lambda: target)
     monkeypatch.setattr(torch.cuda, "device", lambda device: nullcontext())
     monkeypatch.setattr(precompile, "read_variants", lambda: ["spec"])
-    monkeypatch.setattr(precompile, "seed_shipped", lambda target: 0)  # no compiled kernels ship here
+    monkeypatch.setattr(precompile, "seed_shipped", lambda target: set())  # no compiled kernels ship here
     return target
 
 
 def started_job(record):
     """A stand-in ``precompile`` that records its call -> an empty job."""
-    return lambda specs, target, start, workers: record.append((target, start, workers)) or precompile.Precompile(
-        [], None, 0)
+    return lambda specs, target, start, workers, launchers_for: record.append(
+        (target, start, workers, *([launchers_for] if launchers_for else []))) or precompile.Precompile([], None, 0)
 
 
 def test_warm_start_runs_once_per_process_and_target(monkeypatch, one_shipped_variant_on_sm90):
@@ -160,11 +161,11 @@ def test_regvggt_precompile_sets_the_workers(monkeypatch, one_shipped_variant_on
 def test_warm_start_seeds_the_shipped_kernels_before_it_looks_for_missing_ones(monkeypatch,
                                                                                 one_shipped_variant_on_sm90):
     order = []
-    monkeypatch.setattr(precompile, "seed_shipped", lambda target: order.append(("seed", target)) or 7)
+    monkeypatch.setattr(precompile, "seed_shipped", lambda target: order.append(("seed", target)) or {"k1", "k2"})
     monkeypatch.setattr(precompile, "precompile", started_job(order))
-    job = precompile.warm_start("cuda")
-    assert order == [("seed", one_shipped_variant_on_sm90), (one_shipped_variant_on_sm90, "fork", None)]
-    assert job.seeded == 7
+    job = precompile.warm_start("cuda")  # the seeded variants' workers build their launchers
+    assert order == [("seed", one_shipped_variant_on_sm90), (one_shipped_variant_on_sm90, "fork", None, {"k1", "k2"})]
+    assert job.seeded == 2
 
 
 def test_seed_shipped_only_for_their_target_and_not_when_turned_off(monkeypatch):
@@ -173,12 +174,12 @@ def test_seed_shipped_only_for_their_target_and_not_when_turned_off(monkeypatch)
     from regvggt.kernels import compiled_cache
 
     monkeypatch.setattr(compiled_cache, "read_index", lambda: {"target": ["cuda", 90, 32]})
-    monkeypatch.setattr(compiled_cache, "seed", lambda: 5)
+    monkeypatch.setattr(compiled_cache, "seed", lambda: {"k"})
     monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS", raising=False)
-    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 5
-    assert precompile.seed_shipped(GPUTarget("cuda", 80, 32)) == 0  # built for another card
+    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == {"k"}
+    assert precompile.seed_shipped(GPUTarget("cuda", 80, 32)) == set()  # built for another card
     monkeypatch.setenv("REGVGGT_SHIPPED_KERNELS", "0")
-    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 0
+    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == set()
 
     def unwritable():
         raise PermissionError("read-only cache")
@@ -186,7 +187,7 @@ def test_seed_shipped_only_for_their_target_and_not_when_turned_off(monkeypatch)
     monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS")
     monkeypatch.setattr(compiled_cache, "seed", unwritable)
     with pytest.warns(UserWarning, match="not copied into Triton's cache: read-only cache"):
-        assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == 0
+        assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == set()
 
 
 @pytest.mark.parametrize("value", ["0", "00"])
@@ -319,9 +320,10 @@ def test_info_says_whether_the_compiled_kernels_are_used(monkeypatch):
     monkeypatch.setattr(compiled_cache, "read_index", lambda: None)
     assert "none (built without Triton" in info._compiled_line()
     monkeypatch.setattr(compiled_cache, "read_index", lambda: dict(index, installation="0" * 64))
-    assert info._compiled_line() == ("  compiled with the package: 3 cache entries for sm90, Triton 3.6.0; not used: "
+    assert info._compiled_line() == ("  compiled with the package: 3 kernels for sm90, Triton 3.6.0; not used: "
                                      "this Triton installation is not the one that built them")
-    monkeypatch.setattr(compiled_cache, "read_index", lambda: dict(index, installation=compiled_cache.installation_hash()))
+    mine = compiled_cache.installation_hash()
+    monkeypatch.setattr(compiled_cache, "read_index", lambda: dict(index, installation=mine))
     assert info._compiled_line().endswith("; copied into Triton's cache when a stream opens")
     monkeypatch.setenv("REGVGGT_SHIPPED_KERNELS", "0")
     assert info._compiled_line().endswith("; not used (REGVGGT_SHIPPED_KERNELS=0)")

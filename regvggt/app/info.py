@@ -153,7 +153,7 @@ def _compiled_line() -> str:
     index = compiled_cache.read_index()
     if index is None:
         return "  compiled with the package: none (built without Triton, or REGVGGT_SKIP_KERNEL_CACHE=1)"
-    line = (f"  compiled with the package: {len(index['entries'])} cache entries for sm{index['target'][1]}, "
+    line = (f"  compiled with the package: {len(index['entries'])} kernels for sm{index['target'][1]}, "
             f"Triton {index['triton']}")
     if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
         return line + "; not used (REGVGGT_SHIPPED_KERNELS=0)"
