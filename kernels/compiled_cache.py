@@ -22,10 +22,17 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 SHIPPED_CACHE = Path(__file__).with_name("compiled")  # built beside this module (setup.py), with an index.json
+SWITCH = "REGVGGT_SHIPPED_KERNELS"  # 0: streams leave the shipped kernels out
 _INDEX = "index.json"
 _KEPT_SUFFIXES = (".json", ".cubin", ".hsaco")  # what a launch loads; the __grp__ files are rewritten when seeded
+
+
+def enabled() -> bool:
+    """Whether streams copy the shipped kernels into Triton's cache (``REGVGGT_SHIPPED_KERNELS`` is not 0)."""
+    return os.environ.get(SWITCH, "1") != "0"
 
 
 def installation_hash() -> str:
@@ -48,15 +55,11 @@ def build(dest: Path, specs, target, workers: int | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="regvggt-kernels-") as tmp:
         cache = Path(tmp) / "cache"
         env = {"TRITON_CACHE_DIR": str(cache), "TRITON_INTERPRET": "0"}
-        saved = {name: os.environ.get(name) for name in env}
-        os.environ.update(env)  # read by the spawned workers and by the key computation here
-        try:
+        # read by the spawned workers and by the key computation here
+        with mock.patch.dict(os.environ, env):
             # each spawned worker imports torch (~0.4 GB): at most 8 of them, however many CPUs the build has
             job = precompile.precompile(specs, target=target, workers=workers or min(8, os.cpu_count() or 1))
             failed = job.wait()
-        finally:
-            for name, value in saved.items():
-                os.environ.pop(name) if value is None else os.environ.__setitem__(name, value)
         if failed or job.unknown:
             raise RuntimeError(f"not compiled: {failed or job.unknown}")
         entries = []
@@ -91,13 +94,16 @@ def read_index(path: Path = SHIPPED_CACHE) -> dict | None:
         return None
 
 
-def seed(path: Path = SHIPPED_CACHE) -> set[str]:
+def seed(path: Path = SHIPPED_CACHE, target=None) -> set[str]:
     """Copy the shipped kernels this process's Triton cache lacks into it -> the cache keys written (none when
-    none ship, the installed Triton is not the one that built them, or the cache holds them all)."""
+    none ship, they were built for another ``target`` than the one given, the installed Triton is not the one
+    that built them, or the cache holds them all)."""
     from triton.runtime.cache import get_cache_manager
 
     index = read_index(path)
-    if index is None or index.get("installation") != installation_hash():
+    if (index is None or (target is not None and index.get("target") != [target.backend, target.arch,
+                                                                          target.warp_size])
+            or index.get("installation") != installation_hash()):
         return set()
     written = set()
     for entry in index["entries"]:

@@ -123,9 +123,12 @@ def cache_key(spec: str, target) -> tuple[str, str]:
 
 def is_cached(spec: str, target) -> bool:
     """Whether Triton's disk cache holds ``spec``'s variant compiled for ``target`` (a launch would load it)."""
+    return _in_cache(*cache_key(spec, target))
+
+
+def _in_cache(key: str, metadata: str) -> bool:
     from triton.runtime.cache import get_cache_manager
 
-    key, metadata = cache_key(spec, target)
     return (get_cache_manager(key).get_group(metadata) or {}).get(metadata) is not None
 
 
@@ -316,7 +319,8 @@ def precompile(specs: Iterable[str], *, target=None, workers: int | None = None,
     launchers_for = set(launchers_for)
     for spec in for_target(specs, target):
         try:
-            if (launchers_for and cache_key(spec, target)[0] in launchers_for) or not is_cached(spec, target):
+            key, metadata = cache_key(spec, target)
+            if key in launchers_for or not _in_cache(key, metadata):
                 missing.append(spec)
         except Exception:  # its kernel is not in this installation (or not as recorded)
             unknown.append(spec)
@@ -385,13 +389,10 @@ def seed_shipped(target) -> set[str]:
 
     if _hashing is not None:  # the installation's hash, which the seeding compares, is being computed
         _hashing.join()
-    if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
-        return set()
-    index = compiled_cache.read_index()
-    if index is None or index.get("target") != [target.backend, target.arch, target.warp_size]:
+    if not compiled_cache.enabled():
         return set()
     try:
-        return compiled_cache.seed()
+        return compiled_cache.seed(target=target)
     except Exception as exc:  # a cache that cannot be written: the workers compile everything, as without it
         warnings.warn(f"the shipped compiled kernels were not copied into Triton's cache: {exc}", stacklevel=3)
         return set()

@@ -51,6 +51,14 @@ def test_seeded_kernels_are_where_the_jit_looks(tmp_path, cache):
     assert compiled_cache.seed(folder) == set()  # all there
 
 
+def test_kernels_built_for_another_card_are_not_copied(tmp_path, cache):
+    from triton.backends.compiler import GPUTarget
+
+    folder = shipped(tmp_path)
+    assert compiled_cache.seed(folder, target=GPUTarget("cuda", 80, 32)) == set()
+    assert compiled_cache.seed(folder, target=GPUTarget("cuda", 90, 32)) == set(KEYS)
+
+
 def test_another_installations_kernels_are_not_copied(tmp_path, cache):
     assert compiled_cache.seed(shipped(tmp_path, installation="0" * 64)) == set()
     assert not cache.exists() or not any(cache.iterdir())

@@ -168,20 +168,20 @@ def test_warm_start_seeds_the_shipped_kernels_before_it_looks_for_missing_ones(m
     assert job.seeded == 2
 
 
-def test_seed_shipped_only_for_their_target_and_not_when_turned_off(monkeypatch):
+def test_seed_shipped_for_its_target_and_not_when_turned_off(monkeypatch):
     from triton.backends.compiler import GPUTarget
 
     from regvggt.kernels import compiled_cache
 
-    monkeypatch.setattr(compiled_cache, "read_index", lambda: {"target": ["cuda", 90, 32]})
-    monkeypatch.setattr(compiled_cache, "seed", lambda: {"k"})
+    asked = []
+    monkeypatch.setattr(compiled_cache, "seed", lambda target: asked.append(target) or {"k"})
     monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS", raising=False)
     assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == {"k"}
-    assert precompile.seed_shipped(GPUTarget("cuda", 80, 32)) == set()  # built for another card
+    assert asked == [GPUTarget("cuda", 90, 32)]  # seed leaves out kernels built for another card
     monkeypatch.setenv("REGVGGT_SHIPPED_KERNELS", "0")
-    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == set()
+    assert precompile.seed_shipped(GPUTarget("cuda", 90, 32)) == set() and len(asked) == 1
 
-    def unwritable():
+    def unwritable(target):
         raise PermissionError("read-only cache")
 
     monkeypatch.delenv("REGVGGT_SHIPPED_KERNELS")
@@ -270,8 +270,9 @@ def test_the_installation_hash_runs_once_beside_the_caller_and_precompile_waits_
     precompile.hash_triton_installation()
     precompile.hash_triton_installation()  # once per process
     hashing_when_checked = []
-    monkeypatch.setattr(precompile, "is_cached",
-                        lambda spec, target: hashing_when_checked.append(precompile._hashing.is_alive()) or True)
+    monkeypatch.setattr(precompile, "cache_key", lambda spec, target: hashing_when_checked.append(
+        precompile._hashing.is_alive()) or ("key", "metadata.json"))
+    monkeypatch.setattr(precompile, "_in_cache", lambda key, metadata: True)
     threading.Timer(0.3, release.set).start()
     job = precompile.precompile([json.dumps({"options": {}})], target=GPUTarget("cuda", 90, 32))
     assert hashed_on == ["regvggt-triton-key"] and hashing_when_checked == [False] and job.specs == []

@@ -155,8 +155,8 @@ def _compiled_line() -> str:
         return "  compiled with the package: none (built without Triton, or REGVGGT_SKIP_KERNEL_CACHE=1)"
     line = (f"  compiled with the package: {len(index['entries'])} kernels for sm{index['target'][1]}, "
             f"Triton {index['triton']}")
-    if os.environ.get("REGVGGT_SHIPPED_KERNELS", "1") == "0":
-        return line + "; not used (REGVGGT_SHIPPED_KERNELS=0)"
+    if not compiled_cache.enabled():
+        return line + f"; not used ({compiled_cache.SWITCH}=0)"
     try:
         usable = index.get("installation") == compiled_cache.installation_hash()
     except Exception as exc:
